@@ -1,0 +1,129 @@
+"""SE3 and projective ops against known values and finite differences."""
+
+import math
+
+import pytest
+import torch
+
+from lgu_recon.geometry import projective, se3
+
+
+def random_poses(n, generator, dtype=torch.float64, scale=1.0):
+    xi = torch.randn(n, 6, generator=generator, dtype=dtype) * scale
+    return se3.exp(xi)
+
+
+@pytest.fixture
+def gen():
+    return torch.Generator().manual_seed(0)
+
+
+def test_known_rotation_about_z():
+    pose = se3.exp(torch.tensor([0.0, 0, 0, 0, 0, math.pi / 2], dtype=torch.float64))
+    assert torch.allclose(pose[3:], torch.tensor([0, 0, math.sqrt(0.5), math.sqrt(0.5)],
+                                                 dtype=torch.float64))
+    x = se3.act(pose, torch.tensor([1.0, 0, 0], dtype=torch.float64))
+    assert torch.allclose(x, torch.tensor([0.0, 1, 0], dtype=torch.float64), atol=1e-12)
+
+
+def test_pure_translation_exp():
+    pose = se3.exp(torch.tensor([1.0, -2, 3, 0, 0, 0]))
+    assert torch.allclose(pose, torch.tensor([1.0, -2, 3, 0, 0, 0, 1]))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_exp_log_roundtrip(gen, dtype):
+    xi = (0.5 * torch.randn(100, 6, generator=gen, dtype=torch.float64)).to(dtype)
+    xi[:10] *= 1e-8  # near the identity
+    back = se3.log(se3.exp(xi))
+    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    assert back.dtype == dtype
+    assert torch.allclose(back, xi, atol=tol, rtol=tol)
+
+
+def test_inverse_and_compose(gen):
+    a, b = random_poses(20, gen), random_poses(20, gen)
+    ident = se3.compose(a, se3.inv(a))
+    assert torch.allclose(ident, se3.identity((20,), dtype=torch.float64), atol=1e-12)
+    Ma, Mb = se3.to_matrix(a), se3.to_matrix(b)
+    assert torch.allclose(se3.to_matrix(se3.compose(a, b)), Ma @ Mb, atol=1e-12)
+    assert torch.allclose(se3.from_matrix(Ma), torch.where(a[:, 6:] < 0, -a, a), atol=1e-12)
+
+
+def test_matrix_to_quat_all_branches():
+    for axis in range(3):
+        phi = torch.zeros(6, dtype=torch.float64)
+        phi[3 + axis] = math.pi - 1e-3  # large angles exercise the non-trace branches
+        pose = se3.exp(phi)
+        back = se3.from_matrix(se3.to_matrix(pose))
+        assert torch.allclose(se3.to_matrix(back), se3.to_matrix(pose), atol=1e-12)
+
+
+def test_adjoint(gen):
+    T = random_poses(10, gen)
+    xi = torch.randn(10, 6, generator=gen, dtype=torch.float64) * 0.3
+    lhs = se3.compose(se3.compose(T, se3.exp(xi)), se3.inv(T))
+    rhs = se3.exp((se3.adjoint(T) @ xi[:, :, None])[..., 0])
+    assert torch.allclose(lhs, torch.where((lhs[:, 6:] * rhs[:, 6:]) < 0, -rhs, rhs), atol=1e-10)
+    v = torch.randn(10, 6, generator=gen, dtype=torch.float64)
+    expect = (se3.adjoint(T).transpose(-1, -2) @ v[:, :, None])[..., 0]
+    assert torch.allclose(se3.adjoint_transpose(T, v), expect, atol=1e-12)
+
+
+def _scene(gen, P=3, h=4, w=5):
+    poses = random_poses(P, gen, scale=0.1)
+    disps = 0.2 + torch.rand(P, h, w, generator=gen, dtype=torch.float64)
+    intr = torch.tensor([5.0, 6.0, 2.0, 1.5], dtype=torch.float64)
+    return poses, disps, intr
+
+
+def test_projection_roundtrip_identity(gen):
+    poses, disps, intr = _scene(gen)
+    poses[:] = se3.identity((3,), dtype=torch.float64)
+    ii = torch.tensor([0, 1])
+    r = projective.projective_transform(poses, disps, intr, ii, ii + 1)
+    grid = projective.coords_grid(4, 5, dtype=torch.float64)
+    assert torch.allclose(r.coords, grid.expand_as(r.coords), atol=1e-12)
+    assert bool((r.valid == 1).all())
+
+
+def test_jacobians_finite_differences(gen):
+    poses, disps, intr = _scene(gen)
+    # frame 0 is only a source and frames 1, 2 only targets, so each perturbation moves one side
+    ii, jj = torch.tensor([0, 0]), torch.tensor([1, 2])
+    r = projective.projective_transform(poses, disps, intr, ii, jj, jacobian=True)
+    eps = 1e-6
+    for k in range(6):
+        dxi = torch.zeros(6, dtype=torch.float64)
+        dxi[k] = eps
+        for which, J in (("i", r.Ji), ("j", r.Jj)):
+            p = poses.clone()
+            idx = ii if which == "i" else jj
+            p[idx] = se3.retr(dxi.expand(len(idx), 6), poses[idx])
+            c = projective.projective_transform(p, disps, intr, ii, jj).coords
+            num = (c - r.coords) / eps
+            assert torch.allclose(num, J[..., k], atol=1e-4), (which, k)
+    d2 = disps.clone()
+    d2[0] += eps
+    c = projective.projective_transform(poses, d2, intr, ii, jj).coords
+    assert torch.allclose((c - r.coords) / eps, r.Jz, atol=1e-4)
+
+
+def test_points_behind_camera_invalid():
+    poses = se3.identity((2,), dtype=torch.float64)
+    poses[1, 2] = -20.0  # camera 1 is 20 units behind: points at depth 1 are behind it
+    disps = torch.ones(2, 3, 3, dtype=torch.float64)
+    r = projective.projective_transform(poses, disps, torch.tensor([2.0, 2, 1, 1], dtype=torch.float64),
+                                        torch.tensor([0]), torch.tensor([1]))
+    assert bool((r.valid == 0).all())
+    assert torch.isfinite(r.coords).all()
+
+
+def test_induced_flow_translation():
+    h, w = 6, 8
+    poses = se3.identity((2,), dtype=torch.float64)
+    poses[1, 0] = -0.1  # camera moves +0.1 in x: points shift by fx * 0.1 * d pixels
+    disps = torch.full((2, h, w), 0.5, dtype=torch.float64)
+    intr = torch.tensor([10.0, 10, 4, 3], dtype=torch.float64)
+    d = projective.induced_flow(poses, disps, intr, torch.tensor([0]), torch.tensor([1]))
+    assert d.item() == pytest.approx(10 * 0.1 * 0.5, rel=1e-9)
