@@ -1,0 +1,113 @@
+"""PNG plots of trajectories and evaluation results.
+
+Figures are built with :class:`matplotlib.figure.Figure` and rendered by the Agg canvas directly,
+so pyplot and the global backend are never touched.  Axes follow the camera convention
+(x right, y down, z forward): the top view is x–z, the side view is z–y with the y axis flipped
+so that up is up.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from lgu_recon.eval.metrics import EvalResult
+from lgu_recon.io.trajectory import Trajectory
+
+
+def _save_png(fig: Figure, path_png: Path) -> None:
+    """Render ``fig`` to ``path_png`` via ``path_png.tmp`` and :func:`os.replace`."""
+    path_png = Path(path_png)
+    tmp = path_png.with_name(path_png.name + ".tmp")
+    FigureCanvasAgg(fig)
+    try:
+        fig.savefig(tmp, format="png", dpi=120)
+        os.replace(tmp, path_png)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _top_view(ax: Axes) -> None:
+    """Label ``ax`` as a top view (x right, z forward) with equal axis scales."""
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_title("top view (x–z)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+
+
+def plot_trajectory(
+    path_png: Path, traj: Trajectory, keyframes: Trajectory | None = None, title: str = ""
+) -> None:
+    """Write a top view (x–z) and a side view (z–y, y down flipped to point up) of ``traj``.
+
+    Args:
+        path_png: output PNG file.
+        traj: trajectory drawn as a line, its first pose marked.
+        keyframes: optional poses drawn as dots.
+        title: figure title.
+    """
+    fig = Figure(figsize=(11, 5), layout="constrained")
+    top, side = fig.subplots(1, 2)
+    p = traj.positions()
+    top.plot(p[:, 0], p[:, 2], "-", color="tab:blue", lw=1.2, label="trajectory")
+    side.plot(p[:, 2], p[:, 1], "-", color="tab:blue", lw=1.2)
+    if len(p):
+        top.plot(p[0, 0], p[0, 2], "o", color="tab:green", ms=7, label="start")
+        side.plot(p[0, 2], p[0, 1], "o", color="tab:green", ms=7)
+    if keyframes is not None:
+        k = keyframes.positions()
+        top.plot(k[:, 0], k[:, 2], ".", color="tab:orange", ms=5, label=f"keyframes ({len(k)})")
+        side.plot(k[:, 2], k[:, 1], ".", color="tab:orange", ms=5)
+    _top_view(top)
+    top.legend(loc="best", fontsize=8)
+    side.set_xlabel("z [m]")
+    side.set_ylabel("y [m] (down)")
+    side.set_title("side view (z–y)")
+    side.set_aspect("equal", adjustable="datalim")
+    side.invert_yaxis()
+    side.grid(True, alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    _save_png(fig, path_png)
+
+
+def plot_eval(path_png: Path, result: EvalResult, ref: Trajectory) -> None:
+    """Write the aligned estimate over the reference (top view) and the ATE along the path.
+
+    Args:
+        path_png: output PNG file.
+        result: evaluation whose ``est_aligned``, ``ref_positions`` and ``errors`` are drawn.
+        ref: the full reference trajectory (drawn in grey, including unmatched poses).
+    """
+    fig = Figure(figsize=(12, 5), layout="constrained")
+    top, err = fig.subplots(1, 2, width_ratios=[1, 1.2])
+    r = ref.positions()
+    e = result.est_aligned
+    top.plot(r[:, 0], r[:, 2], "-", color="0.55", lw=2.0, label="ground truth")
+    top.plot(e[:, 0], e[:, 2], "-", color="tab:blue", lw=0.8, label=f"estimate ({result.align})")
+    dots = top.scatter(e[:, 0], e[:, 2], c=result.errors, s=8, cmap="viridis", zorder=3)
+    fig.colorbar(dots, ax=top, label="ATE [m]", shrink=0.8)
+    _top_view(top)
+    top.legend(loc="best", fontsize=8)
+    travelled = np.concatenate(
+        [[0.0], np.cumsum(np.linalg.norm(np.diff(result.ref_positions, axis=0), axis=1))]
+    )
+    err.plot(travelled, result.errors, "-", color="tab:red", lw=1.2, label="ATE")
+    err.axhline(result.ate_rmse, color="k", ls="--", lw=1.0, label=f"RMSE {result.ate_rmse:.3f} m")
+    err.set_xlabel("distance along ground truth [m]")
+    err.set_ylabel("ATE [m]")
+    err.set_title("absolute trajectory error along the path")
+    err.set_ylim(bottom=0.0)
+    err.grid(True, alpha=0.3)
+    err.legend(loc="best", fontsize=8)
+    fig.suptitle(
+        f"ATE RMSE {result.ate_rmse:.3f} m over {result.path_length:.1f} m, "
+        f"{result.matched} matched poses, {result.align} scale {result.scale:.4f}"
+    )
+    _save_png(fig, path_png)

@@ -1,0 +1,143 @@
+"""A matcher that needs no weights: dense optical flow (OpenCV DIS) with confidence checks.
+
+For an edge ``(i, j)`` it computes the flow ``i -> j`` and ``j -> i`` at the working resolution,
+turns forward-backward consistency, photometric agreement and local texture into a per-pixel
+confidence, and pools flow and confidence over the 8x8 blocks of the SLAM grid.  Flows are
+measured once per frame pair, independently of the current estimate, and cached under
+the frames' input indices, so keyframe removal and the global BA reuse them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from .base import GRID_STRIDE, Correspondences, Matcher
+
+Tensor = torch.Tensor
+
+PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+@dataclass(frozen=True)
+class ClassicalOptions:
+    """Settings of :class:`ClassicalMatcher` (``matcher.classical`` in config.yaml)."""
+
+    preset: str = "medium"  # DIS preset: ultrafast | fast | medium
+    fb_sigma: float = 1.0  # forward-backward error (px) at which confidence falls to 1/e
+    photo_sigma: float = 0.1  # intensity difference (fraction of 255) at which it falls to 1/e
+    texture_sigma: float = 4.0  # gradient magnitude (grey levels/px) below which it fades
+    damping: float = 1e-3  # depth damping (eta) passed to the BA
+
+
+def _flow(dis, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """DIS flow ``(H, W, 2)`` float32 from grey image ``a`` to ``b``."""
+    return dis.calc(a, b, None)
+
+
+def texture_confidence(gray: np.ndarray, sigma: float) -> np.ndarray:
+    """Confidence ``(H, W)`` float32 in [0, 1) from the smoothed gradient magnitude."""
+    g = cv2.GaussianBlur(gray.astype(np.float32), (0, 0), 1.0)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    mag = cv2.GaussianBlur(np.sqrt(gx * gx + gy * gy), (0, 0), 2.0)
+    return 1.0 - np.exp(-((mag / sigma) ** 2))
+
+
+def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarray,
+                    texture: np.ndarray, opt: ClassicalOptions) -> np.ndarray:
+    """Confidence ``(H, W)`` float32 of the flow ``fwd`` from ``a`` to ``b``.
+
+    ``bwd`` is the flow ``b -> a``; both ``(H, W, 2)``.  Pixels that leave the image get 0.
+    """
+    H, W = a.shape
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    mx, my = xs + fwd[..., 0], ys + fwd[..., 1]
+    back = cv2.remap(bwd, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    fb = np.linalg.norm(fwd + back, axis=-1)
+    warped = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    photo = np.abs(warped.astype(np.float32) - a.astype(np.float32)) / 255.0
+    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+    conf = np.exp(-(fb / opt.fb_sigma) ** 2 - (photo / opt.photo_sigma) ** 2) * texture
+    return np.where(inside, conf, 0.0).astype(np.float32)
+
+
+def pool_to_grid(flow: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pool full-resolution flow ``(H, W, 2)`` and confidence ``(H, W)`` onto the 1/8 grid.
+
+    Returns target positions ``(h, w, 2)`` in grid pixels (confidence-weighted mean of the block's
+    flow end points) and the block's mean confidence ``(h, w)``.
+    """
+    H, W = conf.shape
+    s = GRID_STRIDE
+    h, w = H // s, W // s
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    end = np.stack([xs + flow[..., 0], ys + flow[..., 1]], axis=-1)
+    c = conf.reshape(h, s, w, s)
+    e = end.reshape(h, s, w, s, 2)
+    csum = c.sum(axis=(1, 3))
+    mean_end = (e * c[..., None]).sum(axis=(1, 3)) / np.maximum(csum, 1e-6)[..., None]
+    plain = e.mean(axis=(1, 3))
+    mean_end = np.where(csum[..., None] > 1e-6, mean_end, plain)
+    target = (mean_end - (s - 1) / 2) / s
+    return target.astype(np.float32), (csum / (s * s)).astype(np.float32)
+
+
+class ClassicalMatcher(Matcher):
+    """Weight-free matcher: DIS optical flow plus consistency checks (see module docstring)."""
+
+    name = "classical"
+
+    def __init__(self, options: ClassicalOptions = ClassicalOptions()):
+        if options.preset not in PRESETS:
+            raise ValueError(f"unknown DIS preset {options.preset!r}; use one of {sorted(PRESETS)}")
+        self.options = options
+        self._dis = cv2.DISOpticalFlow_create(PRESETS[options.preset])
+        self._cache: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
+
+    def features(self, image: Tensor) -> dict[str, Tensor]:
+        rgb = image.permute(1, 2, 0).contiguous().cpu().numpy()
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        tex = texture_confidence(gray, self.options.texture_sigma)
+        return {"gray": torch.from_numpy(gray), "texture": torch.from_numpy(tex)}
+
+    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
+        flow = _flow(self._dis, ref["gray"].numpy(), new["gray"].numpy())
+        w = ref["texture"].numpy()
+        mag = np.linalg.norm(flow, axis=-1)
+        return float((mag * w).sum() / max(w.sum(), 1e-6)) / GRID_STRIDE
+
+    def _measure(self, fa, fb):
+        """Both directions of one frame pair: ((target_ab, weight_ab), (target_ba, weight_ba))."""
+        a, b = fa["gray"].numpy(), fb["gray"].numpy()
+        fwd = _flow(self._dis, a, b)
+        bwd = _flow(self._dis, b, a)
+        out = []
+        for f, r, x, y, tex in ((fwd, bwd, a, b, fa["texture"]), (bwd, fwd, b, a, fb["texture"])):
+            conf = flow_confidence(f, r, x, y, tex.numpy(), self.options)
+            target, weight = pool_to_grid(f, conf)
+            out.append((torch.from_numpy(target), torch.from_numpy(weight)))
+        return out
+
+    def match(self, buffer, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:
+        ids = buffer.frame_ids
+        for i, j in zip(ii.tolist(), jj.tolist()):
+            key = (int(ids[i]), int(ids[j]))
+            if key in self._cache:
+                continue
+            ab, ba = self._measure(buffer.features_of(i), buffer.features_of(j))
+            self._cache[key] = ab
+            self._cache.setdefault((key[1], key[0]), ba)
+        keys = [(int(ids[i]), int(ids[j])) for i, j in zip(ii.tolist(), jj.tolist())]
+        targets = torch.stack([self._cache[k][0] for k in keys]).to(coords)
+        conf = torch.stack([self._cache[k][1] for k in keys]).to(coords)
+        weights = conf[..., None].expand(*conf.shape, 2).contiguous()
+        damping = torch.full(conf.shape, self.options.damping, dtype=coords.dtype, device=coords.device)
+        return Correspondences(targets, weights, damping)

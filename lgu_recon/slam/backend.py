@@ -1,0 +1,33 @@
+"""The backend: global bundle adjustment over all keyframes with proximity (loop) edges."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from ..config import BackendConfig
+from ..matchers.base import Matcher
+from ..ops.ba import BAOptions
+from .buffer import KeyframeBuffer
+from .graph import FactorGraph
+
+
+def global_ba(buffer: KeyframeBuffer, matcher: Matcher, cfg: BackendConfig, beta: float,
+              ba: BAOptions, *, normalize: bool,
+              progress: Callable[[int, int], None] | None = None) -> int:
+    """Optimise every keyframe pose (the first stays fixed) and depth; returns the edge count.
+
+    With ``normalize`` (monocular input) the map is first rescaled to mean inverse depth 1.
+    """
+    n = buffer.n
+    if n < 2:
+        return 0
+    if normalize:
+        buffer.normalize()
+    graph = FactorGraph(buffer, matcher, max_factors=cfg.factors_per_frame * n, ba=ba)
+    graph.add_proximity_factors(0, 0, rad=cfg.radius, nms=cfg.nms, beta=beta, thresh=cfg.thresh,
+                                remove=False)
+    for step in range(cfg.steps):
+        graph.update(1, n, lm=1e-5, ep=1e-2)
+        if progress:
+            progress(step + 1, cfg.steps)
+    return len(graph)

@@ -1,0 +1,102 @@
+"""The keyframe buffer: the SLAM state (poses, inverse depths, images, matcher features).
+
+Poses are world-to-camera ``[t, qxyzw]``; inverse depths live on the 1/8 grid.  Slots
+``0 .. n-1`` are in use.  The capacity is sized from the input by the caller, so it never
+overflows; removing a keyframe shifts the whole tail, timestamps included (DROID-2022 keeps the
+removed frame's timestamp in the slot, which skews the trajectory filler).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..geometry import projective, se3
+from ..matchers.base import GRID_STRIDE, grid_intrinsics
+
+Tensor = torch.Tensor
+
+
+class KeyframeBuffer:
+    """Fixed-capacity store of keyframes and their state; see the module docstring."""
+
+    def __init__(self, capacity: int, image_size: tuple[int, int], intrinsics: Tensor, *,
+                 device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
+        H, W = image_size
+        if H % GRID_STRIDE or W % GRID_STRIDE:
+            raise ValueError(f"working size {W}x{H} must be a multiple of {GRID_STRIDE}")
+        self.capacity = capacity
+        self.image_size = (H, W)
+        self.grid_size = (H // GRID_STRIDE, W // GRID_STRIDE)
+        h, w = self.grid_size
+        kw = {"device": device, "dtype": dtype}
+        self.device, self.dtype = torch.device(device), dtype
+        self.intrinsics = grid_intrinsics(torch.as_tensor(intrinsics, **kw))
+        self.n = 0
+        self.tstamps = torch.zeros(capacity, dtype=torch.float64, device=device)
+        self.frame_ids = torch.zeros(capacity, dtype=torch.long, device=device)
+        self.poses = se3.identity((capacity,), **kw)
+        self.disps = torch.ones(capacity, h, w, **kw)
+        self.disps_sens = torch.zeros(capacity, h, w, **kw)
+        self.images: list[Tensor] = []
+        self.features: list[dict[str, Tensor]] = []
+
+    def append(self, frame_id: int, tstamp: float, image: Tensor, features: dict[str, Tensor],
+               disp_sens: Tensor | None = None) -> int:
+        """Add a keyframe (pose and depth are initialised by the caller); returns its slot."""
+        if self.n >= self.capacity:
+            raise RuntimeError(f"keyframe buffer full ({self.capacity} slots)")
+        k = self.n
+        self.tstamps[k] = tstamp
+        self.frame_ids[k] = frame_id
+        self.poses[k] = se3.identity((), dtype=self.dtype, device=self.device)
+        self.disps[k] = 1.0
+        self.disps_sens[k] = 0.0 if disp_sens is None else disp_sens
+        self.images.append(image)
+        self.features.append(features)
+        self.n += 1
+        return k
+
+    def features_of(self, k: int) -> dict[str, Tensor]:
+        return self.features[k]
+
+    def remove(self, k: int) -> None:
+        """Delete slot ``k``, shifting slots ``k+1 .. n-1`` down by one."""
+        n = self.n
+        for t in (self.tstamps, self.frame_ids, self.poses, self.disps, self.disps_sens):
+            t[k:n - 1] = t[k + 1:n].clone()
+        del self.images[k]
+        del self.features[k]
+        self.n -= 1
+
+    def truncate(self, n: int) -> None:
+        """Drop slots ``n .. self.n - 1`` (temporary frames of the trajectory filler)."""
+        del self.images[n:]
+        del self.features[n:]
+        self.n = n
+
+    def reproject(self, ii: Tensor, jj: Tensor) -> projective.Reprojection:
+        return projective.projective_transform(self.poses, self.disps, self.intrinsics, ii, jj)
+
+    def distance(self, ii: Tensor, jj: Tensor, beta: float, bidirectional: bool = True,
+                 chunk: int = 256) -> Tensor:
+        """Mean induced flow ``(E,)`` in grid pixels between slots ``ii`` and ``jj``, computed
+        ``chunk`` edges at a time to bound memory."""
+        n = self.n
+        poses, disps = self.poses[:n], self.disps[:n]
+        out = []
+        for s in range(0, len(ii), chunk):
+            a, b = ii[s:s + chunk], jj[s:s + chunk]
+            d = projective.induced_flow(poses, disps, self.intrinsics, a, b, beta=beta)
+            if bidirectional:
+                d = 0.5 * (d + projective.induced_flow(poses, disps, self.intrinsics, b, a, beta=beta))
+            out.append(d)
+        return torch.cat(out) if out else torch.zeros(0, dtype=self.dtype, device=self.device)
+
+    def normalize(self) -> float:
+        """Scale the map so the mean inverse depth is 1 (monocular gauge); returns the factor."""
+        n = self.n
+        s = float(self.disps[:n].mean())
+        if s > 0:
+            self.disps[:n] /= s
+            self.poses[:n, :3] *= s
+        return s

@@ -1,0 +1,73 @@
+"""The trajectory filler: poses of the frames that did not become keyframes.
+
+Each such frame starts from the se(3) interpolation between its two bracketing keyframes (by
+timestamp) and is refined by motion-only BA against those keyframes, whose poses and depths
+stay fixed.  Frames are processed in chunks appended temporarily to the keyframe buffer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+
+from ..geometry import se3
+from ..matchers.base import Matcher
+from ..ops.ba import BAOptions
+from .buffer import KeyframeBuffer
+from .graph import FactorGraph
+
+Tensor = torch.Tensor
+
+
+def interpolate_pose(p0: Tensor, p1: Tensor, t0: float, t1: float, t: float) -> Tensor:
+    """``Exp(a * Log(p1 p0^-1)) p0`` with ``a = (t - t0) / (t1 - t0)`` for poses ``(7,)``."""
+    a = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
+    return se3.retr(a * se3.log(se3.compose(p1, se3.inv(p0))), p0)
+
+
+def bracket(kf_times: Tensor, t: float) -> tuple[int, int]:
+    """Slots of the last keyframe at or before ``t`` and the first after it (equal at the end)."""
+    k1 = int(torch.searchsorted(kf_times, torch.tensor(t, dtype=kf_times.dtype), right=True))
+    k0 = max(k1 - 1, 0)
+    return k0, min(k1, len(kf_times) - 1)
+
+
+def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[tuple[int, float, Tensor]],
+                    *, iters: int, ba: BAOptions, chunk: int,
+                    progress: Callable[[int, int], None] | None = None) -> Tensor:
+    """World-to-camera poses ``(len(frames), 7)`` for ``frames`` = (frame_id, timestamp, image).
+
+    Keyframes among them take their optimised pose directly.
+    """
+    n = buffer.n
+    kf_times = buffer.tstamps[:n].clone()
+    by_id = {int(f): k for k, f in enumerate(buffer.frame_ids[:n].tolist())}
+    out = torch.zeros(len(frames), 7, dtype=buffer.dtype, device=buffer.device)
+    todo = []
+    for idx, (fid, t, _) in enumerate(frames):
+        if fid in by_id:
+            out[idx] = buffer.poses[by_id[fid]]
+        else:
+            todo.append(idx)
+    for s in range(0, len(todo), chunk):
+        part = todo[s:s + chunk]
+        ii, jj = [], []
+        for m, idx in enumerate(part):
+            fid, t, image = frames[idx]
+            k0, k1 = bracket(kf_times, t)
+            slot = buffer.append(fid, t, image, matcher.features(image))
+            buffer.poses[slot] = interpolate_pose(buffer.poses[k0], buffer.poses[k1],
+                                                  float(kf_times[k0]), float(kf_times[k1]), t)
+            for k in {k0, k1}:
+                ii.append(k)
+                jj.append(slot)
+        graph = FactorGraph(buffer, matcher, ba=ba)
+        graph.add_factors(ii, jj)
+        for _ in range(iters):
+            graph.update(n, n + len(part), motion_only=True)
+        out[part] = buffer.poses[n:n + len(part)]
+        buffer.truncate(n)
+        if progress:
+            progress(min(s + chunk, len(todo)), len(todo))
+    return out

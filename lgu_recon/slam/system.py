@@ -1,0 +1,133 @@
+"""The SLAM loop: motion filter and frontend over the stream, then global BA and filling."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..config import Config
+from ..errors import InputError
+from ..geometry import se3
+from ..matchers.base import GRID_STRIDE, Matcher
+from ..ops.ba import BAOptions
+from .backend import global_ba
+from .buffer import KeyframeBuffer
+from .filler import fill_trajectory
+from .frontend import Frontend
+from .graph import FactorGraph
+from .motion_filter import MotionFilter
+
+Tensor = torch.Tensor
+Progress = Callable[[str, int, int], None]
+
+FILL_CHUNK = 16
+
+
+@dataclass
+class SlamResult:
+    """What tracking produced, for every input frame and for the keyframes."""
+
+    poses_c2w: np.ndarray  # (N, 7) camera-to-world [t, qxyzw] of every input frame
+    keyframes: np.ndarray  # (K,) indices of the keyframes in the input sequence
+    keyframe_poses_c2w: np.ndarray  # (K, 7)
+    keyframe_disps: Tensor  # (K, h, w) inverse depth on the 1/8 grid
+    grid_intrinsics: Tensor  # (4,) intrinsics of the 1/8 grid
+    metric: bool  # True when sensor depth fixed the scale
+    timings: dict[str, float] = field(default_factory=dict)
+    backend_edges: int = 0
+
+
+def sensor_disparity(depth: np.ndarray | None, device, dtype) -> Tensor | None:
+    """Inverse depth ``(h, w)`` on the 1/8 grid from metric depth ``(H, W)`` (0 = invalid):
+    the mean inverse depth of the valid pixels of each 8x8 block, 0 where under half are valid."""
+    if depth is None:
+        return None
+    H, W = depth.shape
+    s = GRID_STRIDE
+    d = torch.as_tensor(depth, dtype=dtype, device=device).reshape(H // s, s, W // s, s)
+    valid = d > 0
+    inv = torch.where(valid, 1.0 / d.clamp(min=1e-6), torch.zeros_like(d))
+    count = valid.sum(dim=(1, 3))
+    mean = inv.sum(dim=(1, 3)) / count.clamp(min=1)
+    return torch.where(count >= s * s // 2, mean, torch.zeros_like(mean))
+
+
+class Slam:
+    """Runs LGU-SLAM's tracking structure with any :class:`Matcher` on a frame sequence."""
+
+    def __init__(self, cfg: Config, matcher: Matcher, *, device: str = "cpu"):
+        self.cfg, self.matcher, self.device = cfg, matcher, torch.device(device)
+        tr = cfg.tracking
+        self.ba = BAOptions(huber=tr.huber)
+
+    def run(self, seq, progress: Progress | None = None) -> SlamResult:
+        """Track ``seq`` (an :class:`lgu_recon.io.frames.Sequence`)."""
+        tr = self.cfg.tracking
+        n_frames = len(seq)
+        if n_frames < tr.warmup:
+            raise InputError(f"{seq.source}: {n_frames} frames selected but the warm-up needs "
+                             f"{tr.warmup}; select more frames (--start/--end/--stride) or lower "
+                             "tracking.warmup")
+        metric = bool(seq.has_depth)
+        dtype = torch.float32
+        buffer = KeyframeBuffer(n_frames + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
+                                device=self.device, dtype=dtype)
+        graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
+        frontend = Frontend(graph, tr)
+        motion = MotionFilter(self.matcher, tr.filter_thresh)
+        timings: dict[str, float] = {}
+        images = []
+
+        t = time.perf_counter()
+        for k, frame in enumerate(seq):
+            image = torch.from_numpy(np.ascontiguousarray(frame.image)).permute(2, 0, 1)
+            images.append(image)
+            feats = self.matcher.features(image)
+            if motion(feats):
+                sens = sensor_disparity(frame.depth, self.device, dtype)
+                slot = buffer.append(k, float(frame.timestamp), image, feats, sens)
+                frontend.init_new_keyframe(slot)
+                frontend()
+            if progress:
+                progress("tracking", k + 1, n_frames)
+        if buffer.n < 2:
+            raise InputError(f"{seq.source}: the camera never moves: no frame moved more than "
+                             f"{tr.filter_thresh} grid px from the first; check the input or lower "
+                             "tracking.filter_thresh")
+        if not frontend.initialized:
+            frontend.initialize()
+        timings["tracking"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        edges = 0
+        if self.cfg.backend.enabled:
+            edges = global_ba(buffer, self.matcher, self.cfg.backend, tr.beta, self.ba,
+                              normalize=not metric,
+                              progress=(lambda d, n: progress("global BA", d, n)) if progress else None)
+        elif not metric:
+            buffer.normalize()
+        timings["global_ba"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        frames = [(k, float(ts), images[k]) for k, ts in enumerate(seq.timestamps)]
+        w2c = fill_trajectory(buffer, self.matcher, frames, iters=self.cfg.filler.iters, ba=self.ba,
+                              chunk=FILL_CHUNK,
+                              progress=(lambda d, n: progress("filling", d, n)) if progress else None)
+        timings["filling"] = time.perf_counter() - t
+
+        n = buffer.n
+        c2w = se3.inv(w2c.double())
+        return SlamResult(
+            poses_c2w=c2w.cpu().numpy(),
+            keyframes=buffer.frame_ids[:n].cpu().numpy(),
+            keyframe_poses_c2w=se3.inv(buffer.poses[:n].double()).cpu().numpy(),
+            keyframe_disps=buffer.disps[:n].clone(),
+            grid_intrinsics=buffer.intrinsics.clone(),
+            metric=metric,
+            timings=timings,
+            backend_edges=edges,
+        )

@@ -1,0 +1,217 @@
+"""The synthetic room renderer: geometric and photometric consistency, trackability, the TUM folder."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from lgu_recon import synthetic as syn
+
+SIZE = (240, 320)
+
+
+@pytest.fixture(scope="module")
+def seq() -> syn.SyntheticSequence:
+    return syn.render_sequence(n_frames=6, size=SIZE, seed=0)
+
+
+def _away_from_depth_edges(depth: np.ndarray, ratio: float = 1.05) -> np.ndarray:
+    """``(H, W)`` bool: the 3x3 neighbourhood's max/min depth is below ``ratio`` (no anti-aliased edge)."""
+    kernel = np.ones((3, 3), np.uint8)
+    return cv2.dilate(depth, kernel) < ratio * cv2.erode(depth, kernel)
+
+
+def _warp(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    """Sample ``image (H, W, C)`` at ``pixel + flow (H, W, 2)`` bilinearly -> ``(H, W, C)`` float32."""
+    h, w = flow.shape[:2]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    return cv2.remap(image.astype(np.float32), u + flow[..., 0], v + flow[..., 1], cv2.INTER_LINEAR)
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+def test_sequence_arrays(seq):
+    n = 6
+    assert seq.images.shape == (n, *SIZE, 3) and seq.images.dtype == np.uint8
+    assert seq.depths.shape == (n, *SIZE) and seq.depths.dtype == np.float32
+    assert seq.poses_c2w.shape == (n, 7) and seq.poses_c2w.dtype == np.float64
+    np.testing.assert_allclose(seq.timestamps, np.arange(n) / 30.0)
+    fx, fy, cx, cy = seq.intrinsics
+    assert fx == fy and (cx, cy) == (159.5, 119.5)
+    np.testing.assert_allclose(2.0 * np.degrees(np.arctan(160.0 / fx)), 60.0)
+
+
+def test_depth_positive_and_in_range(seq):
+    assert seq.depths.min() > 1.4
+    assert seq.depths.max() < 10.0
+    assert np.percentile(seq.depths, 95) > 4.0
+
+
+def test_poses_are_valid(seq):
+    quats = seq.poses_c2w[:, 3:]
+    np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-12)
+    assert (quats[:, 3] >= 0).all()
+    T = syn.camera_path(6, "walk", seed=0)
+    np.testing.assert_allclose(seq.c2w_matrices(), T, atol=1e-12)
+    rot = T[:, :3, :3]
+    np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rot.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0)
+
+
+def test_walk_motion_per_frame_in_range():
+    T = syn.camera_path(syn.WALK_PERIOD + 1, "walk", seed=0)
+    step = np.linalg.inv(T[:-1]) @ T[1:]
+    translation = np.linalg.norm(step[:, :3, 3], axis=1)
+    angle = np.degrees(np.arccos(np.clip((np.trace(step[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert translation.min() > 0.08 and translation.max() < 0.11
+    assert angle.max() < 1.5
+    np.testing.assert_allclose(T[0], T[-1], atol=1e-12)  # one closed loop
+    centres = T[:, :3, 3]
+    assert (centres[:, 0] > syn.ROOM_X[0] + 1.5).all() and (centres[:, 0] < syn.ROOM_X[1] - 1.5).all()
+
+
+def test_image_motion_per_frame_in_range(seq):
+    T = seq.c2w_matrices()
+    for i in range(len(T) - 1):
+        flow, valid = syn.ground_truth_flow(seq.depths[i], seq.depths[i + 1], T[i], T[i + 1], seq.intrinsics)
+        assert valid.mean() > 0.85
+        assert 3.0 < np.median(np.linalg.norm(flow[valid], axis=1)) < 12.0
+
+
+def test_static_and_pan_paths(seq):
+    static = syn.camera_path(5, "static", seed=3)
+    assert (static == static[0]).all()
+    np.testing.assert_allclose(static[0], syn.camera_path(1, "walk", seed=3)[0])
+    frames = [syn.render(seq.scene, T, seq.intrinsics, SIZE) for T in static[:2]]
+    assert (frames[0][0] == frames[1][0]).all() and (frames[0][1] == frames[1][1]).all()
+    pan = syn.camera_path(20, "pan", seed=0)
+    assert (pan[:, :3, 3] == 0).all()
+    assert not np.allclose(pan[0, :3, :3], pan[10, :3, :3])
+    with pytest.raises(ValueError, match="unknown camera path"):
+        syn.camera_path(3, "orbit")
+
+
+def test_depth_lies_on_scene_rectangles(seq):
+    T = seq.c2w_matrices()
+    for i in (0, 5):
+        points = syn.backproject(seq.depths[i], T[i], seq.intrinsics).reshape(-1, 3)
+        assert syn.surface_distance(seq.scene, points).max() < 1e-4
+
+
+def test_projection_round_trip(seq):
+    T = seq.c2w_matrices()[2]
+    points = syn.backproject(seq.depths[2], T, seq.intrinsics)
+    uv, z = syn.project(points, T, seq.intrinsics)
+    v, u = np.mgrid[0:SIZE[0], 0:SIZE[1]]
+    np.testing.assert_allclose(uv, np.stack([u, v], -1), atol=1e-6)
+    np.testing.assert_allclose(z, seq.depths[2], rtol=1e-6)
+
+
+@pytest.mark.parametrize("i, j", [(0, 1), (1, 0), (0, 4)])
+def test_photometric_consistency(seq, i, j):
+    T = seq.c2w_matrices()
+    flow, valid = syn.ground_truth_flow(seq.depths[i], seq.depths[j], T[i], T[j], seq.intrinsics)
+    mask = valid & _away_from_depth_edges(seq.depths[i])
+    assert mask.mean() > 0.7
+    diff = np.abs(_warp(seq.images[j], flow) - seq.images[i]).mean(-1)[mask]
+    assert np.median(diff) < 5.0
+    assert np.percentile(diff, 90) < 15.0
+    # the check has power: a 2 px error in the flow breaks it
+    shifted = np.abs(_warp(seq.images[j], flow + 2.0) - seq.images[i]).mean(-1)[mask]
+    assert np.median(shifted) > 3 * np.median(diff)
+
+
+def test_occluded_pixels_are_invalid(seq):
+    T = seq.c2w_matrices()
+    flow, valid = syn.ground_truth_flow(seq.depths[0], seq.depths[4], T[0], T[4], seq.intrinsics)
+    inside = np.ones(SIZE, bool)
+    uv = flow + np.stack(np.meshgrid(np.arange(SIZE[1]), np.arange(SIZE[0])), -1)
+    inside &= (uv[..., 0] >= 0) & (uv[..., 0] <= SIZE[1] - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= SIZE[0] - 1)
+    occluded = inside & ~valid
+    assert 0.002 < occluded.mean() < 0.1  # boxes occlude the room behind them as the camera moves
+
+
+def test_texture_is_rich_everywhere(seq):
+    for image in seq.images:
+        gray = _gray(image).astype(np.float32)
+        grad = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0), cv2.Sobel(gray, cv2.CV_32F, 0, 1)) / 8.0
+        local = cv2.blur(grad, (5, 5))
+        assert np.mean(local > 4.0) > 0.99
+        assert np.median(local) > 10.0
+        assert np.std(image[..., 0].astype(np.float32) - image[..., 1]) > 20.0  # colourful, not grey
+
+
+@pytest.mark.parametrize("i, j", [(0, 1), (3, 5)])
+def test_dis_optical_flow_matches_ground_truth(seq, i, j):
+    T = seq.c2w_matrices()
+    gt, valid = syn.ground_truth_flow(seq.depths[i], seq.depths[j], T[i], T[j], seq.intrinsics)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    flow = dis.calc(_gray(seq.images[i]), _gray(seq.images[j]), None)
+    epe = np.linalg.norm(flow - gt, axis=-1)[valid]
+    assert np.median(epe) < 0.5
+    assert np.mean(epe < 1.0) > 0.9
+
+
+def test_sample_surface(seq):
+    scene = seq.scene
+    points = syn.sample_surface(scene, 20000, np.random.default_rng(0))
+    assert points.shape == (20000, 3)
+    assert syn.surface_distance(scene, points).max() < 1e-9
+    lo = np.array([syn.ROOM_X[0], syn.CEILING_Y, syn.ROOM_Z[0]])
+    hi = np.array([syn.ROOM_X[1], syn.FLOOR_Y, syn.ROOM_Z[1]])
+    assert ((points >= lo - 1e-9) & (points <= hi + 1e-9)).all()
+    floor_area = (syn.ROOM_X[1] - syn.ROOM_X[0]) * (syn.ROOM_Z[1] - syn.ROOM_Z[0])
+    total_area = np.linalg.norm(np.cross(scene.edges_u, scene.edges_v), axis=1).sum()
+    on_floor = np.abs(points[:, 1] - syn.FLOOR_Y) < 1e-9
+    assert abs(on_floor.mean() - floor_area / total_area) < 0.02
+    np.testing.assert_array_equal(points, syn.sample_surface(scene, 20000, np.random.default_rng(0)))
+
+
+def test_surface_distance_off_surface(seq):
+    centre = np.array([[0.0, 0.0, 0.0]])
+    expected = min(-syn.CEILING_Y, syn.FLOOR_Y, -syn.ROOM_Z[0], syn.ROOM_X[1])
+    np.testing.assert_allclose(syn.surface_distance(seq.scene, centre), expected)
+
+
+def test_seeds_are_deterministic(seq):
+    again = syn.render_sequence(n_frames=2, size=SIZE, seed=0)
+    np.testing.assert_array_equal(again.images, seq.images[:2])
+    np.testing.assert_array_equal(again.depths, seq.depths[:2])
+    np.testing.assert_array_equal(again.poses_c2w, seq.poses_c2w[:2])
+    other = syn.render_sequence(n_frames=2, size=SIZE, seed=1)
+    assert np.abs(other.images.astype(int) - seq.images[:2]).mean() > 20
+    np.testing.assert_array_equal(other.poses_c2w[:, :3], seq.poses_c2w[:2, :3])  # same ellipse
+
+
+def _data_lines(path) -> list[list[str]]:
+    return [line.split() for line in path.read_text().splitlines() if line and not line.startswith("#")]
+
+
+def test_write_tum_folder_round_trip(seq, tmp_path):
+    syn.write_tum_folder(seq, tmp_path)
+    n = len(seq.images)
+    rgb, depth, gt = (_data_lines(tmp_path / name) for name in ("rgb.txt", "depth.txt", "groundtruth.txt"))
+    assert len(rgb) == len(depth) == len(gt) == n
+    stamps = [float(row[0]) for row in rgb]
+    np.testing.assert_allclose(stamps, seq.timestamps, atol=1e-6)
+    assert [float(row[0]) for row in depth] == stamps == [float(row[0]) for row in gt]
+    assert [row[1] for row in rgb] == [f"rgb/{i:06d}.png" for i in range(n)]
+    assert [row[1] for row in depth] == [f"depth/{i:06d}.png" for i in range(n)]
+    np.testing.assert_allclose(np.array([row[1:] for row in gt], float), seq.poses_c2w, atol=1e-8)
+    calib = np.array((tmp_path / "calib.txt").read_text().split(), float)
+    np.testing.assert_allclose(calib, seq.intrinsics, atol=1e-6)
+    for i in range(n):
+        image = cv2.imread(str(tmp_path / rgb[i][1]), cv2.IMREAD_COLOR)[..., ::-1]
+        np.testing.assert_array_equal(image, seq.images[i])
+        stored = cv2.imread(str(tmp_path / depth[i][1]), cv2.IMREAD_UNCHANGED)
+        assert stored.dtype == np.uint16 and stored.shape == SIZE
+        np.testing.assert_allclose(stored / syn.DEPTH_SCALE, seq.depths[i], atol=1e-3)
+
+
+def test_write_tum_folder_without_depth(seq, tmp_path):
+    syn.write_tum_folder(seq, tmp_path, depth=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["calib.txt", "groundtruth.txt", "rgb", "rgb.txt"]
+    assert len(list((tmp_path / "rgb").glob("*.png"))) == len(seq.images)
