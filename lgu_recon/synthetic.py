@@ -1,4 +1,4 @@
-"""Synthetic image sequences with exact camera poses and depth: a textured room rendered by ray casting.
+"""Synthetic sequences with exact poses and depth: a textured room, ray cast in numpy.
 
 The scene is a closed room (floor, ceiling, four walls) holding boxes, a pillar and two panels, all
 made of planar rectangles with procedural textures (multi-scale noise, blobs, strokes and letters;
@@ -9,9 +9,13 @@ depth of a pixel is that of the ray through its centre.
 
 Conventions: intrinsics ``[fx fy cx cy]``, pixel centres at integer coordinates; camera frame x
 right, y down, z forward; the world frame is y down as well (floor at ``y = FLOOR_Y``, ceiling at
-``y = CEILING_Y``, the default camera path starts at the origin looking along +z); poses are
+``y = CEILING_Y``; the camera paths start at the origin looking roughly along +z); poses are
 camera-to-world ``[tx ty tz qx qy qz qw]`` (Hamilton, scalar last, ``qw >= 0``); depth is the
 camera-frame z in metres.
+
+Use :func:`render_sequence` for frames plus ground truth and :func:`write_tum_folder` to store
+them like the datasets the project reads; :func:`ground_truth_flow`, :func:`sample_surface` and
+:func:`surface_distance` give references to measure tracking and reconstruction against.
 """
 
 from __future__ import annotations
@@ -66,7 +70,7 @@ _EDGE_TOL = 1e-6
 
 @dataclass(frozen=True)
 class Scene:
-    """Textured planar rectangles ``origins[k] + a * edges_u[k] + b * edges_v[k]``, ``a, b in [0, 1]``.
+    """Textured planar rectangles ``origins[k] + a * edges_u[k] + b * edges_v[k]``, a, b in [0, 1].
 
     Texture coordinate ``a`` runs along the columns, ``b`` along the rows of rectangle ``k``'s
     texture.  All mip levels of all textures are stored flattened (row-major) in one atlas.
@@ -117,7 +121,7 @@ class SyntheticSequence:
 
 
 def pose_to_matrix(poses: np.ndarray) -> np.ndarray:
-    """``[tx ty tz qx qy qz qw]`` poses ``(..., 7)`` -> homogeneous matrices ``(..., 4, 4)`` float64."""
+    """``[tx ty tz qx qy qz qw]`` poses ``(..., 7)`` -> matrices ``(..., 4, 4)`` float64."""
     poses = np.asarray(poses, dtype=np.float64)
     flat = poses.reshape(-1, 7)
     T = np.tile(np.eye(4), (len(flat), 1, 1))
@@ -127,7 +131,7 @@ def pose_to_matrix(poses: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_pose(T: np.ndarray) -> np.ndarray:
-    """Homogeneous matrices ``(..., 4, 4)`` -> ``[tx ty tz qx qy qz qw]`` ``(..., 7)`` with ``qw >= 0``."""
+    """Matrices ``(..., 4, 4)`` -> poses ``[tx ty tz qx qy qz qw]`` ``(..., 7)``, ``qw >= 0``."""
     T = np.asarray(T, dtype=np.float64)
     flat = T.reshape(-1, 4, 4)
     quats = Rotation.from_matrix(flat[:, :3, :3]).as_quat()
@@ -188,7 +192,7 @@ def _fractal_noise(shape: tuple[int, int], channels: int, scales: tuple[int, ...
 
 
 def _marks(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
-    """Random blobs, strokes and letters as colour offsets ``(h, w, 3)`` float32 in [-1, 1] (0: none).
+    """Random blobs, strokes and letters: colour offsets ``(h, w, 3)`` float32 in [-1, 1], 0: none.
 
     Counts scale with the area, so the density is the same on every surface.
     """
@@ -244,10 +248,12 @@ def make_scene(seed: int = 0) -> Scene:
     rects = _room_rects()
     pyramids = []
     for _, edge_u, edge_v in rects:
-        shape = (math.ceil(np.linalg.norm(edge_v) / TEXEL_SIZE), math.ceil(np.linalg.norm(edge_u) / TEXEL_SIZE))
+        shape = (math.ceil(np.linalg.norm(edge_v) / TEXEL_SIZE),
+                 math.ceil(np.linalg.norm(edge_u) / TEXEL_SIZE))
         pyramids.append(_mipmaps(make_texture(shape, rng)))
     shapes = [[tex.shape[:2] for tex in pyramid] for pyramid in pyramids]
     n_levels = max(len(levels) for levels in shapes)
+    mip_shape = [levels + levels[-1:] * (n_levels - len(levels)) for levels in shapes]
     mip_offset, start = [], 0
     for levels in shapes:
         level_starts = [start + int(n) for n in np.cumsum([0] + [r * c for r, c in levels[:-1]])]
@@ -259,7 +265,7 @@ def make_scene(seed: int = 0) -> Scene:
         edges_v=np.stack([r[2] for r in rects]),
         atlas=np.concatenate([t.reshape(-1, 3) for p in pyramids for t in p]).astype(np.float32),
         mip_offset=np.array(mip_offset, np.int64),
-        mip_shape=np.array([levels + levels[-1:] * (n_levels - len(levels)) for levels in shapes], np.int64),
+        mip_shape=np.array(mip_shape, np.int64),
         texel_size=TEXEL_SIZE,
     )
 
@@ -273,7 +279,8 @@ def camera_path(n_frames: int, kind: str = "walk", seed: int = 0) -> np.ndarray:
       (forward and sideways, 8.6-10.2 cm a frame) with a 5 cm vertical bob; yaw 0.2 rad (turning
       with the sideways motion), pitch 0.06 rad (around 0.05 rad down) and roll 0.04 rad oscillate
       at 1, 2 and 3 cycles per loop.  Median image motion at 320 px wide, 60 deg: 2.6-11 px a frame.
-    - ``pan``: a fixed centre at the origin, yaw 0.35 rad and the same pitch and roll (pure rotation).
+    - ``pan``: a fixed centre at the origin, yaw 0.35 rad, pitch and roll as ``walk`` (pure
+      rotation).
     - ``static``: frame 0 of ``walk`` repeated (a camera that never moves).
 
     ``seed`` sets the phases of the rotation oscillations.
@@ -290,7 +297,8 @@ def camera_path(n_frames: int, kind: str = "walk", seed: int = 0) -> np.ndarray:
         centres = np.zeros((n_frames, 3))
         yaw = 0.35 * np.sin(theta + phase[0])
     else:
-        centres = np.stack([1.1 * np.sin(theta), 0.05 * np.sin(2.0 * theta), 1.3 * (1.0 - np.cos(theta))], 1)
+        centres = np.stack(
+            [1.1 * np.sin(theta), 0.05 * np.sin(2.0 * theta), 1.3 * (1.0 - np.cos(theta))], 1)
         yaw = 0.2 * np.sin(theta + phase[0])
     T = np.tile(np.eye(4), (n_frames, 1, 1))
     T[:, :3, :3] = Rotation.from_euler("YXZ", np.stack([yaw, pitch, roll], 1)).as_matrix()
@@ -299,7 +307,7 @@ def camera_path(n_frames: int, kind: str = "walk", seed: int = 0) -> np.ndarray:
 
 
 def _clip_near(poly: np.ndarray, z_near: float) -> np.ndarray:
-    """Clip a convex camera-frame polygon ``(n, 3)`` to ``z >= z_near`` -> ``(m, 3)``, ``m`` may be 0."""
+    """Clip a convex camera-frame polygon ``(n, 3)`` to ``z >= z_near`` -> ``(m, 3)``, m >= 0."""
     out = []
     for p, q in zip(poly, np.roll(poly, -1, axis=0)):
         if p[2] >= z_near:
@@ -329,8 +337,10 @@ def _cast(origins: np.ndarray, edges_u: np.ndarray, edges_v: np.ndarray,
         if len(poly) == 0:
             continue
         px, py = poly[:, 0] / poly[:, 2], poly[:, 1] / poly[:, 2]
-        c0, c1 = max(np.searchsorted(xs, px.min()) - 1, 0), min(np.searchsorted(xs, px.max()) + 1, len(xs))
-        r0, r1 = max(np.searchsorted(ys, py.min()) - 1, 0), min(np.searchsorted(ys, py.max()) + 1, len(ys))
+        c0 = max(np.searchsorted(xs, px.min()) - 1, 0)
+        c1 = min(np.searchsorted(xs, px.max()) + 1, len(xs))
+        r0 = max(np.searchsorted(ys, py.min()) - 1, 0)
+        r1 = min(np.searchsorted(ys, py.max()) + 1, len(ys))
         if c0 >= c1 or r0 >= r1:
             continue
         x, y = xs[None, c0:c1], ys[r0:r1, None]
@@ -339,7 +349,8 @@ def _cast(origins: np.ndarray, edges_u: np.ndarray, edges_v: np.ndarray,
             t = (o @ n) / (n[0] * x + n[1] * y + n[2])
             a = (t * (eu[0] * x + eu[1] * y + eu[2]) - o @ eu) / (eu @ eu)
             b = (t * (ev[0] * x + ev[1] * y + ev[2]) - o @ ev) / (ev @ ev)
-            hit = ((t > _Z_NEAR) & (t < t_best[r0:r1, c0:c1]) & (a >= -_EDGE_TOL) & (a <= 1 + _EDGE_TOL)
+            hit = ((t > _Z_NEAR) & (t < t_best[r0:r1, c0:c1])
+                   & (a >= -_EDGE_TOL) & (a <= 1 + _EDGE_TOL)
                    & (b >= -_EDGE_TOL) & (b <= 1 + _EDGE_TOL))
         t_best[r0:r1, c0:c1][hit] = t[hit]
         idx[r0:r1, c0:c1][hit] = k
@@ -349,8 +360,11 @@ def _cast(origins: np.ndarray, edges_u: np.ndarray, edges_v: np.ndarray,
 
 
 def _bilinear(scene: Scene, key: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Bilinear samples ``(M, 3)`` float32 of mip levels ``key = rect * L + level`` ``(M,)`` int32 at
-    texture coordinates ``a, b (M,)`` float32 (clamped to the texel centres at the border)."""
+    """Bilinear texture samples ``(M, 3)`` float32.
+
+    ``key (M,)`` int32 picks the mip level ``rect * L + level``; ``a, b (M,)`` float32 are texture
+    coordinates in [0, 1], clamped to the outermost texel centres.
+    """
     rows = np.take(scene.mip_shape[..., 0].reshape(-1).astype(np.float32), key)
     cols = np.take(scene.mip_shape[..., 1].reshape(-1).astype(np.float32), key)
     x = np.minimum(np.maximum(a * cols - 0.5, 0.0), cols - 1.0)
@@ -360,7 +374,8 @@ def _bilinear(scene: Scene, key: np.ndarray, a: np.ndarray, b: np.ndarray) -> np
     stride = cols.astype(np.int32)
     top = np.take(scene.mip_offset.reshape(-1).astype(np.int32), key) + y0 * stride + x0
     t00, t01 = np.take(scene.atlas, top, axis=0), np.take(scene.atlas, top + 1, axis=0)
-    t10, t11 = np.take(scene.atlas, top + stride, axis=0), np.take(scene.atlas, top + stride + 1, axis=0)
+    t10 = np.take(scene.atlas, top + stride, axis=0)
+    t11 = np.take(scene.atlas, top + stride + 1, axis=0)
     t00 += (t01 - t00) * fx
     t10 += (t11 - t10) * fx
     t00 += (t10 - t00) * fy
@@ -369,7 +384,7 @@ def _bilinear(scene: Scene, key: np.ndarray, a: np.ndarray, b: np.ndarray) -> np
 
 def _texture_lookup(scene: Scene, idx: np.ndarray, a: np.ndarray, b: np.ndarray,
                     lod: np.ndarray) -> np.ndarray:
-    """Trilinear texture samples ``(M, 3)`` float32 of rectangles ``idx (M,)`` at ``a, b, lod (M,)``."""
+    """Trilinear texture samples ``(M, 3)`` float32 of rectangles ``idx (M,)`` at ``a, b, lod``."""
     n_levels = scene.mip_offset.shape[1]
     a, b = a.astype(np.float32), b.astype(np.float32)
     lod = np.clip(lod, 0.0, n_levels - 1).astype(np.float32)
@@ -401,7 +416,8 @@ def render(scene: Scene, c2w: np.ndarray, intrinsics: np.ndarray, size: tuple[in
     h, w = size
     c2w = np.asarray(c2w, np.float64)
     rot, centre = c2w[:3, :3], c2w[:3, 3]
-    origins, edges_u, edges_v = (scene.origins - centre) @ rot, scene.edges_u @ rot, scene.edges_v @ rot
+    origins = (scene.origins - centre) @ rot
+    edges_u, edges_v = scene.edges_u @ rot, scene.edges_v @ rot
     offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
     xs = ((np.arange(w)[:, None] + offsets).reshape(-1) - cx) / fx
     ys = ((np.arange(h)[:, None] + offsets).reshape(-1) - cy) / fy
@@ -414,6 +430,7 @@ def render(scene: Scene, c2w: np.ndarray, intrinsics: np.ndarray, size: tuple[in
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     n = np.take(normals, k, axis=0)
     cos = np.abs(n[:, 0] * x + n[:, 1] * y + n[:, 2]) / np.sqrt(x * x + y * y + 1.0)
+    # texels per sample: the geometric mean of the footprint's axes z / f and z / (f cos)
     footprint = t[hit] / (fx * supersample * scene.texel_size) / np.sqrt(np.maximum(cos, 0.05))
     colour = np.zeros((*t.shape, 3), np.float32)
     colour[hit] = _texture_lookup(scene, k, a[hit], b[hit], np.log2(np.maximum(footprint, 1.0)))
@@ -422,7 +439,8 @@ def render(scene: Scene, c2w: np.ndarray, intrinsics: np.ndarray, size: tuple[in
     if supersample == 1:
         depth = t
     else:
-        depth = _cast(origins, edges_u, edges_v, (np.arange(w) - cx) / fx, (np.arange(h) - cy) / fy)[0]
+        centre_xs, centre_ys = (np.arange(w) - cx) / fx, (np.arange(h) - cy) / fy
+        depth = _cast(origins, edges_u, edges_v, centre_xs, centre_ys)[0]
     depth = np.where(np.isfinite(depth), depth, 0.0)
     return np.clip(np.rint(image), 0, 255).astype(np.uint8), depth.astype(np.float32)
 
@@ -476,8 +494,8 @@ def write_tum_folder(seq: SyntheticSequence, out_dir: Path, depth: bool = True) 
     (out_dir / "depth").mkdir(exist_ok=True)
     for name, d in zip(names, seq.depths):
         value = np.rint(d.astype(np.float64) * DEPTH_SCALE)
-        cv2.imwrite(str(out_dir / "depth" / name), np.where(value <= 65535, value, 0).astype(np.uint16),
-                    [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        stored = np.where(value <= 65535, value, 0).astype(np.uint16)
+        cv2.imwrite(str(out_dir / "depth" / name), stored, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     lines = ["# timestamp filename"] + [f"{t} depth/{n}" for t, n in zip(stamps, names)]
     (out_dir / "depth.txt").write_text("\n".join(lines) + "\n")
 
@@ -490,7 +508,8 @@ def _rect_areas(scene: Scene) -> np.ndarray:
 def sample_surface(scene: Scene, n_points: int, rng: np.random.Generator) -> np.ndarray:
     """``n_points`` world points ``(n, 3)`` uniform over the scene's surface area.
 
-    Includes surfaces no camera of :func:`camera_path` sees (the back wall, parts hidden behind boxes).
+    Includes surfaces that no camera of :func:`camera_path` sees (the back wall, parts hidden
+    behind boxes).
     """
     areas = _rect_areas(scene)
     k = rng.choice(len(areas), size=n_points, p=areas / areas.sum())
@@ -518,7 +537,8 @@ def backproject(depth: np.ndarray, c2w: np.ndarray, intrinsics: np.ndarray) -> n
     return cam @ c2w[:3, :3].T + c2w[:3, 3]
 
 
-def project(points: np.ndarray, c2w: np.ndarray, intrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project(points: np.ndarray, c2w: np.ndarray,
+            intrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates ``(..., 2)`` and camera z ``(...)`` of world points ``(..., 3)``."""
     fx, fy, cx, cy = intrinsics
     cam = (points - c2w[:3, 3]) @ c2w[:3, :3]
@@ -528,8 +548,9 @@ def project(points: np.ndarray, c2w: np.ndarray, intrinsics: np.ndarray) -> tupl
     return uv, z
 
 
-def ground_truth_flow(depth_i: np.ndarray, depth_j: np.ndarray, c2w_i: np.ndarray, c2w_j: np.ndarray,
-                      intrinsics: np.ndarray, rel_tol: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+def ground_truth_flow(depth_i: np.ndarray, depth_j: np.ndarray, c2w_i: np.ndarray,
+                      c2w_j: np.ndarray, intrinsics: np.ndarray,
+                      rel_tol: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
     """Optical flow from frame i to frame j given by depth and poses.
 
     Args:
@@ -540,14 +561,15 @@ def ground_truth_flow(depth_i: np.ndarray, depth_j: np.ndarray, c2w_i: np.ndarra
             the projection) differ by less than ``rel_tol * z``.
 
     Returns:
-        ``flow (H, W, 2)`` float32 ``(du, dv)`` and ``valid (H, W)`` bool: the pixel has depth, lands
-        inside frame j and is not occluded there (this also drops pixels on depth edges).
+        ``flow (H, W, 2)`` float32 ``(du, dv)`` and ``valid (H, W)`` bool: the pixel has depth,
+        lands inside frame j and is not occluded there (this also drops most pixels that land on
+        a depth edge of frame j).
     """
     h, w = depth_i.shape
     uv, z = project(backproject(depth_i, c2w_i, intrinsics), c2w_j, intrinsics)
     v, u = np.mgrid[0:h, 0:w]
     flow = (uv - np.stack([u, v], -1)).astype(np.float32)
-    inside = (depth_i > 0) & (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
+    inside = (depth_i > 0) & (z > 0) & (uv >= 0).all(-1) & (uv <= (w - 1, h - 1)).all(-1)
     map_uv = np.where(inside[..., None], uv, 0.0).astype(np.float32)
     z_j = cv2.remap(depth_j.astype(np.float32), map_uv[..., 0], map_uv[..., 1], cv2.INTER_LINEAR)
     valid = inside & (np.abs(z_j - z) < rel_tol * z)

@@ -1,4 +1,4 @@
-"""The synthetic room renderer: geometric and photometric consistency, trackability, the TUM folder."""
+"""The synthetic room: geometric and photometric consistency, trackability, the TUM folder."""
 
 from __future__ import annotations
 
@@ -17,13 +17,13 @@ def seq() -> syn.SyntheticSequence:
 
 
 def _away_from_depth_edges(depth: np.ndarray, ratio: float = 1.05) -> np.ndarray:
-    """``(H, W)`` bool: the 3x3 neighbourhood's max/min depth is below ``ratio`` (no anti-aliased edge)."""
+    """``(H, W)`` bool: 3x3 max/min depth below ``ratio`` (no colours mixed across an edge)."""
     kernel = np.ones((3, 3), np.uint8)
     return cv2.dilate(depth, kernel) < ratio * cv2.erode(depth, kernel)
 
 
 def _warp(image: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    """Sample ``image (H, W, C)`` at ``pixel + flow (H, W, 2)`` bilinearly -> ``(H, W, C)`` float32."""
+    """``image (H, W, C)`` sampled bilinearly at ``pixel + flow (H, W, 2)``, float32."""
     h, w = flow.shape[:2]
     v, u = np.mgrid[0:h, 0:w].astype(np.float32)
     return cv2.remap(image.astype(np.float32), u + flow[..., 0], v + flow[..., 1], cv2.INTER_LINEAR)
@@ -57,7 +57,8 @@ def test_poses_are_valid(seq):
     T = syn.camera_path(6, "walk", seed=0)
     np.testing.assert_allclose(seq.c2w_matrices(), T, atol=1e-12)
     rot = T[:, :3, :3]
-    np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.broadcast_to(np.eye(3), rot.shape), atol=1e-12)
+    np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.tile(np.eye(3), (6, 1, 1)),
+                               atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(rot), 1.0)
 
 
@@ -65,18 +66,20 @@ def test_walk_motion_per_frame_in_range():
     T = syn.camera_path(syn.WALK_PERIOD + 1, "walk", seed=0)
     step = np.linalg.inv(T[:-1]) @ T[1:]
     translation = np.linalg.norm(step[:, :3, 3], axis=1)
-    angle = np.degrees(np.arccos(np.clip((np.trace(step[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    cos_angle = (np.trace(step[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0
+    angle = np.degrees(np.arccos(np.clip(cos_angle, -1.0, 1.0)))
     assert translation.min() > 0.08 and translation.max() < 0.11
     assert angle.max() < 1.5
     np.testing.assert_allclose(T[0], T[-1], atol=1e-12)  # one closed loop
     centres = T[:, :3, 3]
-    assert (centres[:, 0] > syn.ROOM_X[0] + 1.5).all() and (centres[:, 0] < syn.ROOM_X[1] - 1.5).all()
+    assert (np.abs(centres[:, 0]) < syn.ROOM_X[1] - 1.5).all()
 
 
 def test_image_motion_per_frame_in_range(seq):
     T = seq.c2w_matrices()
     for i in range(len(T) - 1):
-        flow, valid = syn.ground_truth_flow(seq.depths[i], seq.depths[i + 1], T[i], T[i + 1], seq.intrinsics)
+        depth_i, depth_j = seq.depths[i], seq.depths[i + 1]
+        flow, valid = syn.ground_truth_flow(depth_i, depth_j, T[i], T[i + 1], seq.intrinsics)
         assert valid.mean() > 0.85
         assert 3.0 < np.median(np.linalg.norm(flow[valid], axis=1)) < 12.0
 
@@ -92,6 +95,15 @@ def test_static_and_pan_paths(seq):
     assert not np.allclose(pan[0, :3, :3], pan[10, :3, :3])
     with pytest.raises(ValueError, match="unknown camera path"):
         syn.camera_path(3, "orbit")
+
+
+def test_supersampling_changes_colour_not_depth(seq):
+    T = seq.c2w_matrices()[3]
+    for s in (1, 3):
+        image, depth = syn.render(seq.scene, T, seq.intrinsics, SIZE, supersample=s)
+        np.testing.assert_array_equal(depth, seq.depths[3])
+        diff = np.abs(image.astype(np.float32) - seq.images[3])
+        assert 0.0 < np.median(diff) < 8.0
 
 
 def test_depth_lies_on_scene_rectangles(seq):
@@ -127,11 +139,16 @@ def test_photometric_consistency(seq, i, j):
 def test_occluded_pixels_are_invalid(seq):
     T = seq.c2w_matrices()
     flow, valid = syn.ground_truth_flow(seq.depths[0], seq.depths[4], T[0], T[4], seq.intrinsics)
-    inside = np.ones(SIZE, bool)
-    uv = flow + np.stack(np.meshgrid(np.arange(SIZE[1]), np.arange(SIZE[0])), -1)
-    inside &= (uv[..., 0] >= 0) & (uv[..., 0] <= SIZE[1] - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= SIZE[0] - 1)
+    points = syn.backproject(seq.depths[0], T[0], seq.intrinsics)
+    uv, z = syn.project(points, T[4], seq.intrinsics)
+    pixels = np.stack(np.meshgrid(np.arange(SIZE[1]), np.arange(SIZE[0])), -1)
+    np.testing.assert_allclose(flow, uv - pixels, atol=1e-4)
+    inside = (uv >= 0).all(-1) & (uv <= (SIZE[1] - 1, SIZE[0] - 1)).all(-1)
     occluded = inside & ~valid
-    assert 0.002 < occluded.mean() < 0.1  # boxes occlude the room behind them as the camera moves
+    assert 0.01 < occluded.mean() < 0.1  # boxes hide parts of the room as the camera moves
+    col, row = np.rint(uv[occluded]).T.astype(int)
+    in_front = seq.depths[4][row, col] < 0.99 * z[occluded]
+    assert in_front.mean() > 0.6  # the rest lands on a depth edge in frame 4
 
 
 def test_texture_is_rich_everywhere(seq):
@@ -141,7 +158,7 @@ def test_texture_is_rich_everywhere(seq):
         local = cv2.blur(grad, (5, 5))
         assert np.mean(local > 4.0) > 0.99
         assert np.median(local) > 10.0
-        assert np.std(image[..., 0].astype(np.float32) - image[..., 1]) > 20.0  # colourful, not grey
+        assert np.std(image[..., 0].astype(np.float32) - image[..., 1]) > 20.0  # colourful
 
 
 @pytest.mark.parametrize("i, j", [(0, 1), (3, 5)])
@@ -167,7 +184,8 @@ def test_sample_surface(seq):
     total_area = np.linalg.norm(np.cross(scene.edges_u, scene.edges_v), axis=1).sum()
     on_floor = np.abs(points[:, 1] - syn.FLOOR_Y) < 1e-9
     assert abs(on_floor.mean() - floor_area / total_area) < 0.02
-    np.testing.assert_array_equal(points, syn.sample_surface(scene, 20000, np.random.default_rng(0)))
+    again = syn.sample_surface(scene, 20000, np.random.default_rng(0))
+    np.testing.assert_array_equal(points, again)
 
 
 def test_surface_distance_off_surface(seq):
@@ -187,13 +205,15 @@ def test_seeds_are_deterministic(seq):
 
 
 def _data_lines(path) -> list[list[str]]:
-    return [line.split() for line in path.read_text().splitlines() if line and not line.startswith("#")]
+    lines = path.read_text().splitlines()
+    return [line.split() for line in lines if line and not line.startswith("#")]
 
 
 def test_write_tum_folder_round_trip(seq, tmp_path):
     syn.write_tum_folder(seq, tmp_path)
     n = len(seq.images)
-    rgb, depth, gt = (_data_lines(tmp_path / name) for name in ("rgb.txt", "depth.txt", "groundtruth.txt"))
+    names = ("rgb.txt", "depth.txt", "groundtruth.txt")
+    rgb, depth, gt = (_data_lines(tmp_path / name) for name in names)
     assert len(rgb) == len(depth) == len(gt) == n
     stamps = [float(row[0]) for row in rgb]
     np.testing.assert_allclose(stamps, seq.timestamps, atol=1e-6)
@@ -213,5 +233,6 @@ def test_write_tum_folder_round_trip(seq, tmp_path):
 
 def test_write_tum_folder_without_depth(seq, tmp_path):
     syn.write_tum_folder(seq, tmp_path, depth=False)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["calib.txt", "groundtruth.txt", "rgb", "rgb.txt"]
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["calib.txt", "groundtruth.txt", "rgb", "rgb.txt"]
     assert len(list((tmp_path / "rgb").glob("*.png"))) == len(seq.images)

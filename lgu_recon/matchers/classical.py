@@ -2,9 +2,13 @@
 
 For an edge ``(i, j)`` it computes the flow ``i -> j`` and ``j -> i`` at the working resolution,
 turns forward-backward consistency, photometric agreement and local texture into a per-pixel
-confidence, and pools flow and confidence over the 8x8 blocks of the SLAM grid.  Flows are
-measured once per frame pair, independently of the current estimate, and cached under
-the frames' input indices, so keyframe removal and the global BA reuse them.
+confidence, and pools flow and confidence over the 8x8 blocks of the SLAM grid.
+
+Like the network, it refines around the current estimate: frame ``j`` is first warped by the
+flow the current poses and depths induce, so DIS only has to find the (small) remaining
+displacement, which keeps wide-baseline edges accurate.  A measurement is cached under the
+frames' input indices (so keyframe removal and the global BA reuse it) and redone only when the
+estimate has moved by more than ``remeasure`` grid pixels since.
 """
 
 from __future__ import annotations
@@ -35,11 +39,36 @@ class ClassicalOptions:
     photo_sigma: float = 0.1  # intensity difference (fraction of 255) at which it falls to 1/e
     texture_sigma: float = 4.0  # gradient magnitude (grey levels/px) below which it fades
     damping: float = 1e-3  # depth damping (eta) passed to the BA
+    remeasure: float = 1.0  # re-measure an edge once its reprojection moved this far (grid px)
 
 
 def _flow(dis, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """DIS flow ``(H, W, 2)`` float32 from grey image ``a`` to ``b``."""
     return dis.calc(a, b, None)
+
+
+def guided_flow(dis, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
+    """Flow ``(H, W, 2)`` from ``a`` to ``b`` around the prediction ``init (H, W, 2)``.
+
+    ``b`` is warped by ``init``; DIS measures the residual ``r`` from ``a`` to the warped image,
+    and the flow is ``r(p) + init(p + r(p))``.
+    """
+    H, W = a.shape
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    warped = cv2.remap(b, xs + init[..., 0], ys + init[..., 1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+    r = _flow(dis, a, warped)
+    return r + cv2.remap(init, xs + r[..., 0], ys + r[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE)
+
+
+def upsample_flow(coords: np.ndarray) -> np.ndarray:
+    """Grid reprojection ``(h, w, 2)`` -> working-resolution flow ``(8h, 8w, 2)`` float32."""
+    h, w = coords.shape[:2]
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    flow = (coords - np.stack([xs, ys], axis=-1)) * GRID_STRIDE
+    return cv2.resize(flow.astype(np.float32), (w * GRID_STRIDE, h * GRID_STRIDE),
+                      interpolation=cv2.INTER_LINEAR)
 
 
 def texture_confidence(gray: np.ndarray, sigma: float) -> np.ndarray:
@@ -100,7 +129,8 @@ class ClassicalMatcher(Matcher):
             raise ValueError(f"unknown DIS preset {options.preset!r}; use one of {sorted(PRESETS)}")
         self.options = options
         self._dis = cv2.DISOpticalFlow_create(PRESETS[options.preset])
-        self._cache: dict[tuple[int, int], tuple[Tensor, Tensor]] = {}
+        # (id_i, id_j) -> (target (h, w, 2), weight (h, w), reprojection used (h, w, 2))
+        self._cache: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor]] = {}
 
     def features(self, image: Tensor) -> dict[str, Tensor]:
         rgb = image.permute(1, 2, 0).contiguous().cpu().numpy()
@@ -114,11 +144,12 @@ class ClassicalMatcher(Matcher):
         mag = np.linalg.norm(flow, axis=-1)
         return float((mag * w).sum() / max(w.sum(), 1e-6)) / GRID_STRIDE
 
-    def _measure(self, fa, fb):
-        """Both directions of one frame pair: ((target_ab, weight_ab), (target_ba, weight_ba))."""
+    def _measure(self, fa, fb, init_ab: np.ndarray, init_ba: np.ndarray):
+        """Both directions of one frame pair, seeded with the predicted flows ``(H, W, 2)``:
+        ``((target_ab, weight_ab), (target_ba, weight_ba))``."""
         a, b = fa["gray"].numpy(), fb["gray"].numpy()
-        fwd = _flow(self._dis, a, b)
-        bwd = _flow(self._dis, b, a)
+        fwd = guided_flow(self._dis, a, b, init_ab)
+        bwd = guided_flow(self._dis, b, a, init_ba)
         out = []
         for f, r, x, y, tex in ((fwd, bwd, a, b, fa["texture"]), (bwd, fwd, b, a, fb["texture"])):
             conf = flow_confidence(f, r, x, y, tex.numpy(), self.options)
@@ -126,16 +157,30 @@ class ClassicalMatcher(Matcher):
             out.append((torch.from_numpy(target), torch.from_numpy(weight)))
         return out
 
+    def _stale(self, key: tuple[int, int], coords: Tensor) -> bool:
+        entry = self._cache.get(key)
+        if entry is None:
+            return True
+        moved = (coords.cpu() - entry[2]).norm(dim=-1).mean()
+        return bool(moved > self.options.remeasure)
+
     def match(self, buffer, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:
-        ids = buffer.frame_ids
-        for i, j in zip(ii.tolist(), jj.tolist()):
-            key = (int(ids[i]), int(ids[j]))
-            if key in self._cache:
-                continue
-            ab, ba = self._measure(buffer.features_of(i), buffer.features_of(j))
-            self._cache[key] = ab
-            self._cache.setdefault((key[1], key[0]), ba)
-        keys = [(int(ids[i]), int(ids[j])) for i, j in zip(ii.tolist(), jj.tolist())]
+        ids = buffer.frame_ids[: buffer.n].tolist()
+        edges = list(zip(ii.tolist(), jj.tolist()))
+        keys = [(ids[i], ids[j]) for i, j in edges]
+        given = {e: coords[k].cpu() for k, e in enumerate(edges)}
+        pairs = {tuple(sorted(e)) for e, key in zip(edges, keys) if self._stale(key, given[e])}
+        for i, j in sorted(pairs):
+            c = {}
+            for e in ((i, j), (j, i)):
+                if e not in given:
+                    rep = buffer.reproject(torch.tensor([e[0]]), torch.tensor([e[1]]))
+                    given[e] = rep.coords[0].cpu()
+                c[e] = given[e]
+            ab, ba = self._measure(buffer.features_of(i), buffer.features_of(j),
+                                   upsample_flow(c[(i, j)].numpy()), upsample_flow(c[(j, i)].numpy()))
+            self._cache[(ids[i], ids[j])] = (*ab, c[(i, j)])
+            self._cache[(ids[j], ids[i])] = (*ba, c[(j, i)])
         targets = torch.stack([self._cache[k][0] for k in keys]).to(coords)
         conf = torch.stack([self._cache[k][1] for k in keys]).to(coords)
         weights = conf[..., None].expand(*conf.shape, 2).contiguous()

@@ -1,0 +1,56 @@
+# lgu-recon defaults. Every setting, its default and what it does.
+# Precedence (lowest first): these defaults < --pipeline NAME (pipelines/NAME.yaml) < --config FILE < CLI flags.
+# A user file may set any subset of these keys; unknown keys are an error.
+
+input:
+  stride: 1               # use every N-th frame (--stride)
+  start: 0                # first frame index (--start)
+  end: null               # stop before this frame index; null = to the end (--end)
+  image_size: null        # working [height, width], multiples of 8; null = keep the aspect ratio at ~target_area (--image-size WxH)
+  target_area: 196608     # working pixels when image_size is null (384*512, DROID-SLAM's demo); never upscales
+  depth_scale: 5000.0     # depth PNG units per metre (TUM convention) (--depth-scale)
+  mono: false             # ignore sensor depth even if present (--mono)
+
+matcher:
+  name: classical         # correspondence model: classical (OpenCV DIS flow, no weights needed) (--matcher)
+  weights: null           # network checkpoint for learned matchers
+  classical:
+    preset: medium        # DIS preset: ultrafast | fast | medium
+    fb_sigma: 1.0         # forward-backward flow error (px) at which confidence falls to 1/e
+    photo_sigma: 0.1      # intensity difference (fraction of 255) at which confidence falls to 1/e
+    texture_sigma: 4.0    # image gradient (grey levels / px) below which confidence fades (sky, blank walls)
+    damping: 0.001        # depth damping (DROID's eta) in the bundle adjustment
+    remeasure: 1.0        # re-measure an edge once the estimate moved its reprojection this far (grid px)
+
+tracking:                 # motion filter and frontend (local BA over a sliding window), DROID-SLAM's policy
+  warmup: 8               # keyframes collected before initialisation
+  filter_thresh: 2.4      # mean motion (1/8-grid px) that makes a frame a keyframe
+  keyframe_thresh: 4.0    # a keyframe closer than this (mean induced flow, grid px) to its neighbour is removed
+  frontend_thresh: 16.0   # max induced flow (grid px) of a proximity edge in the window
+  frontend_window: 25     # keyframes in the local BA window
+  frontend_radius: 2      # temporal neighbours always connected
+  frontend_nms: 1         # non-maximum suppression radius for proximity edges
+  max_age: 25             # updates after which an edge becomes an inactive (fixed) measurement
+  max_factors: 48         # max active edges in the frontend
+  beta: 0.3               # weight of rotation in the induced-flow distance (the rest is translation only)
+  init_iters: 8           # updates in each of the two warm-up phases
+  iters1: 4               # updates after adding a keyframe
+  iters2: 2               # further updates when the keyframe is kept
+  motion_model: constant_velocity   # initial pose of a new keyframe: constant_velocity | static
+  huber: 1.0              # Huber threshold on BA residuals (grid px); null = plain least squares
+
+backend:                  # global BA over all keyframes at the end
+  enabled: true
+  thresh: 22.0            # max induced flow (grid px) of a proximity (loop) edge
+  radius: 2               # temporal neighbours always connected
+  nms: 3                  # non-maximum suppression radius
+  steps: 12               # update steps (each: fresh correspondences, 2 Gauss-Newton iterations)
+  factors_per_frame: 16   # edge budget = factors_per_frame * keyframes
+
+filler:
+  iters: 6                # motion-only BA updates for each non-keyframe
+
+output:
+  plots: true             # write trajectory.png
+
+device: cpu               # torch device (cpu, cuda, cuda:1, ...)

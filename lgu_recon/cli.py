@@ -1,0 +1,119 @@
+"""Command line: ``lgu-recon INPUT --out OUT`` (the run) and ``lgu-recon eval OUT --gt FILE``.
+
+Bad input prints one line ``error: ...`` naming the file and the fix, and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import InputError
+
+EXIT_INPUT = 2
+
+
+class _DefaultRun(click.Group):
+    """A group whose first argument, when it is not a subcommand, goes to ``run``."""
+
+    def parse_args(self, ctx, args):
+        if args and args[0] not in self.commands and args[0] not in ("--help", "-h", "--version"):
+            args = ["run", *args]
+        return super().parse_args(ctx, args)
+
+
+def _fail(message: str) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(EXIT_INPUT)
+
+
+def _image_size(value: str | None) -> list[int] | None:
+    if value is None:
+        return None
+    try:
+        w, h = (int(v) for v in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"{value!r}: expected WIDTHxHEIGHT, e.g. 512x384") from None
+    return [h, w]
+
+
+@click.group(cls=_DefaultRun, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="lgu-recon")
+def main() -> None:
+    """Offline 3D reconstruction with LGU-SLAM.
+
+    \b
+      lgu-recon INPUT --out OUT [options]   track a folder of images, a video or a TUM-style folder
+      lgu-recon eval OUT --gt FILE          compare OUT/trajectory.txt with ground truth
+    """
+
+
+@main.command("run")
+@click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
+@click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Output folder (must not exist unless --overwrite).")
+@click.option("--config", "config_file", type=click.Path(path_type=Path), help="YAML file overriding config.yaml's defaults.")
+@click.option("--pipeline", help="Named preset from pipelines/ (e.g. kitti, tum-rgbd).")
+@click.option("--calib", type=click.Path(path_type=Path), help="Calibration file: fx fy cx cy [k1 k2 p1 p2 [k3]].")
+@click.option("--depth", "depth_dir", type=click.Path(path_type=Path), help="Folder of 16-bit depth PNGs matching the images (RGB-D).")
+@click.option("--depth-scale", type=float, help="Depth PNG units per metre (default 5000).")
+@click.option("--mono", is_flag=True, default=None, help="Ignore depth even if present.")
+@click.option("--stride", type=int, help="Use every N-th frame.")
+@click.option("--start", type=int, help="First frame index.")
+@click.option("--end", type=int, help="Stop before this frame index.")
+@click.option("--image-size", help="Working resolution WIDTHxHEIGHT (multiples of 8).")
+@click.option("--matcher", type=click.Choice(["classical"]), help="Correspondence model.")
+@click.option("--device", help="torch device, e.g. cpu or cuda:0.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bars or warnings on the terminal.")
+def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scale, mono, stride,
+            start, end, image_size, matcher, device, overwrite, quiet):
+    """Track INPUT and write the trajectory, keyframes, plot and report into OUT."""
+    from .config import load_config
+    from .pipeline import RunPaths, run
+
+    inp = {"depth_scale": depth_scale, "mono": mono, "stride": stride, "start": start,
+           "end": end, "image_size": _image_size(image_size)}
+    overrides = {"input": {k: v for k, v in inp.items() if v is not None}}
+    if matcher:
+        overrides["matcher"] = {"name": matcher}
+    if device:
+        overrides["device"] = device
+    try:
+        cfg = load_config(pipeline, config_file, overrides)
+        report = run(RunPaths(input_path, out, calib, depth_dir), cfg, overwrite=overwrite, quiet=quiet)
+    except InputError as e:
+        _fail(str(e))
+    if not quiet:
+        t = report["wall_time_s"]["total"]
+        click.echo(f"{report['frames']} frames, {report['keyframes']} keyframes, {t:.1f} s -> {out}")
+
+
+@main.command("eval")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--gt", required=True, type=click.Path(path_type=Path), help="Ground truth in TUM format.")
+@click.option("--align", type=click.Choice(["sim3", "se3", "none"]), default=None,
+              help="Alignment before ATE (default: sim3, or se3 when the run had metric scale).")
+@click.option("--max-diff", type=float, default=0.02, show_default=True, help="Timestamp tolerance (s).")
+def eval_cmd(out, gt, align, max_diff):
+    """Compare OUT/trajectory.txt with ground truth: ATE, RPE, scale; writes eval.json, eval.png."""
+    import json
+
+    from .eval.report import evaluate_run, format_table
+
+    if align is None:
+        align = "sim3"
+        report = out / "report.json"
+        if report.is_file() and json.loads(report.read_text()).get("scale") == "metric":
+            align = "se3"
+    try:
+        result = evaluate_run(out, gt, align=align, max_diff=max_diff)
+    except InputError as e:
+        _fail(str(e))
+    click.echo(format_table(result))
+
+
+if __name__ == "__main__":
+    main()

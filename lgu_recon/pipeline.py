@@ -1,0 +1,201 @@
+"""``run(...)``: input -> SLAM -> outputs, written atomically into the output folder.
+
+The run writes into a temporary sibling folder and renames it to ``out`` only when every stage
+has finished, so an interrupted or failed run never leaves a half-written ``out`` behind (and
+an existing ``out`` is only replaced with ``overwrite``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import resource
+import shutil
+import sys
+import tempfile
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import __version__
+from .config import Config
+from .errors import InputError
+from .eval.plots import plot_trajectory
+from .io.frames import Sequence, open_sequence
+from .io.trajectory import Trajectory, write_text_atomic, write_tum
+from .matchers.base import Matcher
+from .matchers.classical import ClassicalMatcher
+from .slam.system import Slam, SlamResult
+
+LOG = logging.getLogger("lgu_recon")
+
+MATCHERS = ("classical",)
+
+
+@dataclass
+class RunPaths:
+    input: Path
+    out: Path
+    calib: Path | None = None
+    depth: Path | None = None
+
+
+def make_matcher(cfg: Config) -> Matcher:
+    """The matcher named by ``cfg.matcher.name``."""
+    if cfg.matcher.name == "classical":
+        return ClassicalMatcher(cfg.matcher.classical)
+    raise InputError(f"unknown matcher {cfg.matcher.name!r}: this version provides "
+                     f"{', '.join(MATCHERS)} (runs without network weights)")
+
+
+class _Progress:
+    """One tqdm bar per stage; silent when ``quiet``."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.bars: dict[str, tqdm] = {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if self.quiet:
+            return
+        bar = self.bars.get(stage)
+        if bar is None:
+            unit = {"tracking": "frame", "loading": "frame", "filling": "frame"}.get(stage, "step")
+            bar = self.bars[stage] = tqdm(total=total, desc=f"{stage:>10}", unit=unit,
+                                          file=sys.stderr, leave=True, dynamic_ncols=True)
+        bar.total = total
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+
+
+@contextmanager
+def _file_log(path: Path, quiet: bool):
+    """Log to ``path`` (everything) and stderr (warnings, unless ``quiet``) for the run."""
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    console = logging.StreamHandler(sys.stderr)
+    console.setLevel(logging.CRITICAL if quiet else logging.WARNING)
+    console.setFormatter(logging.Formatter("warning: %(message)s"))
+    LOG.addHandler(handler)
+    LOG.addHandler(console)
+    LOG.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        LOG.removeHandler(handler)
+        LOG.removeHandler(console)
+        handler.close()
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    if out.exists() and not overwrite:
+        raise InputError(f"output folder {out} exists; pass --overwrite to replace it or choose "
+                         "another --out")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"output path {out} is a file; choose a folder for --out")
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Move the finished ``tmp`` folder to ``out``, replacing an old ``out`` last."""
+    old = None
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, old)
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def write_outputs(tmp: Path, seq: Sequence, res: SlamResult, cfg: Config) -> None:
+    """trajectory.txt, keyframes.txt and trajectory.png into ``tmp``."""
+    traj = Trajectory(seq.timestamps, res.poses_c2w)
+    kf = Trajectory(seq.timestamps[res.keyframes], res.keyframe_poses_c2w)
+    write_tum(tmp / "trajectory.txt", traj)
+    write_tum(tmp / "keyframes.txt", kf)
+    if cfg.output.plots:
+        plot_trajectory(tmp / "trajectory.png", traj, keyframes=kf, title=seq.name)
+
+
+def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = False) -> dict:
+    """Reconstruct ``paths.input`` into ``paths.out``; returns the report (also report.json)."""
+    out = paths.out.resolve()
+    _check_out(out, overwrite)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)
+    progress = _Progress(quiet)
+    t_start = time.perf_counter()
+    try:
+        with _file_log(tmp / "log.txt", quiet):
+            LOG.info("lgu-recon %s on %s -> %s", __version__, paths.input, out)
+            LOG.info("config: %s", json.dumps(cfg.to_dict()))
+            matcher = make_matcher(cfg)
+            timings = {}
+            t = time.perf_counter()
+            size = tuple(cfg.input.image_size) if cfg.input.image_size else None
+            seq = open_sequence(paths.input, calib=paths.calib, depth_dir=paths.depth,
+                                depth_scale=cfg.input.depth_scale, use_depth=not cfg.input.mono,
+                                start=cfg.input.start, end=cfg.input.end, stride=cfg.input.stride,
+                                working_size=size, target_area=cfg.input.target_area,
+                                progress=lambda d, n: progress("loading", d, n))
+            timings["loading"] = time.perf_counter() - t
+            for w in seq.warnings:
+                LOG.warning(w)
+            LOG.info("%d frames at %dx%d, intrinsics %s (%s)", len(seq), seq.size[1], seq.size[0],
+                     np.round(seq.intrinsics, 3).tolist(), seq.calibration.source)
+            res = Slam(cfg, matcher, device=cfg.device).run(seq, progress)
+            timings.update(res.timings)
+            LOG.info("%d keyframes, %d global-BA edges", len(res.keyframes), res.backend_edges)
+            report = {
+                "version": __version__,
+                "input": str(paths.input),
+                "frames": len(seq),
+                "keyframes": len(res.keyframes),
+                "backend_edges": res.backend_edges,
+                "matcher": matcher.name,
+                "device": str(cfg.device),
+                "torch": torch.__version__,
+                "host": platform.node(),
+                "working_resolution": {"height": seq.size[0], "width": seq.size[1]},
+                "original_resolution": {"height": seq.original_size[0], "width": seq.original_size[1]},
+                "intrinsics": dict(zip(("fx", "fy", "cx", "cy"), map(float, seq.intrinsics))),
+                "intrinsics_source": seq.calibration.source,
+                "focal_guessed": bool(seq.calibration.guessed),
+                "timestamps_from": seq.timestamp_source,
+                "scale": "metric" if res.metric else "arbitrary",
+                "warnings": list(seq.warnings),
+                "wall_time_s": {k: round(v, 3) for k, v in timings.items()},
+                "config": cfg.to_dict(),
+            }
+            t = time.perf_counter()
+            write_outputs(tmp, seq, res, cfg)
+            report["wall_time_s"]["writing"] = round(time.perf_counter() - t, 3)
+            report["wall_time_s"]["total"] = round(time.perf_counter() - t_start, 3)
+            report["peak_memory_mb"] = round(_peak_rss_mb(), 1)
+            write_text_atomic(tmp / "report.json", json.dumps(report, indent=2) + "\n")
+            LOG.info("done in %.1f s", report["wall_time_s"]["total"])
+        progress.close()
+        _publish(tmp, out)
+        return report
+    except BaseException:
+        progress.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

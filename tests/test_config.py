@@ -1,0 +1,51 @@
+"""Config: config.yaml documents exactly the defaults; presets and overrides merge with checks."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from lgu_recon.config import Config, load_config, merge, preset_names
+from lgu_recon.errors import InputError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_config_yaml_is_the_defaults():
+    documented = yaml.safe_load((ROOT / "config.yaml").read_text())
+    assert documented == Config().to_dict()
+
+
+def test_every_preset_loads():
+    assert "kitti" in preset_names()
+    for name in preset_names():
+        assert isinstance(load_config(name), Config)
+
+
+def test_precedence(tmp_path):
+    user = tmp_path / "user.yaml"
+    user.write_text("tracking:\n  warmup: 5\n  keyframe_thresh: 2\n")
+    cfg = load_config("kitti", user, {"tracking": {"warmup": 6}})
+    assert cfg.tracking.warmup == 6  # CLI beats the file
+    assert cfg.tracking.keyframe_thresh == 2.0 and isinstance(cfg.tracking.keyframe_thresh, float)
+    assert cfg.input.target_area == 196608
+
+
+def test_unknown_key_and_bad_type_name_the_file(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("tracking:\n  warmpu: 5\n")
+    with pytest.raises(InputError, match=r"bad.yaml: tracking.warmpu: unknown setting"):
+        load_config(None, bad)
+    bad.write_text("tracking:\n  warmup: many\n")
+    with pytest.raises(InputError, match=r"bad.yaml: tracking.warmup: expected int"):
+        load_config(None, bad)
+    with pytest.raises(InputError, match="unknown pipeline preset 'nope'"):
+        load_config("nope")
+    with pytest.raises(InputError, match="config file not found"):
+        load_config(None, tmp_path / "missing.yaml")
+
+
+def test_nested_dataclass_merge():
+    cfg = merge(Config(), {"matcher": {"classical": {"preset": "fast"}}}, "test")
+    assert cfg.matcher.classical.preset == "fast"
+    assert Config().matcher.classical.preset == "medium"
