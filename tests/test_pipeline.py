@@ -1,0 +1,182 @@
+"""End to end through the CLI: accuracy on the shipped synthetic example and on real KITTI
+frames, the output files, and every kind of bad input (exit code 2, one line, nothing written)."""
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from lgu_recon.cli import main
+from lgu_recon.eval.metrics import evaluate
+from lgu_recon.io.trajectory import read_tum
+from lgu_recon.synthetic import render_sequence, write_tum_folder
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "room"
+KITTI = ROOT.parent / "shared" / "data" / "kitti07_first160"
+
+
+def run_cli(*args):
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+@pytest.fixture(scope="module")
+def example_runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("example")
+    outs = {}
+    for mode, extra in (("mono", ["--mono"]), ("rgbd", [])):
+        out = base / mode
+        r = run_cli(EXAMPLE, "--out", out, "--quiet", *extra)
+        assert r.exit_code == 0, r.output
+        outs[mode] = out
+    return outs
+
+
+def test_outputs_written(example_runs):
+    out = example_runs["mono"]
+    for name in ("trajectory.txt", "keyframes.txt", "report.json", "trajectory.png", "log.txt"):
+        assert (out / name).is_file(), name
+    traj = read_tum(out / "trajectory.txt")
+    gt = read_tum(EXAMPLE / "groundtruth.txt")
+    assert np.array_equal(traj.timestamps, gt.timestamps)  # every input frame, input timestamps
+    report = json.loads((out / "report.json").read_text())
+    assert report["frames"] == 30 and 2 <= report["keyframes"] <= 30
+    assert report["scale"] == "arbitrary"
+    assert report["matcher"] == "classical"
+    assert report["working_resolution"] == {"height": 240, "width": 320}
+    assert report["intrinsics_source"].startswith("calib.txt")
+    assert set(report["wall_time_s"]) >= {"loading", "tracking", "global_ba", "filling", "total"}
+    assert report["peak_memory_mb"] > 0
+    assert not list(out.parent.glob(".*partial*"))
+
+
+def test_mono_ate_on_synthetic(example_runs):
+    est = read_tum(example_runs["mono"] / "trajectory.txt")
+    r = evaluate(est, read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
+    assert r.ate_over_path < 0.01  # measured 0.15 % of the 2.8 m path
+
+
+def test_rgbd_is_metric_without_scale_alignment(example_runs):
+    out = example_runs["rgbd"]
+    assert json.loads((out / "report.json").read_text())["scale"] == "metric"
+    r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")
+    assert r.ate_over_path < 0.005  # measured 0.09 %
+    r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
+    assert abs(r.scale - 1.0) < 0.02
+
+
+def test_eval_command(example_runs, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(example_runs["rgbd"], out)
+    r = run_cli("eval", out, "--gt", EXAMPLE / "groundtruth.txt")
+    assert r.exit_code == 0, r.output
+    assert "se3" in r.output  # metric run -> SE3 alignment by default
+    assert (out / "eval.json").is_file() and (out / "eval.png").is_file()
+
+
+def test_overwrite_replaces_and_refuses(example_runs, tmp_path):
+    out = tmp_path / "run"
+    shutil.copytree(example_runs["mono"], out)
+    before = (out / "trajectory.txt").read_text()
+    r = run_cli(EXAMPLE, "--out", out, "--quiet", "--end", "12")
+    assert r.exit_code == 2
+    assert r.output.strip().count("\n") == 0 and "exists" in r.output and "--overwrite" in r.output
+    assert (out / "trajectory.txt").read_text() == before  # untouched
+    r = run_cli(EXAMPLE, "--out", out, "--quiet", "--end", "12", "--overwrite", "--mono")
+    assert r.exit_code == 0, r.output
+    assert len(read_tum(out / "trajectory.txt")) == 12
+
+
+# --- bad input -----------------------------------------------------------------------------
+
+def _images(folder: Path, n: int, size=(64, 48)):
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    for k in range(n):
+        cv2.imwrite(str(folder / f"{k:04d}.png"), rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8))
+
+
+def _copy_example(dst: Path, n: int | None = None) -> Path:
+    shutil.copytree(EXAMPLE, dst)
+    return dst
+
+
+def _static_sequence(dst: Path) -> Path:
+    write_tum_folder(render_sequence(n_frames=10, path="static"), dst)
+    return dst
+
+
+def _bad_calib(dst: Path, text: str) -> Path:
+    _copy_example(dst)
+    (dst / "calib.txt").write_text(text)
+    return dst
+
+
+def _corrupt(dst: Path) -> Path:
+    _copy_example(dst)
+    (dst / "rgb" / "000003.png").write_bytes(b"not a png")
+    return dst
+
+
+def _mixed(dst: Path) -> Path:
+    _images(dst, 9)
+    _images(dst / "x", 1, size=(80, 48))
+    shutil.move(dst / "x" / "0000.png", dst / "0009.png")
+    (dst / "x").rmdir()
+    return dst
+
+
+def _depth_mismatch(dst: Path) -> Path:
+    _copy_example(dst)
+    depth = dst / "depth_only"
+    depth.mkdir()
+    for p in sorted((dst / "depth").iterdir())[:5]:
+        shutil.copy(p, depth / p.name)
+    return dst
+
+
+BAD = {
+    "missing folder": (lambda d: d / "nope", [], "nope"),
+    "empty folder": (lambda d: (d / "empty").mkdir() or d / "empty", [], "empty"),
+    "no images": (lambda d: (d / "txt").mkdir() or (d / "txt" / "a.txt").write_text("x") and d / "txt", [], "txt"),
+    "corrupt image": (lambda d: _corrupt(d / "seq"), [], "000003.png"),
+    "mixed sizes": (lambda d: _mixed(d / "mixed"), [], "0009.png"),
+    "calib count": (lambda d: _bad_calib(d / "seq", "300 300 160"), [], "calib.txt"),
+    "calib focal": (lambda d: _bad_calib(d / "seq", "0 300 160 120"), [], "calib.txt"),
+    "depth mismatch": (lambda d: _depth_mismatch(d / "seq"), ["--depth", "DEPTH"], "depth_only"),
+    "too few frames": (lambda d: _copy_example(d / "seq"), ["--end", "4"], "warm-up"),
+    "static camera": (lambda d: _static_sequence(d / "static"), [], "never moves"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input(case, tmp_path):
+    make, extra, needle = BAD[case]
+    inp = make(tmp_path)
+    extra = [str(inp / "depth_only") if a == "DEPTH" else a for a in extra]
+    out = tmp_path / "out"
+    r = run_cli(inp, "--out", out, "--quiet", *extra)
+    assert r.exit_code == 2, r.output
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.output
+    assert needle in lines[0]
+    assert not out.exists()
+    assert not list(tmp_path.glob(".out.partial*"))
+
+
+# --- real data -----------------------------------------------------------------------------
+
+def test_kitti_end_to_end(tmp_path):
+    if not KITTI.is_dir():
+        pytest.skip(f"{KITTI} not found: the shared KITTI sequence is only on the developers' machines")
+    out = tmp_path / "kitti"
+    r = run_cli(KITTI, "--out", out, "--pipeline", "kitti", "--quiet")
+    assert r.exit_code == 0, r.output
+    est = read_tum(out / "trajectory.txt")
+    assert len(est) == 160
+    res = evaluate(est, read_tum(KITTI / "groundtruth.txt"), "sim3")
+    assert res.ate_rmse < 0.5, res.ate_rmse  # the issue's bar: COLMAP reaches 0.50 m
