@@ -14,6 +14,7 @@ estimate has moved by more than ``remeasure`` grid pixels since.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -47,14 +48,22 @@ def _flow(dis, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return dis.calc(a, b, None)
 
 
+@lru_cache(maxsize=8)
+def pixel_grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates ``xs, ys`` ``(H, W)`` float32 (cached: read-only arrays)."""
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    xs.setflags(write=False)
+    ys.setflags(write=False)
+    return xs, ys
+
+
 def guided_flow(dis, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
     """Flow ``(H, W, 2)`` from ``a`` to ``b`` around the prediction ``init (H, W, 2)``.
 
     ``b`` is warped by ``init``; DIS measures the residual ``r`` from ``a`` to the warped image,
     and the flow is ``r(p) + init(p + r(p))``.
     """
-    H, W = a.shape
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    xs, ys = pixel_grid(*a.shape)
     warped = cv2.remap(b, xs + init[..., 0], ys + init[..., 1], cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE)
     r = _flow(dis, a, warped)
@@ -87,7 +96,7 @@ def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarr
     ``bwd`` is the flow ``b -> a``; both ``(H, W, 2)``.  Pixels that leave the image get 0.
     """
     H, W = a.shape
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    xs, ys = pixel_grid(H, W)
     mx, my = xs + fwd[..., 0], ys + fwd[..., 1]
     back = cv2.remap(bwd, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     fb = np.linalg.norm(fwd + back, axis=-1)
@@ -102,21 +111,23 @@ def pool_to_grid(flow: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.nda
     """Pool full-resolution flow ``(H, W, 2)`` and confidence ``(H, W)`` onto the 1/8 grid.
 
     Returns target positions ``(h, w, 2)`` in grid pixels (confidence-weighted mean of the block's
-    flow end points) and the block's mean confidence ``(h, w)``.
+    flow end points; the plain mean where the block has no confidence) and the block's mean
+    confidence ``(h, w)``.
     """
     H, W = conf.shape
     s = GRID_STRIDE
     h, w = H // s, W // s
-    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    xs, ys = pixel_grid(H, W)
     end = np.stack([xs + flow[..., 0], ys + flow[..., 1]], axis=-1)
-    c = conf.reshape(h, s, w, s)
-    e = end.reshape(h, s, w, s, 2)
-    csum = c.sum(axis=(1, 3))
-    mean_end = (e * c[..., None]).sum(axis=(1, 3)) / np.maximum(csum, 1e-6)[..., None]
-    plain = e.mean(axis=(1, 3))
-    mean_end = np.where(csum[..., None] > 1e-6, mean_end, plain)
+
+    def block_mean(x):  # exact 8x8 block means (INTER_AREA at an integer factor)
+        return cv2.resize(x, (w, h), interpolation=cv2.INTER_AREA)
+
+    c = block_mean(conf)
+    weighted = block_mean(end * conf[..., None]) / np.maximum(c, 1e-6)[..., None]
+    mean_end = np.where(c[..., None] > 1e-6, weighted, block_mean(end))
     target = (mean_end - (s - 1) / 2) / s
-    return target.astype(np.float32), (csum / (s * s)).astype(np.float32)
+    return target.astype(np.float32), c.astype(np.float32)
 
 
 class ClassicalMatcher(Matcher):
@@ -139,10 +150,15 @@ class ClassicalMatcher(Matcher):
         return {"gray": torch.from_numpy(gray), "texture": torch.from_numpy(tex)}
 
     def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
-        flow = _flow(self._dis, ref["gray"].numpy(), new["gray"].numpy())
-        w = ref["texture"].numpy()
+        """Texture-weighted mean DIS flow, measured at half resolution (a keyframe decision
+        needs no sub-pixel accuracy)."""
+        def half(x):
+            return cv2.resize(x, (x.shape[1] // 2, x.shape[0] // 2), interpolation=cv2.INTER_AREA)
+
+        flow = _flow(self._dis, half(ref["gray"].numpy()), half(new["gray"].numpy()))
+        w = half(ref["texture"].numpy())
         mag = np.linalg.norm(flow, axis=-1)
-        return float((mag * w).sum() / max(w.sum(), 1e-6)) / GRID_STRIDE
+        return 2.0 * float((mag * w).sum() / max(w.sum(), 1e-6)) / GRID_STRIDE
 
     def _measure(self, fa, fb, init_ab: np.ndarray, init_ba: np.ndarray):
         """Both directions of one frame pair, seeded with the predicted flows ``(H, W, 2)``:
