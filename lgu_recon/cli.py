@@ -48,6 +48,7 @@ def main() -> None:
     \b
       lgu-recon INPUT --out OUT [options]   track a folder of images, a video or a TUM-style folder
       lgu-recon eval OUT --gt FILE          compare OUT/trajectory.txt with ground truth
+      lgu-recon weights FILE                which checkpoint layout FILE has, and whether it loads
     """
 
 
@@ -64,12 +65,14 @@ def main() -> None:
 @click.option("--start", type=int, help="First frame index.")
 @click.option("--end", type=int, help="Stop before this frame index.")
 @click.option("--image-size", help="Working resolution WIDTHxHEIGHT (multiples of 8).")
-@click.option("--matcher", type=click.Choice(["classical"]), help="Correspondence model.")
+@click.option("--matcher", type=click.Choice(["classical", "droid", "lgu"]),
+              help="Correspondence model: classical (no weights) or the droid / lgu network.")
+@click.option("--weights", type=click.Path(path_type=Path), help="Network checkpoint for --matcher droid|lgu.")
 @click.option("--device", help="torch device, e.g. cpu or cuda:0.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or warnings on the terminal.")
 def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scale, mono, stride,
-            start, end, image_size, matcher, device, overwrite, quiet):
+            start, end, image_size, matcher, weights, device, overwrite, quiet):
     """Track INPUT and write the trajectory, keyframes, plot and report into OUT."""
     from .config import load_config
     from .pipeline import RunPaths, run
@@ -77,8 +80,7 @@ def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scal
     inp = {"depth_scale": depth_scale, "mono": mono, "stride": stride, "start": start,
            "end": end, "image_size": _image_size(image_size)}
     overrides = {"input": {k: v for k, v in inp.items() if v is not None}}
-    if matcher:
-        overrides["matcher"] = {"name": matcher}
+    overrides["matcher"] = {k: v for k, v in (("name", matcher), ("weights", weights and str(weights))) if v}
     if device:
         overrides["device"] = device
     try:
@@ -97,22 +99,48 @@ def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scal
 @click.option("--align", type=click.Choice(["sim3", "se3", "none"]), default=None,
               help="Alignment before ATE (default: sim3, or se3 when the run had metric scale).")
 @click.option("--max-diff", type=float, default=0.02, show_default=True, help="Timestamp tolerance (s).")
-def eval_cmd(out, gt, align, max_diff):
+@click.option("--colmap", "colmap_dir", type=click.Path(path_type=Path),
+              help="Also judge this COLMAP model (e.g. OUT/sparse/0) with the same metric.")
+@click.option("--images", "images_from", type=click.Path(path_type=Path),
+              help="Dataset whose rgb.txt / image names give the model's timestamps (default: the run's input).")
+def eval_cmd(out, gt, align, max_diff, colmap_dir, images_from):
     """Compare OUT/trajectory.txt with ground truth: ATE, RPE, scale; writes eval.json, eval.png."""
     import json
 
+    from .eval.colmap import image_timestamps
     from .eval.report import evaluate_run, format_table
 
+    report_path = out / "report.json"
+    report = json.loads(report_path.read_text()) if report_path.is_file() else {}
     if align is None:
-        align = "sim3"
-        report = out / "report.json"
-        if report.is_file() and json.loads(report.read_text()).get("scale") == "metric":
-            align = "se3"
+        align = "se3" if report.get("scale") == "metric" else "sim3"
     try:
-        result = evaluate_run(out, gt, align=align, max_diff=max_diff)
+        colmap = None
+        if colmap_dir is not None:
+            source = images_from or (Path(report["input"]) if "input" in report else None)
+            if source is None:
+                raise InputError(f"{report_path} not found: pass --images DATASET so the model's "
+                                 "image names can be given timestamps")
+            colmap = (colmap_dir, image_timestamps(source))
+        result, model_result = evaluate_run(out, gt, align=align, max_diff=max_diff, colmap=colmap)
     except InputError as e:
         _fail(str(e))
     click.echo(format_table(result))
+    if model_result is not None:
+        click.echo(f"\nCOLMAP model {colmap_dir}:")
+        click.echo(format_table(model_result))
+
+
+@main.command("weights")
+@click.argument("path", type=click.Path(path_type=Path))
+def weights_cmd(path):
+    """Say which layout a checkpoint has (droid.pth or LGU) and whether it loads."""
+    from .model.checkpoints import describe_checkpoint
+
+    try:
+        click.echo(describe_checkpoint(path))
+    except InputError as e:
+        _fail(str(e))
 
 
 if __name__ == "__main__":

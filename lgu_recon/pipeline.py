@@ -36,7 +36,8 @@ from .slam.system import Slam, SlamResult
 
 LOG = logging.getLogger("lgu_recon")
 
-MATCHERS = ("classical",)
+MATCHERS = ("classical", "droid", "lgu")
+"""``classical`` needs no weights; ``droid`` and ``lgu`` need ``--weights FILE``."""
 
 
 @dataclass
@@ -51,8 +52,12 @@ def make_matcher(cfg: Config) -> Matcher:
     """The matcher named by ``cfg.matcher.name``."""
     if cfg.matcher.name == "classical":
         return ClassicalMatcher(cfg.matcher.classical)
-    raise InputError(f"unknown matcher {cfg.matcher.name!r}: this version provides "
-                     f"{', '.join(MATCHERS)} (runs without network weights)")
+    if cfg.matcher.name in ("droid", "lgu"):
+        from .matchers.network import load_network_matcher
+
+        return load_network_matcher(cfg.matcher.name, cfg.matcher.weights, device=cfg.device,
+                                    dtype=torch.float32)
+    raise InputError(f"unknown matcher {cfg.matcher.name!r}: choose one of {', '.join(MATCHERS)}")
 
 
 class _Progress:

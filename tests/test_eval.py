@@ -361,7 +361,7 @@ def test_evaluate_run_writes_json_and_png(tmp_path: Path) -> None:
     out.mkdir()
     write_tum(out / "trajectory.txt", est)
     write_tum(tmp_path / "gt.txt", ref)
-    result = evaluate_run(out, tmp_path / "gt.txt", align="sim3")
+    result, _ = evaluate_run(out, tmp_path / "gt.txt", align="sim3")
     data = json.loads((out / "eval.json").read_text())
     assert data["matched"] == 60
     assert data["scale"] == pytest.approx(1 / 3, rel=1e-2)
@@ -388,7 +388,7 @@ def test_kitti_ground_truth_against_scaled_copy(tmp_path: Path) -> None:
     out = tmp_path / "model"
     out.mkdir()
     write_tum(out / "trajectory.txt", est)
-    result = evaluate_run(out, KITTI_GT)
+    result, _ = evaluate_run(out, KITTI_GT)
     assert result.matched == 160
     assert result.path_length == pytest.approx(90.6, abs=0.1)
     assert result.scale == pytest.approx(50.0, rel=1e-6)

@@ -6,21 +6,25 @@ import json
 import math
 from pathlib import Path
 
+from lgu_recon.eval.colmap import read_colmap_trajectory
 from lgu_recon.eval.metrics import EvalResult, evaluate
 from lgu_recon.eval.plots import plot_eval
 from lgu_recon.io.trajectory import read_tum, write_text_atomic
 
 
 def evaluate_run(
-    out_dir: Path, gt_path: Path, align: str = "sim3", max_diff: float = 0.02
-) -> EvalResult:
-    """Score ``out_dir/trajectory.txt`` against the TUM file ``gt_path``.
+    out_dir: Path, gt_path: Path, align: str = "sim3", max_diff: float = 0.02,
+    colmap: tuple[Path, dict[str, float]] | None = None,
+) -> tuple[EvalResult, EvalResult | None]:
+    """Score ``out_dir/trajectory.txt`` (and optionally a COLMAP model) against ``gt_path``.
 
-    Writes ``out_dir/eval.json`` (the scalars of :meth:`EvalResult.to_dict`, atomically) and
+    ``colmap`` is ``(model_dir, image name -> timestamp)``; its registered images are judged
+    with the same metric.  Writes ``out_dir/eval.json`` (the scalars of
+    :meth:`EvalResult.to_dict`, atomically, with the model's under ``"colmap"``) and
     ``out_dir/eval.png`` (:func:`plot_eval`).
 
     Raises:
-        InputError: a trajectory file is missing or malformed, or too few poses match.
+        InputError: a trajectory file or model is missing or malformed, or too few poses match.
     """
     out_dir, gt_path = Path(out_dir), Path(gt_path)
     est_path = out_dir / "trajectory.txt"
@@ -28,9 +32,16 @@ def evaluate_run(
     result = evaluate(
         est, ref, align=align, max_diff=max_diff, est_name=str(est_path), ref_name=str(gt_path)
     )
-    write_text_atomic(out_dir / "eval.json", json.dumps(result.to_dict(), indent=2) + "\n")
+    summary = result.to_dict()
+    model_result = None
+    if colmap is not None:
+        model_dir, names = colmap
+        model_result = evaluate(read_colmap_trajectory(model_dir, names), ref, align=align,
+                                max_diff=max_diff, est_name=str(model_dir), ref_name=str(gt_path))
+        summary["colmap"] = model_result.to_dict()
+    write_text_atomic(out_dir / "eval.json", json.dumps(summary, indent=2) + "\n")
     plot_eval(out_dir / "eval.png", result, ref)
-    return result
+    return result, model_result
 
 
 def _num(value: float, fmt: str, unit: str = "") -> str:

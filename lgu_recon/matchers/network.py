@@ -1,0 +1,187 @@
+"""The learned matcher: DROID-SLAM's or LGU-SLAM's update operator behind the matcher contract.
+
+Per frame, :meth:`NetworkMatcher.features` runs ``fnet`` (correlation features); ``cnet`` (hidden
+state and context) runs lazily, the first time a frame is the source of an edge or the reference
+of the motion filter, and is memoised in the frame's feature dict.
+
+Per edge, keyed by the input frame ids ``(id_i, id_j)`` (stable under keyframe removal), the
+matcher keeps DROID's edge state: the GRU hidden state (initialised from frame ``i``'s context),
+the correlation (volume pyramid, or target features for on-the-fly lookup; LGU: offsets), and the
+last target.  Each :meth:`match` is one update step: motion features ``[coords - grid,
+target - coords]``, correlation lookup at ``coords``, GRU, and heads; targets are
+``coords + delta``.  Edges absent from a call are dropped: the graph passes all its active edges
+on every update, and an edge that leaves is never updated again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+
+from ..errors import InputError
+from ..geometry.projective import coords_grid
+from ..model.checkpoints import WEIGHTS_HELP, load_network
+from ..model.network import MIN_GRID, CorrState, DroidNet
+from ..model.options import LGUOptions, NetworkOptions
+from ..ops.correlation import LEVELS
+from .base import GRID_STRIDE, Correspondences, Matcher
+
+Tensor = torch.Tensor
+CorrImpl = Literal["volume", "on_the_fly", "auto"]
+
+
+@dataclass(frozen=True)
+class NetworkMatcherOptions:
+    """Settings of :class:`NetworkMatcher`."""
+
+    corr_impl: CorrImpl = "auto"
+    """``volume``: all-pairs pyramid per edge (DROID/LGU frontend; ~50 MB per edge at 384x512 in
+    fp32).  ``on_the_fly``: feature pyramid, memory linear in pixels (their backend; LGU applies no
+    Gaussian mask there, as upstream).  ``auto``: volumes while they fit ``volume_budget_mb``,
+    then on the fly for further new edges."""
+    volume_budget_mb: float = 2048.0
+    damping_scale: float = 0.2
+    """DROID's inference BA damps depth with ``0.2 * eta`` (the BA adds its own 1e-7)."""
+    chunk: int = 8
+    """New edges whose correlation is built in one batch (bounds the peak memory)."""
+    keep_upsample_masks: bool = True
+    """Keep each frame's latest convex-upsampling logits for :meth:`NetworkMatcher.upsample_mask`
+    (576 x h x w values per keyframe)."""
+
+    def __post_init__(self):
+        if self.corr_impl not in ("volume", "on_the_fly", "auto"):
+            raise ValueError(f"unknown corr_impl {self.corr_impl!r}; use volume, on_the_fly or auto")
+        if self.chunk < 1:
+            raise ValueError("chunk must be >= 1")
+
+
+@dataclass
+class _Edge:
+    corr: CorrState  # of this edge alone (batch of 1)
+    net: Tensor  # (1, 128, h, w) GRU hidden state
+    target: Tensor  # (1, h, w, 2) last target (initially the reprojection)
+
+
+class NetworkMatcher(Matcher):
+    """The DROID or LGU network as a :class:`Matcher`; see the module docstring."""
+
+    def __init__(self, network: DroidNet, options: NetworkMatcherOptions = NetworkMatcherOptions(), *,
+                 device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
+        self.network = network.to(device=device, dtype=dtype).eval()
+        self.options = options
+        self.device, self.dtype = torch.device(device), dtype
+        self.name = network.variant
+        self._edges: dict[tuple[int, int], _Edge] = {}
+        self._upmasks: dict[int, Tensor] = {}
+
+    # -- per frame ---------------------------------------------------------------------------
+    @torch.no_grad()
+    def features(self, image: Tensor) -> dict[str, Tensor]:
+        H, W = image.shape[-2:]
+        if H % GRID_STRIDE or W % GRID_STRIDE or H < GRID_STRIDE * MIN_GRID or W < GRID_STRIDE * MIN_GRID:
+            raise InputError(f"the {self.name} network needs a working size that is a multiple of "
+                             f"{GRID_STRIDE} and at least {GRID_STRIDE * MIN_GRID} px per side; got {W}x{H} "
+                             "(choose another --image-size)")
+        image = image.to(self.device)
+        return {"image": image, "fmap": self.network.encode_features(image[None])[0]}
+
+    @torch.no_grad()
+    def _context(self, feats: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Hidden state and context ``(128, h, w)`` of a frame (computed once, memoised)."""
+        if "net" not in feats:
+            net, inp = self.network.encode_context(feats["image"][None])
+            feats["net"], feats["inp"] = net[0], inp[0]
+        return feats["net"], feats["inp"]
+
+    @torch.no_grad()
+    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
+        """Mean ``|delta|`` of one update at zero flow from ``ref`` to ``new`` (DROID's filter)."""
+        net, inp = self._context(ref)
+        state = self.network.correlation(ref["fmap"][None], new["fmap"][None])
+        h, w = net.shape[-2:]
+        coords = coords_grid(h, w, dtype=self.dtype, device=self.device)[None]
+        corr, _ = self.network.lookup(state, coords)
+        out = self.network.update(net[None], inp[None], corr)
+        return float(out.delta.norm(dim=-1).mean())
+
+    # -- per edge ----------------------------------------------------------------------------
+    def _volume_bytes(self) -> int:
+        return sum(e.corr.nbytes() for e in self._edges.values() if not e.corr.on_the_fly)
+
+    def _build_edges(self, buffer, new: list[tuple[tuple[int, int], int, int, Tensor]]) -> None:
+        """Create the state of new edges ``(key, slot_i, slot_j, coords (h, w, 2))``."""
+        o = self.options
+        used = self._volume_bytes()
+        budget = o.volume_budget_mb * 2 ** 20
+        for s in range(0, len(new), o.chunk):
+            part = new[s:s + o.chunk]
+            f1 = torch.stack([buffer.features_of(i)["fmap"] for _, i, _, _ in part])
+            f2 = torch.stack([buffer.features_of(j)["fmap"] for _, _, j, _ in part])
+            h, w = f1.shape[-2:]
+            per_edge = sum((h * w) * (h >> l) * (w >> l) for l in range(LEVELS)) * f1.element_size()
+            on_the_fly = o.corr_impl == "on_the_fly" or (
+                o.corr_impl == "auto" and used + per_edge * len(part) > budget)
+            state = self.network.correlation(f1, f2, on_the_fly=on_the_fly)
+            used += 0 if on_the_fly else per_edge * len(part)
+            for k, (key, i, _, c) in enumerate(part):
+                net, _ = self._context(buffer.features_of(i))
+                self._edges[key] = _Edge(state.select(slice(k, k + 1)), net[None].clone(), c[None].clone())
+
+    @torch.no_grad()
+    def match(self, buffer, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:
+        ids = buffer.frame_ids[: buffer.n].tolist()
+        slots_i, slots_j = ii.tolist(), jj.tolist()
+        keys = [(ids[i], ids[j]) for i, j in zip(slots_i, slots_j)]
+        wanted = set(keys)
+        self._edges = {k: e for k, e in self._edges.items() if k in wanted}
+        if not keys:
+            return Correspondences(coords.clone(), torch.zeros_like(coords), coords.new_zeros(coords.shape[:3]))
+        coords_n = coords.to(device=self.device, dtype=self.dtype)
+        new = [(k, i, j, coords_n[e]) for e, (k, i, j) in enumerate(zip(keys, slots_i, slots_j))
+               if k not in self._edges]
+        self._build_edges(buffer, list({n[0]: n for n in new}.values()))
+
+        edges = [self._edges[k] for k in keys]
+        looked = [self.network.lookup(e.corr, coords_n[k:k + 1]) for k, e in enumerate(edges)]
+        corr = torch.cat([c for c, _ in looked])
+        net = torch.cat([e.net for e in edges])
+        inp = torch.stack([self._context(buffer.features_of(i))[1] for i in slots_i])
+        h, w = coords.shape[1:3]
+        grid = coords_grid(h, w, dtype=self.dtype, device=self.device)
+        target = torch.cat([e.target for e in edges])
+        motion = torch.cat([coords_n - grid, target - coords_n], dim=-1).permute(0, 3, 1, 2)
+        ii_dev = ii.to(self.device)
+        out = self.network.update(net, inp, corr, motion, ii_dev)
+
+        targets = coords_n + out.delta
+        for k, (e, (_, state)) in enumerate(zip(edges, looked)):
+            e.corr, e.net, e.target = state, out.net[k:k + 1], targets[k:k + 1]
+        if self.options.keep_upsample_masks:
+            for u, slot in enumerate(out.frames.tolist()):
+                self._upmasks[ids[slot]] = out.upmask[u].clone()
+        eta = out.eta[torch.searchsorted(out.frames, ii_dev)]
+        like = {"dtype": coords.dtype, "device": coords.device}
+        return Correspondences(targets.to(**like), out.weight.to(**like),
+                               (self.options.damping_scale * eta).to(**like))
+
+    def upsample_mask(self, frame_id: int) -> Tensor | None:
+        """Convex-upsampling logits ``(576, h, w)`` of input frame ``frame_id`` from the latest
+        update in which it was a source frame (``None`` if never); use with
+        :func:`lgu_recon.model.update.upsample_disparity`."""
+        return self._upmasks.get(int(frame_id))
+
+
+def load_network_matcher(kind: str, weights: str | Path | None, *,
+                         options: NetworkMatcherOptions = NetworkMatcherOptions(),
+                         lgu: LGUOptions = LGUOptions(), device: torch.device | str = "cpu",
+                         dtype: torch.dtype = torch.float32) -> NetworkMatcher:
+    """The ``droid`` or ``lgu`` matcher with weights from ``weights`` (droid.pth or an LGU file)."""
+    if kind not in ("droid", "lgu"):
+        raise InputError(f"unknown network matcher {kind!r}; use 'droid' or 'lgu'")
+    if weights is None:
+        raise InputError(f"the {kind!r} matcher needs network weights: pass --weights FILE; {WEIGHTS_HELP}")
+    network = load_network(weights, NetworkOptions(variant=kind, lgu=lgu))
+    return NetworkMatcher(network, options, device=device, dtype=dtype)

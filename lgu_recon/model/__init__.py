@@ -1,0 +1,2 @@
+"""The DROID-SLAM / LGU-SLAM network: encoders, update operator, LGU's correlation additions,
+and checkpoint loading."""

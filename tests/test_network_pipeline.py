@@ -1,0 +1,56 @@
+"""The network matchers in the whole pipeline: a randomly initialised DROID / LGU network runs
+end to end on the shipped example (a smoke run: outputs exist and are finite, not accuracy),
+the weights command describes a checkpoint, and missing weights are a clear error."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from lgu_recon.cli import main
+from lgu_recon.io.trajectory import read_tum
+from lgu_recon.model.network import NetworkOptions, build_network
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "room"
+
+
+def _weights(tmp_path: Path, variant: str) -> Path:
+    torch.manual_seed(0)
+    path = tmp_path / f"{variant}.pth"
+    torch.save(build_network(NetworkOptions(variant=variant)).state_dict(), path)
+    return path
+
+
+@pytest.mark.parametrize("variant", ["droid", "lgu"])
+def test_random_network_runs_end_to_end(tmp_path, variant):
+    weights = _weights(tmp_path, variant)
+    cfg = tmp_path / "every-frame.yaml"  # an untrained network sees no motion: keep every frame
+    cfg.write_text("tracking:\n  filter_thresh: -1.0\n  keyframe_thresh: -1.0\n")
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, [str(EXAMPLE), "--out", str(out), "--quiet", "--matcher", variant,
+                                  "--weights", str(weights), "--end", "10", "--image-size", "128x96",
+                                  "--config", str(cfg)],
+                           catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    traj = read_tum(out / "trajectory.txt")
+    assert len(traj) == 10 and np.isfinite(traj.poses).all()
+    assert '"matcher": "%s"' % variant in (out / "report.json").read_text()
+
+
+def test_weights_command(tmp_path):
+    r = CliRunner().invoke(main, ["weights", str(_weights(tmp_path, "lgu"))])
+    assert r.exit_code == 0, r.output
+    assert "lgu" in r.output.lower()
+    bad = tmp_path / "bad.pth"
+    bad.write_text("not a checkpoint")
+    r = CliRunner().invoke(main, ["weights", str(bad)])
+    assert r.exit_code == 2 and r.output.startswith("error: ") and "bad.pth" in r.output
+
+
+def test_network_without_weights_is_a_clear_error(tmp_path):
+    r = CliRunner().invoke(main, [str(EXAMPLE), "--out", str(tmp_path / "o"), "--matcher", "lgu"])
+    assert r.exit_code == 2
+    assert r.output.startswith("error: ") and "--weights" in r.output and "classical" in r.output
+    assert not (tmp_path / "o").exists()
