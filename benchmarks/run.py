@@ -1,0 +1,437 @@
+"""Benchmark lgu-recon against COLMAP (incremental) and GLOMAP (global) SfM on real sequences.
+
+``python benchmarks/run.py [DATASET ...] [--out DIR] [--table FILE] [--skip-colmap] [--skip-lgu]
+[--colmap-mappers incremental,global] [--lgu-modes rgbd,mono] [--end N] [--stride S]
+[--timeout S]``
+
+Datasets default to every folder of ``<repo>/../shared/data`` (skipped with a message when it
+is absent) plus ``examples/room``.  For each dataset, one after the other, every run is its own
+child process (``OUT/<dataset>/<method>/``, its output in ``<method>.log``):
+
+* ``lgu-recon run`` with each matcher of :data:`lgu_recon.pipeline.MATCHERS`, with the preset
+  ``kitti`` for datasets named ``kitti*``; a dataset with depth is run twice, RGB-D and
+  ``--mono`` (the monocular run is the like-for-like comparison with SfM; ``--lgu-modes``);
+* ``benchmarks/colmap_sfm.py`` with each ``--colmap-mappers`` entry (known intrinsics, SIFT at
+  1024 px, sequential matching, see that module).
+
+Per run: wall time of the child process (start-up and imports included, the same for every
+method), peak memory, frames with a pose / frames given, ATE RMSE after a Sim(3) alignment to
+``groundtruth.txt`` (:func:`lgu_recon.eval.metrics.evaluate`, over the frames that have a pose),
+ATE / ground-truth path length, and time and ATE as multiples of COLMAP incremental's.
+
+Peak memory is the run's peak resident set size (``ru_maxrss``), reported by a tiny Python
+wrapper (:data:`WRAPPER`, ``python -S``) that spawns the run and reaps it with ``os.wait4``: that
+is one child's figure, where ``getrusage(RUSAGE_CHILDREN)`` would keep the maximum over all
+children so far, and it does not need ``/usr/bin/time``.  The wrapper is needed because a
+child's ``ru_maxrss`` also counts the peak RSS of the process that spawned it.
+
+A run that fails (non-zero exit, timeout, unreadable output, evaluation error) becomes a row with
+the error; the benchmark goes on.  Tables are printed per dataset and written, with a header
+naming the machine, date and versions, to ``--table`` (default ``benchmarks/results.md``),
+rewritten after every dataset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import math
+import os
+import platform
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+EXAMPLE = REPO / "examples" / "room"
+DEFAULT_TABLE = HERE / "results.md"
+COLMAP_SCRIPT = HERE / "colmap_sfm.py"
+DEFAULT_TIMEOUT_S = 1800.0
+MAX_ERROR_CHARS = 140
+
+sys.path.insert(0, str(HERE))
+import colmap_sfm  # noqa: E402  (benchmarks/ is not a package)
+
+from lgu_recon.errors import InputError  # noqa: E402
+from lgu_recon.eval.colmap import image_timestamps, read_colmap_trajectory  # noqa: E402
+from lgu_recon.eval.metrics import evaluate  # noqa: E402
+from lgu_recon.io.trajectory import read_tum, write_text_atomic  # noqa: E402
+
+REFERENCE = "colmap incremental"
+"""The method that the ratio columns divide by."""
+
+
+@dataclass
+class Run:
+    """One benchmark run and its measurements (NaN / None where unavailable)."""
+
+    method: str
+    command: list[str]
+    out: Path
+    kind: str  # "lgu" or "colmap"
+    wall_s: float = math.nan
+    peak_rss_mb: float = math.nan
+    registered: int | None = None
+    total: int | None = None
+    ate_rmse: float = math.nan
+    ate_over_path: float = math.nan
+    matched: int | None = None
+    error: str | None = None
+    notes: list[str] = field(default_factory=list)
+
+
+# --- machine and versions --------------------------------------------------------------------
+
+
+def cpu_model() -> str:
+    """The CPU model name from ``/proc/cpuinfo``, else :func:`platform.processor`."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def version(package: str) -> str:
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def header_lines(argv: list[str]) -> list[str]:
+    now = dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
+    return [
+        "# lgu-recon benchmark",
+        "",
+        f"Machine: {platform.node()}, {os.cpu_count()} CPUs, {cpu_model()}; {now}; "
+        f"Python {platform.python_version()}, torch {version('torch')}, "
+        f"pycolmap {version('pycolmap')}, lgu-recon {version('lgu-recon')}.",
+        "",
+        f"Command: `python benchmarks/run.py {' '.join(argv)}`".rstrip() + ".",
+        "",
+        "Wall time and peak RSS are per child process (start-up included; RSS: `ru_maxrss` from "
+        "`os.wait4` in a small wrapper process).  "
+        "`registered` = frames with a pose / frames given.  ATE: RMSE after Sim(3) alignment "
+        "to the ground truth over the frames with a pose; ATE/path divides by the ground-truth "
+        f"path length.  `x {REFERENCE}`: time and ATE as multiples of COLMAP incremental's.",
+    ]
+
+
+# --- running children ------------------------------------------------------------------------
+
+
+def _last_line(log: Path) -> str:
+    """The last non-empty line of ``log`` (an ``error: ...`` line when there is one)."""
+    try:
+        lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    errors = [ln for ln in lines if ln.startswith("error:")]
+    text = (errors or lines or [""])[-1]
+    return text if len(text) <= MAX_ERROR_CHARS else text[: MAX_ERROR_CHARS - 3] + "..."
+
+
+WRAPPER = """\
+import json, os, sys
+pid = os.posix_spawnp(sys.argv[2], sys.argv[2:], os.environ)
+_, status, usage = os.wait4(pid, 0)
+code = os.waitstatus_to_exitcode(status)
+with open(sys.argv[1], "w") as fh:
+    json.dump({"exit": code, "maxrss": usage.ru_maxrss}, fh)
+sys.exit(code if code >= 0 else 128 - code)
+"""
+"""Runs ``argv[2:]`` and writes its exit code and ``ru_maxrss`` to ``argv[1]``.  A child's
+``ru_maxrss`` includes the peak RSS of the process that spawned it (Linux records the old
+address space's high-water mark at ``exec``, and ``subprocess`` spawns with ``vfork``), so
+measuring the child of this large benchmark process directly would report at least the
+benchmark's own peak; this ~10 MB interpreter (``python -S``, no imports beyond ``json``) is
+the spawning process instead."""
+
+
+def run_child(cmd: list[str], log: Path, timeout_s: float) -> tuple[int | None, float, float]:
+    """Run ``cmd`` through :data:`WRAPPER` (stdout and stderr to ``log``) and wait for it.
+
+    Returns:
+        ``(exit code or None on timeout, wall seconds, peak RSS in MB)``; the RSS is NaN when
+        the wrapper could not report it (timeout).
+    """
+    usage_file = log.with_name(log.name + ".rusage.json")
+    usage_file.unlink(missing_ok=True)
+    wrapped = [sys.executable, "-S", "-c", WRAPPER, str(usage_file), *cmd]
+    with open(log, "wb") as fh:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(wrapped, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO,
+                                start_new_session=True)
+        try:
+            proc.wait(timeout=timeout_s)
+            timed_out = False
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)  # the wrapper's own session: it and the run
+            proc.wait()
+            timed_out = True
+        wall = time.perf_counter() - t0
+    rss_mb = math.nan
+    try:
+        info = json.loads(usage_file.read_text())
+        # ru_maxrss is in KiB on Linux, in bytes on macOS.
+        rss_mb = info["maxrss"] / (1024.0 * 1024.0 if sys.platform == "darwin" else 1024.0)
+    except (OSError, ValueError, KeyError):
+        pass
+    return (None if timed_out else proc.returncode), wall, rss_mb
+
+
+def execute(run: Run, timeout_s: float) -> None:
+    """Run ``run.command`` and fill in time, memory and (on failure) the error."""
+    log = run.out.with_name(run.out.name + ".log")
+    code, run.wall_s, run.peak_rss_mb = run_child(run.command, log, timeout_s)
+    if code is None:
+        run.error = f"timeout after {timeout_s:g} s (log {log.name})"
+    elif code != 0 and not (run.kind == "colmap" and code == 1):  # 1: nothing registered
+        run.error = f"exit {code}: {_last_line(log) or 'no output'}"
+
+
+# --- scoring ---------------------------------------------------------------------------------
+
+
+def _short(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= MAX_ERROR_CHARS else text[: MAX_ERROR_CHARS - 3] + "..."
+
+
+def score(run: Run, dataset: Path) -> None:
+    """Read the run's poses and counts and, with ground truth, its ATE."""
+    try:
+        if run.kind == "lgu":
+            est = read_tum(run.out / "trajectory.txt")
+            report = json.loads((run.out / "report.json").read_text())
+            run.registered, run.total = len(est), int(report["frames"])
+            run.notes.append(f"{report.get('keyframes', '?')} keyframes")
+            run.notes.append(f"internal {report['wall_time_s']['total']:.1f} s")
+        else:
+            info = json.loads((run.out / "sfm.json").read_text())
+            run.registered, run.total = int(info["registered"]), int(info["total"])
+            if not info.get("model"):
+                raise InputError("no model was built")
+            est = read_colmap_trajectory(Path(info["model"]), image_timestamps(dataset))
+            run.notes.append(f"{info['num_points3D']} points")
+            if info.get("num_models", 1) > 1:
+                run.notes.append(f"{info['num_models']} models, largest kept")
+    except (OSError, ValueError, KeyError, InputError) as exc:
+        run.error = f"output: {_short(exc)}"
+        return
+    gt_path = dataset / "groundtruth.txt"
+    if not gt_path.is_file():
+        run.notes.append("no ground truth")
+        return
+    try:
+        res = evaluate(est, read_tum(gt_path), align="sim3", est_name=run.method,
+                       ref_name=str(gt_path))
+    except (InputError, ValueError) as exc:
+        run.error = f"eval: {_short(exc)}"
+        return
+    run.ate_rmse, run.ate_over_path, run.matched = res.ate_rmse, res.ate_over_path, res.matched
+    if res.matched != run.registered:
+        run.notes.append(f"{res.matched} matched to GT")
+
+
+# --- planning --------------------------------------------------------------------------------
+
+
+def has_depth(dataset: Path) -> bool:
+    return (dataset / "depth.txt").is_file() or (dataset / "depth").is_dir()
+
+
+def preset_for(dataset: Path) -> str | None:
+    return "kitti" if dataset.name.lower().startswith("kitti") else None
+
+
+def plan(
+    dataset: Path, base: Path, args: argparse.Namespace, matchers: tuple[str, ...]
+) -> list[Run]:
+    """The runs for one dataset, in order: lgu-recon (each matcher and mode), then COLMAP."""
+    runs = []
+    select: list[str] = []
+    if args.end is not None:
+        select += ["--end", str(args.end)]
+    if args.stride != 1:
+        select += ["--stride", str(args.stride)]
+    preset = preset_for(dataset)
+    modes = [m for m in args.lgu_modes if m == "mono" or has_depth(dataset)] or ["mono"]
+    for matcher in () if args.skip_lgu else matchers:
+        for mode in modes:
+            tag = f"lgu-recon {matcher} {mode}"
+            out = base / tag.replace(" ", "_")
+            cmd = [sys.executable, "-m", "lgu_recon.cli", "run", str(dataset), "--out", str(out),
+                   "--matcher", matcher, "--quiet", "--overwrite", *select]
+            if preset:
+                cmd += ["--pipeline", preset]
+            if mode == "mono" and has_depth(dataset):
+                cmd.append("--mono")
+            run = Run(tag, cmd, out, "lgu")
+            if preset:
+                run.notes.append(f"preset {preset}")
+            runs.append(run)
+    if not args.skip_colmap:
+        for mapper in args.colmap_mappers:
+            out = base / f"colmap_{mapper}"
+            cmd = [sys.executable, str(COLMAP_SCRIPT), str(dataset), str(out), "--mapper", mapper,
+                   "--overwrite", *select]
+            runs.append(Run(f"colmap {mapper}", cmd, out, "colmap"))
+    return runs
+
+
+# --- tables ----------------------------------------------------------------------------------
+
+
+def _fmt(value: float, spec: str, suffix: str = "") -> str:
+    return f"{value:{spec}}{suffix}" if value is not None and math.isfinite(value) else "n/a"
+
+
+def _ratio(value: float, ref: float) -> str:
+    if not (math.isfinite(value) and math.isfinite(ref)) or ref <= 0:
+        return "n/a"
+    return f"{value / ref:.2f}"
+
+
+def table(dataset: Path, runs: list[Run]) -> str:
+    ref = next((r for r in runs if r.method == REFERENCE and r.error is None), None)
+    ref_time = ref.wall_s if ref else math.nan
+    ref_ate = ref.ate_rmse if ref else math.nan
+    cols = ["method", "wall s", "peak RSS MB", "registered", "ATE RMSE m", "ATE/path",
+            f"time x {REFERENCE}", f"ATE x {REFERENCE}", "notes"]
+    rows = []
+    for r in runs:
+        reg = f"{r.registered}/{r.total}" if r.registered is not None else "n/a"
+        notes = "; ".join(([f"FAILED: {r.error}"] if r.error else []) + r.notes)
+        rows.append([
+            r.method, _fmt(r.wall_s, ".1f"), _fmt(r.peak_rss_mb, ".0f"), reg,
+            _fmt(r.ate_rmse, ".4f"), _fmt(100.0 * r.ate_over_path, ".2f", " %"),
+            _ratio(r.wall_s, ref_time), _ratio(r.ate_rmse, ref_ate),
+            notes.replace("|", "/"),
+        ])
+    widths = [max(len(c), *(len(row[i]) for row in rows)) if rows else len(c)
+              for i, c in enumerate(cols)]
+
+    def line(cells: list[str]) -> str:
+        return "| " + " | ".join(f"{c:<{w}}" for c, w in zip(cells, widths)) + " |"
+
+    out = [f"## {dataset.name}", "", f"`{dataset}`", "", line(cols),
+           "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
+    out += [line(row) for row in rows]
+    return "\n".join(out)
+
+
+def error_table(dataset: Path, message: str) -> str:
+    return "\n".join([f"## {dataset.name}", "", f"`{dataset}`", "", "| method | error |",
+                      "|---|---|", f"| (all) | FAILED: {message} |"])
+
+
+# --- main ------------------------------------------------------------------------------------
+
+
+def default_datasets() -> list[Path]:
+    datasets = []
+    if SHARED_DATA.is_dir():
+        datasets += sorted(d for d in SHARED_DATA.iterdir() if d.is_dir())
+    else:
+        print(f"note: {SHARED_DATA} not found; skipping the shared datasets", flush=True)
+    if EXAMPLE.is_dir():
+        datasets.append(EXAMPLE)
+    return datasets
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("datasets", nargs="*", type=Path, metavar="DATASET",
+                    help=f"dataset folders (default: every folder of {SHARED_DATA}, plus "
+                         "examples/room)")
+    ap.add_argument("--out", type=Path, help="folder for all run outputs (default: a new "
+                    "temporary folder)")
+    ap.add_argument("--table", type=Path, default=DEFAULT_TABLE,
+                    help="markdown file for the tables (default: benchmarks/results.md)")
+    ap.add_argument("--skip-colmap", action="store_true", help="only run lgu-recon")
+    ap.add_argument("--skip-lgu", action="store_true", help="only run COLMAP")
+    ap.add_argument("--colmap-mappers", default="incremental,global",
+                    help="comma-separated COLMAP mappers to run (incremental, global)")
+    ap.add_argument("--lgu-modes", default="rgbd,mono",
+                    help="lgu-recon runs for a dataset with depth: rgbd, mono or both "
+                         "(default rgbd,mono); a dataset without depth always gets one mono run")
+    ap.add_argument("--end", type=int, help="use the frames before this index only (all runs)")
+    ap.add_argument("--stride", type=int, default=1, help="use every N-th frame (all runs)")
+    ap.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
+                    help=f"seconds per run before it is killed (default {DEFAULT_TIMEOUT_S:g})")
+    args = ap.parse_args(argv)
+    mappers = [m.strip() for m in args.colmap_mappers.split(",") if m.strip()]
+    bad = [m for m in mappers if m not in colmap_sfm.MAPPERS]
+    if bad:
+        ap.error(f"unknown COLMAP mapper(s) {', '.join(bad)}; choose from "
+                 f"{', '.join(colmap_sfm.MAPPERS)}")
+    args.colmap_mappers = mappers
+    modes = [m.strip() for m in args.lgu_modes.split(",") if m.strip()]
+    if not modes or any(m not in ("rgbd", "mono") for m in modes):
+        ap.error(f"--lgu-modes {args.lgu_modes!r}: give rgbd, mono or rgbd,mono")
+    args.lgu_modes = list(dict.fromkeys(modes))
+    if args.end is not None and args.end < 1:
+        ap.error("--end must be >= 1")
+    if args.stride < 1:
+        ap.error("--stride must be >= 1")
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    args = parse_args(argv)
+    from lgu_recon.pipeline import MATCHERS
+
+    datasets = [d.resolve() for d in args.datasets] or default_datasets()
+    out_root = args.out.resolve() if args.out else Path(tempfile.mkdtemp(prefix="lgu-bench-"))
+    out_root.mkdir(parents=True, exist_ok=True)
+    print(f"outputs in {out_root}", flush=True)
+    sections = ["\n".join(header_lines(argv))]
+
+    def flush_table() -> None:
+        args.table.parent.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(args.table, "\n\n".join(sections) + "\n")
+
+    for dataset in datasets:
+        if not dataset.is_dir():
+            text = error_table(dataset, f"dataset folder {dataset} not found")
+            print(f"\n{text}\n", flush=True)
+            sections.append(text)
+            flush_table()
+            continue
+        base = out_root / dataset.name
+        base.mkdir(parents=True, exist_ok=True)
+        runs = plan(dataset, base, args, tuple(MATCHERS))
+        for run in runs:
+            print(f"[{dataset.name}] {run.method} ...", end=" ", flush=True)
+            try:
+                execute(run, args.timeout)
+                if run.error is None:
+                    score(run, dataset)
+            except Exception as exc:  # a broken run must not stop the benchmark
+                run.error = f"{type(exc).__name__}: {_short(exc)}"
+            status = f"FAILED ({run.error})" if run.error else f"ATE {_fmt(run.ate_rmse, '.4f')} m"
+            print(f"{_fmt(run.wall_s, '.1f')} s, {_fmt(run.peak_rss_mb, '.0f')} MB, {status}",
+                  flush=True)
+        text = table(dataset, runs)
+        print(f"\n{text}\n", flush=True)
+        sections.append(text)
+        flush_table()
+    print(f"tables written to {args.table}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

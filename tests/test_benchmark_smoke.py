@@ -1,0 +1,147 @@
+"""Fast smoke tests of the benchmark: ``benchmarks/run.py`` on a few frames of examples/room
+(table, header, failed runs as rows, ratio columns) and ``benchmarks/colmap_sfm.py`` SfM on
+8 frames of it (seconds at 320x240)."""
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+import pytest
+
+from lgu_recon.eval.colmap import image_timestamps, read_colmap_trajectory
+from lgu_recon.eval.metrics import evaluate
+from lgu_recon.io.trajectory import read_tum
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN = ROOT / "benchmarks" / "run.py"
+EXAMPLE = ROOT / "examples" / "room"
+CHILD_TIMEOUT_S = 180
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import colmap_sfm  # noqa: E402
+
+
+def run_benchmark(tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProcess, str]:
+    table = tmp_path / "results.md"
+    proc = subprocess.run(
+        [sys.executable, str(RUN), *args, "--out", str(tmp_path / "runs"), "--table", str(table)],
+        capture_output=True, text=True, timeout=CHILD_TIMEOUT_S, cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert table.is_file(), proc.stdout
+    return proc, table.read_text()
+
+
+def table_rows(text: str) -> dict[str, dict[str, str]]:
+    """Markdown table rows by method: ``{method: {column: cell}}`` (all tables of the file)."""
+    rows, header = {}, None
+    for line in text.splitlines():
+        if not line.startswith("|"):
+            header = None
+            continue
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if header is None:
+            header = cells
+        elif not set(line) <= set("|- "):
+            rows[cells[0]] = dict(zip(header, cells))
+    return rows
+
+
+def test_room_table_has_finite_ate(tmp_path):
+    proc, text = run_benchmark(tmp_path, str(EXAMPLE), "--end", "12", "--skip-colmap",
+                               "--lgu-modes", "mono")
+    lines = text.splitlines()
+    machine = next(line for line in lines if line.startswith("Machine:"))
+    assert "CPUs" in machine and "torch" in machine and "pycolmap" in machine
+    assert "## room" in text
+    rows = table_rows(text)
+    row = rows["lgu-recon classical mono"]
+    ate = float(row["ATE RMSE m"])
+    assert math.isfinite(ate) and 0 <= ate < 0.05, row
+    assert row["registered"] == "12/12"
+    assert float(row["wall s"]) > 0 and float(row["peak RSS MB"]) > 0
+    assert row["ATE/path"].endswith("%")
+    assert not any(method.startswith("colmap") for method in rows)
+    assert "room" in proc.stdout  # the table is printed as well
+
+
+def test_failed_run_is_a_row_and_the_benchmark_goes_on(tmp_path):
+    broken = tmp_path / "broken"
+    (broken / "rgb").mkdir(parents=True)
+    (broken / "rgb.txt").write_text("0.0 rgb/missing.png\n")
+    (broken / "calib.txt").write_text("100 100 50 50\n")
+    _, text = run_benchmark(tmp_path, str(broken), str(tmp_path / "absent"), "--skip-colmap")
+    rows = table_rows(text)
+    notes = rows["lgu-recon classical mono"]["notes"]
+    assert "FAILED: exit 2" in notes and "missing.png" in notes, notes
+    assert rows["lgu-recon classical mono"]["ATE RMSE m"] == "n/a"
+    assert "## absent" in text and "not found" in text
+
+
+def test_colmap_rows_and_ratios(tmp_path):
+    _, text = run_benchmark(tmp_path, str(EXAMPLE), "--end", "30", "--stride", "4", "--skip-lgu")
+    rows = table_rows(text)
+    assert set(rows) == {"colmap incremental", "colmap global"}
+    for row in rows.values():
+        assert row["registered"] == "8/8", row
+        assert float(row["ATE RMSE m"]) < 0.02
+    ref = rows["colmap incremental"]
+    assert ref["time x colmap incremental"] == "1.00" and ref["ATE x colmap incremental"] == "1.00"
+    assert float(rows["colmap global"]["time x colmap incremental"]) > 0
+
+
+def test_table_ratios_and_failed_reference():
+    import run as bench
+
+    def make(method, wall, ate, error=None):
+        r = bench.Run(method, [], Path("x"), "colmap" if method.startswith("colmap") else "lgu")
+        r.wall_s, r.peak_rss_mb, r.registered, r.total = wall, 100.0, 5, 6
+        r.ate_rmse, r.ate_over_path, r.error = ate, ate / 10.0, error
+        return r
+
+    runs = [make("lgu-recon classical mono", 30.0, 0.5), make("colmap incremental", 10.0, 0.25),
+            make("colmap global", 5.0, float("nan"), error="exit 1: boom | bang")]
+    rows = table_rows(bench.table(Path("/d/seq"), runs))
+    lgu = rows["lgu-recon classical mono"]
+    assert lgu["time x colmap incremental"] == "3.00" and lgu["ATE x colmap incremental"] == "2.00"
+    assert lgu["registered"] == "5/6" and lgu["ATE/path"] == "5.00 %"
+    failed = rows["colmap global"]
+    assert failed["ATE RMSE m"] == "n/a" and failed["ATE x colmap incremental"] == "n/a"
+    assert "FAILED: exit 1: boom / bang" in failed["notes"]
+    runs[1].error = "exit 1: nothing"  # no usable reference: every ratio is n/a
+    rows = table_rows(bench.table(Path("/d/seq"), runs))
+    assert rows["lgu-recon classical mono"]["time x colmap incremental"] == "n/a"
+
+
+@pytest.mark.parametrize("mapper", colmap_sfm.MAPPERS)
+def test_colmap_sfm_registers_room_frames(tmp_path, mapper):
+    out = tmp_path / mapper
+    res = colmap_sfm.run_sfm(EXAMPLE, out, mapper, end=30, stride=4)
+    assert res.total == 8
+    assert res.registered >= 6, res
+    model = Path(res.model)
+    assert model == out / "sparse" and (model / "images.bin").is_file()
+    rec = pycolmap.Reconstruction(str(model))
+    (camera,) = rec.cameras.values()
+    assert camera.model.name == "PINHOLE"
+    want = [float(v) for v in (EXAMPLE / "calib.txt").read_text().split()[:4]]
+    np.testing.assert_allclose(camera.params, want)  # known intrinsics, never refined
+    est = read_colmap_trajectory(model, image_timestamps(EXAMPLE))
+    result = evaluate(est, read_tum(EXAMPLE / "groundtruth.txt"), align="sim3")
+    assert result.matched == res.registered
+    assert result.ate_rmse < 0.02, result.ate_rmse
+
+
+def test_colmap_sfm_cli(tmp_path, capsys):
+    out = tmp_path / "cli"
+    code = colmap_sfm.main([str(EXAMPLE), str(out), "--end", "30", "--stride", "4"])
+    assert code == 0
+    assert "registered 8/8 images" in capsys.readouterr().out
+    assert (out / "sfm.json").is_file()
+    assert colmap_sfm.main([str(EXAMPLE), str(out), "--end", "30", "--stride", "4"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert colmap_sfm.main([str(tmp_path / "nothing"), str(tmp_path / "o2")]) == 2
+    assert "not found" in capsys.readouterr().err
