@@ -50,6 +50,37 @@ backend:                  # global BA over all keyframes at the end
 filler:
   iters: 6                # motion-only BA updates for each non-keyframe
 
+maps:                     # dense depth, multi-view filter, point cloud, TSDF mesh, COLMAP model (lgu_recon/recon/maps.py)
+  enabled: true           # false (--no-maps): trajectory only
+  depth_source: auto      # auto: valid sensor depth replaces the estimate for RGB-D; estimate: never
+  upsample: bilateral     # 1/8-grid depth to working resolution: bilateral (edge-aware, image-guided) | bilinear
+  edge_ratio: 1.3         # drop estimated pixels next to depth jumps (3x3 grid inverse depth spanning more than this ratio); null keeps them
+  filter_thresh: 0.02     # multi-view filter: a neighbour agrees when its depth is within this relative difference
+  filter_count: 2         # keep pixels with at least this many agreeing neighbour keyframes
+  filter_frac: 0.5        # and inverse depth above this fraction of the keyframe's mean
+  filter_neighbours: symmetric   # symmetric: keyframes -3..+3; droid: -1,-2,-3,+3,+4,+5 (DROID-SLAM's quirk)
+  points: true            # write points.ply (xyz, rgb, normals)
+  points_voxel: null      # voxel size of points.ply in scene units; null: points_voxel_px pixel footprints at the median depth
+  points_voxel_px: 1.5
+  mesh: true              # write mesh.ply (TSDF fusion in open3d's VoxelBlockGrid) (--no-mesh to skip)
+  tsdf_voxel: null        # TSDF voxel in scene units; null: tsdf_voxel_metric for RGB-D, tsdf_voxel_px pixel footprints for mono
+  tsdf_voxel_metric: 0.02 # metres
+  tsdf_voxel_px: 3.0
+  tsdf_trunc_voxels: 4.0  # truncation distance in voxels
+  tsdf_depth_max: null    # ignore depth beyond this (scene units); null: from the depth statistics
+  tsdf_min_weight: 2.0    # voxels observed fewer times are not meshed
+  tsdf_max_memory_mb: 4096.0   # cap on the voxel-block hash map
+  mesh_min_component_frac: 0.002   # remove connected components with fewer triangles than this fraction
+  colmap: true            # write the COLMAP model OUT/sparse/0 and the undistorted working images OUT/images
+  colmap_format: binary   # binary | text (--colmap-format)
+  colmap_images: all      # all input frames | keyframes (--colmap-images)
+  colmap_max_points: 50000     # Points3D drawn from the filtered dense point cloud
+  colmap_min_track: 2     # observations a point needs to be kept
+  colmap_visibility_thresh: 0.03   # relative depth tolerance for a point to count as observed in an image
+  save_depth: null        # also write keyframe depth maps: png (16-bit, scale in the report) | npy (--save-depth)
+  device: cpu             # torch device of the depth work and open3d device of the TSDF
+  seed: 0                 # subsampling seed of the COLMAP points
+
 output:
   plots: true             # write trajectory.png
 

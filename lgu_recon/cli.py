@@ -68,11 +68,17 @@ def main() -> None:
 @click.option("--matcher", type=click.Choice(["classical", "droid", "lgu"]),
               help="Correspondence model: classical (no weights) or the droid / lgu network.")
 @click.option("--weights", type=click.Path(path_type=Path), help="Network checkpoint for --matcher droid|lgu.")
+@click.option("--save-depth", type=click.Choice(["png", "npy"]), help="Also write keyframe depth maps (OUT/depth/).")
+@click.option("--colmap-format", type=click.Choice(["binary", "text"]), help="COLMAP model format (default binary).")
+@click.option("--colmap-images", type=click.Choice(["all", "keyframes"]), help="Register every input frame (default) or keyframes only.")
+@click.option("--no-maps", is_flag=True, default=None, help="Trajectory only: no depth, point cloud, mesh or COLMAP model.")
+@click.option("--no-mesh", is_flag=True, default=None, help="Skip the TSDF mesh.")
 @click.option("--device", help="torch device, e.g. cpu or cuda:0.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or warnings on the terminal.")
 def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scale, mono, stride,
-            start, end, image_size, matcher, weights, device, overwrite, quiet):
+            start, end, image_size, matcher, weights, save_depth, colmap_format, colmap_images,
+            no_maps, no_mesh, device, overwrite, quiet):
     """Track INPUT and write the trajectory, keyframes, plot and report into OUT."""
     from .config import load_config
     from .pipeline import RunPaths, run
@@ -81,6 +87,9 @@ def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scal
            "end": end, "image_size": _image_size(image_size)}
     overrides = {"input": {k: v for k, v in inp.items() if v is not None}}
     overrides["matcher"] = {k: v for k, v in (("name", matcher), ("weights", weights and str(weights))) if v}
+    maps = {"save_depth": save_depth, "colmap_format": colmap_format, "colmap_images": colmap_images,
+            "enabled": None if no_maps is None else not no_maps, "mesh": None if no_mesh is None else not no_mesh}
+    overrides["maps"] = {k: v for k, v in maps.items() if v is not None}
     if device:
         overrides["device"] = device
     try:

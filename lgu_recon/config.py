@@ -20,6 +20,7 @@ import yaml
 
 from .errors import InputError
 from .matchers.classical import ClassicalOptions
+from .recon.maps import MapsOptions
 
 
 @dataclass
@@ -86,6 +87,7 @@ class Config:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     filler: FillerConfig = field(default_factory=FillerConfig)
+    maps: MapsOptions = field(default_factory=MapsOptions)
     output: OutputConfig = field(default_factory=OutputConfig)
     device: str = "cpu"
 
@@ -179,4 +181,8 @@ def load_config(pipeline: str | None = None, config_file: Path | None = None,
         cfg = merge(cfg, read_yaml(Path(config_file)), str(config_file))
     if overrides:
         cfg = merge(cfg, overrides, "command line")
+    try:
+        cfg.maps.check()
+    except ValueError as e:
+        raise InputError(f"{config_file or pipeline or 'command line'}: {e}") from None
     return cfg

@@ -32,6 +32,7 @@ from .io.frames import Sequence, open_sequence
 from .io.trajectory import Trajectory, write_text_atomic, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
+from .recon.maps import build_maps
 from .slam.system import Slam, SlamResult
 
 LOG = logging.getLogger("lgu_recon")
@@ -127,6 +128,12 @@ def _publish(tmp: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _upsample_masks(matcher: Matcher, res: SlamResult) -> torch.Tensor | None:
+    """The matcher's convex-upsampling masks ``(K, 576, h, w)`` of the keyframes, if it has all."""
+    masks = [matcher.upsample_mask(int(k)) for k in res.keyframes]
+    return None if any(m is None for m in masks) else torch.stack(masks)
+
+
 def write_outputs(tmp: Path, seq: Sequence, res: SlamResult, cfg: Config) -> None:
     """trajectory.txt, keyframes.txt and trajectory.png into ``tmp``."""
     traj = Trajectory(seq.timestamps, res.poses_c2w)
@@ -190,6 +197,14 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "wall_time_s": {k: round(v, 3) for k, v in timings.items()},
                 "config": cfg.to_dict(),
             }
+            if cfg.maps.enabled:
+                t = time.perf_counter()
+                report["maps"] = build_maps(res, seq, cfg.maps, tmp, LOG,
+                                            upsample_masks=_upsample_masks(matcher, res))
+                if report["maps"]["message"]:
+                    LOG.warning(report["maps"]["message"])
+                timings["maps"] = time.perf_counter() - t
+                report["wall_time_s"]["maps"] = round(timings["maps"], 3)
             t = time.perf_counter()
             write_outputs(tmp, seq, res, cfg)
             report["wall_time_s"]["writing"] = round(time.perf_counter() - t, 3)

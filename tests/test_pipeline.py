@@ -38,8 +38,11 @@ def example_runs(tmp_path_factory):
 
 def test_outputs_written(example_runs):
     out = example_runs["mono"]
-    for name in ("trajectory.txt", "keyframes.txt", "report.json", "trajectory.png", "log.txt"):
+    for name in ("trajectory.txt", "keyframes.txt", "report.json", "trajectory.png", "log.txt",
+                 "points.ply", "mesh.ply", "sparse/0/cameras.bin", "sparse/0/images.bin",
+                 "sparse/0/points3D.bin"):
         assert (out / name).is_file(), name
+    assert len(list((out / "images").iterdir())) == 30  # the dense workspace COLMAP continues from
     traj = read_tum(out / "trajectory.txt")
     gt = read_tum(EXAMPLE / "groundtruth.txt")
     assert np.array_equal(traj.timestamps, gt.timestamps)  # every input frame, input timestamps
@@ -51,6 +54,8 @@ def test_outputs_written(example_runs):
     assert report["intrinsics_source"].startswith("calib.txt")
     assert set(report["wall_time_s"]) >= {"loading", "tracking", "global_ba", "filling", "total"}
     assert report["peak_memory_mb"] > 0
+    assert report["maps"]["message"] is None
+    assert report["maps"]["colmap"]["registered_images"] == 30
     assert not list(out.parent.glob(".*partial*"))
 
 

@@ -61,3 +61,8 @@ class Matcher(ABC):
     def match(self, buffer: KeyframeBuffer, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:
         """Correspondences for edges ``ii -> jj`` (buffer slots) given the current reprojection
         ``coords (E, h, w, 2)``."""
+
+    def upsample_mask(self, frame_id: int) -> Tensor | None:
+        """Convex-upsampling logits ``(576, h, w)`` of a frame's depth, for learned matchers;
+        ``None`` (the maps stage then upsamples edge-aware) by default."""
+        return None

@@ -1,0 +1,229 @@
+"""Dense keyframe depth: the 1/8-grid inverse depth of the SLAM state at the working resolution.
+
+Grid convention (:mod:`lgu_recon.matchers.base`): grid pixel ``(u, v)`` is the centre of the 8x8
+block of working pixels ``8u .. 8u+7``, i.e. working pixel ``8u + 3.5``.  Working pixel ``x``
+therefore sits at grid coordinate ``(x - 3.5) / 8``; :func:`bilinear_upsample` and
+:func:`joint_bilateral_upsample` both use that mapping, and :func:`convex_upsample` fills each
+8x8 block from the 3x3 grid neighbourhood of its centre (the learned matcher's mask layout).
+
+Inverse depth ``0`` marks an invalid pixel everywhere in this package; depth is ``1 / disp``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from lgu_recon.io.ply import write_bytes_atomic
+from lgu_recon.matchers.base import GRID_STRIDE
+
+Tensor = torch.Tensor
+
+CONVEX_TAPS = 9
+"""A convex-upsampling mask weighs the 3x3 grid neighbourhood of each block."""
+
+PNG_MAX = 65535
+METRIC_PNG_SCALE = 1000.0
+"""16-bit depth PNGs of metric runs store millimetres (value = metres * 1000) when they fit."""
+
+
+@dataclass(frozen=True)
+class UpsampleOptions:
+    """Joint bilateral (local-linear) upsampling of grid inverse depth, guided by the image.
+
+    The spatial weight is the bilinear tent ``(1 - |dx|)(1 - |dy|)`` over the 4 block centres
+    around each pixel, so uniform colour weights give exactly bilinear upsampling.
+    ``sigma_color``: range Gaussian on RGB in [0, 1] between the working pixel and each tap's
+    8x8 block mean colour; ``ridge``: slope regularisation relative to the weight sum;
+    ``chunk``: keyframes processed at once (memory ~ ``60 chunk H W`` floats).
+    """
+
+    sigma_color: float = 0.15
+    ridge: float = 1e-3
+    chunk: int = 4
+
+
+def bilinear_upsample(disps: Tensor) -> Tensor:
+    """Grid inverse depth ``(K, h, w)`` -> ``(K, 8h, 8w)``, bilinear between block centres.
+
+    ``align_corners=False`` maps working pixel ``x`` to grid
+    ``(x + 0.5) / 8 - 0.5 = (x - 3.5) / 8``, the grid convention.  Invalid (0) taps are excluded
+    by normalising with the valid weight.
+    """
+    valid = (disps > 0).to(disps.dtype)[:, None]
+    num = F.interpolate(disps[:, None] * valid, scale_factor=GRID_STRIDE, mode="bilinear",
+                        align_corners=False)
+    den = F.interpolate(valid, scale_factor=GRID_STRIDE, mode="bilinear", align_corners=False)
+    return torch.where(den > 1e-3, num / den.clamp(min=1e-3), torch.zeros_like(num))[:, 0]
+
+
+def _cell_offsets(device, dtype) -> tuple[Tensor, Tensor]:
+    """Grid offsets ``(4, 8, 8)`` in x and y from each working pixel of a cell (the 8x8 pixels
+    between four block centres, phase ``qy, qx``) to the cell's corners ``(ty, tx)`` in
+    ``{0, 1}^2`` (row-major), in grid pixels: pixel ``q`` sits ``(q + 0.5) / 8`` past the first."""
+    s = GRID_STRIDE
+    corner = torch.arange(2, device=device, dtype=dtype)
+    phase = (torch.arange(s, device=device, dtype=dtype) + 0.5) / s
+    ty, tx = torch.meshgrid(corner, corner, indexing="ij")
+    dx = tx.reshape(-1, 1, 1) - phase.reshape(1, 1, s)
+    dy = ty.reshape(-1, 1, 1) - phase.reshape(1, s, 1)
+    return dx.expand(-1, s, s), dy.expand(-1, s, s)
+
+
+def joint_bilateral_upsample(disps: Tensor, images: Tensor,
+                             options: UpsampleOptions = UpsampleOptions()) -> Tensor:
+    """Edge-aware upsampling of grid inverse depth with the working image as guide.
+
+    Each working pixel ``p`` fits ``d(q) ~ a + b dx + c dy`` by weighted least squares over the
+    4 valid block centres ``q`` around it (``dx, dy`` the grid-pixel offsets of ``q`` from ``p``
+    under the grid convention) and takes ``a``.  The weights
+    ``(1 - |dx|)(1 - |dy|) * exp(-|I(p) - Ibar(q)|^2 / 2 s_c^2)`` (``Ibar(q)`` the mean colour
+    of block ``q``) keep depth from bleeding across colour edges, as in joint bilateral upsampling
+    (Kopf et al. 2007), measured from the best-matching tap so that a pixel unlike all its taps
+    still gets their spatial mean; the first-order fit keeps planes exact (inverse depth of a
+    plane is affine in the pixel), which a weighted mean would bias wherever the weights are
+    lopsided.  A ridge of ``ridge * sum(w)`` on the slopes falls back to the weighted mean where
+    the weighted taps are collinear.  The result is clamped to the range of the taps that carry
+    weight.  Work is done per cell of 8x8 pixels between four block centres (the image padded by
+    half a block), so each pixel touches exactly its 4 taps.
+
+    Args:
+        disps: ``(K, h, w)`` inverse depth on the grid, 0 = invalid.
+        images: ``(K, 3, 8h, 8w)`` RGB in [0, 1] (float) on the device of ``disps``.
+
+    Returns:
+        ``(K, 8h, 8w)`` inverse depth, 0 where no valid tap has weight.
+    """
+    K, h, w = disps.shape
+    s, half = GRID_STRIDE, GRID_STRIDE // 2
+    hc, wc = h + 1, w + 1  # cells
+    dx, dy = (t.reshape(1, 4, 1, s, 1, s) for t in _cell_offsets(disps.device, disps.dtype))
+    spatial = (1 - dx.abs()) * (1 - dy.abs())
+    out = []
+    for k0 in range(0, K, options.chunk):
+        d = F.pad(disps[k0:k0 + options.chunk], (1, 1, 1, 1))  # zero: invalid
+        img = images[k0:k0 + options.chunk].to(disps.dtype)
+        n = len(d)
+        block_colour = F.pad(F.avg_pool2d(img, s), (1, 1, 1, 1), mode="replicate")
+        taps_d = F.unfold(d[:, None], 2).reshape(n, 4, hc, 1, wc, 1)
+        taps_c = F.unfold(block_colour, 2).reshape(n, 3, 4, hc, 1, wc, 1)
+        pix = F.pad(img, (half, half, half, half), mode="replicate").reshape(n, 3, 1, hc, s, wc, s)
+        colour_dist = ((pix - taps_c) ** 2).sum(1)  # (n, 4, hc, 8, wc, 8)
+        valid = taps_d > 0
+        best = torch.where(valid, colour_dist, torch.full_like(colour_dist, float("inf")))
+        colour_dist = colour_dist - best.amin(1, keepdim=True).nan_to_num(posinf=0.0)
+        wt = torch.exp(-colour_dist / (2 * options.sigma_color ** 2)) * spatial * valid
+        s0, sx, sy = wt.sum(1), (wt * dx).sum(1), (wt * dy).sum(1)
+        sxx, sxy, syy = (wt * dx * dx).sum(1), (wt * dx * dy).sum(1), (wt * dy * dy).sum(1)
+        r0, r1, r2 = (wt * taps_d).sum(1), (wt * taps_d * dx).sum(1), (wt * taps_d * dy).sum(1)
+        sxx, syy = sxx + options.ridge * s0, syy + options.ridge * s0
+        # Cramer's rule for the intercept of [[s0 sx sy] [sx sxx sxy] [sy sxy syy]] x = r
+        minor = sxx * syy - sxy * sxy
+        det = s0 * minor - sx * (sx * syy - sxy * sy) + sy * (sx * sxy - sxx * sy)
+        det_a = r0 * minor - sx * (r1 * syy - sxy * r2) + sy * (r1 * sxy - sxx * r2)
+        ok = s0 > 1e-9
+        a = det_a / torch.where(ok, det, torch.ones_like(det))
+        carries = (wt > 1e-3 * wt.amax(1, keepdim=True)) & valid
+        lo = torch.where(carries, taps_d, torch.full_like(wt, float("inf"))).amin(1)
+        hi = torch.where(carries, taps_d, torch.zeros_like(wt)).amax(1)
+        up = torch.where(ok, torch.minimum(torch.maximum(a, lo), hi), torch.zeros_like(a))
+        out.append(up.reshape(n, hc * s, wc * s)[:, half:-half, half:-half])
+    return torch.cat(out)
+
+
+def convex_upsample(disps: Tensor, mask: Tensor) -> Tensor:
+    """Convex upsampling with a learned mask (the LGU-SLAM / DROID network's upsampling head).
+
+    Args:
+        disps: ``(K, h, w)`` grid inverse depth.
+        mask: ``(K, 576, h, w)`` logits, laid out ``(9, 8, 8)``: for each of the 64 working pixels
+            ``(py, px)`` of a block, weights over the 3x3 grid neighbourhood of the block
+            (row-major, zero padded at the border), normalised by a softmax over the 9 taps.
+
+    Returns:
+        ``(K, 8h, 8w)`` inverse depth, each pixel a convex combination of its 9 taps.
+    """
+    K, h, w = disps.shape
+    s = GRID_STRIDE
+    weights = torch.softmax(mask.reshape(K, CONVEX_TAPS, s, s, h, w), dim=1)
+    taps = F.unfold(disps[:, None], 3, padding=1).reshape(K, CONVEX_TAPS, 1, 1, h, w)
+    up = (weights * taps).sum(1)  # (K, 8, 8, h, w): (py, px, v, u)
+    return up.permute(0, 3, 1, 4, 2).reshape(K, h * s, w * s)
+
+
+def smooth_mask(disps: Tensor, max_ratio: float) -> Tensor:
+    """Working pixels ``(K, 8h, 8w)`` bool whose block's 3x3 grid neighbourhood of inverse depth
+    ``(K, h, w)`` spans at most ``max_ratio`` (max / min of the valid taps).
+
+    Upsampling bridges foreground and background across a depth discontinuity; the blocks next to
+    one hold both, so their pixels are dropped (a grazing floor also spans a large ratio near the
+    horizon, where its depth is poor anyway).
+    """
+    inf = torch.full_like(disps, float("inf"))
+    hi = F.max_pool2d(disps[:, None], 3, stride=1, padding=1)
+    lo = -F.max_pool2d(-torch.where(disps > 0, disps, inf)[:, None], 3, stride=1, padding=1)
+    smooth = (hi <= max_ratio * lo).to(disps.dtype)
+    return F.interpolate(smooth, scale_factor=GRID_STRIDE, mode="nearest")[:, 0] > 0
+
+
+def merge_sensor_depth(disps: Tensor, sensor_depth: Tensor) -> Tensor:
+    """Inverse depth ``(K, H, W)`` with the valid pixels of metric sensor depth ``(K, H, W)``
+    (metres, 0 = invalid) replacing the estimate; elsewhere the estimate stays."""
+    return torch.where(sensor_depth > 0, 1.0 / sensor_depth.clamp(min=1e-6), disps)
+
+
+def disp_to_depth(disps: Tensor) -> Tensor:
+    """Inverse depth -> depth, any shape; 0 stays 0 (invalid)."""
+    return torch.where(disps > 0, 1.0 / disps.clamp(min=1e-12), torch.zeros_like(disps))
+
+
+# --- export (--save-depth) ---------------------------------------------------------------
+
+
+def png_depth_scale(max_depth: float, metric: bool) -> float:
+    """Stored value per depth unit for 16-bit PNGs: millimetres for metric depth when the largest
+    depth fits, else the largest scale with 3 significant digits that fits ``max_depth``."""
+    if max_depth <= 0:
+        return METRIC_PNG_SCALE if metric else 1.0
+    fit = PNG_MAX / max_depth
+    if metric and METRIC_PNG_SCALE <= fit:
+        return METRIC_PNG_SCALE
+    digits = 10.0 ** (math.floor(math.log10(fit)) - 2)
+    return math.floor(fit / digits) * digits
+
+
+def encode_depth_png(depth: np.ndarray, scale: float) -> bytes:
+    """``(H, W)`` depth (0 = invalid) -> 16-bit PNG bytes storing ``round(depth * scale)``."""
+    value = np.rint(depth.astype(np.float64) * scale)
+    stored = np.where((value > 0) & (value <= PNG_MAX), value, 0).astype(np.uint16)
+    ok, buf = cv2.imencode(".png", stored)
+    if not ok:
+        raise RuntimeError("OpenCV could not encode a 16-bit PNG")
+    return buf.tobytes()
+
+
+def save_depth_maps(folder: Path, stems: list[str], depths: np.ndarray, fmt: str,
+                    metric: bool) -> dict:
+    """Write depth maps ``(K, H, W)`` as ``folder/<stem>.png`` (16-bit) or ``.npy`` (float32),
+    atomically; returns what a report needs: format, count and the PNG scale (value per unit)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if fmt == "npy":
+        for stem, depth in zip(stems, depths):
+            path = folder / f"{stem}.npy"
+            tmp = path.with_name(path.name + ".tmp.npy")
+            np.save(tmp, depth.astype(np.float32))
+            tmp.replace(path)
+        return {"format": "npy", "count": len(stems), "units": "float32, 0 = invalid"}
+    if fmt != "png":
+        raise ValueError(f"unknown depth format {fmt!r}; use 'png' or 'npy'")
+    scale = png_depth_scale(float(depths.max()) if depths.size else 0.0, metric)
+    for stem, depth in zip(stems, depths):
+        write_bytes_atomic(folder / f"{stem}.png", encode_depth_png(depth, scale))
+    return {"format": "png", "count": len(stems), "scale": scale,
+            "units": f"uint16 = depth * {scale:g}, 0 = invalid"}

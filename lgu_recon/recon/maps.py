@@ -1,0 +1,339 @@
+"""The maps stage: dense keyframe depth, multi-view filter, point cloud, TSDF mesh, COLMAP model.
+
+:func:`build_maps` takes what tracking produced (:class:`lgu_recon.slam.system.SlamResult`) and the
+frames (:class:`lgu_recon.io.frames.Sequence`) and writes, into ``out_dir``:
+
+- ``points.ply``: filtered keyframe depth as world points (xyz, normals, rgb), voxel-downsampled;
+- ``mesh.ply``: the TSDF mesh of the filtered depth with vertex colours, small floating
+  components removed;
+- ``images/`` + ``sparse/0/``: a COLMAP dense workspace (see :mod:`lgu_recon.io.colmap`);
+- ``depth/`` with ``save_depth``: the filtered keyframe depth (0 = rejected) as 16-bit PNG or .npy.
+
+Depth: the 1/8-grid inverse depth is upsampled to the working resolution (joint bilateral with the
+image as guide, or the network's convex mask when one is passed); for metric (RGB-D) input with
+``depth_source="auto"`` the valid sensor depth pixels replace the estimate.  When no depth survives
+the filter the report says why, points and mesh are skipped and the COLMAP model still holds every
+registered pose: the stage never raises for lack of depth.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lgu_recon.geometry import se3
+from lgu_recon.io import colmap
+from lgu_recon.io.ply import write_mesh, write_point_cloud
+from lgu_recon.recon import depth as dense
+from lgu_recon.recon.filter import NEIGHBOURS, consistency_mask, depth_filter
+from lgu_recon.recon.pointcloud import keyframe_points, voxel_downsample
+from lgu_recon.recon.tsdf import (
+    TsdfOptions,
+    extract_mesh,
+    fit_memory,
+    integrate,
+    open3d_device,
+    remove_small_components,
+    tsdf_parameters,
+)
+
+Tensor = torch.Tensor
+
+POINTS_FILE = "points.ply"
+MESH_FILE = "mesh.ply"
+IMAGES_DIR = "images"
+MODEL_DIR = "sparse/0"
+DEPTH_DIR = "depth"
+
+DEPTH_SOURCES = ("auto", "estimate")
+UPSAMPLERS = ("bilateral", "bilinear")
+COLMAP_IMAGES = ("all", "keyframes")
+DEPTH_FORMATS = ("png", "npy")
+
+
+@dataclass
+class MapsOptions:
+    """Settings of the maps stage (lengths in scene units; ``None``: derived from the scene).
+
+    ``depth_source``: ``auto`` uses valid sensor depth for metric input, ``estimate`` never.
+    ``upsample``: ``bilateral`` (edge-aware, image-guided) or ``bilinear``.
+    ``edge_ratio``: estimated pixels next to a depth discontinuity (3x3 grid inverse depth spanning
+    more than this ratio, :func:`lgu_recon.recon.depth.smooth_mask`) are dropped; None keeps them.
+    ``filter_*``: :func:`lgu_recon.recon.filter.depth_filter` relative threshold, minimum count of
+    agreeing neighbours, the fraction of the mean inverse depth to keep, and the neighbour set
+    (``symmetric``: -3..+3, ``droid``: -1, -2, -3, +3, +4, +5).
+    ``points_voxel``: voxel of ``points.ply`` (default ``points_voxel_px`` pixel footprints at the
+    median depth).  ``tsdf_*`` / ``mesh_*``: :class:`lgu_recon.recon.tsdf.TsdfOptions`.
+    ``colmap_format``: ``binary`` | ``text``; ``colmap_images``: ``all`` input frames or
+    ``keyframes``; ``colmap_max_points``: Points3D drawn from the point cloud;
+    ``colmap_min_track``: observations a point needs; ``colmap_visibility_thresh``: relative depth
+    tolerance of an observation.  ``save_depth``: None, ``png`` or ``npy``.  ``device``: torch
+    device of the depth work and open3d device of the TSDF (``cpu``, ``cuda``, ``cuda:1``).
+    """
+
+    enabled: bool = True
+    depth_source: str = "auto"
+    upsample: str = "bilateral"
+    edge_ratio: float | None = 1.3
+    filter_thresh: float = 0.02
+    filter_count: int = 2
+    filter_frac: float = 0.5
+    filter_neighbours: str = "symmetric"
+    points: bool = True
+    points_voxel: float | None = None
+    points_voxel_px: float = 1.5
+    mesh: bool = True
+    tsdf_voxel: float | None = None
+    tsdf_voxel_metric: float = 0.02
+    tsdf_voxel_px: float = 3.0
+    tsdf_trunc_voxels: float = 4.0
+    tsdf_depth_max: float | None = None
+    tsdf_min_weight: float = 2.0
+    tsdf_max_memory_mb: float = 4096.0
+    mesh_min_component_frac: float = 0.002
+    colmap: bool = True
+    colmap_format: str = "binary"
+    colmap_images: str = "all"
+    colmap_max_points: int = 50000
+    colmap_min_track: int = 2
+    colmap_visibility_thresh: float = 0.03
+    save_depth: str | None = None
+    device: str = "cpu"
+    seed: int = 0
+
+    def check(self) -> None:
+        """ValueError naming the first invalid setting."""
+        choices = {"depth_source": DEPTH_SOURCES, "upsample": UPSAMPLERS,
+                   "filter_neighbours": tuple(NEIGHBOURS), "colmap_format": colmap.FORMATS,
+                   "colmap_images": COLMAP_IMAGES}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"maps.{name} = {getattr(self, name)!r}; use one of "
+                                 f"{', '.join(allowed)}")
+        if self.save_depth is not None and self.save_depth not in DEPTH_FORMATS:
+            raise ValueError(f"maps.save_depth = {self.save_depth!r}; use png or npy")
+        if self.filter_count < 0 or self.filter_thresh <= 0 or self.colmap_min_track < 1:
+            raise ValueError("maps.filter_count >= 0, maps.filter_thresh > 0 and "
+                             "maps.colmap_min_track >= 1 are required")
+
+    def tsdf(self) -> TsdfOptions:
+        """The ``tsdf_*`` / ``mesh_*`` settings as :class:`TsdfOptions`."""
+        return TsdfOptions(voxel=self.tsdf_voxel, voxel_metric=self.tsdf_voxel_metric,
+                           voxel_px=self.tsdf_voxel_px, trunc_voxels=self.tsdf_trunc_voxels,
+                           depth_max=self.tsdf_depth_max, min_weight=self.tsdf_min_weight,
+                           min_component_frac=self.mesh_min_component_frac,
+                           max_memory_mb=self.tsdf_max_memory_mb)
+
+
+def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
+                    upsample_masks: Tensor | None = None) -> tuple[Tensor, str]:
+    """Keyframe inverse depth ``(K, H, W)`` at the working resolution (0 = invalid) and a
+    description of where it came from."""
+    disps = result.keyframe_disps.to(device=device, dtype=torch.float32)
+    if upsample_masks is not None:
+        masks = upsample_masks.to(device, torch.float32)
+        up, how = dense.convex_upsample(disps, masks), "convex mask"
+    elif options.upsample == "bilateral":
+        images = torch.from_numpy(np.stack([seq[int(k)].image for k in result.keyframes]))
+        guide = images.to(device).permute(0, 3, 1, 2).float() / 255.0
+        up, how = dense.joint_bilateral_upsample(disps, guide), "joint bilateral"
+    else:
+        up, how = dense.bilinear_upsample(disps), "bilinear"
+    if options.edge_ratio is not None:
+        up = torch.where(dense.smooth_mask(disps, options.edge_ratio), up, torch.zeros_like(up))
+        how += f", discontinuities > {options.edge_ratio:g} dropped"
+    sensor = [seq[int(k)].depth for k in result.keyframes]
+    if options.depth_source == "auto" and result.metric and any(d is not None for d in sensor):
+        blank = np.zeros(up.shape[1:], np.float32)
+        depth = np.stack([blank if d is None else d.astype(np.float32) for d in sensor])
+        merged = dense.merge_sensor_depth(up, torch.from_numpy(depth).to(device))
+        return merged, f"sensor depth, estimate ({how}) in its holes"
+    return up, f"estimate ({how})"
+
+
+def _voxel_from_px(px: float, depth_values: np.ndarray, fx: float) -> float:
+    return px * float(np.median(depth_values)) / fx
+
+
+def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Logger,
+               upsample_masks: Tensor | None = None) -> dict:
+    """Write the maps of a tracked sequence into ``out_dir``; returns the report section.
+
+    Args:
+        result: a ``SlamResult`` (``poses_c2w (N, 7)``, ``keyframes (K,)``,
+            ``keyframe_poses_c2w (K, 7)``, ``keyframe_disps (K, h, w)``, ``metric``).
+        seq: the ``Sequence`` that was tracked (working images, intrinsics, image paths, sensor
+            depth).
+        options: :class:`MapsOptions` (``options.enabled`` is the caller's to check).
+        out_dir: the output folder (exists).
+        log: logger for progress and warnings.
+        upsample_masks: ``(K, 576, h, w)`` convex-upsampling logits of a learned matcher, or None.
+    """
+    options.check()
+    out_dir = Path(out_dir)
+    device = torch.device(options.device)
+    timings: dict[str, float] = {}
+    report: dict = {"message": None, "notes": [], "timings_s": timings}
+    intr = torch.as_tensor(np.asarray(seq.intrinsics), dtype=torch.float32, device=device)
+    fx = float(seq.intrinsics[0])
+    kf_c2w = torch.as_tensor(result.keyframe_poses_c2w, dtype=torch.float64, device=device)
+    kf_w2c = se3.inv(kf_c2w)
+
+    t = time.perf_counter()
+    disps, source = dense_disparity(result, seq, options, device, upsample_masks)
+    _sync(device)
+    timings["depth"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    offsets = NEIGHBOURS[options.filter_neighbours]
+    counts = depth_filter(kf_w2c, disps, intr, offsets, options.filter_thresh)
+    keep = consistency_mask(disps, counts, options.filter_count, options.filter_frac)
+    depth = dense.disp_to_depth(disps)
+    filtered = torch.where(keep, depth, torch.zeros_like(depth))
+    _sync(device)
+    timings["filter"] = time.perf_counter() - t
+    valid_values = filtered[keep].cpu().numpy()
+    report["depth"] = {
+        "source": source, "keyframes": len(result.keyframes),
+        "valid_fraction": round(float((disps > 0).float().mean()), 4),
+        "kept_fraction": round(float(keep.float().mean()), 4),
+        "median_depth": float(np.median(valid_values)) if valid_values.size else None,
+    }
+    report["filter"] = {"neighbours": options.filter_neighbours, "offsets": list(offsets),
+                        "thresh": options.filter_thresh, "min_count": options.filter_count,
+                        "mean_frac": options.filter_frac}
+    log.info("maps: %d keyframes, depth from %s, %.1f%% of pixels kept by the filter",
+             len(result.keyframes), source, 100 * report["depth"]["kept_fraction"])
+
+    images = [seq[int(k)].image for k in result.keyframes]
+    names_all = colmap.workspace_image_names(list(seq.image_paths))
+    kf_names = [names_all[int(k)] for k in result.keyframes]
+    if options.save_depth:
+        t = time.perf_counter()
+        stems = [Path(n).stem for n in kf_names]
+        report["depth_maps"] = {"folder": DEPTH_DIR, **dense.save_depth_maps(
+            out_dir / DEPTH_DIR, stems, filtered.cpu().numpy(), options.save_depth,
+            bool(result.metric))}
+        timings["depth_export"] = time.perf_counter() - t
+
+    cloud = None
+    if not valid_values.size:
+        reason = _no_depth_reason(result, disps, counts, options)
+        report["message"] = (f"no depth survived the multi-view filter ({reason}); "
+                             f"{POINTS_FILE} and {MESH_FILE} were not written"
+                             + ("; the COLMAP model holds the camera poses without points"
+                                if options.colmap else ""))
+        log.warning("maps: %s", report["message"])
+        report["points"] = {"skipped": reason}
+        report["mesh"] = {"skipped": reason}
+    else:
+        t = time.perf_counter()
+        pts = keyframe_points(filtered, keep, kf_c2w, torch.from_numpy(np.stack(images)).to(device),
+                              intr)
+        voxel = (options.points_voxel if options.points_voxel is not None
+                 else _voxel_from_px(options.points_voxel_px, valid_values, fx))
+        cloud = voxel_downsample(pts, voxel, device)
+        if options.points:
+            write_point_cloud(out_dir / POINTS_FILE, cloud.xyz.astype(np.float32), cloud.rgb,
+                              cloud.normals)
+        report["points"] = {"file": POINTS_FILE if options.points else None,
+                            "count": len(cloud), "from_pixels": len(pts), "voxel": voxel}
+        timings["points"] = time.perf_counter() - t
+        if options.mesh:
+            t = time.perf_counter()
+            report["mesh"] = _mesh(filtered.cpu().numpy(), np.stack(images), kf_w2c, seq, result,
+                                   valid_values, options, out_dir, report["notes"])
+            timings["mesh"] = time.perf_counter() - t
+            if "skipped" in report["mesh"]:
+                log.warning("maps: mesh skipped: %s", report["mesh"]["skipped"])
+
+    if options.colmap:
+        t = time.perf_counter()
+        report["colmap"] = _colmap(result, seq, options, out_dir, cloud, depth, kf_w2c, intr,
+                                   names_all)
+        timings["colmap"] = time.perf_counter() - t
+    for key in timings:
+        timings[key] = round(timings[key], 3)
+    log.info("maps: %s points, %s mesh triangles, COLMAP model with %s images and %s points (%s)",
+             report.get("points", {}).get("count", 0), report.get("mesh", {}).get("triangles", 0),
+             report.get("colmap", {}).get("registered_images", 0),
+             report.get("colmap", {}).get("points3D", 0),
+             ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
+    return report
+
+
+def _sync(device: torch.device) -> None:
+    """Wait for queued GPU work, so stage timings are the stage's own."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def _no_depth_reason(result, disps: Tensor, counts: Tensor, options: MapsOptions) -> str:
+    """Why nothing passed the filter, in words."""
+    if not bool((disps > 0).any()):
+        return "the keyframes have no valid inverse depth"
+    if len(result.keyframes) < 2:
+        return "a single keyframe has no neighbour to confirm its depth"
+    if not bool((counts >= options.filter_count).any()):
+        return (f"no pixel agrees with {options.filter_count} neighbour keyframes within "
+                f"{options.filter_thresh:g} relative depth (maps.filter_thresh / filter_count)")
+    return f"every consistent pixel is beyond 1/{options.filter_frac:g} of the mean depth"
+
+
+def _mesh(filtered: np.ndarray, images: np.ndarray, kf_w2c: Tensor, seq, result,
+          valid_values: np.ndarray, options: MapsOptions, out_dir: Path, notes: list) -> dict:
+    """TSDF fusion and ``mesh.ply``; the report's mesh section."""
+    tsdf = options.tsdf()
+    o3d_device, note = open3d_device(options.device)
+    if note:
+        notes.append(note)
+    w2c = se3.to_matrix(kf_w2c).cpu().numpy()
+    params = tsdf_parameters(valid_values, float(seq.intrinsics[0]), bool(result.metric), tsdf)
+    params, blocks = fit_memory(filtered, np.asarray(seq.intrinsics), w2c, params, tsdf, o3d_device)
+    grid = integrate(filtered, images, np.asarray(seq.intrinsics), w2c, params,
+                     tsdf.block_resolution, int(blocks * 1.2) + 16, o3d_device)
+    mesh, removed = remove_small_components(extract_mesh(grid, tsdf.min_weight),
+                                            tsdf.min_component_frac)
+    section = {"voxel": params.voxel, "trunc": params.trunc, "depth_max": params.depth_max,
+               "voxel_rule": params.rule, "blocks": blocks, "device": str(o3d_device),
+               "components_removed": removed}
+    if len(mesh.faces) == 0:
+        return {**section, "skipped": f"the TSDF holds no surface with weight >= "
+                f"{tsdf.min_weight:g} (maps.tsdf_min_weight)"}
+    write_mesh(out_dir / MESH_FILE, mesh.vertices, mesh.faces, mesh.rgb, mesh.normals)
+    return {**section, "file": MESH_FILE, "vertices": len(mesh.vertices),
+            "triangles": len(mesh.faces)}
+
+
+def _colmap(result, seq, options: MapsOptions, out_dir: Path, cloud, depth: Tensor,
+            kf_w2c: Tensor, intr: Tensor, names_all: list[str]) -> dict:
+    """``images/`` and ``sparse/0``; the report's colmap section."""
+    keyframes = np.asarray(result.keyframes, dtype=np.int64)
+    frames = keyframes if options.colmap_images == "keyframes" else np.arange(len(seq))
+    names = [names_all[int(i)] for i in frames]
+    colmap.write_images(out_dir / IMAGES_DIR, names, [seq[int(i)].image for i in frames])
+    poses_c2w = np.asarray(result.poses_c2w, dtype=np.float64)[frames]
+    reference = colmap.nearest_keyframe(len(seq), keyframes)[frames]
+    if cloud is not None and len(cloud):
+        rng = np.random.default_rng(options.seed)
+        pick = np.sort(rng.permutation(len(cloud))[:options.colmap_max_points])
+        xyz, rgb = cloud.xyz[pick], cloud.rgb[pick]
+        w2c = se3.inv(torch.as_tensor(poses_c2w, device=depth.device))
+        obs = colmap.observe(torch.as_tensor(xyz, dtype=torch.float64, device=depth.device),
+                             w2c, intr.double(), seq.size, kf_w2c, depth.double(), reference,
+                             options.colmap_visibility_thresh)
+        kept, obs = colmap.keep_tracks(obs, len(xyz), options.colmap_min_track)
+        xyz, rgb = xyz[kept], rgb[kept]
+    else:
+        xyz, rgb = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+        obs = colmap.Observations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+    stats = colmap.write_colmap_model(out_dir / MODEL_DIR, intrinsics=np.asarray(seq.intrinsics),
+                                      size=seq.size, names=names, poses_c2w=poses_c2w, xyz=xyz,
+                                      rgb=rgb, obs=obs, fmt=options.colmap_format)
+    return {"model": MODEL_DIR, "images_dir": IMAGES_DIR, "format": options.colmap_format,
+            "images": options.colmap_images, **stats}

@@ -1,0 +1,202 @@
+"""TSDF fusion of keyframe depth into open3d's tensor ``VoxelBlockGrid``, and mesh extraction.
+
+open3d 0.20.0's legacy ``ScalableTSDFVolume`` integrates nothing (0 vertices whatever the
+settings), so this module uses ``open3d.t.geometry.VoxelBlockGrid`` on a CPU or CUDA device.
+
+Scale: for metric (RGB-D) input the voxel is ``voxel_metric`` metres; for monocular input, whose
+scale is arbitrary, it is ``voxel_px`` pixel footprints at the median depth
+(``voxel_px * median_depth / fx``).  The truncation is ``trunc_voxels`` voxels.  Both follow the
+scene unless ``voxel`` / ``depth_max`` override them.  When the grid would need more than
+``max_memory_mb`` the voxel grows until it fits (reported, never silent).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+ATTR_BYTES = 4 + 4 + 12
+"""Bytes per voxel: tsdf, weight (float32) and colour (3 x float32)."""
+
+MAX_GROWTHS = 6
+"""How often :func:`fit_memory` may grow the voxel."""
+
+
+@dataclass(frozen=True)
+class TsdfOptions:
+    """TSDF fusion settings (lengths in scene units: metres for metric input)."""
+
+    voxel: float | None = None
+    voxel_metric: float = 0.02
+    voxel_px: float = 3.0
+    trunc_voxels: float = 4.0
+    depth_max: float | None = None
+    min_weight: float = 2.0
+    min_component_frac: float = 0.002
+    block_resolution: int = 8
+    max_memory_mb: float = 4096.0
+
+
+@dataclass
+class TsdfParameters:
+    """The resolved fusion parameters, for the grid and the report."""
+
+    voxel: float
+    trunc: float
+    depth_max: float
+    rule: str
+
+
+@dataclass
+class Mesh:
+    """``vertices (V, 3)`` float32, ``faces (F, 3)`` int32, ``rgb (V, 3)`` uint8 and
+    ``normals (V, 3)`` float32."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    rgb: np.ndarray
+    normals: np.ndarray
+
+
+def tsdf_parameters(depth_values: np.ndarray, fx: float, metric: bool,
+                    options: TsdfOptions) -> TsdfParameters:
+    """Voxel, truncation and depth range from the valid depth values ``(n,)`` (non-empty)."""
+    if options.voxel is not None:
+        voxel, rule = float(options.voxel), "given"
+    elif metric:
+        voxel, rule = options.voxel_metric, "metric default"
+    else:
+        voxel = options.voxel_px * float(np.median(depth_values)) / fx
+        rule = f"{options.voxel_px:g} px at the median depth"
+    trunc = options.trunc_voxels * voxel
+    depth_max = options.depth_max if options.depth_max is not None else float(depth_values.max())
+    return TsdfParameters(voxel=voxel, trunc=trunc, depth_max=depth_max + trunc, rule=rule)
+
+
+def open3d_device(device: str):
+    """open3d device for a torch-style name (``cpu``, ``cuda``, ``cuda:1``); CPU when open3d has
+    no usable CUDA device.  Returns ``(device, note)``, the note saying why CPU was used."""
+    import open3d.core as o3c
+
+    name = str(device)
+    if not name.startswith("cuda"):
+        return o3c.Device("CPU:0"), None
+    index = int(name.split(":")[1]) if ":" in name else 0
+    if o3c.cuda.is_available() and index < o3c.cuda.device_count():
+        return o3c.Device(f"CUDA:{index}"), None
+    return o3c.Device("CPU:0"), f"open3d has no CUDA device {index}; TSDF fused on the CPU"
+
+
+def _camera_tensors(intrinsics: np.ndarray, w2c: np.ndarray):
+    import open3d.core as o3c
+
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+    return o3c.Tensor(K), o3c.Tensor(np.ascontiguousarray(w2c, dtype=np.float64))
+
+
+def _grid(voxel: float, block_resolution: int, block_count: int, device):
+    import open3d as o3d
+    import open3d.core as o3c
+
+    return o3d.t.geometry.VoxelBlockGrid(
+        ("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32), ((1,), (1,), (3,)),
+        voxel_size=float(voxel), block_resolution=block_resolution, block_count=block_count,
+        device=device)
+
+
+def count_blocks(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
+                 params: TsdfParameters, block_resolution: int, device) -> int:
+    """Number of distinct voxel blocks the depth maps ``(K, H, W)`` touch."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    grid = _grid(params.voxel, block_resolution, 1, device)
+    coords = []
+    for depth, pose in zip(depths, w2c):
+        K, ext = _camera_tensors(intrinsics, pose)
+        image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32))).to(device)
+        coords.append(grid.compute_unique_block_coordinates(
+            image, K, ext, 1.0, params.depth_max, params.trunc / params.voxel).cpu().numpy())
+    return len(np.unique(np.concatenate(coords), axis=0)) if coords else 0
+
+
+def fit_memory(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
+               params: TsdfParameters, options: TsdfOptions, device) -> tuple[TsdfParameters, int]:
+    """``params`` with the voxel grown (and truncation with it) until the grid fits
+    ``options.max_memory_mb`` (at most :data:`MAX_GROWTHS` times); returns the parameters and
+    their block count."""
+    block_bytes = options.block_resolution ** 3 * ATTR_BYTES
+    blocks = count_blocks(depths, intrinsics, w2c, params, options.block_resolution, device)
+    for _ in range(MAX_GROWTHS):
+        mb = blocks * block_bytes / 2 ** 20
+        if mb <= options.max_memory_mb:
+            break
+        grow = 1.1 * math.sqrt(mb / options.max_memory_mb)  # blocks ~ surface / voxel^2
+        params = TsdfParameters(voxel=params.voxel * grow, trunc=params.trunc * grow,
+                                depth_max=params.depth_max - params.trunc + params.trunc * grow,
+                                rule=params.rule + f", grown x{grow:.2f} to fit "
+                                f"{options.max_memory_mb:g} MB")
+        blocks = count_blocks(depths, intrinsics, w2c, params, options.block_resolution, device)
+    return params, blocks
+
+
+def integrate(depths: np.ndarray, images: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
+              params: TsdfParameters, block_resolution: int, block_count: int, device):
+    """Fuse depth maps ``(K, H, W)`` float32 (0 = invalid) with ``images (K, H, W, 3) uint8`` seen
+    from world-to-camera ``w2c (K, 4, 4)`` into a new ``VoxelBlockGrid`` on ``device``."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    grid = _grid(params.voxel, block_resolution, max(block_count, 1), device)
+    mult = params.trunc / params.voxel
+    for depth, image, pose in zip(depths, images, w2c):
+        K, ext = _camera_tensors(intrinsics, pose)
+        d = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32))).to(device)
+        colour = np.ascontiguousarray(image, np.float32) / 255.0
+        c = o3d.t.geometry.Image(o3c.Tensor(colour)).to(device)
+        coords = grid.compute_unique_block_coordinates(d, K, ext, 1.0, params.depth_max, mult)
+        grid.integrate(coords, d, c, K, K, ext, 1.0, params.depth_max, mult)
+    return grid
+
+
+def extract_mesh(grid, min_weight: float) -> Mesh:
+    """The zero level set of the grid where the fused weight is at least ``min_weight``."""
+    mesh = grid.extract_triangle_mesh(weight_threshold=float(min_weight)).cpu()
+    if mesh.is_empty() or "colors" not in mesh.vertex:
+        return Mesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32),
+                    np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32))
+    rgb = np.clip(np.rint(mesh.vertex.colors.numpy() * 255.0), 0, 255).astype(np.uint8)
+    normals = (mesh.vertex.normals.numpy() if "normals" in mesh.vertex
+               else np.zeros_like(mesh.vertex.positions.numpy()))
+    return Mesh(vertices=mesh.vertex.positions.numpy().astype(np.float32),
+                faces=mesh.triangle.indices.numpy().astype(np.int32), rgb=rgb,
+                normals=normals.astype(np.float32))
+
+
+def component_labels(n_vertices: int, faces: np.ndarray) -> np.ndarray:
+    """Connected component of each face ``(F,)`` (faces sharing a vertex are connected)."""
+    a = np.concatenate([faces[:, 0], faces[:, 1]])
+    b = np.concatenate([faces[:, 1], faces[:, 2]])
+    graph = coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(n_vertices, n_vertices))
+    _, labels = connected_components(graph, directed=False)
+    return labels[faces[:, 0]]
+
+
+def remove_small_components(mesh: Mesh, min_frac: float) -> tuple[Mesh, int]:
+    """Drop connected components with fewer than ``min_frac`` of all faces, and the vertices no
+    face uses; returns the mesh and the number of components removed."""
+    if len(mesh.faces) == 0:
+        return mesh, 0
+    labels = component_labels(len(mesh.vertices), mesh.faces)
+    sizes = np.bincount(labels)
+    small = sizes < min_frac * len(mesh.faces)
+    faces = mesh.faces[~small[labels]]
+    used, inverse = np.unique(faces.reshape(-1), return_inverse=True)
+    mesh = Mesh(vertices=mesh.vertices[used], faces=inverse.reshape(-1, 3).astype(np.int32),
+                rgb=mesh.rgb[used], normals=mesh.normals[used])
+    return mesh, int(np.count_nonzero(small & (sizes > 0)))

@@ -1,0 +1,192 @@
+"""The maps stage end to end on the synthetic room with ground-truth tracking.
+
+Poses and depth are exact (:mod:`lgu_recon.recon.oracle`), so the measured errors belong to the
+maps stage alone: grid reduction and upsampling of the depth, the filter, and the TSDF.
+
+Bars, relative to the room's diagonal ``D`` (12.6 m), measured over the mesh (accuracy: mesh
+samples to the true surface) and over the surface the keyframes see (completeness: back-projected
+true depth to the mesh samples):
+
+- RGB-D (metric, sensor depth): accuracy mean < 0.1 % D (1.3 cm), 90th percentile < 0.2 % D;
+  completeness median < 0.25 % D.
+- monocular (depth only from the 1/8 grid, world moved by a Sim3 and moved back): accuracy mean
+  < 0.3 % D (3.8 cm), median < 0.1 % D; completeness median < 0.3 % D.
+"""
+
+import dataclasses
+import json
+import logging
+
+import numpy as np
+import open3d as o3d
+import pycolmap
+import pytest
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+
+from lgu_recon import synthetic as syn
+from lgu_recon.geometry import se3
+from lgu_recon.recon.maps import MapsOptions, build_maps
+from lgu_recon.recon.oracle import ground_truth_inputs, undo_sim3
+
+LOG = logging.getLogger("test_recon_maps")
+N_FRAMES, SIZE = 24, (240, 320)
+KEYFRAMES = np.arange(0, N_FRAMES, 3)
+DIAGONAL = float(np.linalg.norm([syn.ROOM_X[1] - syn.ROOM_X[0], syn.FLOOR_Y - syn.CEILING_Y,
+                                 syn.ROOM_Z[1] - syn.ROOM_Z[0]]))
+SIM3 = (0.37, se3.exp(torch.tensor([0.3, -1.0, 2.0, 0.2, -0.5, 0.1], dtype=torch.float64)).numpy())
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return syn.render_sequence(n_frames=N_FRAMES, size=SIZE, seed=0)
+
+
+def _first(scene, n):
+    """The first ``n`` frames of a synthetic sequence (for the cheaper checks)."""
+    return dataclasses.replace(scene, images=scene.images[:n], depths=scene.depths[:n],
+                               poses_c2w=scene.poses_c2w[:n], timestamps=scene.timestamps[:n])
+
+
+def _run(scene, out, metric, keyframes=KEYFRAMES, **options):
+    result, seq = ground_truth_inputs(scene, keyframes, metric, None if metric else SIM3)
+    out.mkdir(parents=True, exist_ok=True)
+    report = build_maps(result, seq, MapsOptions(**options), out, LOG)
+    json.dumps(report)  # the report is JSON-ready
+    return report
+
+
+@pytest.fixture(scope="module")
+def rgbd(scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rgbd")
+    return out, _run(scene, out, metric=True)
+
+
+@pytest.fixture(scope="module")
+def mono(scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("mono")
+    return out, _run(scene, out, metric=False)
+
+
+def _visible_surface(scene, n=20000):
+    """True surface points the keyframes see: their exact depth, back-projected."""
+    T = scene.c2w_matrices()
+    points = np.concatenate([syn.backproject(scene.depths[k], T[k], scene.intrinsics).reshape(-1, 3)
+                             for k in KEYFRAMES])
+    return points[np.random.default_rng(0).permutation(len(points))[:n]]
+
+
+def _chamfer(scene, mesh_path, to_world=lambda p: p):
+    """Accuracy (mesh -> true surface) and completeness (seen surface -> mesh) distances (m)."""
+    mesh = trimesh.load(mesh_path)
+    samples = to_world(np.asarray(trimesh.sample.sample_surface(mesh, 30000, seed=0)[0]))
+    accuracy = syn.surface_distance(scene.scene, samples[:15000])
+    completeness = cKDTree(samples).query(_visible_surface(scene))[0]
+    return accuracy, completeness
+
+
+def test_rgbd_mesh_is_close_to_the_surface(scene, rgbd):
+    out, report = rgbd
+    assert report["message"] is None
+    assert report["mesh"]["voxel"] == pytest.approx(0.02)  # metric default
+    acc, comp = _chamfer(scene, out / "mesh.ply")
+    assert acc.mean() < 0.001 * DIAGONAL
+    assert np.percentile(acc, 90) < 0.002 * DIAGONAL
+    assert np.median(comp) < 0.0025 * DIAGONAL
+
+
+def test_mono_mesh_after_sim3_is_close_to_the_surface(scene, mono):
+    out, report = mono
+    assert report["message"] is None
+    assert report["depth"]["source"].startswith("estimate")
+    assert "median depth" in report["mesh"]["voxel_rule"]
+    acc, comp = _chamfer(scene, out / "mesh.ply", lambda p: undo_sim3(SIM3, p))
+    assert acc.mean() < 0.003 * DIAGONAL
+    assert np.median(acc) < 0.001 * DIAGONAL
+    assert np.median(comp) < 0.003 * DIAGONAL
+
+
+@pytest.mark.parametrize("run", ["rgbd", "mono"])
+def test_ply_files_load_in_trimesh_and_open3d(run, request):
+    out, report = request.getfixturevalue(run)
+    points = trimesh.load(out / "points.ply")
+    assert len(points.vertices) == report["points"]["count"] > 10000
+    assert points.colors.shape == (len(points.vertices), 4)
+    mesh = trimesh.load(out / "mesh.ply")
+    assert len(mesh.faces) == report["mesh"]["triangles"] > 10000
+    assert len(mesh.vertices) == report["mesh"]["vertices"]
+    assert mesh.visual.vertex_colors.std() > 10  # textured, not one colour
+    cloud = o3d.io.read_point_cloud(str(out / "points.ply"))
+    assert len(cloud.points) == report["points"]["count"]
+    assert cloud.has_normals() and cloud.has_colors()
+    normals = np.asarray(cloud.normals)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-4)
+    o3d_mesh = o3d.io.read_triangle_mesh(str(out / "mesh.ply"))
+    assert len(o3d_mesh.triangles) == report["mesh"]["triangles"]
+    assert o3d_mesh.has_vertex_colors()
+
+
+def test_points_face_the_cameras(scene, rgbd):
+    out, _ = rgbd
+    cloud = o3d.io.read_point_cloud(str(out / "points.ply"))
+    xyz, normals = np.asarray(cloud.points), np.asarray(cloud.normals)
+    centres = scene.poses_c2w[KEYFRAMES, :3]
+    nearest = centres[cKDTree(centres).query(xyz)[1]]
+    assert np.mean(((nearest - xyz) * normals).sum(1) > 0) > 0.95
+
+
+def test_report_has_stage_timings_and_counts(rgbd):
+    _, report = rgbd
+    assert set(report["timings_s"]) >= {"depth", "filter", "points", "mesh", "colmap"}
+    colmap = report["colmap"]
+    assert colmap["registered_images"] == N_FRAMES and colmap["images_without_points"] == 0
+    assert colmap["mean_track_length"] > 5
+    assert report["mesh"]["components_removed"] >= 0
+
+
+def test_no_valid_depth_is_reported_not_raised(scene, tmp_path):
+    result, seq = ground_truth_inputs(_first(scene, 8), KEYFRAMES[:3], metric=False)
+    result.keyframe_disps = torch.zeros_like(result.keyframe_disps)
+    report = build_maps(result, seq, MapsOptions(), tmp_path, LOG)
+    assert "no depth survived" in report["message"]
+    assert "no valid inverse depth" in report["message"]
+    assert not (tmp_path / "mesh.ply").exists() and not (tmp_path / "points.ply").exists()
+    assert report["colmap"]["registered_images"] == 8
+    assert report["colmap"]["points3D"] == 0
+    rec = pycolmap.Reconstruction(str(tmp_path / "sparse" / "0"))
+    assert rec.num_reg_images() == 8 and rec.num_points3D() == 0
+    assert len(list((tmp_path / "images").iterdir())) == 8
+
+
+def test_single_keyframe_is_reported(scene, tmp_path):
+    result, seq = ground_truth_inputs(_first(scene, 4), KEYFRAMES[:1], metric=False)
+    report = build_maps(result, seq, MapsOptions(mesh=False), tmp_path, LOG)
+    assert "single keyframe" in report["message"]
+
+
+def test_keyframes_only_text_model_and_depth_export(scene, tmp_path):
+    keyframes = KEYFRAMES[:4]
+    report = _run(_first(scene, 12), tmp_path, metric=True, keyframes=keyframes, mesh=False,
+                  colmap_images="keyframes", colmap_format="text", save_depth="npy",
+                  colmap_max_points=3000)
+    names = sorted(p.name for p in (tmp_path / "images").iterdir())
+    assert names == [f"{k:06d}.png" for k in keyframes]
+    assert sorted(p.name for p in (tmp_path / "sparse" / "0").iterdir()) == [
+        "cameras.txt", "frames.txt", "images.txt", "points3D.txt", "rigs.txt"]
+    assert report["colmap"]["registered_images"] == len(keyframes)
+    assert 1000 < report["colmap"]["points3D"] <= 3000
+    depth = np.load(tmp_path / "depth" / "000003.npy")
+    assert depth.shape == SIZE and depth.dtype == np.float32
+    k = 1  # keyframe 1 is frame 3
+    valid = depth > 0
+    assert valid.mean() > 0.5
+    np.testing.assert_allclose(depth[valid], scene.depths[KEYFRAMES[k]][valid], rtol=1e-5)
+    assert not (tmp_path / "mesh.ply").exists() and "mesh" not in report
+
+
+def test_invalid_options_are_named():
+    with pytest.raises(ValueError, match="colmap_format"):
+        MapsOptions(colmap_format="json").check()
+    with pytest.raises(ValueError, match="save_depth"):
+        MapsOptions(save_depth="tiff").check()
