@@ -7,16 +7,22 @@ noise as targets, random confidences, perturbed poses and depths, float32) and t
 * ``frontend``: 25 frames, 90 edges (|i-j| <= 3 plus a few longer ones), poses 1..24 free;
 * ``global``: 150 frames, 700 edges (|i-j| <= 2 plus random longer ones), poses 1..149 free.
 
-Prints a markdown table; for ``dense_ba`` also the peak-RSS growth of one call, measured in a
-fresh child process (``resource.getrusage`` maxrss after building the problem vs after the call).
+Prints a markdown table (best of ``--reps`` wall-clock times; the global case uses half as
+many); for ``dense_ba`` also the peak-RSS growth of one call, measured in a fresh child process
+that loads the saved problem (the RSS sampled by a thread during the call, minus the RSS before
+it; torch allocations are invisible to tracemalloc).  With 2 threads the timings are only
+meaningful when nothing else runs on the machine: a busy core stalls every parallel op.
 """
 
 from __future__ import annotations
 
 import argparse
-import resource
+import ctypes
+import os
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from dataclasses import replace
 
@@ -95,14 +101,48 @@ def _time(fn, reps: int, warmup: int = 1) -> float:
     return 1e3 * best
 
 
-def _maxrss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+def _rss_mib() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-def _rss_growth(case: str, threads: int) -> float:
-    """Peak-RSS growth (MiB) of one ``dense_ba(iters=2)`` call, in a fresh Python process."""
-    out = subprocess.run([sys.executable, __file__, "--threads", str(threads), "--mem-child", case],
-                         check=True, capture_output=True, text=True).stdout
+def _peak_rss_growth_mib(fn) -> float:
+    """Peak resident-memory growth (MiB) while ``fn()`` runs: the process RSS, sampled by a
+    thread every 0.5 ms (torch allocations are invisible to tracemalloc, and ``ru_maxrss`` is a
+    high-water mark that earlier, freed allocations may already have set)."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)  # return freed heap memory to the OS
+    except OSError:
+        pass
+    base = peak = _rss_mib()
+    done = threading.Event()
+
+    def sample():
+        nonlocal peak
+        while not done.is_set():
+            peak = max(peak, _rss_mib())
+            time.sleep(5e-4)
+
+    t = threading.Thread(target=sample)
+    t.start()
+    try:
+        fn()
+    finally:
+        done.set()
+        t.join()
+    return max(peak, _rss_mib()) - base
+
+
+def _rss_growth(pb: dict, threads: int) -> float:
+    """Peak-RSS growth (MiB) of one ``dense_ba(iters=2)`` call on ``pb``, measured in a fresh
+    Python process that loads the saved problem (so that memory freed after building it is not
+    reused unseen)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "problem.pt")
+        torch.save(pb, path)
+        out = subprocess.run([sys.executable, __file__, "--threads", str(threads),
+                              "--mem-child", path],
+                             check=True, capture_output=True, text=True).stdout
     return float(out.strip().splitlines()[-1])
 
 
@@ -111,16 +151,16 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--no-global", action="store_true", help="skip the 150-frame case")
-    ap.add_argument("--mem-child", choices=list(CASES), help=argparse.SUPPRESS)
+    ap.add_argument("--mem-child", metavar="PROBLEM.pt", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     opts = BAOptions(iters=2)
 
     if args.mem_child:
-        pb = CASES[args.mem_child]()
-        rss0 = _maxrss_mib()
-        dense_ba(**pb, options=opts)
-        print(f"{_maxrss_mib() - rss0:.1f}")
+        pb = torch.load(args.mem_child)
+        dense_ba(**{**pb, "ii": pb["ii"][:1], "jj": pb["jj"][:1], "targets": pb["targets"][:1],
+                    "weights": pb["weights"][:1]}, options=opts)  # warm up torch's lazy init
+        print(f"{_peak_rss_growth_mib(lambda: dense_ba(**pb, options=opts)):.1f}")
         return
 
     rows = []
@@ -136,7 +176,7 @@ def main() -> None:
         rows.append((f"{name}: projective_transform(jacobian=True)", ms, size, ""))
         ms = _time(lambda: dense_ba(**pb, options=opts), reps)
         rows.append((f"{name}: dense_ba(iters=2)", ms, size,
-                     f"{_rss_growth(name, args.threads):.0f} MiB"))
+                     f"{_rss_growth(pb, args.threads):.0f} MiB"))
         ms = _time(lambda: dense_ba(**pb, options=replace(opts, motion_only=True)), reps)
         rows.append((f"{name}: dense_ba(iters=2, motion_only)", ms, size, ""))
 

@@ -101,3 +101,113 @@ def test_huber_rejects_outliers():
         return se3.log(se3.compose(p, se3.inv(poses)))[2:, :3].norm(dim=-1).max()
 
     assert run(0.1) < 0.1 * run(None)
+
+
+def _reference_step(poses, disps, intr, targets, weights, eta, ii, jj, t0, t1, opts, sens=None):
+    """One Gauss-Newton step with explicit dense matrices in float64 (the textbook Schur
+    complement), written independently of ``dense_ba``'s blocked implementation."""
+    from lgu_recon.ops.ba import DISP_MIN, WEIGHT_SCALE
+
+    P, h, w = disps.shape
+    E, F, npx = len(ii), t1 - t0, h * w
+    rep = projective.projective_transform(poses, disps, intr, ii, jj, jacobian=True)
+    res = targets - rep.coords
+    wts = WEIGHT_SCALE * weights * rep.valid[..., None]
+    if opts.huber is not None:
+        norm = res.norm(dim=-1, keepdim=True)
+        wts = wts * torch.where(norm > opts.huber, opts.huber / norm, torch.ones_like(norm))
+    kx = torch.unique(ii)
+    K = len(kx)
+    nv = 6 * F + K * npx  # variables: free poses, then the depths of the source frames
+    J = torch.zeros(E, npx, 2, nv, dtype=torch.float64)
+    for e in range(E):
+        for side, Jp in ((int(ii[e]), rep.Ji[e]), (int(jj[e]), rep.Jj[e])):
+            if t0 <= side < t1:
+                J[e, :, :, 6 * (side - t0):6 * (side - t0 + 1)] += Jp.reshape(npx, 2, 6)
+        k = int(torch.nonzero(kx == ii[e])[0, 0])
+        cols = 6 * F + k * npx + torch.arange(npx)
+        J[e, torch.arange(npx), :, cols] = rep.Jz[e].reshape(npx, 2)
+    J = J.reshape(-1, nv)
+    Wd = wts.reshape(-1)
+    Hf = J.T @ (Wd[:, None] * J)
+    g = J.T @ (Wd * res.reshape(-1))
+    Hpp, Hpd, Hdd = Hf[:6 * F, :6 * F], Hf[:6 * F, 6 * F:], Hf[6 * F:, 6 * F:]
+    gp, gd = g[:6 * F], g[6 * F:]
+    Cd = torch.diagonal(Hdd) + eta[kx].reshape(-1) + 1e-7
+    if sens is not None:
+        has = (sens[kx] > 0).to(torch.float64).reshape(-1)
+        Cd = Cd + opts.sensor_weight * has
+        gd = gd - opts.sensor_weight * has * (disps[kx] - sens[kx]).reshape(-1)
+    assert torch.count_nonzero(Hdd - torch.diag(torch.diagonal(Hdd))) == 0  # depths decouple
+    S = Hpp - Hpd @ (Hpd.T / Cd[:, None])
+    rhs = gp - Hpd @ (gd / Cd)
+    S = S + torch.diag(opts.ep + opts.lm * torch.diagonal(S))
+    dx = torch.linalg.solve(S, rhs)
+    dz = (gd - Hpd.T @ dx) / Cd
+    p, d = poses.clone(), disps.clone()
+    p[t0:t1] = se3.retr(dx.view(F, 6), poses[t0:t1])
+    d[kx] = (disps[kx] + dz.view(K, h, w)).clamp(min=DISP_MIN)
+    return p, d
+
+
+def _noisy_problem(seed=3):
+    poses, disps, ii, jj, targets, weights, g = make_problem(P=5, seed=seed)
+    keep = torch.tensor([0, 1, 2, 4, 5, 7, 9, 10, 12, 13, 15, 17, 18])  # uneven degrees
+    ii, jj, targets = ii[keep], jj[keep], targets[keep]
+    targets = targets + 0.3 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
+    weights = torch.rand(targets.shape, generator=g, dtype=torch.float64)
+    init_p = se3.retr(0.01 * torch.randn(5, 6, generator=g, dtype=torch.float64), poses)
+    init_d = disps * (1 + 0.05 * torch.randn(disps.shape, generator=g, dtype=torch.float64))
+    eta = 1e-3 * (1 + torch.rand(disps.shape, generator=g, dtype=torch.float64))
+    return init_p, init_d, ii, jj, targets, weights, eta, g
+
+
+def test_step_matches_dense_reference():
+    p0, d0, ii, jj, targets, weights, eta, g = _noisy_problem()
+    sens = d0 * (1 + 0.1 * torch.rand(d0.shape, generator=g, dtype=torch.float64))
+    sens[:, :, :8] = 0
+    cases = [(BAOptions(iters=1, ep=1e-3), 1, 5, None),
+             (BAOptions(iters=1, huber=0.5), 2, 4, sens),  # fixed poses on both sides
+             (BAOptions(iters=1, lm=1e-3, ep=1e-2), 0, 5, None)]  # every pose free
+    for opts, t0, t1, s in cases:
+        p, d = dense_ba(p0, d0, INTR, targets, weights, eta, ii, jj, t0, t1, opts, disps_sens=s)
+        pr, dr = _reference_step(p0, d0, INTR, targets, weights, eta, ii, jj, t0, t1, opts, s)
+        assert (p - pr).abs().max() < 1e-10, (t0, t1)
+        assert (d - dr).abs().max() < 1e-9 * dr.abs().max(), (t0, t1)
+        assert not torch.equal(d, d0)
+
+
+def test_edge_order_and_float32():
+    p0, d0, ii, jj, targets, weights, eta, g = _noisy_problem(seed=4)
+    opts = BAOptions(iters=2, huber=1.0)
+    p, d = dense_ba(p0, d0, INTR, targets, weights, eta, ii, jj, 1, 5, opts)
+    perm = torch.randperm(len(ii), generator=g)
+    ps, ds = dense_ba(p0, d0, INTR, targets[perm], weights[perm], eta, ii[perm], jj[perm], 1, 5,
+                      opts)
+    assert (ps - p).abs().max() < 1e-12 and (ds - d).abs().max() < 1e-12 * d.abs().max()
+    f32 = [x.float() for x in (p0, d0, INTR, targets, weights, eta)]
+    p32, d32 = dense_ba(*f32[:5], f32[5], ii, jj, 1, 5, opts)
+    assert p32.dtype == d32.dtype == torch.float32
+    assert (p32.double() - p).abs().max() < 1e-4
+    assert (d32.double() - d).abs().max() < 1e-4 * d.abs().max()
+
+
+def test_motion_only_matches_pose_only_reference():
+    p0, d0, ii, jj, targets, weights, eta, _ = _noisy_problem(seed=5)
+    opts = BAOptions(iters=1, motion_only=True, ep=1e-3)
+    p, d = dense_ba(p0, d0, INTR, targets, weights, eta, ii, jj, 2, 5, opts)
+    assert torch.equal(d, d0)
+    rep = projective.projective_transform(p0, d0, INTR, ii, jj, jacobian=True)
+    res = (targets - rep.coords).reshape(len(ii), -1)
+    wts = (1e-3 * weights * rep.valid[..., None]).reshape(len(ii), -1)
+    J = torch.zeros(len(ii), res.shape[1], 18, dtype=torch.float64)
+    for e in range(len(ii)):
+        for side, Jp in ((int(ii[e]), rep.Ji[e]), (int(jj[e]), rep.Jj[e])):
+            if 2 <= side < 5:
+                J[e, :, 6 * (side - 2):6 * (side - 1)] += Jp.reshape(-1, 6)
+    J, wts, res = J.reshape(-1, 18), wts.reshape(-1), res.reshape(-1)
+    Hm = J.T @ (wts[:, None] * J)
+    Hm = Hm + torch.diag(opts.ep + opts.lm * torch.diagonal(Hm))
+    dx = torch.linalg.solve(Hm, J.T @ (wts * res))
+    assert (p[2:] - se3.retr(dx.view(3, 6), p0[2:])).abs().max() < 1e-10
+    assert torch.equal(p[:2], p0[:2])

@@ -127,3 +127,32 @@ def test_induced_flow_translation():
     intr = torch.tensor([10.0, 10, 4, 3], dtype=torch.float64)
     d = projective.induced_flow(poses, disps, intr, torch.tensor([0]), torch.tensor([1]))
     assert d.item() == pytest.approx(10 * 0.1 * 0.5, rel=1e-9)
+
+
+def test_jacobians_match_composite_form(gen):
+    """The closed-form Jacobians equal proj_jacobian @ act_jacobian (and -Ad^T for Ji), also
+    where the depth is clamped (Z < 0.1, replaced by 1) and for per-edge intrinsics."""
+    P, h, w = 4, 5, 6
+    poses = random_poses(P, gen, scale=0.1)
+    poses[1, 2] -= 2.0  # camera 1 is 2 units back: the nearer points end up behind it
+    disps = 0.1 + 2 * torch.rand(P, h, w, generator=gen, dtype=torch.float64)
+    ii, jj = torch.tensor([0, 1, 2, 3, 0]), torch.tensor([1, 2, 3, 1, 3])
+    shared = torch.tensor([5.0, 6.0, 2.0, 1.5], dtype=torch.float64)
+    per_edge = shared * (1 + 0.1 * torch.rand(len(ii), 1, generator=gen, dtype=torch.float64))
+    for intr in (shared, per_edge):
+        r = projective.projective_transform(poses, disps, intr, ii, jj, jacobian=True)
+        Gij = se3.compose(poses[jj], se3.inv(poses[ii]))
+        k = intr if intr.dim() == 1 else intr[:, None, None, :]
+        Xi = projective.iproj(disps[ii], intr)
+        Xj = se3.act4(Gij[:, None, None, :], Xi)
+        assert bool((Xj[..., 2] < 0.1).any()) and bool((Xj[..., 2] > 0.2).any())
+        Jp = projective.proj_jacobian(Xj, k)
+        Jj = Jp @ projective.act_jacobian(Xj)
+        Ji = -se3.adjoint_transpose(Gij[:, None, None, None, :], Jj)
+        e4 = torch.tensor([0.0, 0, 0, 1], dtype=torch.float64).expand(len(ii), 4)
+        Jz = (Jp @ se3.act4(Gij, e4)[:, None, None, :, None])[..., 0]
+        assert torch.allclose(r.coords, projective.proj(Xj, k), atol=1e-10)
+        assert torch.equal(r.valid, (Xj[..., 2] > projective.MIN_DEPTH).to(torch.float64))
+        for got, want in ((r.Jj, Jj), (r.Ji, Ji), (r.Jz, Jz)):
+            assert got.shape == want.shape
+            assert torch.allclose(got, want, atol=1e-9, rtol=1e-9)

@@ -94,6 +94,92 @@ class Reprojection:
     Jz: Tensor | None = None  # (E, h, w, 2) d coords / d disp_i
 
 
+@dataclass
+class _Planar:
+    """Reprojection of ``E`` edges in a planar (structure-of-arrays) layout: every per-pixel
+    quantity is an ``(E, h*w)`` plane, which keeps the elementwise work contiguous."""
+
+    Gij: Tensor  # (E, 7)
+    X: Tensor  # (E, hw) the point in frame j (homogeneous, W = d)
+    Y: Tensor
+    Z: Tensor  # unclamped
+    d: Tensor  # (E, hw) inverse depth of the source pixel
+    fxa: Tensor  # (E, hw) fx / Z (Z < 0.1 replaced by 1, as in :func:`proj`)
+    fya: Tensor
+    Xa: Tensor  # X / Z, same clamping
+    Ya: Tensor
+    uv: Tensor  # (E, 2, hw) pixel coordinates in frame j
+    valid: Tensor  # (E, hw)
+
+
+def _intrinsics_planes(intrinsics: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``fx, fy, cx, cy`` as ``(1, 1)`` (shared) or ``(E, 1)`` (per edge) columns."""
+    k = intrinsics.reshape(-1, 4)
+    return k[:, 0:1], k[:, 1:2], k[:, 2:3], k[:, 3:4]
+
+
+def _rays(intrinsics: Tensor, h: int, w: int, *, dtype, device) -> Tensor:
+    """Normalised rays ``[(u - cx)/fx, (v - cy)/fy, 1]`` as ``(1 or E, 3, h*w)``."""
+    fx, fy, cx, cy = _intrinsics_planes(intrinsics)
+    gu = torch.arange(w, dtype=dtype, device=device).repeat(h)
+    gv = torch.arange(h, dtype=dtype, device=device).repeat_interleave(w)
+    x = (gu - cx) / fx
+    y = (gv - cy) / fy
+    return torch.stack(torch.broadcast_tensors(x, y, torch.ones_like(x)), dim=-2)
+
+
+def _reproject_planar(Gij: Tensor, R: Tensor, d: Tensor, rays: Tensor,
+                      intrinsics: Tensor) -> _Planar:
+    """The transform of :func:`projective_transform`, planar; same maths, same clamping.
+
+    ``Gij (E, 7)`` and its rotation ``R (E, 3, 3)``, source inverse depth ``d (E, hw)``,
+    ``rays`` from :func:`_rays` (rows for the same edges when the intrinsics are per edge).
+    Comparisons write float masks (``torch.where`` and bool tensors are slow on CPU).
+    """
+    E, hw = d.shape
+    fx, fy, cx, cy = _intrinsics_planes(intrinsics)
+    if rays.shape[0] == 1:  # shared intrinsics: one (3E, 3) @ (3, hw) product
+        Xj = torch.mm(R.reshape(3 * E, 3), rays[0]).view(E, 3, hw)
+    else:
+        Xj = torch.bmm(R, rays)
+    Xj.addcmul_(Gij[:, :3, None], d[:, None, :])
+    X, Y, Z = Xj.unbind(1)
+    # a = 1 / Z with Z < 0.1 replaced by 1:  Zc = m + max(Z, 0) * (1 - m), m = [Z < 0.1]
+    # (exact, also for Z = -inf or NaN)
+    m = torch.lt(Z, 0.1, out=torch.empty_like(Z))
+    a = torch.addcmul(m, Z.clamp(min=0.0), torch.rsub(m, 1.0)).reciprocal_()
+    fxa, fya = fx * a, fy * a
+    Xa, Ya = X * a, Y * a
+    uv = torch.empty(E, 2, hw, dtype=d.dtype, device=d.device)
+    torch.addcmul(cx, fx, Xa, out=uv[:, 0])
+    torch.addcmul(cy, fy, Ya, out=uv[:, 1])
+    valid = torch.gt(Z, MIN_DEPTH, out=m)
+    return _Planar(Gij, X, Y, Z, d, fxa, fya, Xa, Ya, uv, valid)
+
+
+def _jacobians_planar(pl: _Planar, Jj: Tensor, Jz: Tensor) -> None:
+    """Write ``d uv / d xi_j`` into ``Jj (E, 6, 2, hw)`` and ``d uv / d disp_i`` into
+    ``Jz (E, 2, hw)`` (any strides).  The closed form of ``proj_jacobian @ act_jacobian``."""
+    X, Y, Z, d, fxa, fya, Xa, Ya = pl.X, pl.Y, pl.Z, pl.d, pl.fxa, pl.fya, pl.Xa, pl.Ya
+    torch.mul(fxa, d, out=Jj[:, 0, 0])
+    Jj[:, 0, 1].zero_()
+    Jj[:, 1, 0].zero_()
+    torch.mul(fya, d, out=Jj[:, 1, 1])
+    torch.mul(Jj[:, 0, 0], Xa, out=Jj[:, 2, 0]).neg_()  # -fx X W / Z^2
+    torch.mul(Jj[:, 1, 1], Ya, out=Jj[:, 2, 1]).neg_()
+    fxXa = fxa * Xa  # fx X / Z^2
+    fyYa = fya * Ya
+    torch.mul(fxXa, Y, out=Jj[:, 3, 0]).neg_()  # -fx X Y / Z^2
+    torch.addcmul(fya * Z, fyYa, Y, out=Jj[:, 3, 1]).neg_()  # -fy (Z / Z + Y^2 / Z^2)
+    torch.addcmul(fxa * Z, fxXa, X, out=Jj[:, 4, 0])  # fx (Z / Z + X^2 / Z^2)
+    torch.mul(fyYa, X, out=Jj[:, 4, 1])
+    torch.mul(fxa, Y, out=Jj[:, 5, 0]).neg_()
+    torch.mul(fya, X, out=Jj[:, 5, 1])
+    t = pl.Gij[:, :3, None]  # dX/dd = [t_ij, 1]
+    torch.addcmul(fxa * t[:, 0], fxXa, t[:, 2], value=-1, out=Jz[:, 0])
+    torch.addcmul(fya * t[:, 1], fyYa, t[:, 2], value=-1, out=Jz[:, 1])
+
+
 def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
                          jj: Tensor, *, jacobian: bool = False) -> Reprojection:
     """Reproject the pixels of frames ``ii`` into frames ``jj``.
@@ -105,20 +191,25 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
         ii, jj: ``(E,)`` source and target frame indices.
         jacobian: also return the Jacobians for bundle adjustment.
     """
+    E = len(ii)
+    h, w = disps.shape[-2:]
+    dtype, dev = disps.dtype, disps.device
     Gij = se3.compose(poses[jj], se3.inv(poses[ii]))  # (E, 7)
-    Xi = iproj(disps[ii], intrinsics)  # (E, h, w, 4)
-    Xj = se3.act4(Gij[:, None, None, :], Xi)
-    coords = proj(Xj, intrinsics)
-    valid = (Xj[..., 2] > MIN_DEPTH).to(disps.dtype)
+    rays = _rays(intrinsics, h, w, dtype=dtype, device=dev)
+    pl = _reproject_planar(Gij, se3.quat_to_matrix(Gij[:, 3:]), disps[ii].reshape(E, h * w),
+                           rays, intrinsics)
+    coords = pl.uv.transpose(1, 2).reshape(E, h, w, 2)
+    valid = pl.valid.view(E, h, w)
     if not jacobian:
         return Reprojection(coords, valid)
-    Jp = proj_jacobian(Xj, intrinsics)  # (E, h, w, 2, 4)
-    Jj = Jp @ act_jacobian(Xj)  # (E, h, w, 2, 6)
-    Ji = -se3.adjoint_transpose(Gij[:, None, None, None, :], Jj)
-    e4 = torch.zeros(4, dtype=poses.dtype, device=poses.device)
-    e4[3] = 1.0
-    dXdz = se3.act4(Gij, e4.expand(Gij.shape[0], 4))  # (E, 4) = [t_ij, 1]
-    Jz = (Jp @ dXdz[:, None, None, :, None])[..., 0]  # (E, h, w, 2)
+    Jj = torch.empty(E, 6, 2, h * w, dtype=dtype, device=dev)
+    Jz = torch.empty(E, 2, h * w, dtype=dtype, device=dev)
+    _jacobians_planar(pl, Jj, Jz)
+    # Ji = -Jj Ad(G_ij): with G_j -> G_j, G_i -> exp(xi) G_i, G_ij -> G_ij exp(-xi)
+    Ji = torch.bmm(se3.adjoint(pl.Gij).transpose(1, 2), Jj.view(E, 6, -1)).neg_()
+    Ji = Ji.view(E, 6, 2, h * w).permute(0, 3, 2, 1).reshape(E, h, w, 2, 6)
+    Jj = Jj.permute(0, 3, 2, 1).reshape(E, h, w, 2, 6)
+    Jz = Jz.transpose(1, 2).reshape(E, h, w, 2)
     return Reprojection(coords, valid, Ji, Jj, Jz)
 
 

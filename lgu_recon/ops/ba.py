@@ -7,13 +7,20 @@ Gauss-Newton step eliminates the depths with the Schur complement (their Hessian
 solves the damped pose system by Cholesky, and back-substitutes the depths.
 
 This is the reference implementation in plain vectorised torch (``index_add_``, no loop over
-edges or pixels).  It never returns NaN: degenerate systems (no weight, no parallax) leave the
-variables where they are.
+edges or pixels, only over chunks of them).  It never returns NaN: degenerate systems (no
+weight, no parallax) leave the variables where they are.
+
+Only ``J_j`` is formed per pixel (``J_i = -J_j Ad(G_ij)`` is applied to the reduced blocks),
+the per-edge Hessian and gradient come from one batched product per chunk of edges, and the
+Schur complement ``E C^-1 E^T`` from one ``(6m, hw) @ (hw, 6m)`` product per depth frame with
+``m`` edges.  Per-pixel tensors are float32 (the input dtype); the pose system is assembled and
+solved in float64.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -37,49 +44,27 @@ class BAOptions:
     huber: float | None = None  # Huber threshold on the residual norm in grid pixels (None: off)
     sensor_weight: float = 0.05  # weight of the inverse-depth prior where disps_sens > 0
     motion_only: bool = False  # optimise poses only, depths fixed
-    chunk: int = 1 << 24  # max elements of the gathered E blocks in one Schur chunk
-
-
-def _residuals(rep: projective.Reprojection, targets: Tensor, weights: Tensor,
-               huber: float | None) -> tuple[Tensor, Tensor]:
-    """Residuals ``(E, h, w, 2)`` and their weights, with invalid and non-finite entries zeroed."""
-    res = targets - rep.coords
-    wts = WEIGHT_SCALE * weights * rep.valid[..., None]
-    bad = ~(torch.isfinite(res).all(-1, keepdim=True) & torch.isfinite(wts).all(-1, keepdim=True))
-    res = torch.where(bad, torch.zeros_like(res), res)
-    wts = torch.where(bad, torch.zeros_like(wts), wts)
-    if huber is not None:
-        norm = res.norm(dim=-1, keepdim=True)
-        wts = wts * torch.where(norm > huber, huber / norm.clamp(min=1e-12), torch.ones_like(norm))
-    return res, wts
-
-
-def _pair_indices(group: Tensor, n_groups: int) -> tuple[Tensor, Tensor]:
-    """All ordered pairs ``(a, b)`` of entries with ``group[a] == group[b]``.
-
-    ``group`` is ``(M,)``; returns two ``(Q,)`` index tensors into it.
-    """
-    order = torch.argsort(group, stable=True)
-    g = group[order]
-    counts = torch.bincount(g, minlength=n_groups)
-    start = torch.cumsum(counts, 0) - counts
-    rep = counts[g]
-    a = torch.repeat_interleave(torch.arange(len(g), device=group.device), rep)
-    first = torch.repeat_interleave(torch.cumsum(rep, 0) - rep, rep)
-    b = start[g[a]] + (torch.arange(len(a), device=group.device) - first)
-    return order[a], order[b]
+    chunk: int = 1 << 24  # max elements of the E blocks in one batched Schur product
 
 
 def _solve(S: Tensor, rhs: Tensor, lm: float, ep: float) -> Tensor:
-    """Damped Cholesky solve of ``S x = rhs`` in float64; zero where it fails."""
+    """Damped Cholesky solve of ``S x = rhs`` in float64; zero where it fails.
+
+    ``S`` may be overwritten (callers pass a temporary).
+    """
     S = S.double()
     diag = torch.diagonal(S)
-    S = S + torch.diag(ep + lm * diag)
+    diag.add_(ep + lm * diag)
     L, info = torch.linalg.cholesky_ex(S)
-    if int(info) != 0 or not torch.isfinite(L).all():
+    if int(info) != 0 or not _all_finite(L):
         return torch.zeros_like(rhs)
     x = torch.cholesky_solve(rhs.double()[:, None], L)[:, 0]
     return torch.where(torch.isfinite(x), x, torch.zeros_like(x)).to(rhs.dtype)
+
+
+def _all_finite(x: Tensor) -> bool:
+    """Whether every element is finite (``x * 0`` is exactly 0 for finite ``x`` only)."""
+    return float(torch.mul(x, 0).sum()) == 0.0
 
 
 def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, weights: Tensor,
@@ -107,93 +92,312 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
         return poses, disps
     if not torch.is_tensor(eta):
         eta = torch.full_like(disps, float(eta))
+    E = len(ii)
+    ii = ii.to(device=disps.device, dtype=torch.long)
+    jj = jj.to(device=disps.device, dtype=torch.long)
+    graph = _Graph(ii, jj, t0, F, h * w, options.chunk)
+    # the observations as planar (E, 2, hw) copies, in graph order
+    order = graph.perm if graph.perm is not None else torch.arange(E, device=disps.device)
+    targets = targets.reshape(E, h * w, 2).transpose(1, 2).index_select(0, order)
+    weights = weights.reshape(E, h * w, 2).transpose(1, 2).index_select(0, order)
+    intrinsics = intrinsics.reshape(-1, 4)
+    if len(intrinsics) > 1:  # per edge
+        intrinsics = intrinsics.index_select(0, order)
+    ws = _Workspace(disps.dtype, disps.device)
     for _ in range(options.iters):
-        rep = projective.projective_transform(poses, disps, intrinsics, ii, jj, jacobian=True)
-        res, wts = _residuals(rep, targets, weights, options.huber)
+        lin = _linearize(poses, disps, intrinsics, targets, weights, graph.ii, graph.jj,
+                         options, not options.motion_only, ws)
         if options.motion_only:
-            dx = _pose_step(rep, res, wts, ii, jj, t0, F, options)
-            if dx is not None:
-                poses[t0:t1] = se3.retr(dx, poses[t0:t1])
+            if F > 0:
+                H, v = _pose_system(lin, graph)
+                dx = _solve(_dense(H, F), v, options.lm, options.ep).view(F, 6)
+                poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
             continue
-        dx, dz, kx = _schur_step(rep, res, wts, disps, eta, disps_sens, ii, jj, t0, F, options)
+        dx, dz = _schur_step(lin, graph, disps, eta, disps_sens, options)
         if dx is not None:
-            poses[t0:t1] = se3.retr(dx, poses[t0:t1])
+            poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
+        kx = graph.kx
         disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
     return poses, disps
 
 
-def _pose_blocks(rep, res, wts, ii, jj, t0, F):
-    """Pose Hessian ``(6F, 6F)`` and gradient ``(6F,)`` (depth not eliminated)."""
-    dtype, dev = res.dtype, res.device
-    pi, pj = ii - t0, jj - t0
-    fi, fj = (pi >= 0) & (pi < F), (pj >= 0) & (pj < F)
-    wJi, wJj = wts[..., None] * rep.Ji, wts[..., None] * rep.Jj
-    H = torch.zeros(F * F, 6, 6, dtype=dtype, device=dev)
-    v = torch.zeros(F, 6, dtype=dtype, device=dev)
-    for A, wA, pa, fa in ((rep.Ji, wJi, pi, fi), (rep.Jj, wJj, pj, fj)):
-        v.index_add_(0, pa[fa], torch.einsum("ehwcp,ehwc->ep", wA, res)[fa])
-        for B, pb, fb in ((rep.Ji, pi, fi), (rep.Jj, pj, fj)):
-            m = fa & fb
-            blocks = torch.einsum("ehwcp,ehwcq->epq", wA[m], B[m])
-            H.index_add_(0, pa[m] * F + pb[m], blocks)
-    H = H.view(F, F, 6, 6).permute(0, 2, 1, 3).reshape(6 * F, 6 * F)
-    return H, v.reshape(-1)
+class _Workspace:
+    """Buffers reused over the iterations of one call (fresh large allocations page-fault)."""
+
+    def __init__(self, dtype, device):
+        self.dtype, self.device, self.bufs = dtype, device, {}
+
+    def get(self, name: str, *shape: int) -> Tensor:
+        buf = self.bufs.get(name)
+        if buf is None or buf.shape != shape:
+            buf = self.bufs[name] = torch.empty(shape, dtype=self.dtype, device=self.device)
+        return buf
 
 
-def _pose_step(rep, res, wts, ii, jj, t0, F, options):
-    if F == 0:
-        return None
-    H, v = _pose_blocks(rep, res, wts, ii, jj, t0, F)
-    return _solve(H, v, options.lm, options.ep).view(F, 6)
+class _Graph:
+    """Index structure of the edges (fixed over the iterations of one :func:`dense_ba` call).
+
+    The edges are reordered (``perm``, None when already in order) so that the edges leaving
+    one depth frame are contiguous and the frames are sorted by their number of edges ``m``:
+    the coupling blocks of all frames with the same ``m`` are then one ``(n, 6m, hw)`` view.
+    Poses are addressed by their window index ``p - t0``; fixed poses map to ``F``, a dump
+    slot that is dropped, so that no boolean-mask copies are needed.
+    """
+
+    def __init__(self, ii: Tensor, jj: Tensor, t0: int, F: int, hw: int, chunk: int):
+        dev = ii.device
+        self.F = F
+        kx, kidx = torch.unique(ii, return_inverse=True)
+        K = len(kx)
+        counts = torch.bincount(kidx, minlength=K)
+        # frames by (edge count, frame), edges by frame (stable)
+        frame_order = torch.argsort(counts * K + torch.arange(K, device=dev))
+        rank = torch.empty_like(frame_order)
+        rank[frame_order] = torch.arange(K, device=dev)
+        perm = torch.argsort(rank[kidx], stable=True)
+        if torch.equal(perm, torch.arange(len(ii), device=dev)):
+            self.perm = None
+        else:
+            self.perm = perm
+            ii, jj = ii[perm], jj[perm]
+            kidx = kidx[perm]
+        self.ii, self.jj, self.kx, self.kidx, self.K = ii, jj, kx, kidx, K
+        pi, pj, pk = _free_index(ii - t0, F), _free_index(jj - t0, F), _free_index(kx - t0, F)
+        self.pi, self.pj, self.pk = pi, pj, pk
+        # pose Hessian blocks [H_ii, H_ij, H_ji, H_jj] of every edge into (F*F + 1) blocks
+        fi, fj = pi < F, pj < F
+        dump = F * F
+        self.h_idx = torch.cat([torch.where(fi, pi * F + pi, dump),
+                                torch.where(fi & fj, pi * F + pj, dump),
+                                torch.where(fi & fj, pj * F + pi, dump),
+                                torch.where(fj, pj * F + pj, dump)])
+        self.g_idx = torch.cat([pi, pj])
+        # Schur groups: runs of frames (in frame_order) with the same edge count m, skipping
+        # frames whose pose and targets are all fixed; chunked to ``chunk`` elements
+        counts_sorted = counts[frame_order]
+        edge_start = torch.cumsum(counts_sorted, 0) - counts_sorted
+        needed = torch.zeros(K, dtype=torch.bool, device=dev)
+        needed[kidx[fj]] = True
+        needed |= pk < F
+        needed = needed[frame_order]
+        self.groups = []
+        cs, es, nd = counts_sorted.tolist(), edge_start.tolist(), needed.tolist()
+        a = 0
+        while a < K:
+            m, b = cs[a], a
+            while b < K and cs[b] == m:
+                b += 1
+            step = max(1, chunk // (m * 6 * hw))
+            r = a
+            while r < b:  # runs of needed frames, at most ``step`` long
+                if not nd[r]:
+                    r += 1
+                    continue
+                q = r
+                while q < b and nd[q] and q - r < step:
+                    q += 1
+                fr = frame_order[r:q]
+                e0, e1 = es[r], es[q - 1] + m
+                blk_e = torch.arange(e0, e1, device=dev).view(q - r, m)
+                self.groups.append((m, fr, e0, e1, blk_e))
+                r = q
+            a = b
 
 
-def _schur_step(rep, res, wts, disps, eta, disps_sens, ii, jj, t0, F, options):
-    """One Schur-complement step; returns ``(dx (F, 6) or None, dz (K, h, w), kx (K,))``."""
+def _free_index(p: Tensor, F: int) -> Tensor:
+    """Window index of a pose, or ``F`` (the dump slot) where the pose is fixed."""
+    return torch.where((p >= 0) & (p < F), p, torch.full_like(p, F))
+
+
+@dataclass
+class _Linearization:
+    """Per-edge normal-equation pieces of one Gauss-Newton step."""
+
+    Ad: Tensor  # (E, 6, 6) Ad(G_ij) in float64: J_i = -J_j Ad(G_ij)
+    Hjj: Tensor  # (E, 6, 6) float64, sum over pixels of J_j^T W J_j
+    gj: Tensor  # (E, 6) float64, J_j^T W r
+    Eij: Tensor | None = None  # (E, 6, hw) per pixel J_j^T W J_z (pose j - depth i coupling)
+    Cz: Tensor | None = None  # (E, hw) per pixel J_z^T W J_z
+    bz: Tensor | None = None  # (E, hw) per pixel J_z^T W r
+
+
+# elements of the (ec, 7, 2, hw) Jacobian block of one linearisation chunk of ec edges: small
+# enough to stay in cache, large enough to amortise the per-op overhead
+_LIN_CHUNK_ELEMS = 1 << 20
+
+
+def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
+               depth: bool, ws: _Workspace) -> _Linearization:
+    """Residuals, weights and Jacobians per edge, reduced to the normal-equation pieces.
+
+    ``targets``/``weights`` are planar ``(E, 2, hw)``, ``intrinsics`` ``(1 or E, 4)``.  The
+    residual ``r = target - coords`` and weight ``W = 1e-3 * weights * valid`` are zeroed where
+    either is non-finite, and scaled by the Huber factor when ``options.huber`` is set.  Only
+    ``J_j`` is formed: ``J_i = -J_j Ad(G_ij)`` is applied to the reduced blocks instead.
+    ``depth``: also the per-pixel depth pieces.  Edges are processed in chunks that fit in
+    cache, into buffers of ``ws``.
+    """
     P, h, w = disps.shape
-    dtype, dev = res.dtype, res.device
-    kx, kidx = torch.unique(ii, return_inverse=True)
-    K = len(kx)
+    hw = h * w
+    E = len(ii)
+    dtype, dev = disps.dtype, disps.device
+    Gij = se3.compose(poses[jj], se3.inv(poses[ii]))  # (E, 7)
+    R = se3.quat_to_matrix(Gij[:, 3:])
+    rays = projective._rays(intrinsics, h, w, dtype=dtype, device=dev)
+    per_edge_k = len(intrinsics) > 1
+    H7 = torch.empty(E, 7, 7, dtype=dtype, device=dev)
+    if depth:
+        Eij, Cz, bz = ws.get("Eij", E, 6, hw), ws.get("Cz", E, hw), ws.get("bz", E, hw)
+    ec = min(E, max(1, _LIN_CHUNK_ELEMS // (14 * hw)))
+    JR = ws.get("JR", ec, 7, 2, hw)  # rows J_j (6) and r
+    Jz, Wt = ws.get("Jz", ec, 2, hw), ws.get("Wt", ec, 2, hw)
+    for s in range(0, E, ec):
+        e = min(s + ec, E)
+        n = e - s
+        k = intrinsics[s:e] if per_edge_k else intrinsics
+        pl = projective._reproject_planar(Gij[s:e], R[s:e], disps[ii[s:e]].reshape(n, hw),
+                                          rays[s:e] if per_edge_k else rays, k)
+        J, jz = JR[:n], Jz[:n]
+        res = torch.sub(targets[s:e], pl.uv, out=J[:, 6])
+        wts = torch.mul(weights[s:e], pl.valid.mul_(WEIGHT_SCALE)[:, None], out=Wt[:n])
+        if not math.isfinite(float(res.sum() + wts.sum())):  # a sum is finite iff all are
+            bad = ~(torch.isfinite(res).all(1, keepdim=True)
+                    & torch.isfinite(wts).all(1, keepdim=True))
+            res.masked_fill_(bad, 0.0)
+            wts.masked_fill_(bad, 0.0)
+        if options.huber is not None:
+            norm = torch.linalg.vector_norm(res, dim=1, keepdim=True)
+            if options.huber > 1e-12:  # huber / max(norm, huber): huber / norm or exactly 1
+                wts.mul_(options.huber / norm.clamp_(min=options.huber))
+            else:
+                wts.mul_(torch.where(norm > options.huber,
+                                     options.huber / norm.clamp(min=1e-12), torch.ones_like(norm)))
+        Jf = J.view(n, 7, 2 * hw)
+        if float(wts.min()) >= 0.0:
+            # fold W^1/2 into J and r (via fx/Z, fy/Z, which every entry of J_j and J_z has as
+            # a factor): H = J~ J~^T, E = J~ J~z, C = J~z^2, b = J~z r~
+            sw = wts.sqrt_()
+            pl = replace(pl, fxa=pl.fxa * sw[:, 0], fya=pl.fya * sw[:, 1])
+            res.mul_(sw)
+            projective._jacobians_planar(pl, J, jz)
+            torch.bmm(Jf, Jf.transpose(1, 2), out=H7[s:e])
+            wjz = jz
+        else:  # negative weights: explicit W
+            projective._jacobians_planar(pl, J, jz)
+            WJ = ws.get("WJ", ec, 7, 2 * hw)[:n]
+            torch.bmm(torch.mul(Jf, wts.view(n, 1, 2 * hw), out=WJ), Jf.transpose(1, 2),
+                      out=H7[s:e])
+            wjz = wts.mul_(jz)  # W J_z
+        if depth:
+            torch.mul(J[:, :6, 0], wjz[:, None, 0], out=Eij[s:e])
+            Eij[s:e].addcmul_(J[:, :6, 1], wjz[:, None, 1])
+            torch.sum(wjz * jz, 1, out=Cz[s:e])
+            torch.sum(wjz * res, 1, out=bz[s:e])
+    H7 = H7.double()
+    lin = _Linearization(se3.adjoint(Gij.double()), H7[:, :6, :6], H7[:, :6, 6])
+    if depth:
+        lin.Eij, lin.Cz, lin.bz = Eij, Cz, bz
+    return lin
+
+
+def _pose_system(lin: _Linearization, graph: _Graph) -> tuple[Tensor, Tensor]:
+    """Pose Hessian as ``(F*F + 1, 6, 6)`` blocks (the last one the dump) and gradient
+    ``(6F,)``, in float64 (depth not eliminated); see :func:`_dense`.
+
+    With ``J_i = -J_j A`` (``A = Ad(G_ij)``): ``H_ii = A^T H_jj A``, ``H_ij = -A^T H_jj``,
+    ``H_ji = H_ij^T``, ``g_i = -A^T g_j``.  Blocks of fixed poses go to the dump slot.
+    """
+    F, dev = graph.F, lin.Hjj.device
+    AT = lin.Ad.transpose(1, 2)
+    Hij = -(AT @ lin.Hjj)
+    Hii = -(Hij @ lin.Ad)
+    blocks = torch.cat([Hii, Hij, Hij.transpose(1, 2), lin.Hjj])
+    H = torch.zeros(F * F + 1, 6, 6, dtype=torch.float64, device=dev)
+    H.index_add_(0, graph.h_idx, blocks)
+    gi = -(AT @ lin.gj[..., None])[..., 0]
+    v = torch.zeros(F + 1, 6, dtype=torch.float64, device=dev)
+    v.index_add_(0, graph.g_idx, torch.cat([gi, lin.gj]))
+    return H, v[:-1].reshape(-1)
+
+
+def _dense(blocks: Tensor, F: int) -> Tensor:
+    """``(F*F + 1, 6, 6)`` blocks (row-major pose pairs, then the dump) -> ``(6F, 6F)``."""
+    return blocks[:-1].view(F, F, 6, 6).permute(0, 2, 1, 3).reshape(6 * F, 6 * F)
+
+
+def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
+                options) -> tuple[Tensor | None, Tensor]:
+    """One Schur-complement step; returns ``(dx (F, 6) or None, dz (K, h, w))``.
+
+    The pose-depth coupling of edge ``e = (k -> j)`` is ``E_e = J_j^T W J_z`` for pose ``j``
+    and ``-A_e^T E_e`` for pose ``k`` (``A_e = Ad(G_kj)``).  For each depth frame ``k`` the
+    Gram matrix ``G[e, f] = E_e C_k^-1 E_f^T`` of its ``m`` edges is one ``(6m, hw) @ (hw, 6m)``
+    product (frames of equal ``m`` batched); the blocks of pose ``k`` follow from it by 6x6
+    products with ``A``.
+    """
+    P, h, w = disps.shape
+    hw = h * w
+    dtype, dev = disps.dtype, disps.device
+    F, K, kx, kidx = graph.F, graph.K, graph.kx, graph.kidx
     # depth blocks: C (diagonal) and gradient bz, per source frame
-    Jz = rep.Jz
-    C = torch.zeros(K, h, w, dtype=dtype, device=dev).index_add_(0, kidx, (wts * Jz * Jz).sum(-1))
-    bz = torch.zeros(K, h, w, dtype=dtype, device=dev).index_add_(0, kidx, (wts * Jz * res).sum(-1))
-    C = C + eta[kx] + 1e-7
+    C = torch.zeros(K, hw, dtype=dtype, device=dev).index_add_(0, kidx, lin.Cz)
+    bz = torch.zeros(K, hw, dtype=dtype, device=dev).index_add_(0, kidx, lin.bz)
+    C = C.add_(eta[kx].reshape(K, hw)).add_(1e-7)
     if disps_sens is not None:
-        sens = disps_sens[kx]
+        sens = disps_sens[kx].reshape(K, hw)
         has = (sens > 0).to(dtype)
         C = C + options.sensor_weight * has
-        bz = bz - options.sensor_weight * has * (disps[kx] - sens)
+        bz = bz - options.sensor_weight * has * (disps[kx].reshape(K, hw) - sens)
     Q = 1.0 / C
     if F == 0:
-        return None, Q * bz, kx
+        return None, (Q * bz).view(K, h, w)
 
-    H, v = _pose_blocks(rep, res, wts, ii, jj, t0, F)
-    # pose-depth coupling E: one entry per (free pose, depth frame)
-    Eii = (wts[..., None] * rep.Ji * Jz[..., None]).sum(-2)  # (E, h, w, 6)
-    Eij = (wts[..., None] * rep.Jj * Jz[..., None]).sum(-2)
-    Eself = torch.zeros(K, h, w, 6, dtype=dtype, device=dev).index_add_(0, kidx, Eii)
-    ent_pose = torch.cat([kx - t0, jj - t0])
-    ent_k = torch.cat([torch.arange(K, device=dev), kidx])
-    ent_E = torch.cat([Eself, Eij]).reshape(-1, h * w, 6)
-    free = (ent_pose >= 0) & (ent_pose < F)
-    ent_pose, ent_k, ent_E = ent_pose[free], ent_k[free], ent_E[free]
-    Qf, bzf = Q.reshape(K, h * w), bz.reshape(K, h * w)
+    S, v = _pose_system(lin, graph)  # S = H - E C^-1 E^T, accumulated in place
+    Eij, A = lin.Eij, lin.Ad
+    AT = A.transpose(1, 2)
+    pj, pk = graph.pj, graph.pk
+    # with C > 0 (the usual case) E is scaled in place by C^-1/2, so that E C^-1 E^T = E E^T
+    # (lin.Eij is consumed)
+    scaled = float(C.min()) > 0.0
+    if scaled:
+        sq = Q.sqrt()
+        Eij.mul_(sq.index_select(0, kidx)[:, None])
+        Qb = sq * bz
+    else:
+        Qb = Q * bz
 
-    # S = H - E C^-1 E^T, rhs = v - E C^-1 bz
-    S = torch.zeros(F * F, 6, 6, dtype=dtype, device=dev)
-    a_idx, b_idx = _pair_indices(ent_k, K)
-    step = max(1, options.chunk // max(1, h * w * 6))
-    for s in range(0, len(a_idx), step):
-        a, b = a_idx[s:s + step], b_idx[s:s + step]
-        EA = ent_E[a] * Qf[ent_k[a], :, None]
-        S.index_add_(0, ent_pose[a] * F + ent_pose[b], EA.transpose(1, 2) @ ent_E[b])
-    S = H - S.view(F, F, 6, 6).permute(0, 2, 1, 3).reshape(6 * F, 6 * F)
-    u = torch.einsum("mpc,mp->mc", ent_E, Qf[ent_k] * bzf[ent_k])
-    rhs = v - torch.zeros(F, 6, dtype=dtype, device=dev).index_add_(0, ent_pose, u).reshape(-1)
+    for m, fr, e0, e1, blk_e in graph.groups:
+        n = len(fr)
+        Ek = Eij[e0:e1].view(n, m * 6, hw)
+        G = torch.bmm(Ek if scaled else Ek * Q[fr][:, None], Ek.transpose(1, 2))
+        G = G.view(n, m, 6, m, 6).transpose(2, 3).double()  # (n, m, m, 6, 6): G[e, f]
+        T = torch.einsum("neab,nefbc->nfac", AT[blk_e], G)  # sum_e A_e^T G[e, f]
+        Skk = torch.einsum("nfab,nfbc->nac", T, A[blk_e])  # sum_ef A_e^T G[e, f] A_f
+        pjg, pkg = pj[blk_e], pk[fr]  # (n, m), (n,)
+        ok_j, ok_k = pjg < F, (pkg < F)[:, None]
+        dump = F * F
+        jj_idx = torch.where(ok_j[:, :, None] & ok_j[:, None, :],
+                             pjg[:, :, None] * F + pjg[:, None, :], dump)
+        kj = torch.where(ok_k & ok_j, pkg[:, None] * F + pjg, dump)
+        jk = torch.where(ok_k & ok_j, pjg * F + pkg[:, None], dump)
+        kk = torch.where(ok_k[:, 0], pkg * F + pkg, dump)
+        S.index_add_(0, torch.cat([jj_idx.reshape(-1), kj.reshape(-1), jk.reshape(-1), kk]),
+                     torch.cat([G.reshape(-1, 6, 6), -T.reshape(-1, 6, 6),
+                                -T.transpose(-1, -2).reshape(-1, 6, 6), Skk]), alpha=-1)
+    S = _dense(S, F)
+
+    # rhs = v - E C^-1 bz: u_e = E_e C^-1 bz for pose j, -A_e^T u_e for pose k
+    ue = torch.bmm(Eij, Qb.index_select(0, kidx)[:, :, None])[..., 0].double()  # (E, 6)
+    u = torch.zeros(F + 1, 6, dtype=torch.float64, device=dev)
+    u.index_add_(0, torch.cat([pj, graph.pi]), torch.cat([ue, -(AT @ ue[..., None])[..., 0]]))
+    rhs = v - u[:-1].reshape(-1)
     dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
 
-    # back-substitution: dz = C^-1 (bz - E^T dx)
-    Edx = torch.einsum("mpc,mc->mp", ent_E, dx[ent_pose])
-    EdxK = torch.zeros(K, h * w, dtype=dtype, device=dev).index_add_(0, ent_k, Edx)
-    dz = (Qf * (bzf - EdxK)).view(K, h, w)
-    return dx, dz, kx
+    # back-substitution: dz = C^-1 (bz - E^T dx), E^T dx = sum_e E_e^T (dx_j - A_e dx_k);
+    # fixed poses have a zero step
+    dxe = torch.cat([dx, dx.new_zeros(1, 6)])
+    y = (dxe[pj] - (A @ dxe[graph.pi][..., None])[..., 0]).to(dtype)  # (E, 6)
+    Edx = torch.bmm(y[:, None], Eij)[:, 0]  # (E, hw)
+    EdxK = torch.zeros(K, hw, dtype=dtype, device=dev).index_add_(0, kidx, Edx)
+    dz = sq * (Qb - EdxK) if scaled else Q * (bz - EdxK)
+    return dx, dz.view(K, h, w)
