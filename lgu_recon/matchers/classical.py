@@ -104,7 +104,9 @@ def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarr
     photo = np.abs(warped.astype(np.float32) - a.astype(np.float32)) / 255.0
     inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
     conf = np.exp(-(fb / opt.fb_sigma) ** 2 - (photo / opt.photo_sigma) ** 2) * texture
-    return np.where(inside, conf, 0.0).astype(np.float32)
+    # confidences under 1e-4 carry nothing; cutting them keeps denormal floats (100x slower
+    # arithmetic on x86) out of the BA
+    return np.where(inside & (conf > 1e-4), conf, 0.0).astype(np.float32)
 
 
 def pool_to_grid(flow: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -177,7 +179,8 @@ class ClassicalMatcher(Matcher):
         entry = self._cache.get(key)
         if entry is None:
             return True
-        moved = (coords.cpu() - entry[2]).norm(dim=-1).mean()
+        d = coords.cpu() - entry[2]
+        moved = torch.hypot(d[..., 0], d[..., 1]).mean()
         return bool(moved > self.options.remeasure)
 
     def match(self, buffer, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:

@@ -266,7 +266,7 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
             res.masked_fill_(bad, 0.0)
             wts.masked_fill_(bad, 0.0)
         if options.huber is not None:
-            norm = torch.linalg.vector_norm(res, dim=1, keepdim=True)
+            norm = torch.hypot(res[:, 0], res[:, 1])[:, None]  # a strided 2-element norm is slow
             if options.huber > 1e-12:  # huber / max(norm, huber): huber / norm or exactly 1
                 wts.mul_(options.huber / norm.clamp_(min=options.huber))
             else:
