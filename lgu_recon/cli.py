@@ -49,6 +49,8 @@ def main() -> None:
       lgu-recon INPUT --out OUT [options]   track a folder of images, a video or a TUM-style folder
       lgu-recon eval OUT --gt FILE          compare OUT/trajectory.txt with ground truth
       lgu-recon weights FILE                which checkpoint layout FILE has, and whether it loads
+      lgu-recon batch MANIFEST --out DIR    many sequences, one process each, resumable (summary.csv)
+      lgu-recon doctor                      versions, devices, and which implementation each op runs
     """
 
 
@@ -150,6 +152,87 @@ def weights_cmd(path):
         click.echo(describe_checkpoint(path))
     except InputError as e:
         _fail(str(e))
+
+
+@main.command("batch")
+@click.argument("manifest", type=click.Path(path_type=Path))
+@click.option("--out", "-o", required=True, type=click.Path(path_type=Path),
+              help="Batch folder: OUT/NAME per sequence, OUT/logs/, OUT/summary.csv.")
+@click.option("--workers", type=int, help="Sequences run at once on the CPU (default 1).")
+@click.option("--gpus", help="GPU ids, one worker each, e.g. 0,1 (an id twice: two workers on it).")
+@click.option("--threads", type=click.IntRange(min=1), help="CPU threads per sequence (default: cores / workers).")
+@click.option("--timeout", type=click.FloatRange(min=0, min_open=True), help="Seconds after which a sequence is killed and failed.")
+@click.option("--force", is_flag=True, help="Redo sequences that finished in an earlier run.")
+@click.option("--ray", "ray_address", metavar="ADDRESS",
+              help="Run each sequence as a Ray task: auto, ray://HOST:10001 or local (needs lgu-recon[ray]).")
+@click.option("--task-cpus", type=click.FloatRange(min=0), help="With --ray: CPUs per sequence (default 1).")
+@click.option("--task-gpus", type=click.FloatRange(min=0), help="With --ray: GPUs per sequence (default 0).")
+@click.option("--task-memory-mb", type=click.FloatRange(min=0), help="With --ray: memory per sequence (MB).")
+@click.option("--pipeline", help="Preset for entries that name none.")
+@click.option("--config", "config_file", type=click.Path(path_type=Path), help="YAML settings under every entry's own.")
+@click.option("--mono", is_flag=True, default=None, help="Ignore depth in every sequence.")
+@click.option("--stride", type=int, help="Use every N-th frame.")
+@click.option("--start", type=int, help="First frame index.")
+@click.option("--end", type=int, help="Stop before this frame index.")
+@click.option("--image-size", help="Working resolution WIDTHxHEIGHT (multiples of 8).")
+@click.option("--matcher", type=click.Choice(["classical", "droid", "lgu"]), help="Correspondence model.")
+@click.option("--weights", type=click.Path(path_type=Path), help="Network checkpoint for --matcher droid|lgu.")
+@click.option("--no-maps", is_flag=True, default=None, help="Trajectory only: no depth, point cloud, mesh or COLMAP model.")
+@click.option("--no-mesh", is_flag=True, default=None, help="Skip the TSDF mesh.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary table on the terminal.")
+def batch_cmd(manifest, out, workers, gpus, threads, timeout, force, ray_address, task_cpus, task_gpus,
+              task_memory_mb, pipeline, config_file, mono, stride, start, end, image_size, matcher,
+              weights, no_maps, no_mesh, quiet):
+    """Run every sequence of MANIFEST (YAML, CSV, or a folder of sequence folders) into OUT/NAME.
+
+    Each sequence runs in its own process; a rerun skips finished sequences and redoes the rest.
+    Exit code 0: all done or skipped; 1: some failed (see OUT/summary.csv); 2: bad manifest.
+    """
+    from .batch import BatchOptions, ManifestError, run_batch, run_flags
+
+    _image_size(image_size)  # a bad WxH is a usage error before any work
+    flags = run_flags(mono=mono, stride=stride, start=start, end=end, image_size=image_size,
+                      matcher=matcher, weights=weights, no_maps=no_maps, no_mesh=no_mesh)
+    opts = BatchOptions(manifest=manifest, out=out, workers=workers, gpus=gpus, threads=threads,
+                        timeout=timeout, force=force, quiet=quiet, pipeline=pipeline,
+                        config=config_file, flags=flags, ray_address=ray_address, task_cpus=task_cpus,
+                        task_gpus=task_gpus, task_memory_mb=task_memory_mb)
+    try:
+        code = run_batch(opts)
+    except ManifestError as e:
+        for line in e.problems:
+            click.echo(f"error: {line}", err=True)
+        sys.exit(EXIT_INPUT)
+    except InputError as e:
+        _fail(str(e))
+    sys.exit(code)
+
+
+@main.command("doctor")
+@click.option("--no-build", is_flag=True, help="Do not build the compiled ops; report only.")
+def doctor_cmd(no_build):
+    """Versions, devices, and which implementation (compiled or torch reference) each op runs."""
+    import importlib
+    import platform
+
+    import torch
+
+    from .ops import _ext
+
+    click.echo(f"lgu-recon {__version__}, Python {platform.python_version()}")
+    click.echo(f"torch {torch.__version__} (CUDA {torch.version.cuda or 'none'})")
+    for name in ("open3d", "pycolmap"):
+        try:
+            mod = importlib.import_module(name)
+            click.echo(f"{name} {getattr(mod, '__version__', '?')}")
+        except Exception as e:  # a broken install is what doctor is for
+            click.echo(f"{name}: not importable ({type(e).__name__}: {e})")
+    devices = ["cpu"] + [f"cuda:{i} ({torch.cuda.get_device_name(i)})"
+                         for i in range(torch.cuda.device_count())]
+    click.echo("devices: " + ", ".join(devices))
+    click.echo(f"compiled ops cache: {_ext.cache_dir()}")
+    for op, impl in _ext.implementations(build=not no_build).items():
+        click.echo(f"  {op:<13} {impl}")
 
 
 if __name__ == "__main__":

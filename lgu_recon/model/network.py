@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
+from ..ops import _ext
 from ..ops import correlation as corr_ops
 from .deformable import level_offsets, offset_decoder, soft_mask
 from .encoders import BasicEncoder, normalize_images
@@ -105,7 +106,7 @@ class DroidNet(nn.Module):
         """Correlation features ``(E, 196, h, w)`` at ``coords (E, h, w, 2)``, and the state to keep."""
         if state.on_the_fly:
             return corr_ops.lookup_on_the_fly(state.fmap1, state.levels, coords), state
-        return corr_ops.lookup(state.levels, coords), state
+        return _ext.lookup(state.levels, coords), state
 
 
 class LGUNet(DroidNet):
@@ -149,7 +150,7 @@ class LGUNet(DroidNet):
             return out, state
         level1 = state.theta_level if state.theta_level is not None else state.levels[1]
         off1 = soft_mask(off1, corr_ops.window_variance(level1, coords, o.theta_radius, 1, o.border))
-        out = corr_ops.lookup(state.levels, coords, offsets=[off0, off1, *rest], border=o.border)
+        out = _ext.lookup(state.levels, coords, offsets=[off0, off1, *rest], border=o.border)
         return out, (replace(state, offsets=(off0, off1)) if o.decay_level1_offsets else state)
 
 

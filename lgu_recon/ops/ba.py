@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from ..geometry import projective, se3
+from . import _ext
 
 Tensor = torch.Tensor
 
@@ -235,8 +236,12 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
     either is non-finite, and scaled by the Huber factor when ``options.huber`` is set.  Only
     ``J_j`` is formed: ``J_i = -J_j Ad(G_ij)`` is applied to the reduced blocks instead.
     ``depth``: also the per-pixel depth pieces.  Edges are processed in chunks that fit in
-    cache, into buffers of ``ws``.
+    cache, into buffers of ``ws``.  The compiled twin (csrc/) runs instead when it is built.
     """
+    if _ext.use("ba_linearize", disps, poses, targets, weights) and (
+            options.huber is None or options.huber >= 0):
+        return _Linearization(*_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
+                                                 ii, jj, options.huber, depth))
     P, h, w = disps.shape
     hw = h * w
     E = len(ii)

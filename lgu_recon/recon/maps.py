@@ -30,7 +30,8 @@ from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
 from lgu_recon.io.ply import write_mesh, write_point_cloud
 from lgu_recon.recon import depth as dense
-from lgu_recon.recon.filter import NEIGHBOURS, consistency_mask, depth_filter
+from lgu_recon.ops import _ext
+from lgu_recon.recon.filter import NEIGHBOURS, consistency_mask
 from lgu_recon.recon.pointcloud import keyframe_points, voxel_downsample
 from lgu_recon.recon.tsdf import (
     TsdfOptions,
@@ -191,7 +192,7 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
 
     t = time.perf_counter()
     offsets = NEIGHBOURS[options.filter_neighbours]
-    counts = depth_filter(kf_w2c, disps, intr, offsets, options.filter_thresh)
+    counts = _ext.depth_filter(kf_w2c, disps, intr, offsets, options.filter_thresh)
     keep = consistency_mask(disps, counts, options.filter_count, options.filter_frac)
     depth = dense.disp_to_depth(disps)
     filtered = torch.where(keep, depth, torch.zeros_like(depth))

@@ -1,0 +1,157 @@
+"""Speed of the compiled (C++ CPU) ops against their torch references
+(``python benchmarks/ops_speed.py``).
+
+Prints a markdown table, best of ``--reps`` wall-clock times after one warm-up call, on the
+problem sizes of the SLAM frontend (1/8 grid of 384x512 = 48x64):
+
+* ``induced_flow``: all 380 directed pairs of 20 keyframes (the motion filter and the graph's
+  proximity edges);
+* ``depth_filter``: 20 keyframes, the symmetric +-3 neighbours;
+* ``corr_lookup``: the 4-level radius-3 window lookup of 8 edges (plain, and deformable with
+  the backward to the volume and offsets);
+* ``ba_linearize``: ``ops.ba._linearize`` of a 20-keyframe window, 90 edges;
+* ``dense_ba``: a whole ``dense_ba(iters=2)`` call on that window, the torch linearisation vs
+  the compiled one (the rest of the step is the same torch code in both rows); the issue's bar
+  is >= 3x here.
+
+The first run builds the extension (about 35 s); timings on a shared machine are only meaningful
+when nothing else runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ba_speed import make_problem  # noqa: E402
+
+from lgu_recon.geometry import projective  # noqa: E402
+from lgu_recon.ops import _ext, ba  # noqa: E402
+from lgu_recon.ops import correlation as C  # noqa: E402
+from lgu_recon.recon import filter as F  # noqa: E402
+
+H, W = 48, 64
+
+
+def best_ms(fn, reps: int) -> float:
+    fn()
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best * 1e3
+
+
+def compiled_linearize(poses, disps, intrinsics, targets, weights, ii, jj, options, depth, ws):
+    """``ba._linearize`` through the extension (what the BA's dispatch calls)."""
+    return ba._Linearization(*_ext.ba_linearize(poses, disps, intrinsics, targets, weights, ii,
+                                                jj, options.huber, depth))
+
+
+def rows(reps: int):
+    g = torch.Generator().manual_seed(0)
+    pb = make_problem(P=20, n_edges=90, near=3, n_long=6, h=H, w=W)
+    poses, disps, intr = pb["poses"], pb["disps"], pb["intrinsics"]
+    out = []
+
+    def pair(name, size, ref_fn, ext_fn):
+        with _ext.reference_only():
+            t_ref = best_ms(ref_fn, reps)
+        t_ext = best_ms(ext_fn, reps)
+        out.append((name, size, t_ref, t_ext))
+
+    # frame distance over all pairs
+    ii, jj = torch.meshgrid(torch.arange(20), torch.arange(20), indexing="ij")
+    keep = ii != jj
+    ii, jj = ii[keep], jj[keep]
+    pair("induced_flow", f"380 edges, {H}x{W}",
+         lambda: projective.induced_flow(poses, disps, intr, ii, jj, beta=0.5),
+         lambda: _ext.induced_flow(poses, disps, intr, ii, jj, beta=0.5))
+
+    # depth filter
+    pair("depth_filter", f"20 keyframes x 6 neighbours, {H}x{W}",
+         lambda: F.depth_filter(poses, disps, intr, F.SYMMETRIC_OFFSETS, 0.02),
+         lambda: _ext.depth_filter(poses, disps, intr, F.SYMMETRIC_OFFSETS, 0.02))
+
+    # correlation lookup: 8 edges, 4 levels, radius 3
+    N = 8
+    f1 = torch.randn(N, 128, H, W, generator=g)
+    f2 = torch.randn(N, 128, H, W, generator=g)
+    pyr = C.volume_pyramid(C.all_pairs_volume(f1, f2))
+    coords = projective.coords_grid(H, W)[None].repeat(N, 1, 1, 1)
+    coords = coords + 2 * torch.randn(coords.shape, generator=g)
+    pair("corr_lookup (forward)", f"{N} edges, 4 levels, r=3, {H}x{W}",
+         lambda: C.lookup(pyr, coords, 3),
+         lambda: _ext.lookup(pyr, coords, 3))
+    offs = [torch.randn(N, H, W, 7, 7, 2, generator=g) for _ in range(4)]
+
+    def fwd_bwd(fn):
+        def run():
+            vols = [v.detach().requires_grad_() for v in pyr]
+            o = [t.detach().requires_grad_() for t in offs]
+            fn(vols, coords, 3, o).sum().backward()
+        return run
+
+    pair("corr_lookup (deformable, fwd+bwd)", f"{N} edges, 4 levels, r=3, {H}x{W}",
+         fwd_bwd(C.lookup), fwd_bwd(_ext.lookup))
+    del pyr
+
+    # BA: the linearisation alone, in the planar layout dense_ba hands it
+    E = len(pb["ii"])
+    tg = pb["targets"].reshape(E, H * W, 2).transpose(1, 2).contiguous()
+    wt = pb["weights"].reshape(E, H * W, 2).transpose(1, 2).contiguous()
+    k = intr.reshape(1, 4)
+    opts = ba.BAOptions()
+    ws = ba._Workspace(disps.dtype, disps.device)
+    pair("ba_linearize", f"20 keyframes, {E} edges, {H}x{W}",
+         lambda: ba._linearize(poses, disps, k, tg, wt, pb["ii"], pb["jj"], opts, True, ws),
+         lambda: compiled_linearize(poses, disps, k, tg, wt, pb["ii"], pb["jj"], opts, True, ws))
+
+    # the whole BA call
+    ref_lin = ba._linearize
+
+    def dense(lin):
+        def run():
+            ba._linearize = lin
+            try:
+                ba.dense_ba(**pb, options=opts)
+            finally:
+                ba._linearize = ref_lin
+        return run
+
+    pair("dense_ba(iters=2)", f"20 keyframes, {E} edges, {H}x{W}",
+         dense(ref_lin), dense(compiled_linearize))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--threads", type=int, help="torch (and extension) threads; default torch's")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    t = time.perf_counter()
+    try:
+        _ext.module("cpu")
+    except _ext.ExtensionUnavailable as e:
+        print(f"the C++ ops are not available: {e}", file=sys.stderr)
+        return 1
+    build = time.perf_counter() - t
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; extension ready in "
+          f"{build:.1f} s\n")
+    print("| op | size | torch reference (ms) | C++ (ms) | speed-up |")
+    print("|---|---|---:|---:|---:|")
+    for name, size, t_ref, t_ext in rows(args.reps):
+        print(f"| {name} | {size} | {t_ref:.1f} | {t_ext:.1f} | {t_ref / t_ext:.1f}x |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

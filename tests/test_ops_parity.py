@@ -1,0 +1,301 @@
+"""The compiled (C++ CPU) ops against their torch references on fresh random inputs.
+
+Each op runs with its outputs poisoned: under ``torch.use_deterministic_algorithms(True)`` every
+tensor the extension allocates with ``at::empty`` starts filled with NaN, so an element the
+kernel forgets to write fails the comparison.  The error measure is the largest absolute
+difference over the largest absolute reference value of each output tensor, under 1e-5 in
+float32 (1e-10 in float64).  Skips, with the reason, where the extension cannot be built here.
+
+The first test in a process builds the extension (about 35 s on 2 cores; later processes load
+it from the cache in ``~/.cache/lgu_recon`` in well under a second).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+
+import pytest
+import torch
+
+from lgu_recon.geometry import projective, se3
+from lgu_recon.ops import _ext, ba
+from lgu_recon.ops import correlation as C
+from lgu_recon.recon import filter as F
+
+TOL = {torch.float32: 1e-5, torch.float64: 1e-10}
+
+
+@pytest.fixture(scope="module")
+def ext():
+    t0 = time.perf_counter()
+    try:
+        mod = _ext.module("cpu")
+    except _ext.ExtensionUnavailable as e:
+        pytest.skip(f"C++ extension not available here: {e}")
+    print(f"\nC++ ops ready in {time.perf_counter() - t0:.1f} s (cache {_ext.cache_dir()})")
+    return mod
+
+
+@contextlib.contextmanager
+def poisoned():
+    """Fresh ``at::empty`` outputs are NaN-filled (int ones max-filled) inside this block."""
+    prev = torch.are_deterministic_algorithms_enabled()
+    import torch.utils.deterministic as det
+
+    prev_fill = det.fill_uninitialized_memory
+    torch.use_deterministic_algorithms(True)
+    det.fill_uninitialized_memory = True
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(prev)
+        det.fill_uninitialized_memory = prev_fill
+
+
+def rel_err(out: torch.Tensor, ref: torch.Tensor) -> float:
+    assert out.shape == ref.shape and out.dtype == ref.dtype, (out.shape, ref.shape, out.dtype)
+    if ref.numel() == 0:
+        return 0.0
+    assert torch.isfinite(out).all() == torch.isfinite(ref).all(), "finite pattern differs"
+    o, r = out.double(), ref.double()
+    scale = r.abs().max().item()
+    return (o - r).abs().max().item() / (scale if scale > 0 else 1.0)
+
+
+def test_poisoning_fills_new_outputs_with_nan():
+    with poisoned():
+        assert torch.isnan(torch.empty(3)).all()
+
+
+def test_reference_only_and_disable_switch(ext, monkeypatch):
+    x = torch.zeros(1, 4, 4)
+    assert _ext.use("induced_flow", x)
+    with _ext.reference_only():
+        assert not _ext.use("induced_flow", x)
+    monkeypatch.setenv("LGU_RECON_EXT", "0")
+    assert not _ext.use("induced_flow", x)
+    assert all(v.startswith("cpu: reference") for v in _ext.implementations().values())
+    monkeypatch.delenv("LGU_RECON_EXT")
+    assert not _ext.use("induced_flow", x.half())  # no half kernels: reference
+    imp = _ext.implementations(build=False)
+    assert set(imp) == set(_ext.OPS) and all("cpu: C++ extension" in v for v in imp.values())
+
+
+# -- geometry --------------------------------------------------------------------------------
+
+def random_scene(P: int, h: int, w: int, dtype, seed: int, step: float = 0.08):
+    """Poses moving forward and sideways with small rotations, inverse depths in [0.1, 1]."""
+    g = torch.Generator().manual_seed(seed)
+    f64 = torch.float64
+    xi = torch.zeros(P, 6, dtype=f64)
+    xi[:, 0] = step * torch.randn(P, generator=g, dtype=f64).cumsum(0)
+    xi[:, 2] = -step * torch.arange(P, dtype=f64)
+    xi[:, 3:] = 0.02 * torch.randn(P, 3, generator=g, dtype=f64)
+    poses = se3.exp(xi)
+    disps = 0.1 + 0.9 * torch.rand(P, h, w, generator=g, dtype=f64)
+    intr = torch.tensor([0.9 * w, 0.9 * w, (w - 1) / 2, (h - 1) / 2], dtype=f64)
+    return poses.to(dtype), disps.to(dtype), intr.to(dtype), g
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_induced_flow(ext, dtype):
+    poses, disps, intr, g = random_scene(7, 24, 32, dtype, seed=1)
+    ii = torch.randint(0, 7, (30,), generator=g)
+    jj = (ii + torch.randint(1, 7, (30,), generator=g)) % 7  # no ii == jj
+    # a far jump: most points behind the camera, so the edge gets 1000
+    poses[6] = se3.compose(se3.exp(torch.tensor([0, 0, 3.0, 0, 3.0, 0], dtype=dtype)), poses[6])
+    ii[0], jj[0] = 0, 6
+    ref = projective.induced_flow(poses, disps, intr, ii, jj, beta=0.7)
+    with poisoned():
+        out = _ext.induced_flow(poses, disps, intr, ii, jj, beta=0.7)
+    ok = ref < 1000
+    assert not ok[0] and ok.sum() >= 15
+    assert (out[~ok] == 1000).all()
+    assert rel_err(out[ok], ref[ok]) < TOL[dtype]  # not dominated by the 1000s
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("offsets", [F.SYMMETRIC_OFFSETS, F.DROID_OFFSETS])
+def test_depth_filter(ext, dtype, offsets):
+    """Views of one noisy wall: counts spread over 0..6; a flipped count would need a decision
+    within rounding of its threshold, so at most a handful of pixels in 10^4 may differ."""
+    K, H, W = 9, 20, 28
+    g = torch.Generator().manual_seed(2)
+    f64 = torch.float64
+    c2w = se3.identity((K,), dtype=f64)
+    c2w[:, 0] = 0.03 * torch.arange(K, dtype=f64)
+    w2c = se3.inv(c2w)
+    disps = 0.5 * (1 + 0.02 * torch.randn(K, H, W, generator=g, dtype=f64))
+    disps[:, :3, :4] = 0.0  # missing depth
+    intr = torch.tensor([25.0, 25.0, (W - 1) / 2, (H - 1) / 2], dtype=f64)
+    w2c, disps, intr = w2c.to(dtype), disps.to(dtype), intr.to(dtype)
+    ref = F.depth_filter(w2c, disps, intr, offsets, thresh=0.02)
+    with poisoned():
+        out = _ext.depth_filter(w2c, disps, intr, offsets, thresh=0.02)
+    assert out.dtype == ref.dtype == torch.int32 and out.shape == ref.shape
+    hist = torch.bincount(ref.flatten(), minlength=7)
+    assert (hist[1:6] > 0).all(), hist  # a non-trivial mix of counts
+    differ = int((out != ref).sum())
+    assert differ <= max(1, ref.numel() // 10_000), differ
+    assert (out - ref).abs().max() <= 1
+
+
+# -- correlation ------------------------------------------------------------------------------
+
+def corr_inputs(dtype, seed, with_offsets, N=2, h=5, w=6, H=9, W=11, radius=2):
+    g = torch.Generator().manual_seed(seed)
+    vol = torch.randn(N, h, w, H, W, generator=g, dtype=dtype)
+    # points across and beyond the borders, plus non-finite ones
+    coords = torch.empty(N, h, w, 2, dtype=dtype)
+    coords[..., 0] = torch.rand(N, h, w, generator=g, dtype=dtype) * (W + 6) - 3
+    coords[..., 1] = torch.rand(N, h, w, generator=g, dtype=dtype) * (H + 6) - 3
+    coords[0, 0, 0, 0] = math.nan
+    coords[0, 0, 1, 1] = math.inf
+    R = 2 * radius + 1
+    off = 1.5 * torch.randn(N, h, w, R, R, 2, generator=g, dtype=dtype) if with_offsets else None
+    return vol, coords, off
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("border", ["corner", "top_left"])
+@pytest.mark.parametrize("with_offsets", [False, True])
+@pytest.mark.parametrize("level", [0, 1])
+def test_corr_lookup_forward_backward(ext, dtype, border, with_offsets, level):
+    radius = 2
+    vol, coords, off = corr_inputs(dtype, seed=3 + level, with_offsets=with_offsets, radius=radius)
+    coords = coords * 2 ** level  # level-0 pixels that land on this level's grid
+    coords[0, 0, 0, 0] = math.nan
+    g = torch.Generator().manual_seed(9)
+    grad_out = torch.randn(*coords.shape[:3], (2 * radius + 1) ** 2, generator=g, dtype=dtype)
+
+    def run(fn):
+        v = vol.clone().requires_grad_()
+        c = coords.clone().requires_grad_()
+        o = off.clone().requires_grad_() if off is not None else None
+        out = fn(v, c, o)
+        out.backward(grad_out)
+        return [out.detach(), v.grad, c.grad] + ([o.grad] if o is not None else [])
+
+    ref = run(lambda v, c, o: C.sample_volume(v, C.sample_points(c, radius, level, o), border))
+    with poisoned():
+        got = run(lambda v, c, o: _ext.sample_window(v, c, radius, level, o, border))
+    names = ["forward", "grad volume", "grad coords", "grad offsets"]
+    for name, a, b in zip(names, got, ref):
+        assert rel_err(a, b) < TOL[dtype], name
+    assert ref[0].abs().sum() > 0 and ref[1].abs().sum() > 0
+
+
+def test_corr_lookup_pyramid_matches_reference_lookup(ext):
+    torch.manual_seed(4)
+    f1, f2 = torch.randn(3, 16, 6, 8), torch.randn(3, 16, 6, 8)
+    pyr = C.volume_pyramid(C.all_pairs_volume(f1, f2), levels=3)
+    coords = projective.coords_grid(6, 8)[None].repeat(3, 1, 1, 1) + torch.randn(3, 6, 8, 2)
+    offs = [None, torch.randn(3, 6, 8, 7, 7, 2), None]
+    ref = C.lookup(pyr, coords, 3, offs)
+    with poisoned():
+        out = _ext.lookup(pyr, coords, 3, offs)
+    assert out.shape == ref.shape == (3, 3 * 49, 6, 8)
+    assert rel_err(out, ref) < 1e-5
+
+
+def test_corr_lookup_only_needed_grads(ext):
+    vol, coords, off = corr_inputs(torch.float32, seed=5, with_offsets=True)
+    v = vol.clone().requires_grad_()
+    out = _ext.sample_window(v, coords, 2, 0, off)  # only the volume needs a gradient
+    out.sum().backward()
+    ref_v = vol.clone().requires_grad_()
+    C.sample_volume(ref_v, C.sample_points(coords, 2, 0, off)).sum().backward()
+    assert rel_err(v.grad, ref_v.grad) < 1e-5
+
+
+# -- dense BA -------------------------------------------------------------------------------
+
+def ba_inputs(dtype, seed, per_edge_intr=False, P=6, h=12, w=20):
+    """The planar inputs of ``ba._linearize``: noisy reprojections as targets, random weights,
+    a few non-finite targets and weights, one edge partly behind the camera."""
+    poses, disps, intr, g = random_scene(P, h, w, torch.float64, seed, step=0.15)
+    ii, jj = torch.meshgrid(torch.arange(P), torch.arange(P), indexing="ij")
+    keep = (ii != jj) & ((ii - jj).abs() <= 3)
+    ii, jj = ii[keep], jj[keep]
+    E = len(ii)
+    targets = projective.projective_transform(poses, disps, intr, ii, jj).coords
+    targets = targets + 0.5 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
+    weights = torch.rand(targets.shape, generator=g, dtype=torch.float64)
+    targets[0, 0, 0, 0] = math.nan
+    weights[1, 2, 3, 1] = math.inf
+    noisy = se3.retr(0.02 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
+    disps = disps * (1 + 0.1 * torch.randn(disps.shape, generator=g, dtype=torch.float64))
+    disps[2, :2] = -2.0  # points behind the camera: invalid
+    planar = lambda t: t.reshape(E, h * w, 2).transpose(1, 2).contiguous().to(dtype)  # noqa: E731
+    intr = intr[None]
+    if per_edge_intr:
+        intr = intr * (1 + 0.05 * torch.rand(E, 1, generator=g, dtype=torch.float64))
+    return (noisy.to(dtype), disps.to(dtype), intr.to(dtype), planar(targets), planar(weights),
+            ii, jj)
+
+
+def reference_linearize(args, huber, depth):
+    poses, disps, intr, targets, weights, ii, jj = args
+    with _ext.reference_only():
+        return ba._linearize(poses, disps, intr, targets.clone(), weights.clone(), ii, jj,
+                             ba.BAOptions(huber=huber), depth, ba._Workspace(disps.dtype, disps.device))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("huber", [None, 1.0, 0.0])
+@pytest.mark.parametrize("depth", [True, False])
+def test_ba_linearize(ext, dtype, huber, depth):
+    args = ba_inputs(dtype, seed=6, per_edge_intr=huber == 1.0)
+    ref = reference_linearize(args, huber, depth)
+    with poisoned():
+        Ad, Hjj, gj, Eij, Cz, bz = _ext.ba_linearize(*args, huber=huber, depth=depth)
+    assert rel_err(Ad, ref.Ad) < 1e-12
+    for name, a, b in (("Hjj", Hjj, ref.Hjj), ("gj", gj, ref.gj)):
+        assert a.dtype == torch.float64
+        assert rel_err(a, b) < TOL[dtype], name
+    if depth:
+        for name, a, b in (("Eij", Eij, ref.Eij), ("Cz", Cz, ref.Cz), ("bz", bz, ref.bz)):
+            assert rel_err(a, b) < TOL[dtype], name
+    else:
+        assert Eij is None and Cz is None and bz is None
+
+
+def test_ba_linearize_negative_weights(ext):
+    """Negative confidences take the reference's explicit-W branch; same function."""
+    args = list(ba_inputs(torch.float32, seed=7))
+    args[4] = args[4] - 0.2
+    ref = reference_linearize(args, None, True)
+    with poisoned():
+        _, Hjj, gj, Eij, Cz, bz = _ext.ba_linearize(*args, huber=None, depth=True)
+    for a, b in ((Hjj, ref.Hjj), (gj, ref.gj), (Eij, ref.Eij), (Cz, ref.Cz), (bz, ref.bz)):
+        assert rel_err(a, b) < 1e-5
+
+
+def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
+    """``dense_ba`` with the compiled linearisation in place of the torch one gives the same
+    poses and depths (the drop-in the BA's dispatch relies on)."""
+    P, h, w = 8, 12, 20
+    poses, disps, intr, g = random_scene(P, h, w, torch.float64, seed=8, step=0.15)
+    ii, jj = torch.meshgrid(torch.arange(P), torch.arange(P), indexing="ij")
+    keep = (ii != jj) & ((ii - jj).abs() <= 2)
+    ii, jj = ii[keep], jj[keep]
+    targets = projective.projective_transform(poses, disps, intr, ii, jj).coords
+    targets = targets + 0.3 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
+    weights = torch.rand(targets.shape, generator=g, dtype=torch.float64)
+    noisy = se3.retr(0.01 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
+    f32 = lambda t: t.to(torch.float32)  # noqa: E731
+    pb = dict(poses=f32(noisy), disps=f32(disps * 1.05), intrinsics=f32(intr), targets=f32(targets),
+              weights=f32(weights), eta=1e-3, ii=ii, jj=jj, t0=1, t1=P)
+    with _ext.reference_only():
+        p_ref, d_ref = ba.dense_ba(**pb)
+
+    def compiled(poses, disps, intrinsics, targets, weights, ii, jj, options, depth, ws):
+        return ba._Linearization(*_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
+                                                    ii, jj, options.huber, depth))
+
+    monkeypatch.setattr(ba, "_linearize", compiled)
+    with poisoned():
+        p, d = ba.dense_ba(**pb)
+    assert rel_err(p, p_ref) < 1e-5 and rel_err(d, d_ref) < 1e-5
