@@ -269,19 +269,26 @@ def plan(
     preset = preset_for(dataset)
     modes = [m for m in args.lgu_modes if m == "mono" or has_depth(dataset)] or ["mono"]
     for matcher in () if args.skip_lgu else matchers:
+        if matcher != "classical" and args.weights is None:
+            print(f"[{dataset.name}] lgu-recon {matcher}: skipped (needs --weights FILE)")
+            continue
         for mode in modes:
-            tag = f"lgu-recon {matcher} {mode}"
-            out = base / tag.replace(" ", "_")
-            cmd = [sys.executable, "-m", "lgu_recon.cli", "run", str(dataset), "--out", str(out),
-                   "--matcher", matcher, "--quiet", "--overwrite", *select]
-            if preset:
-                cmd += ["--pipeline", preset]
-            if mode == "mono" and has_depth(dataset):
-                cmd.append("--mono")
-            run = Run(tag, cmd, out, "lgu")
-            if preset:
-                run.notes.append(f"preset {preset}")
-            runs.append(run)
+            # the full run (maps and exports), and the trajectory only, which is what SfM delivers
+            for suffix, extra in (("", []), (", trajectory only", ["--no-maps"])):
+                tag = f"lgu-recon {matcher} {mode}{suffix}"
+                out = base / tag.replace(" ", "_").replace(",", "")
+                cmd = [sys.executable, "-m", "lgu_recon.cli", "run", str(dataset), "--out", str(out),
+                       "--matcher", matcher, "--quiet", "--overwrite", *select, *extra]
+                if matcher != "classical":
+                    cmd += ["--weights", str(args.weights)]
+                if preset:
+                    cmd += ["--pipeline", preset]
+                if mode == "mono" and has_depth(dataset):
+                    cmd.append("--mono")
+                run = Run(tag, cmd, out, "lgu")
+                if preset:
+                    run.notes.append(f"preset {preset}")
+                runs.append(run)
     if not args.skip_colmap:
         for mapper in args.colmap_mappers:
             out = base / f"colmap_{mapper}"
@@ -362,6 +369,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                     help="markdown file for the tables (default: benchmarks/results.md)")
     ap.add_argument("--skip-colmap", action="store_true", help="only run lgu-recon")
     ap.add_argument("--skip-lgu", action="store_true", help="only run COLMAP")
+    ap.add_argument("--weights", type=Path, help="checkpoint for the droid / lgu matchers "
+                    "(without it they are skipped)")
     ap.add_argument("--colmap-mappers", default="incremental,global",
                     help="comma-separated COLMAP mappers to run (incremental, global)")
     ap.add_argument("--lgu-modes", default="rgbd,mono",
