@@ -231,20 +231,9 @@ std::vector<at::Tensor> corr_lookup_backward(const at::Tensor& volume, const at:
             lgu::window_point<T>(cp[2 * s], cp[2 * s + 1], scale, int(i), int(j), int(a.r),
                                  op ? op + (s * KK + kk) * 2 : nullptr, px, py);
             lgu::bilinear_corners<T>(px, py, int(a.H), int(a.W), a.top_left, c);
-            if (gslice) {
-              for (int q = 0; q < 4; ++q) {
-                if (c.w[q] != T(0)) gslice[c.idx[q]] += g * c.w[q];
-              }
-            }
+            T dx, dy;
+            lgu::bilinear_backward<T>(slice, gslice, c, g, need_points, dx, dy);
             if (need_points) {
-              T dx = T(0), dy = T(0);
-              for (int q = 0; q < 4; ++q) {
-                const T val = slice[c.idx[q]];
-                dx += val * c.wx[q];
-                dy += val * c.wy[q];
-              }
-              dx = g * dx;
-              dy = g * dy;
               sx += dx;
               sy += dy;
               if (gop) {

@@ -106,20 +106,9 @@ __global__ void corr_backward_kernel(const T* __restrict__ volume, const T* __re
     window_point<T>(coords[2 * s], coords[2 * s + 1], scale, i, j, r,
                     offsets ? offsets + 2 * (s * KK + kk) : nullptr, px, py);
     bilinear_corners<T>(px, py, H, W, top_left, c);
-    if (gslice) {
-      for (int q = 0; q < 4; ++q) {
-        if (c.w[q] != T(0)) gslice[c.idx[q]] += g * c.w[q];
-      }
-    }
+    T dx, dy;
+    bilinear_backward<T>(slice, gslice, c, g, need_points, dx, dy);
     if (need_points) {
-      T dx = T(0), dy = T(0);
-      for (int q = 0; q < 4; ++q) {
-        const T val = slice[c.idx[q]];
-        dx += val * c.wx[q];
-        dy += val * c.wy[q];
-      }
-      dx = g * dx;
-      dy = g * dy;
       sx += dx;
       sy += dy;
       if (goff) {

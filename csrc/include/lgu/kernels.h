@@ -159,6 +159,29 @@ LGU_HD void bilinear_corners(T px, T py, int H, int W, bool top_left, Corners<T>
   }
 }
 
+// Backward of one bilinear sample with upstream gradient g: adds g * w into gslice (when given)
+// and, with need_point, sets (dx, dy) to g times the sample's derivative in x and y.
+template <typename T>
+LGU_HD void bilinear_backward(const T* slice, T* gslice, const Corners<T>& c, T g,
+                              bool need_point, T& dx, T& dy) {
+  if (gslice) {
+    for (int q = 0; q < 4; ++q) {
+      if (c.w[q] != T(0)) gslice[c.idx[q]] += g * c.w[q];
+    }
+  }
+  dx = T(0);
+  dy = T(0);
+  if (need_point) {
+    for (int q = 0; q < 4; ++q) {
+      const T val = slice[c.idx[q]];
+      dx += val * c.wx[q];
+      dy += val * c.wy[q];
+    }
+    dx = g * dx;
+    dy = g * dy;
+  }
+}
+
 // Sample point k = i * R + j of the window of radius r around coords / scale
 // (correlation.sample_points): (c / scale + (i - r), ...) + offset * keep, keep = 0 at the centre.
 // off: the (dx, dy) of this window point, or null.
