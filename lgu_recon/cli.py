@@ -51,6 +51,7 @@ def main() -> None:
       lgu-recon weights FILE                which checkpoint layout FILE has, and whether it loads
       lgu-recon batch MANIFEST --out DIR    many sequences, one process each, resumable (summary.csv)
       lgu-recon doctor                      versions, devices, and which implementation each op runs
+      lgu-recon train --data DIR --out CKPT train the LGU modules (from droid.pth) on posed RGB-D clips
     """
 
 
@@ -206,6 +207,39 @@ def batch_cmd(manifest, out, workers, gpus, threads, timeout, force, ray_address
     except InputError as e:
         _fail(str(e))
     sys.exit(code)
+
+
+@main.command("train")
+@click.option("--data", required=True, help="TartanAir root, TUM-style RGB-D folder(s) with groundtruth.txt "
+              "and calib.txt, or 'synthetic' (the rendered room).")
+@click.option("--out", "-o", required=True, type=click.Path(path_type=Path),
+              help="Checkpoint folder: <variant>_<step>.pth, state.pt, log.csv, loss.png.")
+@click.option("--init", type=click.Path(path_type=Path), help="Start from droid.pth or an LGU checkpoint.")
+@click.option("--config", "config_file", type=click.Path(path_type=Path), help="YAML overriding the training defaults.")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its state.pt.")
+@click.option("--steps", type=click.IntRange(min=1), help="Optimiser steps (default 250000).")
+@click.option("--batch", type=click.IntRange(min=1), help="Clips per step (default 2).")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Peak learning rate (default 1.3e-4).")
+@click.option("--trainable", type=click.Choice(["lgu", "all"]), help="Train the LGU modules only (default) or all.")
+@click.option("--variant", type=click.Choice(["lgu", "droid"]), help="Network to train (default lgu).")
+@click.option("--no-amp", is_flag=True, default=None, help="No fp16 autocast on CUDA.")
+@click.option("--checkpoint-every", type=click.IntRange(min=1), help="Steps between checkpoints (default 1000).")
+@click.option("--workers", type=click.IntRange(min=0), help="Data loader processes (default 2).")
+@click.option("--device", help="torch device (default: cuda if available, else cpu).")
+@click.option("--quiet", "-q", is_flag=True, help="No progress bar.")
+def train_cmd(data, out, init, config_file, resume, steps, batch, lr, trainable, variant, no_amp,
+              checkpoint_every, workers, device, quiet):
+    """Train LGU-SLAM's modules (or all of DROID/LGU) with the paper's losses; see lgu_recon/train."""
+    from .train.trainer import load_train_config, train
+
+    try:
+        cfg = load_train_config(config_file, steps=steps, batch=batch, lr=lr, trainable=trainable,
+                                variant=variant, amp=None if no_amp is None else not no_amp,
+                                checkpoint_every=checkpoint_every, workers=workers, device=device)
+        last = train(cfg, data, out, init=init, resume=resume, progress=not quiet)
+    except InputError as e:
+        _fail(str(e))
+    click.echo(f"wrote {last}")
 
 
 @main.command("doctor")

@@ -156,3 +156,15 @@ def test_jacobians_match_composite_form(gen):
         for got, want in ((r.Jj, Jj), (r.Ji, Ji), (r.Jz, Jz)):
             assert got.shape == want.shape
             assert torch.allclose(got, want, atol=1e-9, rtol=1e-9)
+
+
+def test_autograd_path_matches_planar_path(gen):
+    poses, disps, intr = _scene(gen)
+    ii, jj = torch.tensor([0, 1, 2, 0]), torch.tensor([1, 2, 0, 2])
+    fast = projective.projective_transform(poses, disps, intr, ii, jj)
+    d = disps.clone().requires_grad_(True)
+    slow = projective.projective_transform(poses, d, intr, ii, jj)
+    assert torch.allclose(slow.coords, fast.coords, atol=1e-12)
+    assert torch.equal(slow.valid, fast.valid)
+    slow.coords.sum().backward()
+    assert d.grad is not None and float(d.grad.abs().sum()) > 0

@@ -180,6 +180,14 @@ def _jacobians_planar(pl: _Planar, Jj: Tensor, Jz: Tensor) -> None:
     torch.addcmul(fya * t[:, 1], fyYa, t[:, 2], value=-1, out=Jz[:, 1])
 
 
+def transform_points(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
+                     jj: Tensor) -> tuple[Tensor, Tensor]:
+    """``G_ij (E, 7)`` and the homogeneous points ``(E, h, w, 4)`` of frames ``ii`` in frames
+    ``jj``, from out-of-place ops only (differentiable; the slower twin of the planar path)."""
+    Gij = se3.compose(poses[jj], se3.inv(poses[ii]))
+    return Gij, se3.act4(Gij[:, None, None], iproj(disps[ii], intrinsics))
+
+
 def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
                          jj: Tensor, *, jacobian: bool = False) -> Reprojection:
     """Reproject the pixels of frames ``ii`` into frames ``jj``.
@@ -194,6 +202,9 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
     E = len(ii)
     h, w = disps.shape[-2:]
     dtype, dev = disps.dtype, disps.device
+    if not jacobian and torch.is_grad_enabled() and (poses.requires_grad or disps.requires_grad):
+        X1 = transform_points(poses, disps, intrinsics, ii, jj)[1]  # the planar path has out= ops
+        return Reprojection(proj(X1, intrinsics), (X1[..., 2] > MIN_DEPTH).to(dtype))
     Gij = se3.compose(poses[jj], se3.inv(poses[ii]))  # (E, 7)
     rays = _rays(intrinsics, h, w, dtype=dtype, device=dev)
     pl = _reproject_planar(Gij, se3.quat_to_matrix(Gij[:, 3:]), disps[ii].reshape(E, h * w),

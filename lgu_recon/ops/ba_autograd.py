@@ -53,8 +53,7 @@ def _step(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1,
           options: BAOptions) -> tuple[Tensor, Tensor]:
     P, h, w = disps.shape
     E, hw, F = len(ii), h * w, max(t1 - t0, 0)
-    Gij = se3.compose(poses[jj], se3.inv(poses[ii]))  # (E, 7)
-    X1 = se3.act4(Gij[:, None, None], projective.iproj(disps[ii], intrinsics))  # (E, h, w, 4)
+    Gij, X1 = projective.transform_points(poses, disps, intrinsics, ii, jj)  # (E, 7), (E, h, w, 4)
     coords = projective.proj(X1, intrinsics)
     valid = (X1[..., 2] > projective.MIN_DEPTH).to(disps.dtype)
     Jp = projective.proj_jacobian(X1, intrinsics)  # (E, h, w, 2, 4)

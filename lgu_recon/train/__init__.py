@@ -1,0 +1,1 @@
+"""Training the LGU-SLAM (or DROID-SLAM) network: data, the unrolled update loop, losses, trainer."""

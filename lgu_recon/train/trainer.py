@@ -1,0 +1,297 @@
+"""The trainer behind ``lgu-recon train``: fine-tunes LGU-SLAM (or DROID-SLAM) on posed RGB-D clips.
+
+Upstream's LGU recipe by default (TartanAir, batch 2, clips of 4 frames, 8 iterations, Adam
+1.3e-4 with weight decay 1e-5, one-cycle schedule, gradient norm clipped at 2.5, loss weights
+10 / 0.05 / 0.01 / 0.08), starting from ``droid.pth`` with only the LGU modules trainable.
+
+The output folder holds ``lgu_<step>.pth`` checkpoints (plain state dicts in the checkpoint
+layout of the network, loadable with ``--matcher lgu --weights FILE``), ``state.pt`` (model,
+optimiser, schedule and step, for ``--resume``), ``log.csv`` (one row per step) and
+``loss.png``.  Every file is written to a temporary name first and renamed.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from ..config import merge, read_yaml
+from ..errors import InputError
+from ..model.checkpoints import LGU_ONLY, load_checkpoint, network_from_state_dict
+from ..model.network import DroidNet, build_network
+from ..model.options import NetworkOptions
+from ..ops.ba import BAOptions
+from .data import AugmentOptions, Clip, ClipStream, StreamOptions, open_source
+from .losses import LossWeights, Truth, training_loss
+from .unroll import GraphOptions, frame_graph, grid_disparity, grid_intrinsics, initial_estimate, unroll
+
+Trainable = Literal["lgu", "all"]
+LOG_COLUMNS = ["step", "loss", "pose", "flow", "residual", "self", "epe", "1px", "rot_deg",
+               "trans", "lr", "seconds"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every training setting; ``lgu-recon train --config FILE`` overrides any of them."""
+
+    variant: Literal["lgu", "droid"] = "lgu"
+    trainable: Trainable = "lgu"
+    """``lgu``: only GA, ofsMap, ofs_residual and the KAN gate biases learn (the rest stays at
+    the --init weights); ``all``: every parameter."""
+    steps: int = 250_000
+    batch: int = 2
+    """Clips per optimiser step (gradients are accumulated clip by clip)."""
+    lr: float = 1.3e-4
+    weight_decay: float = 1e-5
+    pct_start: float = 0.01
+    clip_grad: float = 2.5
+    amp: bool = True
+    """fp16 autocast for the network on CUDA (BA and losses stay float32); ignored on the CPU."""
+    iters: int = 8
+    fixed: int = 2
+    restart_prob: float = 0.2
+    """After each forward, continue from the detached estimate with this probability."""
+    checkpoint_every: int = 1000
+    workers: int = 2
+    seed: int = 0
+    device: str = "auto"
+    data_kind: Literal["auto", "synthetic", "tartanair", "tum"] = "auto"
+    synthetic_seeds: int = 8
+    """Number of synthetic scenes to train on (seeds 0..n-1; held-out clips use others)."""
+    losses: LossWeights = field(default_factory=LossWeights)
+    graph: GraphOptions = field(default_factory=GraphOptions)
+    stream: StreamOptions = field(default_factory=StreamOptions)
+    ba: BAOptions = field(default_factory=BAOptions)
+
+    def __post_init__(self):
+        if self.variant not in ("lgu", "droid") or self.trainable not in ("lgu", "all"):
+            raise InputError("train: variant must be lgu or droid, trainable lgu or all")
+        if self.variant == "droid" and self.trainable == "lgu":
+            raise InputError("train: a DROID network has no LGU modules; use trainable: all")
+        if min(self.steps, self.batch, self.iters, self.checkpoint_every) < 1:
+            raise InputError("train: steps, batch, iters and checkpoint_every must be >= 1")
+        if self.fixed < 1 or self.fixed >= self.stream.n_frames:
+            raise InputError("train: fixed must be >= 1 and below the clip length (stream.n_frames)")
+
+
+def load_train_config(path: Path | None = None, **overrides) -> TrainConfig:
+    """Defaults, then the YAML file ``path``, then ``overrides`` (None values are skipped)."""
+    cfg = TrainConfig()
+    if path is not None:
+        data = read_yaml(Path(path))
+        try:
+            cfg = merge(cfg, data, str(path))
+        except (TypeError, ValueError) as e:
+            raise InputError(f"{path}: {e}") from None
+    updates = {k: v for k, v in overrides.items() if v is not None}
+    return dataclasses.replace(cfg, **updates)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise InputError(f"unknown device {name!r}; use cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InputError(f"device {name}: CUDA is not available on this machine; use --device cpu")
+    return dev
+
+
+def build_model(cfg: TrainConfig, init: Path | None) -> DroidNet:
+    """The network to train: from ``init`` (droid.pth or an LGU checkpoint) or fresh.
+
+    From droid.pth the LGU modules take the values that make the network compute DROID's
+    output, except the Gaussian mean decoder: inference parks the mean far off the grid (an
+    identity mask), which the self-supervised loss could never pull back, so training starts it
+    at LGU's own initialisation (zero residual: the mean on the source pixel).
+    """
+    options = NetworkOptions(variant=cfg.variant)
+    if init is None:
+        return build_network(options)
+    sd = load_checkpoint(init)
+    net = network_from_state_dict(sd, options, source=str(init))
+    if cfg.variant == "lgu" and not any(k.replace("module.", "").startswith(LGU_ONLY) for k in sd):
+        with torch.no_grad():
+            net.GA.meanMap.weight.zero_()
+            net.GA.meanMap.bias.zero_()
+    return net
+
+
+def set_trainable(net: DroidNet, trainable: Trainable) -> list[torch.nn.Parameter]:
+    """Mark the parameters that learn; returns them."""
+    params = []
+    for name, p in net.named_parameters():
+        p.requires_grad_(trainable == "all" or name.startswith(LGU_ONLY))
+        if p.requires_grad:
+            params.append(p)
+    return params
+
+
+def clip_forward(net: DroidNet, clip: Clip, cfg: TrainConfig, rng: np.random.Generator,
+                 amp: bool, use_flow_graph: bool | None = None):
+    """One clip: graph, unroll, loss -> yields ``(loss, metrics)`` per restart."""
+    truth = Truth(clip.poses, clip.disps, clip.intrinsics)
+    if use_flow_graph is None:
+        use_flow_graph = bool(rng.random() < cfg.graph.flow_prob)
+    ii, jj = frame_graph(clip.poses, grid_disparity(clip.disps), grid_intrinsics(clip.intrinsics),
+                         cfg.graph, use_flow_graph)
+    h, w = clip.images.shape[-2] // 8, clip.images.shape[-1] // 8
+    poses, disps = initial_estimate(clip.poses, (h, w), cfg.fixed)
+    while True:
+        result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=cfg.iters,
+                        fixed=cfg.fixed, ba=cfg.ba, amp=amp)
+        loss, metrics = training_loss(result, truth, cfg.losses)
+        yield loss, metrics
+        if rng.random() >= cfg.restart_prob:
+            return
+        poses, disps = result.iterations[-1].poses.detach(), result.iterations[-1].disps.detach()
+
+
+@torch.no_grad()
+def evaluate(net: DroidNet, clips: list[Clip], cfg: TrainConfig) -> dict[str, float]:
+    """Mean metrics of :func:`training_loss` on fixed clips (radius graph, no restarts, eval mode)."""
+    was_training = net.training
+    net.eval()
+    rows = []
+    dev = next(net.parameters()).device
+    for clip in clips:
+        clip = clip.to(dev)
+        truth = Truth(clip.poses, clip.disps, clip.intrinsics)
+        ii, jj = frame_graph(clip.poses, grid_disparity(clip.disps), grid_intrinsics(clip.intrinsics),
+                             cfg.graph, use_flow=False)
+        h, w = clip.images.shape[-2] // 8, clip.images.shape[-1] // 8
+        poses, disps = initial_estimate(clip.poses, (h, w), cfg.fixed)
+        result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=cfg.iters,
+                        fixed=cfg.fixed, ba=cfg.ba)
+        rows.append(training_loss(result, truth, cfg.losses)[1])
+    net.train(was_training)
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def _save_atomic(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _plot_log(log_path: Path, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(log_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    steps = [int(r["step"]) for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    for key in ("loss", "pose", "flow", "residual", "self"):
+        ax[0].plot(steps, [float(r[key]) for r in rows], label=key, lw=1)
+    ax[0].set_yscale("symlog", linthresh=1e-2)
+    ax[0].set_xlabel("step")
+    ax[0].legend(fontsize=7)
+    ax[0].set_title("training loss")
+    ax[1].plot(steps, [float(r["epe"]) for r in rows], lw=1)
+    ax[1].set_xlabel("step")
+    ax[1].set_title("flow end-point error (px)")
+    fig.tight_layout()
+    tmp = out.with_name(out.name + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+
+
+def train(cfg: TrainConfig, data: str | Path, out: Path, init: Path | None = None,
+          resume: bool = False, progress: bool = True) -> Path:
+    """Train and return the last checkpoint; see the module docstring for the outputs."""
+    out = Path(out)
+    state_path, log_path = out / "state.pt", out / "log.csv"
+    if out.exists() and any(out.iterdir()) and not resume:
+        raise InputError(f"{out}: output folder is not empty; pass --resume to continue the run "
+                         "in it, or choose a new folder")
+    if resume and not state_path.is_file():
+        raise InputError(f"{state_path}: nothing to resume (no state.pt); start without --resume")
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    size = tuple(cfg.stream.augment.size)
+    source = open_source(data, cfg.data_kind, size, list(range(cfg.synthetic_seeds)))
+    net = build_model(cfg, None if resume else init).to(device)
+    params = set_trainable(net, cfg.trainable)
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, cfg.lr, total_steps=cfg.steps + 100,
+                                                pct_start=cfg.pct_start, cycle_momentum=False,
+                                                anneal_strategy="linear")
+    amp = cfg.amp and device.type == "cuda"
+    scaler = torch.amp.GradScaler("cuda", enabled=amp)
+    step = 0
+    if resume:
+        state = torch.load(state_path, map_location=device, weights_only=True)
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        scaler.load_state_dict(state["scaler"])
+        step = int(state["step"])
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(cfg.seed + step)
+    stream = ClipStream(source, cfg.stream, seed=cfg.seed + 1000 * step)
+    loader = torch.utils.data.DataLoader(stream, batch_size=None, num_workers=cfg.workers,
+                                         persistent_workers=cfg.workers > 0)
+    clips = iter(loader)
+    new_log = not log_path.is_file()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=step, unit="step", desc="training", dynamic_ncols=True)
+    net.train()
+    last = out / f"{cfg.variant}_{step:06d}.pth"
+    t0 = time.monotonic()
+    with open(log_path, "a", newline="") as logf:
+        log = csv.DictWriter(logf, fieldnames=LOG_COLUMNS)
+        if new_log:
+            log.writeheader()
+        while step < cfg.steps:
+            opt.zero_grad(set_to_none=True)
+            rows = []
+            for _ in range(cfg.batch):
+                clip = next(clips).to(device)
+                for loss, metrics in clip_forward(net, clip, cfg, rng, amp):
+                    if not math.isfinite(float(loss.detach())):
+                        raise RuntimeError(f"step {step}: the loss is not finite ({metrics})")
+                    scaler.scale(loss / cfg.batch).backward()
+                    rows.append(metrics)
+            scaler.unscale_(opt)
+            torch.nn.utils.clip_grad_norm_(params, cfg.clip_grad)
+            scaler.step(opt)
+            scaler.update()
+            sched.step()
+            step += 1
+            row = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+            row.update(step=step, lr=sched.get_last_lr()[0], seconds=time.monotonic() - t0)
+            log.writerow({k: row[k] for k in LOG_COLUMNS})
+            logf.flush()
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{row['loss']:.3f}", epe=f"{row['epe']:.2f}")
+            if step % cfg.checkpoint_every == 0 or step == cfg.steps:
+                last = out / f"{cfg.variant}_{step:06d}.pth"
+                _save_atomic(net.state_dict(), last)
+                _save_atomic({"model": net.state_dict(), "optimizer": opt.state_dict(),
+                              "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
+                              "step": step}, state_path)
+    if bar is not None:
+        bar.close()
+    _plot_log(log_path, out / "loss.png")
+    return last
