@@ -195,7 +195,7 @@ def test_gradients_reach_the_trainable_modules(clip, trainable):
     assert torch.equal(result.iterations[-1].poses[:2], clip.poses[:2])  # the gauge is held
     assert result.iterations[-1].disps_up.shape == clip.disps.shape
     loss, metrics = training_loss(result, Truth(clip.poses, clip.disps, clip.intrinsics))
-    assert math.isfinite(float(loss)) and metrics["epe"] > 0
+    assert math.isfinite(float(loss.detach())) and metrics["epe"] > 0
     loss.backward()
     grads = {n: p.grad for n, p in net.named_parameters()}
     for n in ("GA.covMap.weight", "GA.meanMap.weight", "ofsMap.weight", "update.delta.2.weight"):
