@@ -21,6 +21,14 @@ matcher:
     texture_sigma: 4.0    # image gradient (grey levels / px) below which confidence fades (sky, blank walls)
     damping: 0.001        # depth damping (DROID's eta) in the bundle adjustment
     remeasure: 1.0        # re-measure an edge once the estimate moved its reprojection this far (grid px)
+  network:                # the droid / lgu matchers
+    corr_impl: auto       # volume (all-pairs pyramid per edge) | on_the_fly (memory linear in pixels) | auto (volumes within volume_budget_mb)
+    volume_budget_mb: 2048.0   # memory for correlation volumes before new edges go on the fly
+    damping_scale: 0.2    # depth damping = this * the network's eta (DROID's inference factor)
+    chunk: 8              # new edges whose correlation is built in one batch
+    update_chunk: 64      # edges per batch of the update operator (bounds its activations in global BA)
+    volume_dtype: auto    # float16 | float32 | auto (float16 on CUDA, float32 on the CPU)
+    keep_upsample_masks: true  # keep each keyframe's convex-upsampling mask for the depth maps
 
 tracking:                 # motion filter and frontend (local BA over a sliding window), DROID-SLAM's policy
   warmup: 8               # keyframes collected before initialisation

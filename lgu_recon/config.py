@@ -20,6 +20,7 @@ import yaml
 
 from .errors import InputError
 from .matchers.classical import ClassicalOptions
+from .matchers.network import NetworkMatcherOptions
 from .recon.maps import MapsOptions
 
 
@@ -39,6 +40,7 @@ class MatcherConfig:
     name: str = "classical"
     weights: str | None = None
     classical: ClassicalOptions = field(default_factory=ClassicalOptions)
+    network: NetworkMatcherOptions = field(default_factory=NetworkMatcherOptions)
 
 
 @dataclass

@@ -56,8 +56,8 @@ def make_matcher(cfg: Config) -> Matcher:
     if cfg.matcher.name in ("droid", "lgu"):
         from .matchers.network import load_network_matcher
 
-        return load_network_matcher(cfg.matcher.name, cfg.matcher.weights, device=cfg.device,
-                                    dtype=torch.float32)
+        return load_network_matcher(cfg.matcher.name, cfg.matcher.weights, options=cfg.matcher.network,
+                                    device=cfg.device, dtype=torch.float32)
     raise InputError(f"unknown matcher {cfg.matcher.name!r}: choose one of {', '.join(MATCHERS)}")
 
 
@@ -205,6 +205,8 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                     LOG.warning(report["maps"]["message"])
                 timings["maps"] = time.perf_counter() - t
                 report["wall_time_s"]["maps"] = round(timings["maps"], 3)
+            if matcher.stats():
+                report["matcher_memory"] = matcher.stats()
             t = time.perf_counter()
             write_outputs(tmp, seq, res, cfg)
             report["wall_time_s"]["writing"] = round(time.perf_counter() - t, 3)

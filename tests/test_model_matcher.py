@@ -5,7 +5,8 @@ import torch
 
 from lgu_recon.errors import InputError
 from lgu_recon.geometry import se3
-from lgu_recon.matchers.network import NetworkMatcher, NetworkMatcherOptions, load_network_matcher
+from lgu_recon.matchers.network import (NetworkMatcher, NetworkMatcherOptions, load_network_matcher,
+                                        on_the_fly_bytes, volume_bytes)
 from lgu_recon.model.network import build_network
 from lgu_recon.model.options import NetworkOptions
 from lgu_recon.slam.buffer import KeyframeBuffer
@@ -107,3 +108,35 @@ def test_missing_weights_say_where_they_come_from():
     assert "classical" in msg and "\n" not in msg
     with pytest.raises(InputError, match="unknown network matcher"):
         load_network_matcher("raft", None)
+
+
+def test_update_chunks_fp16_volumes_and_memory_stats(network):
+    ii, jj = torch.tensor([0, 1, 1, 2, 2]), torch.tensor([1, 0, 2, 1, 0])
+    outs, stats = {}, {}
+    for name, opts in {"plain": NetworkMatcherOptions(update_chunk=64),
+                       "chunked": NetworkMatcherOptions(update_chunk=2),
+                       "fp16": NetworkMatcherOptions(volume_dtype="float16")}.items():
+        matcher = NetworkMatcher(network, opts)
+        buf = fill_buffer(matcher)
+        outs[name] = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
+        stats[name] = matcher.stats()
+        if name == "fp16":
+            levels = next(iter(matcher._edges.values())).corr.levels
+            assert all(x.dtype == torch.float16 for x in levels)
+        else:
+            # the per-edge estimate is what an edge's state really holds
+            e = next(iter(matcher._edges.values()))
+            assert stats[name]["edge_mb_volume"] == pytest.approx(matcher._edge_bytes(e) / 2 ** 20, abs=1e-3)
+    for a, b in zip(outs["plain"].__dict__.values(), outs["chunked"].__dict__.values()):
+        assert torch.allclose(a, b, atol=1e-5)  # chunking the update does not change it
+    assert torch.allclose(outs["fp16"].targets, outs["plain"].targets, atol=0.05)
+    assert stats["plain"]["peak_edges"] == 5 and stats["plain"]["peak_update_edges"] == 5
+    assert stats["chunked"]["peak_update_edges"] == 2
+    assert stats["fp16"]["volume_dtype"] == "float16" and stats["plain"]["volume_dtype"] == "float32"
+    assert stats["fp16"]["peak_edge_state_mb"] < stats["plain"]["peak_edge_state_mb"]
+    assert stats["plain"]["edge_mb_on_the_fly"] > 0
+    # at 384x512 a volume edge is 47.8 MiB in fp32, the on-the-fly state 3.5 MiB
+    assert volume_bytes(48, 64, 4) / 2 ** 20 == pytest.approx(47.81, abs=0.01)
+    assert on_the_fly_bytes(48, 64, 4) / 2 ** 20 == pytest.approx(3.49, abs=0.01)
+    with pytest.raises(ValueError, match="volume_dtype"):
+        NetworkMatcherOptions(volume_dtype="bfloat16")

@@ -2,6 +2,7 @@
 end to end on the shipped example (a smoke run: outputs exist and are finite, not accuracy),
 the weights command describes a checkpoint, and missing weights are a clear error."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,10 @@ def test_random_network_runs_end_to_end(tmp_path, variant):
     assert r.exit_code == 0, r.output
     traj = read_tum(out / "trajectory.txt")
     assert len(traj) == 10 and np.isfinite(traj.poses).all()
-    assert '"matcher": "%s"' % variant in (out / "report.json").read_text()
+    report = json.loads((out / "report.json").read_text())
+    assert report["matcher"] == variant
+    mem = report["matcher_memory"]
+    assert mem["peak_edges"] > 0 and mem["edge_mb_volume"] > 0 and mem["volume_dtype"] == "float32"
 
 
 def test_weights_command(tmp_path):

@@ -62,6 +62,10 @@ class Matcher(ABC):
         """Correspondences for edges ``ii -> jj`` (buffer slots) given the current reprojection
         ``coords (E, h, w, 2)``."""
 
+    def stats(self) -> dict:
+        """Figures for report.json (learned matchers: memory per edge and peaks); none by default."""
+        return {}
+
     def upsample_mask(self, frame_id: int) -> Tensor | None:
         """Convex-upsampling logits ``(576, h, w)`` of a frame's depth, for learned matchers;
         ``None`` (the maps stage then upsamples edge-aware) by default."""

@@ -24,13 +24,15 @@ import torch
 from ..errors import InputError
 from ..geometry.projective import coords_grid
 from ..model.checkpoints import WEIGHTS_HELP, load_network
-from ..model.network import MIN_GRID, CorrState, DroidNet
+from ..model.network import FEATURE_DIM, MIN_GRID, CorrState, DroidNet
+from ..model.update import HIDDEN
 from ..model.options import LGUOptions, NetworkOptions
-from ..ops.correlation import LEVELS
+from ..ops.correlation import LEVELS, RADIUS
 from .base import GRID_STRIDE, Correspondences, Matcher
 
 Tensor = torch.Tensor
 CorrImpl = Literal["volume", "on_the_fly", "auto"]
+VolumeDtype = Literal["auto", "float32", "float16"]
 
 
 @dataclass(frozen=True)
@@ -38,7 +40,7 @@ class NetworkMatcherOptions:
     """Settings of :class:`NetworkMatcher`."""
 
     corr_impl: CorrImpl = "auto"
-    """``volume``: all-pairs pyramid per edge (DROID/LGU frontend; ~50 MB per edge at 384x512 in
+    """``volume``: all-pairs pyramid per edge (DROID/LGU frontend; 47.8 MiB per edge at 384x512 in
     fp32).  ``on_the_fly``: feature pyramid, memory linear in pixels (their backend; LGU applies no
     Gaussian mask there, as upstream).  ``auto``: volumes while they fit ``volume_budget_mb``,
     then on the fly for further new edges."""
@@ -47,6 +49,12 @@ class NetworkMatcherOptions:
     """DROID's inference BA damps depth with ``0.2 * eta`` (the BA adds its own 1e-7)."""
     chunk: int = 8
     """New edges whose correlation is built in one batch (bounds the peak memory)."""
+    update_chunk: int = 64
+    """Edges per batch of the update operator's per-edge layers: its activations, ~25 MB per
+    edge at 384x512 in fp32, stay bounded however many edges global BA has."""
+    volume_dtype: VolumeDtype = "auto"
+    """Storage of the correlation volumes: ``float16`` halves their memory (DROID keeps them in
+    fp16); ``auto`` is float16 on CUDA and float32 on the CPU, where fp16 arithmetic is slow."""
     keep_upsample_masks: bool = True
     """Keep each frame's latest convex-upsampling logits for :meth:`NetworkMatcher.upsample_mask`
     (576 x h x w values per keyframe)."""
@@ -54,8 +62,10 @@ class NetworkMatcherOptions:
     def __post_init__(self):
         if self.corr_impl not in ("volume", "on_the_fly", "auto"):
             raise ValueError(f"unknown corr_impl {self.corr_impl!r}; use volume, on_the_fly or auto")
-        if self.chunk < 1:
-            raise ValueError("chunk must be >= 1")
+        if self.volume_dtype not in ("auto", "float32", "float16"):
+            raise ValueError(f"unknown volume_dtype {self.volume_dtype!r}; use auto, float32 or float16")
+        if self.chunk < 1 or self.update_chunk < 1:
+            raise ValueError("chunk and update_chunk must be >= 1")
 
 
 @dataclass
@@ -76,6 +86,12 @@ class NetworkMatcher(Matcher):
         self.name = network.variant
         self._edges: dict[tuple[int, int], _Edge] = {}
         self._upmasks: dict[int, Tensor] = {}
+        if options.volume_dtype == "auto":
+            self.volume_dtype = torch.float16 if self.device.type == "cuda" else dtype
+        else:
+            self.volume_dtype = getattr(torch, options.volume_dtype)
+        self._peak = {"edges": 0, "state_bytes": 0, "update_edges": 0}
+        self._grid: tuple[int, int] | None = None
 
     # -- per frame ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -111,6 +127,32 @@ class NetworkMatcher(Matcher):
     def _volume_bytes(self) -> int:
         return sum(e.corr.nbytes() for e in self._edges.values() if not e.corr.on_the_fly)
 
+    def _volume_itemsize(self) -> int:
+        return torch.empty((), dtype=self.volume_dtype).element_size()
+
+    def _edge_bytes(self, e: _Edge) -> int:
+        return e.corr.nbytes() + e.net.numel() * e.net.element_size() + e.target.numel() * e.target.element_size()
+
+    def stats(self) -> dict:
+        """Memory figures of the run so far: the estimated state of one edge at this grid (volume
+        and on-the-fly), the most edges and state bytes held at once, the largest update batch,
+        and on CUDA the allocator's peak."""
+        out = {"volume_dtype": str(self.volume_dtype).replace("torch.", ""),
+               "update_chunk": self.options.update_chunk,
+               "peak_edges": self._peak["edges"],
+               "peak_edge_state_mb": round(self._peak["state_bytes"] / 2 ** 20, 1),
+               "peak_update_edges": self._peak["update_edges"]}
+        if self._grid is not None:
+            h, w = self._grid
+            for mode in ("volume", "on_the_fly"):
+                n = edge_state_bytes(self.network, h, w, on_the_fly=mode == "on_the_fly",
+                                     itemsize=torch.empty((), dtype=self.dtype).element_size(),
+                                     volume_itemsize=self._volume_itemsize())
+                out[f"edge_mb_{mode}"] = round(n / 2 ** 20, 3)
+        if self.device.type == "cuda":
+            out["cuda_peak_allocated_mb"] = round(torch.cuda.max_memory_allocated(self.device) / 2 ** 20, 1)
+        return out
+
     def _build_edges(self, buffer, new: list[tuple[tuple[int, int], int, int, Tensor]]) -> None:
         """Create the state of new edges ``(key, slot_i, slot_j, coords (h, w, 2))``."""
         o = self.options
@@ -121,10 +163,11 @@ class NetworkMatcher(Matcher):
             f1 = torch.stack([buffer.features_of(i)["fmap"] for _, i, _, _ in part])
             f2 = torch.stack([buffer.features_of(j)["fmap"] for _, _, j, _ in part])
             h, w = f1.shape[-2:]
-            per_edge = sum((h * w) * (h >> l) * (w >> l) for l in range(LEVELS)) * f1.element_size()
+            per_edge = volume_bytes(h, w, self._volume_itemsize())
             on_the_fly = o.corr_impl == "on_the_fly" or (
                 o.corr_impl == "auto" and used + per_edge * len(part) > budget)
-            state = self.network.correlation(f1, f2, on_the_fly=on_the_fly)
+            state = self.network.correlation(f1, f2, on_the_fly=on_the_fly,
+                                             volume_dtype=self.volume_dtype)
             used += 0 if on_the_fly else per_edge * len(part)
             for k, (key, i, _, c) in enumerate(part):
                 net, _ = self._context(buffer.features_of(i))
@@ -154,7 +197,12 @@ class NetworkMatcher(Matcher):
         target = torch.cat([e.target for e in edges])
         motion = torch.cat([coords_n - grid, target - coords_n], dim=-1).permute(0, 3, 1, 2)
         ii_dev = ii.to(self.device)
-        out = self.network.update(net, inp, corr, motion, ii_dev)
+        out = self.network.update(net, inp, corr, motion, ii_dev, chunk=self.options.update_chunk)
+        self._grid = (h, w)
+        p = self._peak
+        p["edges"] = max(p["edges"], len(self._edges))
+        p["state_bytes"] = max(p["state_bytes"], sum(self._edge_bytes(e) for e in self._edges.values()))
+        p["update_edges"] = max(p["update_edges"], min(len(keys), self.options.update_chunk))
 
         targets = coords_n + out.delta
         for k, (e, (_, state)) in enumerate(zip(edges, looked)):
@@ -172,6 +220,32 @@ class NetworkMatcher(Matcher):
         update in which it was a source frame (``None`` if never); use with
         :func:`lgu_recon.model.update.upsample_disparity`."""
         return self._upmasks.get(int(frame_id))
+
+
+def volume_bytes(h: int, w: int, itemsize: int) -> int:
+    """Bytes of one edge's all-pairs pyramid on an ``h x w`` grid (levels pool the target side)."""
+    return sum(h * w * (h >> l) * (w >> l) for l in range(LEVELS)) * itemsize
+
+
+def on_the_fly_bytes(h: int, w: int, itemsize: int) -> int:
+    """Bytes of one edge's on-the-fly state: the source features and the target feature pyramid."""
+    return FEATURE_DIM * (h * w + sum((h >> l) * (w >> l) for l in range(LEVELS))) * itemsize
+
+
+def edge_state_bytes(network: DroidNet, h: int, w: int, *, on_the_fly: bool, itemsize: int,
+                     volume_itemsize: int) -> int:
+    """Bytes one edge keeps on an ``h x w`` grid: hidden state and target, the volume pyramid (or
+    the on-the-fly features), and for LGU the two offset levels and the Gaussian parameters."""
+    hw = h * w
+    n = (HIDDEN + 2) * hw * itemsize
+    n += on_the_fly_bytes(h, w, itemsize) if on_the_fly else volume_bytes(h, w, volume_itemsize)
+    if network.variant == "lgu":
+        n += 2 * hw * (2 * RADIUS + 1) ** 2 * 2 * itemsize
+        if not on_the_fly:
+            n += 4 * hw * itemsize
+            if network.options.lgu.theta_source == "original":
+                n += hw * (h >> 1) * (w >> 1) * volume_itemsize
+    return n
 
 
 def load_network_matcher(kind: str, weights: str | Path | None, *,

@@ -95,12 +95,18 @@ class DroidNet(nn.Module):
         net, inp = x.split(FEATURE_DIM, dim=1)
         return torch.tanh(net), torch.relu(inp)
 
-    def correlation(self, fmap1: Tensor, fmap2: Tensor, on_the_fly: bool = False) -> CorrState:
-        """Correlation state of edges with source/target features ``fmap1, fmap2 (E, 128, h, w)``."""
+    def correlation(self, fmap1: Tensor, fmap2: Tensor, on_the_fly: bool = False,
+                    volume_dtype: torch.dtype | None = None) -> CorrState:
+        """Correlation state of edges with source/target features ``fmap1, fmap2 (E, 128, h, w)``.
+
+        ``volume_dtype``: store the volume pyramid in this dtype (e.g. float16 on CUDA, as DROID
+        does; lookups return the coordinates' dtype).  Computed in the features' dtype.
+        """
         _check_grid(fmap1)
         if on_the_fly:
             return CorrState(corr_ops.feature_pyramid(fmap2), fmap1)
-        return CorrState(corr_ops.volume_pyramid(corr_ops.all_pairs_volume(fmap1, fmap2)))
+        levels = corr_ops.volume_pyramid(corr_ops.all_pairs_volume(fmap1, fmap2))
+        return CorrState(_cast(levels, volume_dtype))
 
     def lookup(self, state: CorrState, coords: Tensor) -> tuple[Tensor, CorrState]:
         """Correlation features ``(E, 196, h, w)`` at ``coords (E, h, w, 2)``, and the state to keep."""
@@ -125,7 +131,8 @@ class LGUNet(DroidNet):
         self.ofsMap = offset_decoder(2 * FEATURE_DIM)
         self.ofs_residual = offset_decoder(2 * FEATURE_DIM)
 
-    def correlation(self, fmap1: Tensor, fmap2: Tensor, on_the_fly: bool = False) -> CorrState:
+    def correlation(self, fmap1: Tensor, fmap2: Tensor, on_the_fly: bool = False,
+                    volume_dtype: torch.dtype | None = None) -> CorrState:
         _check_grid(fmap1)
         o = self.options.lgu
         pair = torch.cat([fmap1, fmap2], dim=1)
@@ -137,7 +144,8 @@ class LGUNet(DroidNet):
         filtered = corr_ops.gaussian_mask(volume, params.mean, params.cov, radius=o.gaussian_radius,
                                           strength=o.gaussian_strength, two_pi=o.two_pi)
         theta = corr_ops.volume_pyramid(volume, 2)[1] if o.theta_source == "original" else None
-        return CorrState(corr_ops.volume_pyramid(filtered), None, offsets, theta, params)
+        return CorrState(_cast(corr_ops.volume_pyramid(filtered), volume_dtype), None, offsets,
+                         None if theta is None else _cast([theta], volume_dtype)[0], params)
 
     def lookup(self, state: CorrState, coords: Tensor) -> tuple[Tensor, CorrState]:
         o = self.options.lgu
@@ -152,6 +160,10 @@ class LGUNet(DroidNet):
         off1 = soft_mask(off1, corr_ops.window_variance(level1, coords, o.theta_radius, 1, o.border))
         out = _ext.lookup(state.levels, coords, offsets=[off0, off1, *rest], border=o.border)
         return out, (replace(state, offsets=(off0, off1)) if o.decay_level1_offsets else state)
+
+
+def _cast(levels: list[Tensor], dtype: torch.dtype | None) -> list[Tensor]:
+    return levels if dtype is None else [x.to(dtype) for x in levels]
 
 
 def _check_grid(fmap: Tensor) -> None:

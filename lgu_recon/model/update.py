@@ -107,8 +107,15 @@ class GraphAgg(nn.Module):
     def forward(self, net: Tensor, ii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``net (E, 128, h, w)``, source frames ``ii (E,)`` -> ``eta (U, h, w)``,
         ``upmask (U, 576, h, w)`` and the frames ``(U,)`` (sorted unique ``ii``) they belong to."""
+        return self.aggregate(self.embed(net), ii)
+
+    def embed(self, net: Tensor) -> Tensor:
+        """The per-edge part ``(E, 128, h, w)`` (can run in chunks of edges)."""
+        return self.relu(self.conv1(net))
+
+    def aggregate(self, x: Tensor, ii: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The rest of :meth:`forward`, from the :meth:`embed` output ``x`` of all edges."""
         frames, ix = torch.unique(ii, return_inverse=True)
-        x = self.relu(self.conv1(net))
         x = scatter_mean(x, ix, len(frames))
         x = self.relu(self.conv2(x))
         return ETA_SCALE * self.eta(x)[:, 0], self.upmask(x), frames
@@ -145,21 +152,31 @@ class UpdateModule(nn.Module):
         self.agg = GraphAgg()
 
     def forward(self, net: Tensor, inp: Tensor, corr: Tensor, motion: Tensor | None = None,
-                ii: Tensor | None = None) -> UpdateOutput:
+                ii: Tensor | None = None, chunk: int | None = None) -> UpdateOutput:
         """One update.  ``net, inp (E, 128, h, w)``; ``corr (E, 196, h, w)``; ``motion (E, 4, h, w)``
         = [flow (2), target residual (2)] (``None``: zeros, as in the motion filter; clamped to
-        +-64); with source frames ``ii (E,)`` GraphAgg also runs."""
+        +-64); with source frames ``ii (E,)`` GraphAgg also runs.  ``chunk``: run the per-edge
+        layers on at most this many edges at a time (same result, bounded peak memory)."""
         if motion is None:
             motion = torch.zeros(net.shape[0], 4, *net.shape[2:], dtype=net.dtype, device=net.device)
+        E = net.shape[0]
+        step = E if chunk is None else max(int(chunk), 1)
+        parts = [self._per_edge(net[s:s + step], inp[s:s + step], corr[s:s + step],
+                                motion[s:s + step], ii is not None) for s in range(0, E, step)]
+        net, delta, weight, embedded = (
+            torch.cat(x) if x[0] is not None else None for x in zip(*parts))
+        if ii is None:
+            return UpdateOutput(net, delta, weight, None, None, None)
+        eta, upmask, frames = self.agg.aggregate(embedded, ii)
+        return UpdateOutput(net, delta, weight, eta, upmask, frames)
+
+    def _per_edge(self, net, inp, corr, motion, agg: bool):
         c = self.corr_encoder(corr)
         m = self.flow_encoder(motion.clamp(-MOTION_CLAMP, MOTION_CLAMP))
         net = self.gru(net, torch.cat([inp, c, m], dim=1))
         delta = self.delta(net).permute(0, 2, 3, 1)
         weight = self.weight(net).permute(0, 2, 3, 1)
-        if ii is None:
-            return UpdateOutput(net, delta, weight, None, None, None)
-        eta, upmask, frames = self.agg(net, ii)
-        return UpdateOutput(net, delta, weight, eta, upmask, frames)
+        return net, delta, weight, (self.agg.embed(net) if agg else None)
 
 
 def convex_upsample(data: Tensor, mask: Tensor) -> Tensor:
