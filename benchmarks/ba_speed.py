@@ -28,6 +28,8 @@ from dataclasses import replace
 
 import torch
 
+from timing import best_ms  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
 from lgu_recon.geometry import projective, se3
 from lgu_recon.ops.ba import BAOptions, dense_ba
 
@@ -88,17 +90,6 @@ def global_problem(dtype=torch.float32, seed=0):
 
 
 CASES = {"frontend": frontend_problem, "global": global_problem}
-
-
-def _time(fn, reps: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return 1e3 * best
 
 
 def _rss_mib() -> float:
@@ -170,14 +161,14 @@ def main() -> None:
         reps = args.reps if name == "frontend" else max(1, args.reps // 2)
         pb = make()
         size = f"P={pb['poses'].shape[0]}, E={len(pb['ii'])}, {H}x{W}, fp32"
-        ms = _time(lambda: projective.projective_transform(pb["poses"], pb["disps"],
+        ms = best_ms(lambda: projective.projective_transform(pb["poses"], pb["disps"],
                                                            pb["intrinsics"], pb["ii"], pb["jj"],
                                                            jacobian=True), reps)
         rows.append((f"{name}: projective_transform(jacobian=True)", ms, size, ""))
-        ms = _time(lambda: dense_ba(**pb, options=opts), reps)
+        ms = best_ms(lambda: dense_ba(**pb, options=opts), reps)
         rows.append((f"{name}: dense_ba(iters=2)", ms, size,
                      f"{_rss_growth(pb, args.threads):.0f} MiB"))
-        ms = _time(lambda: dense_ba(**pb, options=replace(opts, motion_only=True)), reps)
+        ms = best_ms(lambda: dense_ba(**pb, options=replace(opts, motion_only=True)), reps)
         rows.append((f"{name}: dense_ba(iters=2, motion_only)", ms, size, ""))
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads\n")

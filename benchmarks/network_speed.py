@@ -17,12 +17,13 @@ events), i.e. the stage's own working memory, not counting its inputs.
 from __future__ import annotations
 
 import argparse
-import time
 from collections.abc import Callable
 
 import torch
 from torch._C._profiler import _EventType
 from torch.profiler import ProfilerActivity, profile
+
+from timing import best_ms  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from lgu_recon.model.deformable import level_offsets
 from lgu_recon.model.network import CorrState, build_network
@@ -54,12 +55,7 @@ def peak_mb(fn: Callable[[], object]) -> float:
 def timed(fn: Callable[[], object], reps: int) -> tuple[float, float]:
     """(best wall ms over ``reps`` runs, peak MiB); the memory run doubles as the warm-up."""
     mem = peak_mb(fn)
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best * 1e3, mem
+    return best_ms(fn, reps, warmup=0), mem
 
 
 def bench(variant: str, H: int, W: int, edges: int, reps: int) -> list[tuple[str, str, float, float]]:

@@ -29,6 +29,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from ba_speed import make_problem  # noqa: E402
+from timing import best_ms  # noqa: E402
 
 from lgu_recon.geometry import projective  # noqa: E402
 from lgu_recon.ops import _ext, ba  # noqa: E402
@@ -36,16 +37,6 @@ from lgu_recon.ops import correlation as C  # noqa: E402
 from lgu_recon.recon import filter as F  # noqa: E402
 
 H, W = 48, 64
-
-
-def best_ms(fn, reps: int) -> float:
-    fn()
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best * 1e3
 
 
 def compiled_linearize(poses, disps, intrinsics, targets, weights, ii, jj, options, depth, ws):

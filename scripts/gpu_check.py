@@ -31,6 +31,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import torch  # noqa: E402
+from timing import best_ms  # noqa: E402
 
 
 def fail(msg: str, code: int) -> None:
@@ -45,19 +46,6 @@ def require_gpu() -> torch.device:
         fail(f"no CUDA device visible (torch {torch.__version__}, CUDA {torch.version.cuda}): "
              "this check needs a GPU", 2)
     return torch.device("cuda", torch.cuda.current_device())
-
-
-def sync_ms(fn, reps: int) -> float:
-    fn()
-    torch.cuda.synchronize()
-    best = float("inf")
-    for _ in range(reps):
-        torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        torch.cuda.synchronize()
-        best = min(best, time.perf_counter() - t)
-    return best * 1e3
 
 
 def parity(dev) -> list[tuple[str, float, bool]]:
@@ -159,8 +147,8 @@ def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
 
     def pair(name, ref_fn, ext_fn):
         with _ext.reference_only():
-            t_ref = sync_ms(ref_fn, reps)
-        rows.append((name, t_ref, sync_ms(ext_fn, reps)))
+            t_ref = best_ms(ref_fn, reps, sync=torch.cuda.synchronize)
+        rows.append((name, t_ref, best_ms(ext_fn, reps, sync=torch.cuda.synchronize)))
 
     ii, jj = torch.meshgrid(torch.arange(20, device=dev), torch.arange(20, device=dev), indexing="ij")
     keep = ii != jj

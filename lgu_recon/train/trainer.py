@@ -30,7 +30,7 @@ from ..model.checkpoints import LGU_ONLY, load_checkpoint, network_from_state_di
 from ..model.network import DroidNet, build_network
 from ..model.options import NetworkOptions
 from ..ops.ba import BAOptions
-from .data import AugmentOptions, Clip, ClipStream, StreamOptions, open_source
+from .data import Clip, ClipStream, StreamOptions, open_source
 from .losses import LossWeights, Truth, training_loss
 from .unroll import GraphOptions, frame_graph, grid_disparity, grid_intrinsics, initial_estimate, unroll
 
