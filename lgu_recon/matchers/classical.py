@@ -41,6 +41,12 @@ class ClassicalOptions:
     texture_sigma: float = 4.0  # gradient magnitude (grey levels/px) below which it fades
     damping: float = 1e-3  # depth damping (eta) passed to the BA
     remeasure: float = 1.0  # re-measure an edge once its reprojection moved this far (grid px)
+    scale: float = 1.0  # resolution of the flow relative to the working size: 1, 0.5 or 0.25
+
+    def __post_init__(self):
+        if self.scale not in (1.0, 0.5, 0.25):
+            raise ValueError(f"classical scale must be 1, 0.5 or 0.25 (a whole number of flow pixels "
+                             f"per grid cell); got {self.scale}")
 
 
 def _flow(dis, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -71,12 +77,13 @@ def guided_flow(dis, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarr
                          borderMode=cv2.BORDER_REPLICATE)
 
 
-def upsample_flow(coords: np.ndarray) -> np.ndarray:
-    """Grid reprojection ``(h, w, 2)`` -> working-resolution flow ``(8h, 8w, 2)`` float32."""
+def upsample_flow(coords: np.ndarray, stride: int = GRID_STRIDE) -> np.ndarray:
+    """Grid reprojection ``(h, w, 2)`` -> flow ``(stride h, stride w, 2)`` float32 in the pixels
+    of an image with ``stride`` pixels per grid cell (8: the working resolution)."""
     h, w = coords.shape[:2]
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-    flow = (coords - np.stack([xs, ys], axis=-1)) * GRID_STRIDE
-    return cv2.resize(flow.astype(np.float32), (w * GRID_STRIDE, h * GRID_STRIDE),
+    flow = (coords - np.stack([xs, ys], axis=-1)) * stride
+    return cv2.resize(flow.astype(np.float32), (w * stride, h * stride),
                       interpolation=cv2.INTER_LINEAR)
 
 
@@ -93,7 +100,8 @@ def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarr
                     texture: np.ndarray, opt: ClassicalOptions) -> np.ndarray:
     """Confidence ``(H, W)`` float32 of the flow ``fwd`` from ``a`` to ``b``.
 
-    ``bwd`` is the flow ``b -> a``; both ``(H, W, 2)``.  Pixels that leave the image get 0.
+    ``bwd`` is the flow ``b -> a``; both ``(H, W, 2)`` in the pixels of ``a`` (at ``opt.scale``
+    of the working size; ``fb_sigma`` is in working pixels).  Pixels that leave the image get 0.
     """
     H, W = a.shape
     xs, ys = pixel_grid(H, W)
@@ -103,21 +111,23 @@ def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarr
     warped = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     photo = np.abs(warped.astype(np.float32) - a.astype(np.float32)) / 255.0
     inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
-    conf = np.exp(-(fb / opt.fb_sigma) ** 2 - (photo / opt.photo_sigma) ** 2) * texture
+    conf = np.exp(-(fb / (opt.fb_sigma * opt.scale)) ** 2 - (photo / opt.photo_sigma) ** 2) * texture
     # confidences under 1e-4 carry nothing; cutting them keeps denormal floats (100x slower
     # arithmetic on x86) out of the BA
     return np.where(inside & (conf > 1e-4), conf, 0.0).astype(np.float32)
 
 
-def pool_to_grid(flow: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pool full-resolution flow ``(H, W, 2)`` and confidence ``(H, W)`` onto the 1/8 grid.
+def pool_to_grid(flow: np.ndarray, conf: np.ndarray,
+                 stride: int = GRID_STRIDE) -> tuple[np.ndarray, np.ndarray]:
+    """Pool flow ``(H, W, 2)`` and confidence ``(H, W)`` onto the SLAM grid, ``stride`` x
+    ``stride`` pixels per cell (8 at the working resolution).
 
     Returns target positions ``(h, w, 2)`` in grid pixels (confidence-weighted mean of the block's
     flow end points; the plain mean where the block has no confidence) and the block's mean
     confidence ``(h, w)``.
     """
     H, W = conf.shape
-    s = GRID_STRIDE
+    s = stride
     h, w = H // s, W // s
     xs, ys = pixel_grid(H, W)
     end = np.stack([xs + flow[..., 0], ys + flow[..., 1]], axis=-1)
@@ -145,22 +155,36 @@ class ClassicalMatcher(Matcher):
         # (id_i, id_j) -> (target (h, w, 2), weight (h, w), reprojection used (h, w, 2))
         self._cache: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor]] = {}
 
+    @property
+    def stride(self) -> int:
+        """Flow pixels per grid cell."""
+        return int(GRID_STRIDE * self.options.scale)
+
     def features(self, image: Tensor) -> dict[str, Tensor]:
         rgb = image.permute(1, 2, 0).contiguous().cpu().numpy()
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        tex = texture_confidence(gray, self.options.texture_sigma)
+        if self.options.scale != 1.0:
+            H, W = gray.shape
+            size = (W * self.stride // GRID_STRIDE, H * self.stride // GRID_STRIDE)
+            gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+        # gradients per pixel grow as the pixels shrink
+        tex = texture_confidence(gray, self.options.texture_sigma / self.options.scale)
         return {"gray": torch.from_numpy(gray), "texture": torch.from_numpy(tex)}
 
     def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
-        """Texture-weighted mean DIS flow, measured at half resolution (a keyframe decision
-        needs no sub-pixel accuracy)."""
-        def half(x):
-            return cv2.resize(x, (x.shape[1] // 2, x.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        """Texture-weighted mean DIS flow, measured at half the working resolution or less (a
+        keyframe decision needs no sub-pixel accuracy)."""
+        shrink = max(self.stride // (GRID_STRIDE // 2), 1)
 
-        flow = _flow(self._dis, half(ref["gray"].numpy()), half(new["gray"].numpy()))
-        w = half(ref["texture"].numpy())
+        def small(x):
+            if shrink == 1:
+                return x
+            return cv2.resize(x, (x.shape[1] // shrink, x.shape[0] // shrink), interpolation=cv2.INTER_AREA)
+
+        flow = _flow(self._dis, small(ref["gray"].numpy()), small(new["gray"].numpy()))
+        w = small(ref["texture"].numpy())
         mag = np.linalg.norm(flow, axis=-1)
-        return 2.0 * float((mag * w).sum() / max(w.sum(), 1e-6)) / GRID_STRIDE
+        return float((mag * w).sum() / max(w.sum(), 1e-6)) * shrink / self.stride
 
     def _measure(self, fa, fb, init_ab: np.ndarray, init_ba: np.ndarray):
         """Both directions of one frame pair, seeded with the predicted flows ``(H, W, 2)``:
@@ -171,7 +195,7 @@ class ClassicalMatcher(Matcher):
         out = []
         for f, r, x, y, tex in ((fwd, bwd, a, b, fa["texture"]), (bwd, fwd, b, a, fb["texture"])):
             conf = flow_confidence(f, r, x, y, tex.numpy(), self.options)
-            target, weight = pool_to_grid(f, conf)
+            target, weight = pool_to_grid(f, conf, self.stride)
             out.append((torch.from_numpy(target), torch.from_numpy(weight)))
         return out
 
@@ -197,7 +221,8 @@ class ClassicalMatcher(Matcher):
                     given[e] = rep.coords[0].cpu()
                 c[e] = given[e]
             ab, ba = self._measure(buffer.features_of(i), buffer.features_of(j),
-                                   upsample_flow(c[(i, j)].numpy()), upsample_flow(c[(j, i)].numpy()))
+                                   upsample_flow(c[(i, j)].numpy(), self.stride),
+                                   upsample_flow(c[(j, i)].numpy(), self.stride))
             self._cache[(ids[i], ids[j])] = (*ab, c[(i, j)])
             self._cache[(ids[j], ids[i])] = (*ba, c[(j, i)])
         targets = torch.stack([self._cache[k][0] for k in keys]).to(coords)
