@@ -241,6 +241,7 @@ def train(cfg: TrainConfig, data: str | Path, out: Path, init: Path | None = Non
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
+        sched.total_steps = max(sched.total_steps, cfg.steps + 100)  # resumed with more --steps
         scaler.load_state_dict(state["scaler"])
         step = int(state["step"])
     out.mkdir(parents=True, exist_ok=True)
