@@ -195,17 +195,27 @@ def _plot_log(log_path: Path, out: Path) -> None:
         rows = list(csv.DictReader(f))
     if not rows:
         return
-    steps = [int(r["step"]) for r in rows]
+    steps = np.array([int(r["step"]) for r in rows])
+    window = max(len(rows) // 50, 1)
+
+    def smooth(x):  # running mean over `window` steps (clips vary a lot from step to step)
+        c = np.cumsum(np.insert(np.asarray(x, dtype=float), 0, 0.0))
+        return (c[window:] - c[:-window]) / window
+
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
-    for key in ("loss", "pose", "flow", "residual", "self"):
-        ax[0].plot(steps, [float(r[key]) for r in rows], label=key, lw=1)
-    ax[0].set_yscale("symlog", linthresh=1e-2)
+    for i, key in enumerate(("loss", "pose", "flow", "residual", "self")):
+        y = [float(r[key]) for r in rows]
+        ax[0].plot(steps, y, color=f"C{i}", lw=0.5, alpha=0.25)
+        ax[0].plot(steps[window - 1:], smooth(y), color=f"C{i}", lw=1.5, label=key)
+    ax[0].set_yscale("symlog", linthresh=1e-2)  # the self-supervised term can be negative
     ax[0].set_xlabel("step")
     ax[0].legend(fontsize=7)
-    ax[0].set_title("training loss")
-    ax[1].plot(steps, [float(r["epe"]) for r in rows], lw=1)
+    ax[0].set_title(f"training loss terms (running mean of {window})")
+    epe = [float(r["epe"]) for r in rows]
+    ax[1].plot(steps, epe, color="C0", lw=0.5, alpha=0.25)
+    ax[1].plot(steps[window - 1:], smooth(epe), color="C0", lw=1.5)
     ax[1].set_xlabel("step")
-    ax[1].set_title("flow end-point error (px)")
+    ax[1].set_title("flow end-point error, px (last iteration)")
     fig.tight_layout()
     tmp = out.with_name(out.name + ".tmp.png")
     fig.savefig(tmp, dpi=110)
