@@ -206,8 +206,9 @@ def test_gradients_reach_the_trainable_modules(clip, trainable):
 
 
 def test_autocast_path_keeps_ba_in_float32(clip):
-    """The AMP path (fp16 autocast for the network, as on CUDA) runs here through the CPU's
-    autocast: same loss to 1e-3, poses and depths stay float32, gradients finite."""
+    """The AMP path (autocast for the network; float16 on CUDA) through the CPU's autocast, in
+    bfloat16 (CPU float16 backward is very slow): loss within 2 %, poses and depths stay
+    float32, gradients finite."""
     torch.manual_seed(0)
     net = build_network(NetworkOptions(variant="lgu"))
     K = grid_intrinsics(clip.intrinsics)
@@ -215,12 +216,13 @@ def test_autocast_path_keeps_ba_in_float32(clip):
     poses, disps = initial_estimate(clip.poses, (8, 12))
     truth = Truth(clip.poses, clip.disps, clip.intrinsics)
     losses = []
-    for amp in (False, True):
+    for dtype in (None, torch.bfloat16):
         net.zero_grad()
-        result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=2, amp=amp)
+        result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=2,
+                        autocast=dtype)
         assert result.iterations[-1].poses.dtype == result.iterations[-1].disps.dtype == torch.float32
         loss, _ = training_loss(result, truth)
         loss.backward()
         assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
         losses.append(float(loss.detach()))
-    assert losses[1] == pytest.approx(losses[0], rel=1e-3)
+    assert losses[1] == pytest.approx(losses[0], rel=0.02)

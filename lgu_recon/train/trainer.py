@@ -139,7 +139,7 @@ def set_trainable(net: DroidNet, trainable: Trainable) -> list[torch.nn.Paramete
 
 
 def clip_forward(net: DroidNet, clip: Clip, cfg: TrainConfig, rng: np.random.Generator,
-                 amp: bool, use_flow_graph: bool | None = None):
+                 autocast: torch.dtype | None, use_flow_graph: bool | None = None):
     """One clip: graph, unroll, loss -> yields ``(loss, metrics)`` per restart."""
     truth = Truth(clip.poses, clip.disps, clip.intrinsics)
     if use_flow_graph is None:
@@ -150,7 +150,7 @@ def clip_forward(net: DroidNet, clip: Clip, cfg: TrainConfig, rng: np.random.Gen
     poses, disps = initial_estimate(clip.poses, (h, w), cfg.fixed)
     while True:
         result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=cfg.iters,
-                        fixed=cfg.fixed, ba=cfg.ba, amp=amp)
+                        fixed=cfg.fixed, ba=cfg.ba, autocast=autocast)
         loss, metrics = training_loss(result, truth, cfg.losses)
         yield loss, metrics
         if rng.random() >= cfg.restart_prob:
@@ -278,7 +278,7 @@ def train(cfg: TrainConfig, data: str | Path, out: Path, init: Path | None = Non
             rows = []
             for _ in range(cfg.batch):
                 clip = next(clips).to(device)
-                for loss, metrics in clip_forward(net, clip, cfg, rng, amp):
+                for loss, metrics in clip_forward(net, clip, cfg, rng, torch.float16 if amp else None):
                     if not math.isfinite(float(loss.detach())):
                         raise RuntimeError(f"step {step}: the loss is not finite ({metrics})")
                     scaler.scale(loss / cfg.batch).backward()

@@ -113,7 +113,7 @@ def initial_estimate(poses_gt: Tensor, grid_shape: tuple[int, int], fixed: int =
 
 def unroll(net: DroidNet, images: Tensor, intrinsics: Tensor, poses: Tensor, disps: Tensor,
            ii: Tensor, jj: Tensor, *, iters: int = 8, fixed: int = 2,
-           ba: BAOptions = BAOptions(), amp: bool = False) -> Unroll:
+           ba: BAOptions = BAOptions(), autocast: torch.dtype | None = None) -> Unroll:
     """Run ``iters`` update iterations on one clip.
 
     Args:
@@ -123,13 +123,15 @@ def unroll(net: DroidNet, images: Tensor, intrinsics: Tensor, poses: Tensor, dis
         poses, disps: the starting estimate, ``(T, 7)`` and grid ``(T, H/8, W/8)``.
         ii, jj: ``(E,)`` edges.
         fixed: poses ``0 .. fixed-1`` are held (ground truth at the start).
-        amp: run the network under fp16 autocast (CUDA); BA always runs in float32.
+        autocast: run the network under autocast to this dtype (float16 on CUDA for AMP);
+            BA, poses and depths always stay in the dtype of ``poses``.
     """
     dev = images.device
     dtype = poses.dtype
     h, w = images.shape[-2] // GRID, images.shape[-1] // GRID
     K = grid_intrinsics(intrinsics).to(dtype)
-    with torch.autocast(dev.type, dtype=torch.float16, enabled=amp):
+    amp = {"device_type": dev.type, "dtype": autocast or torch.float32, "enabled": autocast is not None}
+    with torch.autocast(**amp):
         fmaps = net.encode_features(images)
         hidden, context = net.encode_context(images)
         hidden, context = hidden[ii], context[ii]
@@ -142,7 +144,7 @@ def unroll(net: DroidNet, images: Tensor, intrinsics: Tensor, poses: Tensor, dis
     for _ in range(iters):
         poses, disps, coords, target = poses.detach(), disps.detach(), coords.detach(), target.detach()
         motion = torch.cat([coords - coords0, target - coords], dim=-1).permute(0, 3, 1, 2)
-        with torch.autocast(dev.type, dtype=torch.float16, enabled=amp):
+        with torch.autocast(**amp):
             corr, state = net.lookup(state, coords)
             out = net.update(hidden, context, corr, motion, ii)
         hidden = out.net
