@@ -74,7 +74,7 @@ def test_init_from_droid_trains_only_the_lgu_modules(tmp_path):
     torch.save({f"module.{k}": v for k, v in droid.items()}, init)  # the DDP layout of droid.pth
     cfg = load_train_config(CPU_CONFIG, trainable="lgu")
     net = build_model(cfg, init)
-    assert float(net.GA.meanMap.bias.abs().max()) == 0.0  # mean on the source pixel, not parked
+    assert float(net.GA.meanMap.bias.detach().abs().max()) == 0.0  # mean on the source pixel, not parked
     out = tmp_path / "ckpt"
     r = _train(out, "--steps", "2", "--init", str(init), "--trainable", "lgu")
     assert r.exit_code == 0, r.output

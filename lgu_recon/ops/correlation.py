@@ -4,8 +4,9 @@ DROID-SLAM correlates the 1/8-grid feature maps of the two frames of an edge.  T
 volume ``C[n, y, x, y2, x2] = <f_i(y, x), f_j(y2, x2)> / 16`` (each map divided by 4) is avg-pooled
 over the target dimensions into a 4-level pyramid; the update operator reads a ``(2r+1)^2``
 bilinear window (``r = 3``) around the current reprojection on every level.  The on-the-fly
-variant pools the *features* of frame ``j`` instead and correlates only the window, which gives
-the same values (correlation is linear in ``f_j``) with memory linear in the pixels.
+variant pools the *features* of frame ``j`` instead (correlation is linear in ``f_j``) and
+correlates a chunk of source pixels at a time, sampling the windows from that slice: the same
+values, with memory bounded by the chunk instead of ``h*w`` times the target size.
 
 LGU-SLAM adds a Gaussian mask on the level-0 volume (paper eq. 3-5) and a deformable lookup:
 each window point is moved by a predicted per-pixel offset.
@@ -141,24 +142,31 @@ def sample_volume(volume: Tensor, points: Tensor, border: Border = "corner") -> 
     return out.view(N, h, w, K)
 
 
+_CHUNK_ELEMS = 1 << 22
+"""Elements of the slice of the volume that :func:`sample_features` holds at once (16 MiB fp32)."""
+
+
 def sample_features(fmap1: Tensor, fmap2: Tensor, points: Tensor, border: Border = "corner") -> Tensor:
     """On-the-fly correlation: ``<fmap1(y, x), bilinear fmap2 at points>`` -> ``(N, h, w, K)``.
 
     ``fmap1 (N, C, h, w)`` and ``fmap2 (N, C, H, W)`` are already scaled (see
-    :func:`feature_pyramid`); ``points (N, h, w, K, 2)``.  Memory ``O(N h w K C)``.
+    :func:`feature_pyramid`); ``points (N, h, w, K, 2)``.  Bilinear sampling is linear, so this
+    correlates a chunk of source pixels with all of ``fmap2`` (one matrix product) and samples
+    that slice of the volume: the all-pairs values, with memory bounded by the chunk.
     """
     N, C, h, w = fmap1.shape
     H, W = fmap2.shape[-2:]
     K = points.shape[-2]
-    a = fmap1.permute(0, 2, 3, 1).reshape(N * h * w, C, 1)
-    b = fmap2.permute(0, 2, 3, 1).reshape(N, H * W, C)
-    batch = torch.arange(N, device=fmap1.device)[:, None]
-    out = None
-    for idx, wgt in _corners(points.reshape(N, h * w * K, 2), H, W, border):
-        g = b[batch, idx].view(N * h * w, K, C)
-        term = torch.bmm(g, a).view(N, h * w * K) * wgt
-        out = term if out is None else out + term
-    return out.view(N, h, w, K)
+    a = fmap1.reshape(N, C, h * w).transpose(1, 2)
+    b = fmap2.reshape(N, C, H * W)
+    pts = points.reshape(N, h * w, 1, K, 2)
+    step = max(1, _CHUNK_ELEMS // max(N * H * W, 1))
+    out = []
+    for s in range(0, h * w, step):
+        vol = torch.matmul(a[:, s:s + step], b)  # (N, n, H*W)
+        n = vol.shape[1]
+        out.append(sample_volume(vol.view(N, n, 1, H, W), pts[:, s:s + step], border).view(N, n, K))
+    return torch.cat(out, dim=1).view(N, h, w, K)
 
 
 def lookup(pyramid: list[Tensor], coords: Tensor, radius: int = RADIUS,
