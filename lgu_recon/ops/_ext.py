@@ -32,6 +32,7 @@ import contextlib
 import hashlib
 import logging
 import os
+import platform
 import shutil
 import sys
 import threading
@@ -112,7 +113,9 @@ def _sources(kind: str, root: Path) -> tuple[list[Path], list[Path]]:
         (root / "cuda").glob("*.h"))
 
 
-_CFLAGS = ["-O3", "-fopenmp", "-fno-math-errno", "-fno-trapping-math"]
+_CFLAGS = ["-O3", "-march=native", "-fopenmp", "-fno-math-errno", "-fno-trapping-math"]
+"""``-march=native``: the build is per machine (the cache key holds the CPU's identity), so it may
+use the host's vector units (AVX2/AVX-512 and FMA; the BA linearisation is 2-3x faster)."""
 _LDFLAGS = ["-fopenmp"]
 _CUDA_CFLAGS = ["-O3"]
 
@@ -126,13 +129,25 @@ def cache_dir() -> Path:
     return Path(base) / "lgu_recon"
 
 
+def _cpu_identity() -> str:
+    """The host CPU's model and instruction-set flags (a cache shared by different machines
+    must not hand one a build for another's ``-march=native``)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.machine() + " " + platform.processor()
+    keep = [ln for ln in lines if ln.startswith(("model name", "flags", "Features", "CPU part"))]
+    return "\n".join(dict.fromkeys(keep))  # one copy per distinct line (every core repeats them)
+
+
 def _digest(kind: str, files: list[Path]) -> str:
     h = hashlib.sha256()
     for f in files:
         h.update(f.name.encode())
         h.update(f.read_bytes())
     h.update(repr((kind, torch.__version__, torch.version.cuda, sys.version_info[:2], _CFLAGS,
-                   _LDFLAGS, _CUDA_CFLAGS, os.environ.get("TORCH_CUDA_ARCH_LIST"))).encode())
+                   _LDFLAGS, _CUDA_CFLAGS, os.environ.get("TORCH_CUDA_ARCH_LIST"),
+                   _cpu_identity() if kind == "cpu" else None)).encode())
     return h.hexdigest()[:12]
 
 
