@@ -236,12 +236,11 @@ LGU_HD void ba_pixel_ray(const T* G, Intr<T> k, T x, T y, T d, T tu, T tv, T wu,
   r1 = good ? r1 : T(0);
   w0 = good ? w0 : T(0);
   w1 = good ? w1 : T(0);
-  // Huber: huber / max(n, huber), or for huber <= 1e-12: n > huber ? huber / max(n, 1e-12) : 1
+  // Huber: n > huber ? huber / max(n, 1e-12) : 1 (= huber / max(n, huber) for huber > 1e-12);
+  // off (huber < 0) is huber = inf.  Lane-wise selects only, so that the loop vectorises.
   const T n = lgu_sqrt(r0 * r0 + r1 * r1);
-  const T hb = T(huber);
-  const T f_big = hb / (n < hb ? hb : n);
-  const T f_small = n > hb ? hb / (n < T(1e-12) ? T(1e-12) : n) : T(1);
-  const T f = huber < 0.0 ? T(1) : (huber > 1e-12 ? f_big : f_small);
+  const T hb = huber < 0.0 ? T(INFINITY) : T(huber);
+  const T f = n > hb ? hb / (n < T(1e-12) ? T(1e-12) : n) : T(1);
   w0 = w0 * f;
   w1 = w1 * f;
   const T fxXa = fxa * Xa, fyYa = fya * Ya;
