@@ -9,6 +9,10 @@ problem sizes of the SLAM frontend (1/8 grid of 384x512 = 48x64):
 * ``depth_filter``: 20 keyframes, the symmetric +-3 neighbours;
 * ``corr_lookup``: the 4-level radius-3 window lookup of 8 edges (plain, and deformable with
   the backward to the volume and offsets);
+* ``gaussian_mask``: LGU's mask (radius 4) on the level-0 volume of those 8 edges, forward and
+  backward to the volume, means and variances;
+* ``corr_features``: the same lookups from features (on-the-fly correlation, as in global BA),
+  plain forward, and deformable forward and backward to both feature maps and the offsets;
 * ``ba_linearize``: ``ops.ba._linearize`` of a 20-keyframe window, 90 edges;
 * ``dense_ba``: a whole ``dense_ba(iters=2)`` call on that window, the torch linearisation vs
   the compiled one (the rest of the step is the same torch code in both rows); the issue's bar
@@ -91,7 +95,37 @@ def rows(reps: int):
 
     pair("corr_lookup (deformable, fwd+bwd)", f"{N} edges, 4 levels, r=3, {H}x{W}",
          fwd_bwd(C.lookup), fwd_bwd(_ext.lookup))
+
+    # LGU's Gaussian mask on the level-0 volume, forward and backward (to volume and parameters)
+    mean = coords + torch.randn(coords.shape, generator=g)
+    cov = 0.05 + 5 * torch.rand(coords.shape, generator=g)
+
+    def mask_fwd_bwd(fn):
+        def run():
+            v, m, c = (t.detach().requires_grad_() for t in (pyr[0], mean, cov))
+            fn(v, m, c, radius=4).sum().backward()
+        return run
+
+    pair("gaussian_mask (fwd+bwd)", f"{N} edges, r=4, {H}x{W}",
+         mask_fwd_bwd(C.gaussian_mask), mask_fwd_bwd(_ext.gaussian_mask))
     del pyr
+
+    # on-the-fly correlation from features (global BA's path)
+    fpyr = C.feature_pyramid(f2)
+    pair("corr_features (on-the-fly, forward)", f"{N} edges, 4 levels, r=3, {H}x{W}",
+         lambda: C.lookup_on_the_fly(f1, fpyr, coords, 3),
+         lambda: _ext.lookup_on_the_fly(f1, fpyr, coords, 3))
+
+    def feat_fwd_bwd(fn):
+        def run():
+            a = f1.detach().requires_grad_()
+            levels = [t.detach().requires_grad_() for t in fpyr]
+            o = [t.detach().requires_grad_() for t in offs]
+            fn(a, levels, coords, 3, o).sum().backward()
+        return run
+
+    pair("corr_features (deformable, fwd+bwd)", f"{N} edges, 4 levels, r=3, {H}x{W}",
+         feat_fwd_bwd(C.lookup_on_the_fly), feat_fwd_bwd(_ext.lookup_on_the_fly))
 
     # BA: the linearisation alone, in the planar layout dense_ba hands it
     E = len(pb["ii"])

@@ -4,7 +4,7 @@
    torch and nvcc; ``TORCH_CUDA_ARCH_LIST`` defaults to the visible device's arch);
 2. runs every parity case of ``tests/test_ops_parity.py`` on the GPU: the CUDA op against the
    torch reference on the same CUDA tensors, outputs poisoned with NaN, relative error < 1e-5
-   in float32 (gradients of the correlation lookup included);
+   in float32 (gradients of the correlation ops and the Gaussian mask included);
 3. times each op against its reference (best of ``--reps``, synchronised);
 4. times the whole frontend (tracking) at 384x512 on a rendered sequence, with the compiled ops
    and without (``LGU_RECON_EXT=0`` in a child process), and reports frames/s and the peak GPU
@@ -116,6 +116,46 @@ def parity(dev) -> list[tuple[str, float, bool]]:
         record(f"corr_lookup fwd+bwd {dt}", errs, tol)
 
         errs = []
+        for border in ("corner", "top_left"):
+            for with_off in (False, True):
+                for level in (0, 1):
+                    f1, f2, coords, off = T.feature_inputs(dt, 11 + level, with_off, level)
+                    gout = torch.randn(*coords.shape[:3], 25, dtype=dt)
+                    f1, f2, coords, gout = (t.to(dev) for t in (f1, f2, coords, gout))
+                    off = off.to(dev) if off is not None else None
+
+                    def run(fn):
+                        a, b = f1.clone().requires_grad_(), f2.clone().requires_grad_()
+                        c = coords.clone().requires_grad_()
+                        o = off.clone().requires_grad_() if off is not None else None
+                        r = fn(a, b, c, o)
+                        r.backward(gout)
+                        return [r.detach(), a.grad, b.grad, c.grad] + ([o.grad] if o is not None else [])
+
+                    x = run(lambda a, b, c, o: C.sample_features(a, b, C.sample_points(c, 2, level, o), border))
+                    with T.poisoned():
+                        y = run(lambda a, b, c, o: _ext.sample_features_window(a, b, c, 2, level, o, border))
+                    errs += [T.rel_err(u, v) for u, v in zip(y, x)]
+        record(f"corr_features fwd+bwd {dt}", errs, tol)
+
+        errs = []
+        for radius in (2, 4):
+            vol, mean, cov = (t.to(dev) for t in T.mask_inputs(dt, 15))
+            gout = torch.randn(vol.shape, dtype=dt, device=dev)
+
+            def run(fn):
+                v, m, c = (t.clone().requires_grad_() for t in (vol, mean, cov))
+                r = fn(v, m, c, radius=radius)
+                r.backward(gout)
+                return [r.detach(), v.grad, m.grad, c.grad]
+
+            x = run(C.gaussian_mask)
+            with T.poisoned():
+                y = run(_ext.gaussian_mask)
+            errs += [T.rel_err(u, v) for u, v in zip(y, x)]
+        record(f"gaussian_mask fwd+bwd {dt}", errs, tol)
+
+        errs = []
         for huber in (None, 1.0, 0.0):
             for depth in (True, False):
                 args = [t.to(dev) for t in T.ba_inputs(dt, seed=6, per_edge_intr=huber == 1.0)]
@@ -177,7 +217,33 @@ def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
         return run
 
     pair(f"corr_lookup deformable fwd+bwd ({N} edges)", fwd_bwd(C.lookup), fwd_bwd(_ext.lookup))
+    mean = coords + torch.randn(coords.shape, device=dev)
+    cov = 0.05 + 5 * torch.rand(coords.shape, device=dev)
+
+    def mask_fwd_bwd(fn):
+        def run():
+            v, m, c = (t.detach().requires_grad_() for t in (pyr[0], mean, cov))
+            fn(v, m, c, radius=4).sum().backward()
+        return run
+
+    pair(f"gaussian_mask fwd+bwd ({N} edges, r=4)", mask_fwd_bwd(C.gaussian_mask),
+         mask_fwd_bwd(_ext.gaussian_mask))
     del pyr
+    fpyr = C.feature_pyramid(f2)
+    pair(f"corr_features fwd ({N} edges, 4 levels, r=3)",
+         lambda: C.lookup_on_the_fly(f1, fpyr, coords, 3),
+         lambda: _ext.lookup_on_the_fly(f1, fpyr, coords, 3))
+
+    def feat_fwd_bwd(fn):
+        def run():
+            a = f1.detach().requires_grad_()
+            levels = [t.detach().requires_grad_() for t in fpyr]
+            o = [t.detach().requires_grad_() for t in offs]
+            fn(a, levels, coords, 3, o).sum().backward()
+        return run
+
+    pair(f"corr_features deformable fwd+bwd ({N} edges)", feat_fwd_bwd(C.lookup_on_the_fly),
+         feat_fwd_bwd(_ext.lookup_on_the_fly))
     ref_lin = ba._linearize
 
     def dense(lin):

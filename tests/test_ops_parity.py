@@ -210,6 +210,132 @@ def test_corr_lookup_only_needed_grads(ext):
     assert rel_err(v.grad, ref_v.grad) < 1e-5
 
 
+def feature_inputs(dtype, seed, with_offsets, level, N=2, C=12, h=5, w=6, H=9, W=11, radius=2):
+    """Features of both frames (already scaled), and window coords across and beyond the
+    borders of the level's grid, with a NaN and an inf."""
+    _, coords, off = corr_inputs(dtype, seed, with_offsets, N, h, w, H, W, radius)
+    g = torch.Generator().manual_seed(seed + 100)
+    f1 = torch.randn(N, C, h, w, generator=g, dtype=dtype)
+    f2 = torch.randn(N, C, H, W, generator=g, dtype=dtype)
+    coords = coords * 2 ** level
+    coords[0, 0, 0, 0] = math.nan
+    coords[1, 2, 3, 1] = math.inf
+    return f1, f2, coords, off
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("border", ["corner", "top_left"])
+@pytest.mark.parametrize("with_offsets", [False, True])
+@pytest.mark.parametrize("level", [0, 1])
+def test_corr_features_forward_backward(ext, dtype, border, with_offsets, level):
+    """On-the-fly correlation window and its gradients to both feature maps, coords, offsets."""
+    radius = 2
+    f1, f2, coords, off = feature_inputs(dtype, 11 + level, with_offsets, level, radius=radius)
+    g = torch.Generator().manual_seed(12)
+    grad_out = torch.randn(*coords.shape[:3], (2 * radius + 1) ** 2, generator=g, dtype=dtype)
+
+    def run(fn):
+        a, b = f1.clone().requires_grad_(), f2.clone().requires_grad_()
+        c = coords.clone().requires_grad_()
+        o = off.clone().requires_grad_() if off is not None else None
+        out = fn(a, b, c, o)
+        out.backward(grad_out)
+        return [out.detach(), a.grad, b.grad, c.grad] + ([o.grad] if o is not None else [])
+
+    ref = run(lambda a, b, c, o: C.sample_features(a, b, C.sample_points(c, radius, level, o), border))
+    with poisoned():
+        got = run(lambda a, b, c, o: _ext.sample_features_window(a, b, c, radius, level, o, border))
+    names = ["forward", "grad f1", "grad f2", "grad coords", "grad offsets"]
+    for name, a, b in zip(names, got, ref):
+        assert rel_err(a, b) < TOL[dtype], name
+    assert all(r.abs().sum() > 0 for r in ref)
+
+
+def test_lookup_on_the_fly_matches_reference(ext):
+    torch.manual_seed(13)
+    f1, f2 = torch.randn(3, 32, 6, 8), torch.randn(3, 32, 6, 8)
+    pyr = C.feature_pyramid(f2, levels=3)
+    coords = projective.coords_grid(6, 8)[None].repeat(3, 1, 1, 1) + 2 * torch.randn(3, 6, 8, 2)
+    offs = [torch.randn(3, 6, 8, 7, 7, 2), torch.randn(3, 6, 8, 7, 7, 2), None]
+    ref = C.lookup_on_the_fly(f1, pyr, coords, 3, offs)
+    with poisoned():
+        out = _ext.lookup_on_the_fly(f1, pyr, coords, 3, offs)
+    assert out.shape == ref.shape == (3, 3 * 49, 6, 8)
+    assert rel_err(out, ref) < 1e-5
+    # and both equal the all-pairs lookup
+    vol = C.lookup(C.volume_pyramid(C.all_pairs_volume(f1, f2), levels=3), coords, 3, offs)
+    assert rel_err(out, vol) < 1e-5
+    var = _ext.window_variance_on_the_fly(f1, pyr[1], coords, 2, 1)
+    assert rel_err(var, C.window_variance_on_the_fly(f1, pyr[1], coords, 2, 1)) < 1e-5
+
+
+def test_corr_features_only_needed_grads(ext):
+    f1, f2, coords, off = feature_inputs(torch.float32, 14, True, 0)
+    b = f2.clone().requires_grad_()
+    _ext.sample_features_window(f1, b, coords, 2, 0, off).sum().backward()  # only f2 needs one
+    ref_b = f2.clone().requires_grad_()
+    C.sample_features(f1, ref_b, C.sample_points(coords, 2, 0, off)).sum().backward()
+    assert rel_err(b.grad, ref_b.grad) < 1e-5
+
+
+def mask_inputs(dtype, seed, N=2, h=4, w=5, H=9, W=11):
+    """A volume and Gaussian parameters: means across, beyond and far off the grid, variances
+    from very narrow to wide."""
+    g = torch.Generator().manual_seed(seed)
+    vol = torch.randn(N, h, w, H, W, generator=g, dtype=dtype)
+    mean = torch.empty(N, h, w, 2, dtype=dtype)
+    mean[..., 0] = torch.rand(N, h, w, generator=g, dtype=dtype) * (W + 8) - 4
+    mean[..., 1] = torch.rand(N, h, w, generator=g, dtype=dtype) * (H + 8) - 4
+    mean[0, 0, 0] = 1e4  # the DROID-equivalent init: the window is off the grid
+    cov = 0.05 + 5 * torch.rand(N, h, w, 2, generator=g, dtype=dtype)
+    cov[0, 1, 1, 0] = 1e-3
+    return vol, mean, cov
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("radius", [2, 4])
+def test_gaussian_mask_forward_backward(ext, dtype, radius):
+    vol, mean, cov = mask_inputs(dtype, 15)
+    g = torch.Generator().manual_seed(16)
+    grad_out = torch.randn(vol.shape, generator=g, dtype=dtype)
+    kw = dict(radius=radius, strength=3.0, two_pi=6.28)
+
+    def run(fn):
+        v, m, c = (t.clone().requires_grad_() for t in (vol, mean, cov))
+        out = fn(v, m, c)
+        out.backward(grad_out)
+        return [out.detach(), v.grad, m.grad, c.grad]
+
+    ref = run(lambda v, m, c: C.gaussian_mask(v, m, c, **kw))
+    with poisoned():
+        got = run(lambda v, m, c: _ext.gaussian_mask(v, m, c, **kw))
+    for name, a, b in zip(["forward", "grad volume", "grad mean", "grad cov"], got, ref):
+        assert rel_err(a, b) < TOL[dtype], name
+    assert (ref[0] != vol).any() and ref[2].abs().sum() > 0
+
+
+def test_gaussian_mask_non_finite_parameters(ext):
+    """A NaN mean or a zero variance makes the reference's whole slice NaN (its 0 outside the
+    window is NaN * 0); the compiled op gives the same pattern, the other slices untouched."""
+    vol, mean, cov = mask_inputs(torch.float32, 17)
+    mean[1, 0, 0, 1] = math.nan
+    cov[1, 2, 3, 0] = 0.0
+    ref = C.gaussian_mask(vol, mean, cov)
+    with poisoned():
+        out = _ext.gaussian_mask(vol, mean, cov)
+    assert torch.isnan(ref[1, 0, 0]).all() and torch.isnan(ref[1, 2, 3]).all()
+    assert torch.equal(torch.isnan(out), torch.isnan(ref))
+    ok = ~torch.isnan(ref)
+    assert rel_err(out[ok], ref[ok]) < 1e-5
+
+
+def test_gaussian_mask_gradcheck(ext):
+    vol, mean, cov = mask_inputs(torch.float64, 18, N=1, h=2, w=3, H=6, W=7)
+    mean = mean.clamp(0.3, 5.7)  # away from the integer steps of the window
+    args = [t.clone().requires_grad_() for t in (vol, mean, cov)]
+    assert torch.autograd.gradcheck(lambda v, m, c: _ext.gaussian_mask(v, m, c, radius=2), args)
+
+
 # -- dense BA -------------------------------------------------------------------------------
 
 def ba_inputs(dtype, seed, per_edge_intr=False, P=6, h=12, w=20):

@@ -3,32 +3,21 @@
 // Built lazily by lgu_recon/ops/_ext.py with torch.utils.cpp_extension.load; the Python side
 // (lgu_recon/ops/_ext.py) keeps the reference signatures and passes the small per-edge inputs
 // (G_ij, adjoints) computed with the reference se3 functions, so that only the per-pixel loops
-// live here.  The maths is in csrc/include/lgu/kernels.h, shared with the CUDA kernels.
-#include <torch/extension.h>
-
+// live here.  This file holds the geometry and BA ops and the module; correlation.cpp the
+// correlation ops.  The maths is in csrc/include/lgu/kernels.h, shared with the CUDA kernels.
 #include <ATen/Parallel.h>
 
 #include <cstdint>
 #include <vector>
 
+#include "common.h"
 #include "lgu/kernels.h"
 
 namespace {
 
-void check_cpu(const at::Tensor& t, const char* name) {
-  TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
-  TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
-}
-
-void check_float(const at::Tensor& t, const at::Tensor& ref, const char* name) {
-  TORCH_CHECK(t.scalar_type() == ref.scalar_type(), name, " must have dtype ", ref.scalar_type());
-}
-
-void check_index(const at::Tensor& t, int64_t n, const char* name) {
-  check_cpu(t, name);
-  TORCH_CHECK(t.scalar_type() == at::kLong && t.dim() == 1 && t.size(0) == n, name,
-              " must be a (", n, ",) int64 tensor");
-}
+using lgu_cpu::check_cpu;
+using lgu_cpu::check_float;
+using lgu_cpu::check_index;
 
 // Frame distance: G (E, 12) = G_ij as [R row-major, t] in the dtype of disps (P, h, w),
 // intrinsics (4,), ii (E,) -> (E,).  Twin of projective.induced_flow.
@@ -120,138 +109,6 @@ at::Tensor depth_filter(const at::Tensor& G, const at::Tensor& disps, const at::
     });
   });
   return counts;
-}
-
-struct WindowArgs {
-  int64_t S, H, W, R, r;
-  double scale;
-  bool top_left;
-};
-
-WindowArgs window_args(const at::Tensor& volume, const at::Tensor& coords,
-                       const at::Tensor& offsets, int64_t radius, int64_t level, bool top_left) {
-  check_cpu(volume, "volume");
-  check_cpu(coords, "coords");
-  TORCH_CHECK(volume.dim() == 5, "volume must be (N, h, w, H, W)");
-  TORCH_CHECK(coords.dim() == 4 && coords.size(3) == 2, "coords must be (N, h, w, 2)");
-  TORCH_CHECK(coords.size(0) == volume.size(0) && coords.size(1) == volume.size(1) &&
-                  coords.size(2) == volume.size(2),
-              "coords must match the volume's (N, h, w)");
-  check_float(coords, volume, "coords");
-  TORCH_CHECK(radius >= 0 && level >= 0 && level < 30, "bad radius or level");
-  const int64_t S = volume.size(0) * volume.size(1) * volume.size(2);
-  const int64_t R = 2 * radius + 1;
-  if (offsets.numel() > 0) {
-    check_cpu(offsets, "offsets");
-    check_float(offsets, volume, "offsets");
-    TORCH_CHECK(offsets.numel() == S * R * R * 2, "offsets must be (N, h, w, 2r+1, 2r+1, 2)");
-  }
-  TORCH_CHECK(volume.size(3) < (1 << 20) && volume.size(4) < (1 << 20), "volume too large");
-  return WindowArgs{S, volume.size(3), volume.size(4), R, radius, double(int64_t(1) << level),
-                    top_left};
-}
-
-// Window lookup of a correlation volume (N, h, w, H, W) around coords (N, h, w, 2) / 2^level,
-// optionally moved by offsets (N, h, w, R, R, 2) (empty: none) -> (N, h, w, R*R).
-// Twin of correlation.sample_volume(volume, sample_points(coords, radius, level, offsets)).
-at::Tensor corr_lookup_forward(const at::Tensor& volume, const at::Tensor& coords,
-                               const at::Tensor& offsets, int64_t radius, int64_t level,
-                               bool top_left) {
-  const WindowArgs a = window_args(volume, coords, offsets, radius, level, top_left);
-  const int64_t KK = a.R * a.R;
-  auto out = at::empty({volume.size(0), volume.size(1), volume.size(2), KK}, volume.options());
-  const bool has_off = offsets.numel() > 0;
-  AT_DISPATCH_FLOATING_TYPES(volume.scalar_type(), "corr_lookup_forward", [&] {
-    using T = scalar_t;
-    const T* vol = volume.data_ptr<T>();
-    const T* cp = coords.data_ptr<T>();
-    const T* op = has_off ? offsets.data_ptr<T>() : nullptr;
-    T* o = out.data_ptr<T>();
-    const T scale = T(a.scale);
-    at::parallel_for(0, a.S, 16, [&](int64_t s0, int64_t s1) {
-      lgu::Corners<T> c;
-      for (int64_t s = s0; s < s1; ++s) {
-        const T* slice = vol + s * a.H * a.W;
-        for (int64_t i = 0; i < a.R; ++i) {
-          for (int64_t j = 0; j < a.R; ++j) {
-            const int64_t kk = i * a.R + j;
-            T px, py;
-            lgu::window_point<T>(cp[2 * s], cp[2 * s + 1], scale, int(i), int(j), int(a.r),
-                                 op ? op + (s * KK + kk) * 2 : nullptr, px, py);
-            lgu::bilinear_corners<T>(px, py, int(a.H), int(a.W), a.top_left, c);
-            o[s * KK + kk] = lgu::bilinear_sum<T>(slice, c);
-          }
-        }
-      }
-    });
-  });
-  return out;
-}
-
-// Backward of corr_lookup_forward: grad (N, h, w, R*R) -> (grad_volume, grad_coords,
-// grad_offsets); each is computed only when its flag is set (else an empty tensor).
-std::vector<at::Tensor> corr_lookup_backward(const at::Tensor& volume, const at::Tensor& coords,
-                                             const at::Tensor& offsets, const at::Tensor& grad,
-                                             int64_t radius, int64_t level, bool top_left,
-                                             bool need_volume, bool need_coords,
-                                             bool need_offsets) {
-  const WindowArgs a = window_args(volume, coords, offsets, radius, level, top_left);
-  const int64_t KK = a.R * a.R;
-  check_cpu(grad, "grad");
-  check_float(grad, volume, "grad");
-  TORCH_CHECK(grad.numel() == a.S * KK, "grad must be (N, h, w, (2r+1)^2)");
-  const bool has_off = offsets.numel() > 0;
-  need_offsets = need_offsets && has_off;
-  at::Tensor gv = need_volume ? at::zeros_like(volume) : at::empty({0}, volume.options());
-  at::Tensor gc = need_coords ? at::empty_like(coords) : at::empty({0}, volume.options());
-  at::Tensor go = need_offsets ? at::empty_like(offsets) : at::empty({0}, volume.options());
-  const bool need_points = need_coords || need_offsets;
-  AT_DISPATCH_FLOATING_TYPES(volume.scalar_type(), "corr_lookup_backward", [&] {
-    using T = scalar_t;
-    const T* vol = volume.data_ptr<T>();
-    const T* cp = coords.data_ptr<T>();
-    const T* op = has_off ? offsets.data_ptr<T>() : nullptr;
-    const T* gp = grad.data_ptr<T>();
-    T* gvp = need_volume ? gv.data_ptr<T>() : nullptr;
-    T* gcp = need_coords ? gc.data_ptr<T>() : nullptr;
-    T* gop = need_offsets ? go.data_ptr<T>() : nullptr;
-    const T scale = T(a.scale);
-    // each source pixel s owns its slice of grad_volume: no atomics
-    at::parallel_for(0, a.S, 16, [&](int64_t s0, int64_t s1) {
-      lgu::Corners<T> c;
-      for (int64_t s = s0; s < s1; ++s) {
-        const T* slice = vol + s * a.H * a.W;
-        T* gslice = gvp ? gvp + s * a.H * a.W : nullptr;
-        T sx = T(0), sy = T(0);
-        for (int64_t i = 0; i < a.R; ++i) {
-          for (int64_t j = 0; j < a.R; ++j) {
-            const int64_t kk = i * a.R + j;
-            const T g = gp[s * KK + kk];
-            T px, py;
-            lgu::window_point<T>(cp[2 * s], cp[2 * s + 1], scale, int(i), int(j), int(a.r),
-                                 op ? op + (s * KK + kk) * 2 : nullptr, px, py);
-            lgu::bilinear_corners<T>(px, py, int(a.H), int(a.W), a.top_left, c);
-            T dx, dy;
-            lgu::bilinear_backward<T>(slice, gslice, c, g, need_points, dx, dy);
-            if (need_points) {
-              sx += dx;
-              sy += dy;
-              if (gop) {
-                const T keep = (i == a.r && j == a.r) ? T(0) : T(1);
-                gop[(s * KK + kk) * 2] = dx * keep;
-                gop[(s * KK + kk) * 2 + 1] = dy * keep;
-              }
-            }
-          }
-        }
-        if (gcp) {
-          gcp[2 * s] = sx / scale;
-          gcp[2 * s + 1] = sy / scale;
-        }
-      }
-    });
-  });
-  return {gv, gc, go};
 }
 
 // Rays (x, y) of every pixel, interleaved as x[0..hw) then y[0..hw)
@@ -403,7 +260,15 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "lgu_recon C++ (CPU) ops: twins of the torch reference ops";
   m.def("induced_flow", &induced_flow, "frame distance per edge (projective.induced_flow)");
   m.def("depth_filter", &depth_filter, "depth-filter counts (recon.filter.depth_filter)");
-  m.def("corr_lookup_forward", &corr_lookup_forward, "volume window lookup");
-  m.def("corr_lookup_backward", &corr_lookup_backward, "volume window lookup, backward");
+  m.def("corr_lookup_forward", &lgu_cpu::corr_lookup_forward, "volume window lookup");
+  m.def("corr_lookup_backward", &lgu_cpu::corr_lookup_backward, "volume window lookup, backward");
+  m.def("corr_features_forward", &lgu_cpu::corr_features_forward,
+        "on-the-fly correlation window (correlation.sample_features)");
+  m.def("corr_features_backward", &lgu_cpu::corr_features_backward,
+        "on-the-fly correlation window, backward");
+  m.def("gaussian_mask_forward", &lgu_cpu::gaussian_mask_forward,
+        "LGU Gaussian mask (correlation.gaussian_mask)");
+  m.def("gaussian_mask_backward", &lgu_cpu::gaussian_mask_backward,
+        "LGU Gaussian mask, backward");
   m.def("ba_linearize", &ba_linearize, "dense-BA linearisation (ops.ba._linearize)");
 }

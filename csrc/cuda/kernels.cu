@@ -124,6 +124,200 @@ __global__ void corr_backward_kernel(const T* __restrict__ volume, const T* __re
   }
 }
 
+template <typename T>
+__device__ __forceinline__ T feature_dot(const T* __restrict__ a, const T* __restrict__ b,
+                                         int64_t C) {
+  T s = T(0);
+  for (int64_t c = 0; c < C; ++c) s += a[c] * b[c];
+  return s;
+}
+
+// one thread per (source pixel, window point): 4 feature dot products
+template <typename T>
+__global__ void features_forward_kernel(const T* __restrict__ f1, const T* __restrict__ f2,
+                                        const T* __restrict__ coords,
+                                        const T* __restrict__ offsets, int64_t S, int64_t hw,
+                                        int64_t C, int H, int W, int r, T scale, bool top_left,
+                                        T* __restrict__ out) {
+  const int R = 2 * r + 1, KK = R * R;
+  const int64_t t = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (t >= S * KK) return;
+  const int64_t s = t / KK;
+  const int kk = int(t % KK);
+  T px, py;
+  window_point<T>(coords[2 * s], coords[2 * s + 1], scale, kk / R, kk % R, r,
+                  offsets ? offsets + 2 * t : nullptr, px, py);
+  Corners<T> c;
+  bilinear_corners<T>(px, py, H, W, top_left, c);
+  const T* fs = f1 + s * C;
+  const T* ft = f2 + (s / hw) * int64_t(H) * W * C;
+  T v = T(0);
+  for (int q = 0; q < 4; ++q) {  // the reference's order: ((t0 + t1) + t2) + t3
+    const T d = c.w[q] != T(0) ? feature_dot<T>(fs, ft + int64_t(c.idx[q]) * C, C) : T(0);
+    v = q == 0 ? d * c.w[q] : v + d * c.w[q];
+  }
+  out[t] = v;
+}
+
+// one thread per (source pixel, window point): gradients to the point
+template <typename T>
+__global__ void features_points_kernel(const T* __restrict__ f1, const T* __restrict__ f2,
+                                       const T* __restrict__ coords,
+                                       const T* __restrict__ offsets,
+                                       const T* __restrict__ grad, int64_t S, int64_t hw,
+                                       int64_t C, int H, int W, int r, T scale, bool top_left,
+                                       T* __restrict__ gcoords, T* __restrict__ goff) {
+  const int R = 2 * r + 1, KK = R * R;
+  const int64_t t = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (t >= S * KK) return;
+  const int64_t s = t / KK;
+  const int kk = int(t % KK), i = kk / R, j = kk % R;
+  T px, py;
+  window_point<T>(coords[2 * s], coords[2 * s + 1], scale, i, j, r,
+                  offsets ? offsets + 2 * t : nullptr, px, py);
+  Corners<T> c;
+  bilinear_corners<T>(px, py, H, W, top_left, c);
+  const T* fs = f1 + s * C;
+  const T* ft = f2 + (s / hw) * int64_t(H) * W * C;
+  T dx = T(0), dy = T(0);
+  for (int q = 0; q < 4; ++q) {  // wx != 0 exactly for the corners inside
+    if (c.wx[q] == T(0)) continue;
+    const T d = feature_dot<T>(fs, ft + int64_t(c.idx[q]) * C, C);
+    dx += d * c.wx[q];
+    dy += d * c.wy[q];
+  }
+  const T g = grad[t];
+  dx = g * dx;
+  dy = g * dy;
+  if (goff) {
+    const T keep = (i == r && j == r) ? T(0) : T(1);
+    goff[2 * t] = dx * keep;
+    goff[2 * t + 1] = dy * keep;
+  }
+  if (gcoords) {
+    atomicAdd(gcoords + 2 * s, dx / scale);
+    atomicAdd(gcoords + 2 * s + 1, dy / scale);
+  }
+}
+
+// one thread per (source pixel, channel): gradient to f1 (owned), to f2 (atomics)
+template <typename T>
+__global__ void features_maps_kernel(const T* __restrict__ f1, const T* __restrict__ f2,
+                                     const T* __restrict__ coords, const T* __restrict__ offsets,
+                                     const T* __restrict__ grad, int64_t S, int64_t hw,
+                                     int64_t C, int H, int W, int r, T scale, bool top_left,
+                                     T* __restrict__ gf1, T* __restrict__ gf2) {
+  const int R = 2 * r + 1, KK = R * R;
+  const int64_t t = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (t >= S * C) return;
+  const int64_t s = t / C, ch = t % C;
+  const int64_t base = (s / hw) * int64_t(H) * W;
+  const T a = f1[t];
+  T acc = T(0);
+  Corners<T> c;
+  for (int kk = 0; kk < KK; ++kk) {
+    T px, py;
+    window_point<T>(coords[2 * s], coords[2 * s + 1], scale, kk / R, kk % R, r,
+                    offsets ? offsets + 2 * (s * KK + kk) : nullptr, px, py);
+    bilinear_corners<T>(px, py, H, W, top_left, c);
+    const T g = grad[s * KK + kk];
+    for (int q = 0; q < 4; ++q) {
+      if (c.w[q] == T(0)) continue;
+      const T v = g * c.w[q];
+      const int64_t at = (base + c.idx[q]) * C + ch;
+      if (gf1) acc += v * f2[at];
+      if (gf2) atomicAdd(gf2 + at, v * a);
+    }
+  }
+  if (gf1) gf1[t] = acc;
+}
+
+// one thread per (source pixel, window cell); a bad slice is filled with NaN by cell 0
+template <typename T>
+__global__ void gauss_forward_kernel(const T* __restrict__ mean, const T* __restrict__ cov,
+                                     int64_t S, int H, int W, int r, T strength, T two_pi,
+                                     T* __restrict__ out) {
+  const int R = 2 * r + 1;
+  const int64_t t = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (t >= S * R * R) return;
+  const int64_t s = t / (R * R);
+  const int cell = int(t % (R * R));
+  const T mx = mean[2 * s], my = mean[2 * s + 1], vx = cov[2 * s], vy = cov[2 * s + 1];
+  T* slice = out + s * int64_t(H) * W;
+  bool bad;
+  const T amp = gauss_amp<T>(mx, my, vx, vy, strength, two_pi, bad);
+  if (bad) {
+    if (cell == 0) {
+      for (int64_t p = 0; p < int64_t(H) * W; ++p) slice[p] = T(NAN);
+    }
+    return;
+  }
+  int x0, x1, y0, y1;
+  gauss_span<T>(mx, r, W, x0, x1);
+  gauss_span<T>(my, r, H, y0, y1);
+  const int x = x0 + cell % R, y = y0 + cell / R;
+  if (x > x1 || y > y1) return;
+  const T mk = (amp * gauss_factor<T>(y, my, vy)) * gauss_factor<T>(x, mx, vx);
+  T* v = slice + int64_t(y) * W + x;
+  *v = *v + *v * mk;
+}
+
+// one thread per source pixel: it owns its slice of grad_volume and its parameters' gradient
+template <typename T>
+__global__ void gauss_backward_kernel(const T* __restrict__ volume, const T* __restrict__ mean,
+                                      const T* __restrict__ cov, const T* __restrict__ grad,
+                                      int64_t S, int H, int W, int r, T strength, T two_pi,
+                                      T* __restrict__ gvol, T* __restrict__ gmean,
+                                      T* __restrict__ gcov) {
+  const int64_t s = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  if (s >= S) return;
+  const int64_t HW = int64_t(H) * W;
+  const T mx = mean[2 * s], my = mean[2 * s + 1], vx = cov[2 * s], vy = cov[2 * s + 1];
+  bool bad;
+  const T amp = gauss_amp<T>(mx, my, vx, vy, strength, two_pi, bad);
+  if (bad) {
+    if (gvol) {
+      for (int64_t p = 0; p < HW; ++p) gvol[s * HW + p] = T(NAN);
+    }
+    if (gmean) {
+      gmean[2 * s] = gmean[2 * s + 1] = gcov[2 * s] = gcov[2 * s + 1] = T(NAN);
+    }
+    return;
+  }
+  int x0, x1, y0, y1;
+  gauss_span<T>(mx, r, W, x0, x1);
+  gauss_span<T>(my, r, H, y0, y1);
+  double t0 = 0, tx1 = 0, tx2 = 0, ty1 = 0, ty2 = 0;
+  for (int y = y0; y <= y1; ++y) {
+    const T ay = amp * gauss_factor<T>(y, my, vy);
+    const int64_t row = s * HW + int64_t(y) * W;
+    const double dy = double(T(y) - my);
+    double ry0 = 0, ry1 = 0, ry2 = 0;
+    for (int x = x0; x <= x1; ++x) {
+      const T mk = ay * gauss_factor<T>(x, mx, vx);
+      const T g = grad[row + x];
+      if (gvol) gvol[row + x] = g + g * mk;
+      const double tv = double(g) * double(volume[row + x]) * double(mk);
+      const double dx = double(T(x) - mx);
+      ry0 += tv;
+      ry1 += tv * dx;
+      ry2 += tv * dx * dx;
+    }
+    t0 += ry0;
+    tx1 += ry1;
+    tx2 += ry2;
+    ty1 += ry0 * dy;
+    ty2 += ry0 * dy * dy;
+  }
+  if (gmean) {
+    const double ivx = 1.0 / double(vx), ivy = 1.0 / double(vy);
+    gmean[2 * s] = T(tx1 * ivx);
+    gmean[2 * s + 1] = T(ty1 * ivy);
+    gcov[2 * s] = T(0.5 * tx2 * ivx * ivx - 0.5 * t0 * ivx);
+    gcov[2 * s + 1] = T(0.5 * ty2 * ivy * ivy - 0.5 * t0 * ivy);
+  }
+}
+
 constexpr int kBAThreads = 128;
 constexpr int kBAVals = 27;  // 21 (upper triangle of H) + 6 (g)
 
@@ -239,6 +433,67 @@ int corr_lookup_backward(const T* volume, const T* coords, const T* offsets, con
 }
 
 template <typename T>
+int corr_features_forward(const T* f1, const T* f2, const T* coords, const T* offsets,
+                          int64_t S, int64_t hw, int64_t C, int64_t H, int64_t W, int radius,
+                          int level, bool top_left, T* out, void* stream) {
+  const int64_t R = 2 * radius + 1;
+  const int64_t n = S * R * R;
+  if (n == 0) return 0;
+  features_forward_kernel<T><<<blocks_for(n, kThreads), kThreads, 0, as_stream(stream)>>>(
+      f1, f2, coords, offsets, S, hw, C, int(H), int(W), radius,
+      T(double(int64_t(1) << level)), top_left, out);
+  return int(cudaGetLastError());
+}
+
+template <typename T>
+int corr_features_backward(const T* f1, const T* f2, const T* coords, const T* offsets,
+                           const T* grad, int64_t S, int64_t hw, int64_t C, int64_t H,
+                           int64_t W, int radius, int level, bool top_left, T* grad_f1,
+                           T* grad_f2, T* grad_coords, T* grad_offsets, void* stream) {
+  const int64_t R = 2 * radius + 1;
+  const T scale = T(double(int64_t(1) << level));
+  if (S == 0) return 0;
+  if (grad_coords || grad_offsets) {
+    const int64_t n = S * R * R;
+    features_points_kernel<T><<<blocks_for(n, kThreads), kThreads, 0, as_stream(stream)>>>(
+        f1, f2, coords, offsets, grad, S, hw, C, int(H), int(W), radius, scale, top_left,
+        grad_coords, grad_offsets);
+    const int err = int(cudaGetLastError());
+    if (err) return err;
+  }
+  if (grad_f1 || grad_f2) {
+    const int64_t n = S * C;
+    features_maps_kernel<T><<<blocks_for(n, kThreads), kThreads, 0, as_stream(stream)>>>(
+        f1, f2, coords, offsets, grad, S, hw, C, int(H), int(W), radius, scale, top_left,
+        grad_f1, grad_f2);
+  }
+  return int(cudaGetLastError());
+}
+
+template <typename T>
+int gaussian_mask_forward(const T* mean, const T* cov, int64_t S, int64_t H, int64_t W,
+                          int radius, double strength, double two_pi, T* out, void* stream) {
+  const int64_t R = 2 * radius + 1;
+  const int64_t n = S * R * R;
+  if (n == 0) return 0;
+  gauss_forward_kernel<T><<<blocks_for(n, kThreads), kThreads, 0, as_stream(stream)>>>(
+      mean, cov, S, int(H), int(W), radius, T(strength), T(two_pi), out);
+  return int(cudaGetLastError());
+}
+
+template <typename T>
+int gaussian_mask_backward(const T* volume, const T* mean, const T* cov, const T* grad,
+                           int64_t S, int64_t H, int64_t W, int radius, double strength,
+                           double two_pi, T* grad_volume, T* grad_mean, T* grad_cov,
+                           void* stream) {
+  if (S == 0) return 0;
+  gauss_backward_kernel<T><<<blocks_for(S, 128), 128, 0, as_stream(stream)>>>(
+      volume, mean, cov, grad, S, int(H), int(W), radius, T(strength), T(two_pi), grad_volume,
+      grad_mean, grad_cov);
+  return int(cudaGetLastError());
+}
+
+template <typename T>
 int ba_linearize(const T* G, const T* disps, const T* intr, int kstride, const T* targets,
                  const T* weights, const int64_t* ii, int64_t E, int64_t h, int64_t w,
                  double huber, double* H, double* g, T* Eij, T* Cz, T* bz, void* stream) {
@@ -257,6 +512,17 @@ int ba_linearize(const T* G, const T* disps, const T* intr, int kstride, const T
                                       int, int, bool, T*, void*);                             \
   template int corr_lookup_backward<T>(const T*, const T*, const T*, const T*, int64_t,       \
                                        int64_t, int64_t, int, int, bool, T*, T*, T*, void*);   \
+  template int corr_features_forward<T>(const T*, const T*, const T*, const T*, int64_t,      \
+                                        int64_t, int64_t, int64_t, int64_t, int, int, bool, T*, \
+                                        void*);                                               \
+  template int corr_features_backward<T>(const T*, const T*, const T*, const T*, const T*,    \
+                                         int64_t, int64_t, int64_t, int64_t, int64_t, int, int, \
+                                         bool, T*, T*, T*, T*, void*);                        \
+  template int gaussian_mask_forward<T>(const T*, const T*, int64_t, int64_t, int64_t, int,   \
+                                        double, double, T*, void*);                           \
+  template int gaussian_mask_backward<T>(const T*, const T*, const T*, const T*, int64_t,     \
+                                         int64_t, int64_t, int, double, double, T*, T*, T*,    \
+                                         void*);                                              \
   template int ba_linearize<T>(const T*, const T*, const T*, int, const T*, const T*,         \
                                const int64_t*, int64_t, int64_t, int64_t, double, double*,    \
                                double*, T*, T*, T*, void*);

@@ -36,6 +36,36 @@ int corr_lookup_backward(const T* volume, const T* coords, const T* offsets, con
                          int64_t S, int64_t H, int64_t W, int radius, int level, bool top_left,
                          T* grad_volume, T* grad_coords, T* grad_offsets, void* stream);
 
+// on-the-fly correlation window, forward: f1 (S, C) source features and f2 (N, H, W, C)
+// target features, channels last, hw source pixels per edge (S = N hw); coords (S, 2),
+// offsets (S, R*R, 2) or null -> out (S, R*R)
+template <typename T>
+int corr_features_forward(const T* f1, const T* f2, const T* coords, const T* offsets,
+                          int64_t S, int64_t hw, int64_t C, int64_t H, int64_t W, int radius,
+                          int level, bool top_left, T* out, void* stream);
+
+// backward: grad (S, R*R); grad_f1 (S, C) or null; grad_f2 (N, H, W, C) zeroed, or null;
+// grad_coords (S, 2) zeroed, or null; grad_offsets (S, R*R, 2) or null
+template <typename T>
+int corr_features_backward(const T* f1, const T* f2, const T* coords, const T* offsets,
+                           const T* grad, int64_t S, int64_t hw, int64_t C, int64_t H,
+                           int64_t W, int radius, int level, bool top_left, T* grad_f1,
+                           T* grad_f2, T* grad_coords, T* grad_offsets, void* stream);
+
+// LGU Gaussian mask: out (S, H, W) holds a copy of the volume and is masked in place;
+// mean, cov (S, 2)
+template <typename T>
+int gaussian_mask_forward(const T* mean, const T* cov, int64_t S, int64_t H, int64_t W,
+                          int radius, double strength, double two_pi, T* out, void* stream);
+
+// backward: grad (S, H, W); grad_volume holds a copy of grad (masked in place), or null;
+// grad_mean, grad_cov (S, 2), or null
+template <typename T>
+int gaussian_mask_backward(const T* volume, const T* mean, const T* cov, const T* grad,
+                           int64_t S, int64_t H, int64_t W, int radius, double strength,
+                           double two_pi, T* grad_volume, T* grad_mean, T* grad_cov,
+                           void* stream);
+
 // ops.ba._linearize: G (E, 12), disps (P, h, w), intr (1 or E rows of 4, kstride 0 or 4),
 // targets and weights (E, 2, hw), ii (E), huber < 0 off -> H (E, 6, 6) and g (E, 6) in double;
 // Eij (E, 6, hw), Cz (E, hw), bz (E, hw) when not null

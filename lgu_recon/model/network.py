@@ -111,7 +111,7 @@ class DroidNet(nn.Module):
     def lookup(self, state: CorrState, coords: Tensor) -> tuple[Tensor, CorrState]:
         """Correlation features ``(E, 196, h, w)`` at ``coords (E, h, w, 2)``, and the state to keep."""
         if state.on_the_fly:
-            return corr_ops.lookup_on_the_fly(state.fmap1, state.levels, coords), state
+            return _ext.lookup_on_the_fly(state.fmap1, state.levels, coords), state
         return _ext.lookup(state.levels, coords), state
 
 
@@ -141,8 +141,8 @@ class LGUNet(DroidNet):
             return CorrState(corr_ops.feature_pyramid(fmap2), fmap1, offsets)
         volume = corr_ops.all_pairs_volume(fmap1, fmap2)
         params = self.GA(pair.permute(0, 2, 3, 1))
-        filtered = corr_ops.gaussian_mask(volume, params.mean, params.cov, radius=o.gaussian_radius,
-                                          strength=o.gaussian_strength, two_pi=o.two_pi)
+        filtered = _ext.gaussian_mask(volume, params.mean, params.cov, radius=o.gaussian_radius,
+                                      strength=o.gaussian_strength, two_pi=o.two_pi)
         theta = corr_ops.volume_pyramid(volume, 2)[1] if o.theta_source == "original" else None
         return CorrState(_cast(corr_ops.volume_pyramid(filtered), volume_dtype), None, offsets,
                          None if theta is None else _cast([theta], volume_dtype)[0], params)
@@ -152,12 +152,12 @@ class LGUNet(DroidNet):
         off0, off1 = state.offsets
         rest = [None] * (len(state.levels) - 2)
         if state.on_the_fly:
-            var = corr_ops.window_variance_on_the_fly(state.fmap1, state.levels[1], coords, o.theta_radius, 1)
+            var = _ext.window_variance_on_the_fly(state.fmap1, state.levels[1], coords, o.theta_radius, 1)
             off1 = soft_mask(off1, var)
-            out = corr_ops.lookup_on_the_fly(state.fmap1, state.levels, coords, offsets=[off0, off1, *rest])
+            out = _ext.lookup_on_the_fly(state.fmap1, state.levels, coords, offsets=[off0, off1, *rest])
             return out, state
         level1 = state.theta_level if state.theta_level is not None else state.levels[1]
-        off1 = soft_mask(off1, corr_ops.window_variance(level1, coords, o.theta_radius, 1, o.border))
+        off1 = soft_mask(off1, _ext.window_variance(level1, coords, o.theta_radius, 1, o.border))
         out = _ext.lookup(state.levels, coords, offsets=[off0, off1, *rest], border=o.border)
         return out, (replace(state, offsets=(off0, off1)) if o.decay_level1_offsets else state)
 

@@ -28,6 +28,8 @@ LGU_HD float lgu_sqrt(float x) { return sqrtf(x); }
 LGU_HD double lgu_sqrt(double x) { return sqrt(x); }
 LGU_HD float lgu_abs(float x) { return fabsf(x); }
 LGU_HD double lgu_abs(double x) { return fabs(x); }
+LGU_HD float lgu_exp(float x) { return expf(x); }
+LGU_HD double lgu_exp(double x) { return exp(x); }
 // round half to even (torch.round); the default rounding mode
 LGU_HD float lgu_rint(float x) { return rintf(x); }
 LGU_HD double lgu_rint(double x) { return rint(x); }
@@ -125,6 +127,8 @@ LGU_HD T far_clamp(T p) {
 // derivatives in x and y (0 where skipped).  top_left: border="top_left", else "corner".
 template <typename T>
 struct Corners {
+  int x0, y0;  // the top-left corner's (unclamped) grid position; corner q is at
+               // (x0 + (q & 1), y0 + (q >> 1))
   int idx[4];
   T w[4];
   T wx[4];
@@ -138,6 +142,8 @@ LGU_HD void bilinear_corners(T px, T py, int H, int W, bool top_left, Corners<T>
   const T x0f = lgu_floor(px), y0f = lgu_floor(py);
   const T fx = px - x0f, fy = py - y0f;
   const int x0 = int(x0f), y0 = int(y0f);
+  c.x0 = x0;
+  c.y0 = y0;
   const bool tl = x0 >= 0 && x0 < W && y0 >= 0 && y0 < H;
   const T gx = T(1) - fx, gy = T(1) - fy;
   const T w[4] = {gx * gy, fx * gy, gx * fy, fx * fy};
@@ -204,6 +210,41 @@ LGU_HD T bilinear_sum(const T* slice, const Corners<T>& c) {
   out = out + slice[c.idx[2]] * c.w[2];
   out = out + slice[c.idx[3]] * c.w[3];
   return out;
+}
+
+// ---------------------------------------------------------------------------------------------
+// LGU Gaussian mask: lgu_recon.ops.correlation.gaussian_mask, one source pixel.
+// mask(y, x) = (amp * gy(y)) * gx(x) inside the window |x - floor(mx)| <= r, |y - floor(my)| <= r,
+// 0 outside; out = v + v * mask.
+
+// The window's span [lo, hi] of one axis on a grid of n cells (lo > hi: empty).
+template <typename T>
+LGU_HD void gauss_span(T m, int r, int n, int& lo, int& hi) {
+  const T f = lgu_floor(far_clamp(m));
+  if (!(f >= T(-r) && f <= T(n - 1 + r))) {
+    lo = 1;
+    hi = 0;
+    return;
+  }
+  const int fi = int(f);
+  lo = fi - r < 0 ? 0 : fi - r;
+  hi = fi + r > n - 1 ? n - 1 : fi + r;
+}
+
+// exp(-0.5 (x - m)^2 / var), the reference's order of operations
+template <typename T>
+LGU_HD T gauss_factor(int x, T m, T var) {
+  const T d = T(x) - m;
+  return lgu_exp((T(-0.5) * (d * d)) / var);
+}
+
+// strength / (two_pi sqrt(vx vy)); the whole slice of the reference is NaN when it (or a
+// mean) is not finite, since its 0 outside the window is then NaN * 0
+template <typename T>
+LGU_HD T gauss_amp(T mx, T my, T vx, T vy, T strength, T two_pi, bool& bad) {
+  const T amp = strength / (two_pi * lgu_sqrt(vx * vy));
+  bad = !is_finite(amp) || mx != mx || my != my;
+  return amp;
 }
 
 // ---------------------------------------------------------------------------------------------

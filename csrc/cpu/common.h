@@ -1,0 +1,53 @@
+// Shared by the C++ (CPU) op files: argument checks and the ops each file defines for the
+// module (ops.cpp holds the pybind11 module).
+#pragma once
+
+#include <torch/extension.h>
+
+#include <cstdint>
+#include <vector>
+
+namespace lgu_cpu {
+
+inline void check_cpu(const at::Tensor& t, const char* name) {
+  TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
+  TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
+}
+
+inline void check_float(const at::Tensor& t, const at::Tensor& ref, const char* name) {
+  TORCH_CHECK(t.scalar_type() == ref.scalar_type(), name, " must have dtype ", ref.scalar_type());
+}
+
+inline void check_index(const at::Tensor& t, int64_t n, const char* name) {
+  check_cpu(t, name);
+  TORCH_CHECK(t.scalar_type() == at::kLong && t.dim() == 1 && t.size(0) == n, name,
+              " must be a (", n, ",) int64 tensor");
+}
+
+// correlation.cpp
+at::Tensor corr_lookup_forward(const at::Tensor& volume, const at::Tensor& coords,
+                               const at::Tensor& offsets, int64_t radius, int64_t level,
+                               bool top_left);
+std::vector<at::Tensor> corr_lookup_backward(const at::Tensor& volume, const at::Tensor& coords,
+                                             const at::Tensor& offsets, const at::Tensor& grad,
+                                             int64_t radius, int64_t level, bool top_left,
+                                             bool need_volume, bool need_coords,
+                                             bool need_offsets);
+at::Tensor corr_features_forward(const at::Tensor& f1, const at::Tensor& f2,
+                                 const at::Tensor& coords, const at::Tensor& offsets,
+                                 int64_t radius, int64_t level, bool top_left);
+std::vector<at::Tensor> corr_features_backward(const at::Tensor& f1, const at::Tensor& f2,
+                                               const at::Tensor& coords,
+                                               const at::Tensor& offsets, const at::Tensor& grad,
+                                               int64_t radius, int64_t level, bool top_left,
+                                               bool need_f1, bool need_f2, bool need_coords,
+                                               bool need_offsets);
+at::Tensor gaussian_mask_forward(const at::Tensor& volume, const at::Tensor& mean,
+                                 const at::Tensor& cov, int64_t radius, double strength,
+                                 double two_pi);
+std::vector<at::Tensor> gaussian_mask_backward(const at::Tensor& volume, const at::Tensor& mean,
+                                               const at::Tensor& cov, const at::Tensor& grad,
+                                               int64_t radius, double strength, double two_pi,
+                                               bool need_volume, bool need_params);
+
+}  // namespace lgu_cpu
