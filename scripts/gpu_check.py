@@ -172,7 +172,6 @@ def parity(dev) -> list[tuple[str, float, bool]]:
 
 def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
     from ba_speed import make_problem
-    from ops_speed import compiled_linearize
 
     from lgu_recon.geometry import projective
     from lgu_recon.ops import _ext, ba
@@ -244,18 +243,8 @@ def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
 
     pair(f"corr_features deformable fwd+bwd ({N} edges)", feat_fwd_bwd(C.lookup_on_the_fly),
          feat_fwd_bwd(_ext.lookup_on_the_fly))
-    ref_lin = ba._linearize
-
-    def dense(lin):
-        def run():
-            ba._linearize = lin
-            try:
-                ba.dense_ba(**pb)
-            finally:
-                ba._linearize = ref_lin
-        return run
-
-    pair("dense_ba(iters=2) (20 kf, 90 edges, 48x64)", dense(ref_lin), dense(compiled_linearize))
+    pair("dense_ba(iters=2) (20 kf, 90 edges, 48x64)", lambda: ba.dense_ba(**pb),
+         lambda: ba.dense_ba(**pb))
     return rows
 
 

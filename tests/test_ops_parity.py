@@ -425,3 +425,44 @@ def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
     with poisoned():
         p, d = ba.dense_ba(**pb)
     assert rel_err(p, p_ref) < 1e-5 and rel_err(d, d_ref) < 1e-5
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("case", ["window", "all_free", "fixed_tail", "sensor", "motion_only"])
+def test_ba_schur(ext, dtype, case, monkeypatch):
+    """The compiled pose system with the depths eliminated and the back-substitution: the matrix
+    and right-hand side handed to the pose solve, and the step, against the torch reference."""
+    P, h, w = 8, 12, 20
+    poses, disps, intr, g = random_scene(P, h, w, torch.float64, seed=9, step=0.15)
+    ii, jj = torch.meshgrid(torch.arange(P), torch.arange(P), indexing="ij")
+    keep = (ii != jj) & ((ii - jj).abs() <= 3)
+    ii, jj = ii[keep], jj[keep]
+    targets = projective.projective_transform(poses, disps, intr, ii, jj).coords
+    targets = targets + 0.3 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
+    weights = torch.rand(targets.shape, generator=g, dtype=torch.float64)
+    noisy = se3.retr(0.01 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
+    eta = 1e-3 * (1 + torch.rand(P, h, w, generator=g, dtype=torch.float64))
+    cast = lambda t: t.to(dtype)  # noqa: E731
+    t0, t1 = {"window": (1, P), "all_free": (0, P), "fixed_tail": (2, 6)}.get(case, (1, P))
+    pb = dict(poses=cast(noisy), disps=cast(disps * 1.05), intrinsics=cast(intr),
+              targets=cast(targets), weights=cast(weights), eta=cast(eta), ii=ii, jj=jj, t0=t0,
+              t1=t1, options=ba.BAOptions(iters=1, motion_only=case == "motion_only"))
+    if case == "sensor":
+        sens = disps.clone()
+        sens[:, ::3] = 0  # missing sensor depth
+        pb["disps_sens"] = cast(sens)
+    solves = []
+    solve = ba._solve
+    monkeypatch.setattr(ba, "_solve", lambda S, rhs, lm, ep: solves.append(
+        (S.clone(), rhs.clone())) or solve(S, rhs, lm, ep))
+    with _ext.reference_only():
+        p_ref, d_ref = ba.dense_ba(**pb)
+    with poisoned():
+        assert _ext.use("ba_schur", torch.zeros(1, dtype=torch.float64))
+        p, d = ba.dense_ba(**pb)
+    (S_ref, r_ref), (S, r) = solves
+    assert S.shape == S_ref.shape == (6 * (t1 - t0),) * 2
+    for name, a, b in (("S", S, S_ref), ("rhs", r, r_ref), ("poses", p, p_ref),
+                       ("disps", d, d_ref)):
+        assert rel_err(a, b) < TOL[dtype], name
+    assert (p != pb["poses"]).any() and (case == "motion_only") == bool((d == pb["disps"]).all())

@@ -50,4 +50,19 @@ std::vector<at::Tensor> gaussian_mask_backward(const at::Tensor& volume, const a
                                                int64_t radius, double strength, double two_pi,
                                                bool need_volume, bool need_params);
 
+// ba.cpp
+std::vector<at::Tensor> ba_linearize(const at::Tensor& G, const at::Tensor& disps,
+                                     const at::Tensor& intr, const at::Tensor& targets,
+                                     const at::Tensor& weights, const at::Tensor& ii,
+                                     double huber, bool depth);
+std::vector<at::Tensor> ba_reduce(const at::Tensor& Hjj, const at::Tensor& gj,
+                                  const at::Tensor& Ad, const at::Tensor& Eij,
+                                  const at::Tensor& Q, const at::Tensor& Qbz,
+                                  const at::Tensor& kidx, const at::Tensor& pi,
+                                  const at::Tensor& pj, const at::Tensor& pk, int64_t F);
+at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tensor& Eij,
+                      const at::Tensor& Q, const at::Tensor& bz, const at::Tensor& kidx,
+                      const at::Tensor& pi, const at::Tensor& pj, const at::Tensor& pk,
+                      int64_t F);
+
 }  // namespace lgu_cpu

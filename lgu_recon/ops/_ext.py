@@ -26,6 +26,8 @@ Ops (the reference each one computes):
                   of ``sample_points`` (on-the-fly correlation), forward and backward
 ``gaussian_mask``  :func:`lgu_recon.ops.correlation.gaussian_mask`, forward and backward
 ``ba_linearize``  ``lgu_recon.ops.ba._linearize`` (per-edge normal-equation pieces)
+``ba_schur``      ``lgu_recon.ops.ba._pose_system`` and the Schur complement and depth
+                  back-substitution of ``ba._schur_step`` (the pose solve stays in torch)
 ================  =================================================================
 """
 
@@ -50,8 +52,15 @@ from ..geometry import projective, se3
 Tensor = torch.Tensor
 
 OPS = ("induced_flow", "depth_filter", "corr_lookup", "corr_features", "gaussian_mask",
-       "ba_linearize")
+       "ba_linearize", "ba_schur")
 KINDS = ("cpu", "cuda")
+_ENTRY = {"induced_flow": "induced_flow", "depth_filter": "depth_filter",
+          "corr_lookup": "corr_lookup_forward", "corr_features": "corr_features_forward",
+          "gaussian_mask": "gaussian_mask_forward", "ba_linearize": "ba_linearize",
+          "ba_schur": "ba_reduce"}
+"""The function of each op in a built module: a kind whose module lacks it runs the reference
+(the CUDA build has no ``ba_schur``: on a GPU the reference's batched products are the
+kernels)."""
 _FLOAT = (torch.float32, torch.float64)
 
 _log = logging.getLogger("lgu_recon.ext")
@@ -269,7 +278,8 @@ def use(op: str, *tensors: Tensor) -> bool:
     """Whether ``op`` runs compiled for these tensors (else the caller runs the reference)."""
     if op not in OPS:
         raise ValueError(f"unknown op {op!r}")
-    return _module_for(*tensors) is not None
+    mod = _module_for(*tensors)
+    return mod is not None and hasattr(mod, _ENTRY[op])
 
 
 def implementations(build: bool = True) -> dict[str, str]:
@@ -293,8 +303,14 @@ def implementations(build: bool = True) -> dict[str, str]:
             states[kind] = f"reference ({_reasons.get(kind) or why})"
         else:
             states[kind] = "reference (extension not built yet)"
-    line = "; ".join(f"{k}: {v}" for k, v in states.items())
-    return {op: line for op in OPS}
+    out = {}
+    for op in OPS:
+        per_kind = dict(states)
+        for kind, mod in _modules.items():
+            if mod is not None and not hasattr(mod, _ENTRY[op]):
+                per_kind[kind] = "reference (no kernel in this build)"
+        out[op] = "; ".join(f"{k}: {v}" for k, v in per_kind.items())
+    return out
 
 
 # -- the ops --------------------------------------------------------------------------------
@@ -546,3 +562,42 @@ def ba_linearize(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tens
     if not depth:
         return Ad, Hjj, gj, None, None, None
     return Ad, Hjj, gj, Eij, Cz, bz
+
+
+def ba_reduce(Hjj: Tensor, gj: Tensor, Ad: Tensor, Eij: Tensor | None, Q: Tensor | None,
+              Qbz: Tensor | None, kidx: Tensor, pi: Tensor, pj: Tensor, pk: Tensor,
+              F: int) -> tuple[Tensor, Tensor]:
+    """The dense pose system ``S (6F, 6F)`` and right-hand side ``(6F,)`` (float64) with the
+    depths eliminated: ``H - E C^-1 E^T`` and ``v - E C^-1 bz``; with ``Eij`` None (motion
+    only) just ``H`` and ``v``.
+
+    ``Hjj, gj, Ad`` as ``ops.ba._Linearization``, ``Eij (E, 6, hw)``, ``Q = C^-1`` and
+    ``Qbz = C^-1 bz`` ``(K, hw)``, ``kidx (E,)`` the depth frame of each edge, ``pi, pj (E,)``
+    and ``pk (K,)`` window indices of the poses (``F`` where fixed).  Call only where
+    :func:`use` said yes for ``("ba_schur", Hjj)``.
+    """
+    mod = _module_for(Hjj)
+    if mod is None or not hasattr(mod, "ba_reduce"):
+        raise ExtensionUnavailable("ba_schur: no extension for these tensors")
+    none = Hjj.new_empty(0)
+    long = dict(device=Hjj.device, dtype=torch.long)
+    return mod.ba_reduce(Hjj.contiguous(), gj.contiguous(), Ad.contiguous(),
+                         none if Eij is None else Eij.contiguous(),
+                         none if Q is None else Q.contiguous(),
+                         none if Qbz is None else Qbz.contiguous(), kidx.to(**long).contiguous(),
+                         pi.to(**long).contiguous(), pj.to(**long).contiguous(),
+                         pk.to(**long).contiguous(), int(F))
+
+
+def ba_backsub(dx: Tensor, Ad: Tensor, Eij: Tensor, Q: Tensor, bz: Tensor, kidx: Tensor,
+               pi: Tensor, pj: Tensor, pk: Tensor, F: int) -> Tensor:
+    """Depth steps ``(K, hw)``: ``C^-1 (bz - E^T dx)`` for the pose step ``dx (F, 6)``
+    (float64; fixed poses step 0); other arguments as :func:`ba_reduce`."""
+    mod = _module_for(Ad)
+    if mod is None or not hasattr(mod, "ba_backsub"):
+        raise ExtensionUnavailable("ba_schur: no extension for these tensors")
+    long = dict(device=Ad.device, dtype=torch.long)
+    return mod.ba_backsub(dx.double().contiguous(), Ad.contiguous(), Eij.contiguous(),
+                          Q.contiguous(), bz.contiguous(), kidx.to(**long).contiguous(),
+                          pi.to(**long).contiguous(), pj.to(**long).contiguous(),
+                          pk.to(**long).contiguous(), int(F))

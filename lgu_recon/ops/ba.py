@@ -110,8 +110,13 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
                          options, not options.motion_only, ws)
         if options.motion_only:
             if F > 0:
-                H, v = _pose_system(lin, graph)
-                dx = _solve(_dense(H, F), v, options.lm, options.ep).view(F, 6)
+                if _ext.use("ba_schur", lin.Hjj):
+                    S, v = _ext.ba_reduce(lin.Hjj, lin.gj, lin.Ad, None, None, None, graph.kidx,
+                                          graph.pi, graph.pj, graph.pk, F)
+                else:
+                    H, v = _pose_system(lin, graph)
+                    S = _dense(H, F)
+                dx = _solve(S, v, options.lm, options.ep).view(F, 6)
                 poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
             continue
         dx, dz = _schur_step(lin, graph, disps, eta, disps_sens, options)
@@ -356,6 +361,11 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
     Q = 1.0 / C
     if F == 0:
         return None, (Q * bz).view(K, h, w)
+    if _ext.use("ba_schur", lin.Hjj, lin.Eij):  # the compiled reduction and back-substitution
+        args = (graph.kidx, graph.pi, graph.pj, graph.pk, F)
+        S, rhs = _ext.ba_reduce(lin.Hjj, lin.gj, lin.Ad, lin.Eij, Q, Q * bz, *args)
+        dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
+        return dx, _ext.ba_backsub(dx, lin.Ad, lin.Eij, Q, bz, *args).view(K, h, w)
 
     S, v = _pose_system(lin, graph)  # S = H - E C^-1 E^T, accumulated in place
     Eij, A = lin.Eij, lin.Ad
