@@ -336,6 +336,19 @@ def test_gaussian_mask_gradcheck(ext):
     assert torch.autograd.gradcheck(lambda v, m, c: _ext.gaussian_mask(v, m, c, radius=2), args)
 
 
+def test_dispatch_per_op_when_a_build_lacks_a_kernel(ext, monkeypatch):
+    """An op whose function a built module lacks (the CUDA build has no ba_schur) runs the
+    reference, and doctor's table says so for that op only."""
+    import types
+
+    monkeypatch.setitem(_ext._modules, "cpu", types.SimpleNamespace(ba_linearize=None))
+    x = torch.zeros(1, 4, 4)
+    assert _ext.use("ba_linearize", x) and not _ext.use("ba_schur", x)
+    impl = _ext.implementations(build=False)
+    assert impl["ba_schur"].startswith("cpu: reference (no kernel in this build)")
+    assert impl["ba_linearize"].startswith("cpu: C++ extension")
+
+
 # -- dense BA -------------------------------------------------------------------------------
 
 def ba_inputs(dtype, seed, per_edge_intr=False, P=6, h=12, w=20):

@@ -14,8 +14,6 @@
 namespace lgu_cpu {
 namespace {
 
-constexpr int64_t kMaxRadius = 8;
-
 struct WindowArgs {
   int64_t S, H, W, R, r;
   double scale;
@@ -32,7 +30,7 @@ WindowArgs window_args(const at::Tensor& ref, const at::Tensor& coords, const at
                   coords.size(2) == ref.size(2),
               "coords must match the source grid (N, h, w)");
   check_float(coords, ref, "coords");
-  TORCH_CHECK(radius >= 0 && radius <= kMaxRadius && level >= 0 && level < 30,
+  TORCH_CHECK(radius >= 0 && radius < (1 << 10) && level >= 0 && level < 30,
               "bad radius or level");
   const int64_t S = ref.size(0) * ref.size(1) * ref.size(2);
   const int64_t R = 2 * radius + 1;
