@@ -282,7 +282,8 @@ ReduceArgs reduce_args(const at::Tensor& Ad, const at::Tensor& Eij, const at::Te
                        const at::Tensor& pk, int64_t F) {
   check_cpu(Ad, "Ad");
   const int64_t E = Ad.size(0);
-  TORCH_CHECK(Ad.scalar_type() == at::kDouble && Ad.numel() == 36 * E, "Ad must be (E, 6, 6) float64");
+  TORCH_CHECK(Ad.scalar_type() == at::kDouble && Ad.numel() == 36 * E,
+              "Ad must be (E, 6, 6) float64");
   TORCH_CHECK(F >= 0, "F must be >= 0");
   check_index(pi, E, "pi");
   check_index(pj, E, "pj");
@@ -317,8 +318,10 @@ std::vector<at::Tensor> ba_reduce(const at::Tensor& Hjj, const at::Tensor& gj,
   const ReduceArgs r = reduce_args(Ad, Eij, Q, kidx, pi, pj, pk, F);
   check_cpu(Hjj, "Hjj");
   check_cpu(gj, "gj");
-  TORCH_CHECK(Hjj.scalar_type() == at::kDouble && Hjj.numel() == 36 * r.E, "Hjj must be (E, 6, 6) float64");
-  TORCH_CHECK(gj.scalar_type() == at::kDouble && gj.numel() == 6 * r.E, "gj must be (E, 6) float64");
+  TORCH_CHECK(Hjj.scalar_type() == at::kDouble && Hjj.numel() == 36 * r.E,
+              "Hjj must be (E, 6, 6) float64");
+  TORCH_CHECK(gj.scalar_type() == at::kDouble && gj.numel() == 6 * r.E,
+              "gj must be (E, 6) float64");
   const bool depth = Eij.numel() > 0;
   if (depth) {
     check_cpu(Qbz, "Qbz");

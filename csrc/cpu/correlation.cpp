@@ -161,10 +161,8 @@ inline void for_window(const WindowArgs& a, const T* cp, const T* op, int64_t s,
   for (int64_t i = 0; i < a.R; ++i) {
     for (int64_t j = 0; j < a.R; ++j) {
       const int64_t kk = i * a.R + j;
-      T px, py;
-      lgu::window_point<T>(cp[2 * s], cp[2 * s + 1], scale, int(i), int(j), int(a.r),
-                           op ? op + (s * KK + kk) * 2 : nullptr, px, py);
-      lgu::bilinear_corners<T>(px, py, int(a.H), int(a.W), a.top_left, c);
+      lgu::window_corners<T>(cp, op, s, int(kk), int(a.r), scale, int(a.H), int(a.W),
+                              a.top_left, c);
       fn(kk, i, j, c);
     }
   }
@@ -213,10 +211,8 @@ at::Tensor corr_lookup_forward(const at::Tensor& volume, const at::Tensor& coord
         for (int64_t i = 0; i < a.R; ++i) {
           for (int64_t j = 0; j < a.R; ++j) {
             const int64_t kk = i * a.R + j;
-            T px, py;
-            lgu::window_point<T>(cp[2 * s], cp[2 * s + 1], scale, int(i), int(j), int(a.r),
-                                 op ? op + (s * KK + kk) * 2 : nullptr, px, py);
-            lgu::bilinear_corners<T>(px, py, int(a.H), int(a.W), a.top_left, c);
+            lgu::window_corners<T>(cp, op, s, int(kk), int(a.r), scale, int(a.H), int(a.W),
+                                    a.top_left, c);
             o[s * KK + kk] = lgu::bilinear_sum<T>(slice, c);
           }
         }
@@ -265,19 +261,15 @@ std::vector<at::Tensor> corr_lookup_backward(const at::Tensor& volume, const at:
           for (int64_t j = 0; j < a.R; ++j) {
             const int64_t kk = i * a.R + j;
             const T g = gp[s * KK + kk];
-            T px, py;
-            lgu::window_point<T>(cp[2 * s], cp[2 * s + 1], scale, int(i), int(j), int(a.r),
-                                 op ? op + (s * KK + kk) * 2 : nullptr, px, py);
-            lgu::bilinear_corners<T>(px, py, int(a.H), int(a.W), a.top_left, c);
+            lgu::window_corners<T>(cp, op, s, int(kk), int(a.r), scale, int(a.H), int(a.W),
+                                    a.top_left, c);
             T dx, dy;
             lgu::bilinear_backward<T>(slice, gslice, c, g, need_points, dx, dy);
             if (need_points) {
               sx += dx;
               sy += dy;
               if (gop) {
-                const T keep = (i == a.r && j == a.r) ? T(0) : T(1);
-                gop[(s * KK + kk) * 2] = dx * keep;
-                gop[(s * KK + kk) * 2 + 1] = dy * keep;
+                lgu::offset_grad<T>(dx, dy, int(i), int(j), int(a.r), gop + (s * KK + kk) * 2);
               }
             }
           }
@@ -392,9 +384,7 @@ std::vector<at::Tensor> corr_features_backward(const at::Tensor& f1, const at::T
               sx += dx;
               sy += dy;
               if (gop) {
-                const T keep = (i == a.r && j == a.r) ? T(0) : T(1);
-                gop[(s * KK + kk) * 2] = dx * keep;
-                gop[(s * KK + kk) * 2 + 1] = dy * keep;
+                lgu::offset_grad<T>(dx, dy, int(i), int(j), int(a.r), gop + (s * KK + kk) * 2);
               }
             });
             if (gcp) {
@@ -515,7 +505,6 @@ std::vector<at::Tensor> gaussian_mask_backward(const at::Tensor& volume, const a
   at::Tensor gc = need_params ? at::empty_like(cov) : none;
   AT_DISPATCH_FLOATING_TYPES(volume.scalar_type(), "gaussian_mask_backward", [&] {
     using T = scalar_t;
-    const T nan = std::numeric_limits<T>::quiet_NaN();
     const T* volp = volume.data_ptr<T>();
     const T* gp = grad.data_ptr<T>();
     const T* mp = mean.data_ptr<T>();
@@ -526,52 +515,11 @@ std::vector<at::Tensor> gaussian_mask_backward(const at::Tensor& volume, const a
     const int r = int(radius);
     const int64_t HW = m.H * m.W;
     at::parallel_for(0, m.S, 16, [&](int64_t s0, int64_t s1) {
-      std::vector<T> gx(2 * r + 1);
       for (int64_t s = s0; s < s1; ++s) {
-        const T mx = mp[2 * s], my = mp[2 * s + 1], vx = vp[2 * s], vy = vp[2 * s + 1];
-        bool bad;
-        const T amp = lgu::gauss_amp<T>(mx, my, vx, vy, T(strength), T(two_pi), bad);
-        if (bad) {
-          if (gvp) std::fill(gvp + s * HW, gvp + (s + 1) * HW, nan);
-          if (gmp) {
-            gmp[2 * s] = gmp[2 * s + 1] = gcp[2 * s] = gcp[2 * s + 1] = nan;
-          }
-          continue;
-        }
-        int x0, x1, y0, y1;
-        lgu::gauss_span<T>(mx, r, int(m.W), x0, x1);
-        lgu::gauss_span<T>(my, r, int(m.H), y0, y1);
-        for (int x = x0; x <= x1; ++x) gx[x - x0] = lgu::gauss_factor<T>(x, mx, vx);
-        // sums of t = grad * volume * mask, times 1, dx, dx^2, dy, dy^2
-        double t0 = 0, tx1 = 0, tx2 = 0, ty1 = 0, ty2 = 0;
-        for (int y = y0; y <= y1; ++y) {
-          const T ay = amp * lgu::gauss_factor<T>(y, my, vy);
-          const int64_t row = s * HW + int64_t(y) * m.W;
-          const double dy = double(T(y) - my);
-          double ry0 = 0, ry1 = 0, ry2 = 0;
-          for (int x = x0; x <= x1; ++x) {
-            const T mk = ay * gx[x - x0];
-            const T g = gp[row + x];
-            if (gvp) gvp[row + x] = g + g * mk;
-            const double t = double(g) * double(volp[row + x]) * double(mk);
-            const double dx = double(T(x) - mx);
-            ry0 += t;
-            ry1 += t * dx;
-            ry2 += t * dx * dx;
-          }
-          t0 += ry0;
-          tx1 += ry1;
-          tx2 += ry2;
-          ty1 += ry0 * dy;
-          ty2 += ry0 * dy * dy;
-        }
-        if (gmp) {
-          const double ivx = 1.0 / double(vx), ivy = 1.0 / double(vy);
-          gmp[2 * s] = T(tx1 * ivx);
-          gmp[2 * s + 1] = T(ty1 * ivy);
-          gcp[2 * s] = T(0.5 * tx2 * ivx * ivx - 0.5 * t0 * ivx);
-          gcp[2 * s + 1] = T(0.5 * ty2 * ivy * ivy - 0.5 * t0 * ivy);
-        }
+        lgu::gauss_backward<T>(volp + s * HW, gp + s * HW, gvp ? gvp + s * HW : nullptr,
+                               mp[2 * s], mp[2 * s + 1], vp[2 * s], vp[2 * s + 1], r,
+                               int(m.H), int(m.W), T(strength), T(two_pi),
+                               gmp ? gmp + 2 * s : nullptr, gcp ? gcp + 2 * s : nullptr);
       }
     });
   });

@@ -4,7 +4,8 @@
 // (lgu_recon/ops/_ext.py) keeps the reference signatures and passes the small per-edge inputs
 // (G_ij, adjoints) computed with the reference se3 functions, so that only the per-pixel loops
 // live here.  This file holds the geometry ops and the module; correlation.cpp the correlation
-// ops, ba.cpp the dense bundle adjustment.  The maths is in csrc/include/lgu/kernels.h, shared with the CUDA kernels.
+// ops, ba.cpp the dense bundle adjustment.  The maths is in csrc/include/lgu/kernels.h, shared
+// with the CUDA kernels.
 #include <ATen/Parallel.h>
 
 #include <cstdint>

@@ -76,11 +76,8 @@ __global__ void corr_forward_kernel(const T* __restrict__ volume, const T* __res
   if (t >= S * KK) return;
   const int64_t s = t / KK;
   const int kk = int(t % KK);
-  T px, py;
-  window_point<T>(coords[2 * s], coords[2 * s + 1], scale, kk / R, kk % R, r,
-                  offsets ? offsets + 2 * t : nullptr, px, py);
   Corners<T> c;
-  bilinear_corners<T>(px, py, H, W, top_left, c);
+  window_corners<T>(coords, offsets, s, kk, r, scale, H, W, top_left, c);
   out[t] = bilinear_sum<T>(volume + s * int64_t(H) * W, c);
 }
 
@@ -102,20 +99,13 @@ __global__ void corr_backward_kernel(const T* __restrict__ volume, const T* __re
   for (int kk = 0; kk < KK; ++kk) {
     const int i = kk / R, j = kk % R;
     const T g = grad[s * KK + kk];
-    T px, py;
-    window_point<T>(coords[2 * s], coords[2 * s + 1], scale, i, j, r,
-                    offsets ? offsets + 2 * (s * KK + kk) : nullptr, px, py);
-    bilinear_corners<T>(px, py, H, W, top_left, c);
+    window_corners<T>(coords, offsets, s, kk, r, scale, H, W, top_left, c);
     T dx, dy;
     bilinear_backward<T>(slice, gslice, c, g, need_points, dx, dy);
     if (need_points) {
       sx += dx;
       sy += dy;
-      if (goff) {
-        const T keep = (i == r && j == r) ? T(0) : T(1);
-        goff[2 * (s * KK + kk)] = dx * keep;
-        goff[2 * (s * KK + kk) + 1] = dy * keep;
-      }
+      if (goff) offset_grad<T>(dx, dy, i, j, r, goff + 2 * (s * KK + kk));
     }
   }
   if (gcoords) {
@@ -144,11 +134,8 @@ __global__ void features_forward_kernel(const T* __restrict__ f1, const T* __res
   if (t >= S * KK) return;
   const int64_t s = t / KK;
   const int kk = int(t % KK);
-  T px, py;
-  window_point<T>(coords[2 * s], coords[2 * s + 1], scale, kk / R, kk % R, r,
-                  offsets ? offsets + 2 * t : nullptr, px, py);
   Corners<T> c;
-  bilinear_corners<T>(px, py, H, W, top_left, c);
+  window_corners<T>(coords, offsets, s, kk, r, scale, H, W, top_left, c);
   const T* fs = f1 + s * C;
   const T* ft = f2 + (s / hw) * int64_t(H) * W * C;
   T v = T(0);
@@ -172,11 +159,8 @@ __global__ void features_points_kernel(const T* __restrict__ f1, const T* __rest
   if (t >= S * KK) return;
   const int64_t s = t / KK;
   const int kk = int(t % KK), i = kk / R, j = kk % R;
-  T px, py;
-  window_point<T>(coords[2 * s], coords[2 * s + 1], scale, i, j, r,
-                  offsets ? offsets + 2 * t : nullptr, px, py);
   Corners<T> c;
-  bilinear_corners<T>(px, py, H, W, top_left, c);
+  window_corners<T>(coords, offsets, s, kk, r, scale, H, W, top_left, c);
   const T* fs = f1 + s * C;
   const T* ft = f2 + (s / hw) * int64_t(H) * W * C;
   T dx = T(0), dy = T(0);
@@ -189,11 +173,7 @@ __global__ void features_points_kernel(const T* __restrict__ f1, const T* __rest
   const T g = grad[t];
   dx = g * dx;
   dy = g * dy;
-  if (goff) {
-    const T keep = (i == r && j == r) ? T(0) : T(1);
-    goff[2 * t] = dx * keep;
-    goff[2 * t + 1] = dy * keep;
-  }
+  if (goff) offset_grad<T>(dx, dy, i, j, r, goff + 2 * t);
   if (gcoords) {
     atomicAdd(gcoords + 2 * s, dx / scale);
     atomicAdd(gcoords + 2 * s + 1, dy / scale);
@@ -216,10 +196,7 @@ __global__ void features_maps_kernel(const T* __restrict__ f1, const T* __restri
   T acc = T(0);
   Corners<T> c;
   for (int kk = 0; kk < KK; ++kk) {
-    T px, py;
-    window_point<T>(coords[2 * s], coords[2 * s + 1], scale, kk / R, kk % R, r,
-                    offsets ? offsets + 2 * (s * KK + kk) : nullptr, px, py);
-    bilinear_corners<T>(px, py, H, W, top_left, c);
+    window_corners<T>(coords, offsets, s, kk, r, scale, H, W, top_left, c);
     const T g = grad[s * KK + kk];
     for (int q = 0; q < 4; ++q) {
       if (c.w[q] == T(0)) continue;
@@ -272,50 +249,9 @@ __global__ void gauss_backward_kernel(const T* __restrict__ volume, const T* __r
   const int64_t s = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (s >= S) return;
   const int64_t HW = int64_t(H) * W;
-  const T mx = mean[2 * s], my = mean[2 * s + 1], vx = cov[2 * s], vy = cov[2 * s + 1];
-  bool bad;
-  const T amp = gauss_amp<T>(mx, my, vx, vy, strength, two_pi, bad);
-  if (bad) {
-    if (gvol) {
-      for (int64_t p = 0; p < HW; ++p) gvol[s * HW + p] = T(NAN);
-    }
-    if (gmean) {
-      gmean[2 * s] = gmean[2 * s + 1] = gcov[2 * s] = gcov[2 * s + 1] = T(NAN);
-    }
-    return;
-  }
-  int x0, x1, y0, y1;
-  gauss_span<T>(mx, r, W, x0, x1);
-  gauss_span<T>(my, r, H, y0, y1);
-  double t0 = 0, tx1 = 0, tx2 = 0, ty1 = 0, ty2 = 0;
-  for (int y = y0; y <= y1; ++y) {
-    const T ay = amp * gauss_factor<T>(y, my, vy);
-    const int64_t row = s * HW + int64_t(y) * W;
-    const double dy = double(T(y) - my);
-    double ry0 = 0, ry1 = 0, ry2 = 0;
-    for (int x = x0; x <= x1; ++x) {
-      const T mk = ay * gauss_factor<T>(x, mx, vx);
-      const T g = grad[row + x];
-      if (gvol) gvol[row + x] = g + g * mk;
-      const double tv = double(g) * double(volume[row + x]) * double(mk);
-      const double dx = double(T(x) - mx);
-      ry0 += tv;
-      ry1 += tv * dx;
-      ry2 += tv * dx * dx;
-    }
-    t0 += ry0;
-    tx1 += ry1;
-    tx2 += ry2;
-    ty1 += ry0 * dy;
-    ty2 += ry0 * dy * dy;
-  }
-  if (gmean) {
-    const double ivx = 1.0 / double(vx), ivy = 1.0 / double(vy);
-    gmean[2 * s] = T(tx1 * ivx);
-    gmean[2 * s + 1] = T(ty1 * ivy);
-    gcov[2 * s] = T(0.5 * tx2 * ivx * ivx - 0.5 * t0 * ivx);
-    gcov[2 * s + 1] = T(0.5 * ty2 * ivy * ivy - 0.5 * t0 * ivy);
-  }
+  gauss_backward<T>(volume + s * HW, grad + s * HW, gvol ? gvol + s * HW : nullptr, mean[2 * s],
+                    mean[2 * s + 1], cov[2 * s], cov[2 * s + 1], r, H, W, strength, two_pi,
+                    gmean ? gmean + 2 * s : nullptr, gcov ? gcov + 2 * s : nullptr);
 }
 
 constexpr int kBAThreads = 128;

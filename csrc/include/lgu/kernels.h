@@ -202,6 +202,18 @@ LGU_HD void window_point(T cx, T cy, T scale, int i, int j, int r, const T* off,
   }
 }
 
+// The corners of window point kk = i (2r+1) + j of source pixel s: coords (S, 2), offsets
+// (S, (2r+1)^2, 2) or null, on an H x W grid of the level with scale 2^level
+template <typename T>
+LGU_HD void window_corners(const T* coords, const T* offsets, int64_t s, int kk, int r, T scale,
+                           int H, int W, bool top_left, Corners<T>& c) {
+  const int R = 2 * r + 1;
+  T px, py;
+  window_point<T>(coords[2 * s], coords[2 * s + 1], scale, kk / R, kk % R, r,
+                  offsets ? offsets + 2 * (s * R * R + kk) : nullptr, px, py);
+  bilinear_corners<T>(px, py, H, W, top_left, c);
+}
+
 // out = ((v00 w00 + v10 w10) + v01 w01) + v11 w11, the reference's order
 template <typename T>
 LGU_HD T bilinear_sum(const T* slice, const Corners<T>& c) {
@@ -245,6 +257,66 @@ LGU_HD T gauss_amp(T mx, T my, T vx, T vy, T strength, T two_pi, bool& bad) {
   const T amp = strength / (two_pi * lgu_sqrt(vx * vy));
   bad = !is_finite(amp) || mx != mx || my != my;
   return amp;
+}
+
+// Backward of the mask for one source pixel: vol, grad (H, W) -> gvol (H, W) (when given; it
+// holds a copy of grad, the window is scaled in place) and the gradients of the mean (mx, my)
+// and variances (vx, vy) into gm[2], gc[2] (when given).  floor(mean) gets no gradient, as in
+// the reference.
+template <typename T>
+LGU_HD void gauss_backward(const T* vol, const T* grad, T* gvol, T mx, T my, T vx, T vy, int r,
+                           int H, int W, T strength, T two_pi, T* gm, T* gc) {
+  bool bad;
+  const T amp = gauss_amp<T>(mx, my, vx, vy, strength, two_pi, bad);
+  if (bad) {
+    if (gvol) {
+      for (int64_t p = 0; p < int64_t(H) * W; ++p) gvol[p] = T(NAN);
+    }
+    if (gm) gm[0] = gm[1] = gc[0] = gc[1] = T(NAN);
+    return;
+  }
+  int x0, x1, y0, y1;
+  gauss_span<T>(mx, r, W, x0, x1);
+  gauss_span<T>(my, r, H, y0, y1);
+  // sums of t = grad * volume * mask, times 1, dx, dx^2, dy, dy^2
+  double t0 = 0, tx1 = 0, tx2 = 0, ty1 = 0, ty2 = 0;
+  for (int y = y0; y <= y1; ++y) {
+    const T ay = amp * gauss_factor<T>(y, my, vy);
+    const int64_t row = int64_t(y) * W;
+    const double dy = double(T(y) - my);
+    double ry0 = 0, ry1 = 0, ry2 = 0;
+    for (int x = x0; x <= x1; ++x) {
+      const T mk = ay * gauss_factor<T>(x, mx, vx);
+      const T g = grad[row + x];
+      if (gvol) gvol[row + x] = g + g * mk;
+      const double t = double(g) * double(vol[row + x]) * double(mk);
+      const double dx = double(T(x) - mx);
+      ry0 += t;
+      ry1 += t * dx;
+      ry2 += t * dx * dx;
+    }
+    t0 += ry0;
+    tx1 += ry1;
+    tx2 += ry2;
+    ty1 += ry0 * dy;
+    ty2 += ry0 * dy * dy;
+  }
+  if (gm) {
+    const double ivx = 1.0 / double(vx), ivy = 1.0 / double(vy);
+    gm[0] = T(tx1 * ivx);
+    gm[1] = T(ty1 * ivy);
+    gc[0] = T(0.5 * tx2 * ivx * ivx - 0.5 * t0 * ivx);
+    gc[1] = T(0.5 * ty2 * ivy * ivy - 0.5 * t0 * ivy);
+  }
+}
+
+// Gradient of window point (i, j) of radius r moved by an offset: (dx, dy), except the centre,
+// whose offset is not used -> go[2]
+template <typename T>
+LGU_HD void offset_grad(T dx, T dy, int i, int j, int r, T* go) {
+  const T keep = (i == r && j == r) ? T(0) : T(1);
+  go[0] = dx * keep;
+  go[1] = dy * keep;
 }
 
 // ---------------------------------------------------------------------------------------------
