@@ -2,7 +2,8 @@
 
     python benchmarks/network_speed.py [--sizes 240x320 384x512] [--edges 2] [--reps 1] [--threads 1]
 
-Random weights and features (the cost does not depend on the values).  Stages:
+Random weights and features (the cost does not depend on the values); every stage runs as the
+network runs it, with the compiled ops of ``csrc/`` where they are built.  Stages:
 
 * ``volume + pyramid``: all-pairs correlation and its 4-level pooling (once per new edge);
 * ``Gaussian mask`` (LGU): ``GA`` parameters and the mask on the level-0 volume (once per new edge);
@@ -28,6 +29,7 @@ from timing import best_ms  # noqa: E402  (benchmarks/ is on sys.path when run a
 from lgu_recon.model.deformable import level_offsets
 from lgu_recon.model.network import CorrState, build_network
 from lgu_recon.model.options import NetworkOptions
+from lgu_recon.ops import _ext
 from lgu_recon.ops import correlation as C
 
 
@@ -78,8 +80,8 @@ def bench(variant: str, H: int, W: int, edges: int, reps: int) -> list[tuple[str
 
             def mask():
                 p = net.GA(pair.permute(0, 2, 3, 1))
-                return C.gaussian_mask(volume, p.mean, p.cov, radius=o.gaussian_radius,
-                                       strength=o.gaussian_strength, two_pi=o.two_pi)
+                return _ext.gaussian_mask(volume, p.mean, p.cov, radius=o.gaussian_radius,
+                                          strength=o.gaussian_strength, two_pi=o.two_pi)
 
             rows.append(("Gaussian mask", "per new edge", *timed(mask, reps)))
             rows.append(("offsets", "per new edge",
