@@ -50,6 +50,35 @@ def compiled_linearize(poses, disps, intrinsics, targets, weights, ii, jj, optio
                                                 jj, options.huber, depth))
 
 
+def volume_fwd_bwd(lookup, pyr, coords, offsets):
+    """A run of a deformable volume lookup (radius 3) and its backward to the volumes and
+    offsets (the case shared with scripts/gpu_check.py)."""
+    def run():
+        vols = [v.detach().requires_grad_() for v in pyr]
+        o = [t.detach().requires_grad_() for t in offsets]
+        lookup(vols, coords, 3, o).sum().backward()
+    return run
+
+
+def mask_fwd_bwd(mask, volume, mean, cov):
+    """A run of a Gaussian mask (radius 4) and its backward to the volume and parameters."""
+    def run():
+        v, m, c = (t.detach().requires_grad_() for t in (volume, mean, cov))
+        mask(v, m, c, radius=4).sum().backward()
+    return run
+
+
+def features_fwd_bwd(lookup, fmap1, pyramid, coords, offsets):
+    """A run of a deformable on-the-fly lookup (radius 3) and its backward to both feature maps
+    and the offsets."""
+    def run():
+        a = fmap1.detach().requires_grad_()
+        levels = [t.detach().requires_grad_() for t in pyramid]
+        o = [t.detach().requires_grad_() for t in offsets]
+        lookup(a, levels, coords, 3, o).sum().backward()
+    return run
+
+
 def rows(reps: int):
     g = torch.Generator().manual_seed(0)
     pb = make_problem(P=20, n_edges=90, near=3, n_long=6, h=H, w=W)
@@ -87,28 +116,17 @@ def rows(reps: int):
          lambda: _ext.lookup(pyr, coords, 3))
     offs = [torch.randn(N, H, W, 7, 7, 2, generator=g) for _ in range(4)]
 
-    def fwd_bwd(fn):
-        def run():
-            vols = [v.detach().requires_grad_() for v in pyr]
-            o = [t.detach().requires_grad_() for t in offs]
-            fn(vols, coords, 3, o).sum().backward()
-        return run
-
     pair("corr_lookup (deformable, fwd+bwd)", f"{N} edges, 4 levels, r=3, {H}x{W}",
-         fwd_bwd(C.lookup), fwd_bwd(_ext.lookup))
+         volume_fwd_bwd(C.lookup, pyr, coords, offs),
+         volume_fwd_bwd(_ext.lookup, pyr, coords, offs))
 
     # LGU's Gaussian mask on the level-0 volume, forward and backward (to volume and parameters)
     mean = coords + torch.randn(coords.shape, generator=g)
     cov = 0.05 + 5 * torch.rand(coords.shape, generator=g)
 
-    def mask_fwd_bwd(fn):
-        def run():
-            v, m, c = (t.detach().requires_grad_() for t in (pyr[0], mean, cov))
-            fn(v, m, c, radius=4).sum().backward()
-        return run
-
     pair("gaussian_mask (fwd+bwd)", f"{N} edges, r=4, {H}x{W}",
-         mask_fwd_bwd(C.gaussian_mask), mask_fwd_bwd(_ext.gaussian_mask))
+         mask_fwd_bwd(C.gaussian_mask, pyr[0], mean, cov),
+         mask_fwd_bwd(_ext.gaussian_mask, pyr[0], mean, cov))
     del pyr
 
     # on-the-fly correlation from features (global BA's path)
@@ -117,16 +135,9 @@ def rows(reps: int):
          lambda: C.lookup_on_the_fly(f1, fpyr, coords, 3),
          lambda: _ext.lookup_on_the_fly(f1, fpyr, coords, 3))
 
-    def feat_fwd_bwd(fn):
-        def run():
-            a = f1.detach().requires_grad_()
-            levels = [t.detach().requires_grad_() for t in fpyr]
-            o = [t.detach().requires_grad_() for t in offs]
-            fn(a, levels, coords, 3, o).sum().backward()
-        return run
-
     pair("corr_features (deformable, fwd+bwd)", f"{N} edges, 4 levels, r=3, {H}x{W}",
-         feat_fwd_bwd(C.lookup_on_the_fly), feat_fwd_bwd(_ext.lookup_on_the_fly))
+         features_fwd_bwd(C.lookup_on_the_fly, f1, fpyr, coords, offs),
+         features_fwd_bwd(_ext.lookup_on_the_fly, f1, fpyr, coords, offs))
 
     # BA: the linearisation alone, in the planar layout dense_ba hands it
     E = len(pb["ii"])

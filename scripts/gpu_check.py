@@ -172,6 +172,7 @@ def parity(dev) -> list[tuple[str, float, bool]]:
 
 def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
     from ba_speed import make_problem
+    from ops_speed import features_fwd_bwd, mask_fwd_bwd, volume_fwd_bwd
 
     from lgu_recon.geometry import projective
     from lgu_recon.ops import _ext, ba
@@ -208,41 +209,22 @@ def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
          lambda: C.lookup(pyr, coords, 3), lambda: _ext.lookup(pyr, coords, 3))
     offs = [torch.randn(N, Hh, Ww, 7, 7, 2, device=dev) for _ in range(4)]
 
-    def fwd_bwd(fn):
-        def run():
-            vols = [v.detach().requires_grad_() for v in pyr]
-            o = [t.detach().requires_grad_() for t in offs]
-            fn(vols, coords, 3, o).sum().backward()
-        return run
-
-    pair(f"corr_lookup deformable fwd+bwd ({N} edges)", fwd_bwd(C.lookup), fwd_bwd(_ext.lookup))
+    pair(f"corr_lookup deformable fwd+bwd ({N} edges)", volume_fwd_bwd(C.lookup, pyr, coords, offs),
+         volume_fwd_bwd(_ext.lookup, pyr, coords, offs))
     mean = coords + torch.randn(coords.shape, device=dev)
     cov = 0.05 + 5 * torch.rand(coords.shape, device=dev)
 
-    def mask_fwd_bwd(fn):
-        def run():
-            v, m, c = (t.detach().requires_grad_() for t in (pyr[0], mean, cov))
-            fn(v, m, c, radius=4).sum().backward()
-        return run
-
-    pair(f"gaussian_mask fwd+bwd ({N} edges, r=4)", mask_fwd_bwd(C.gaussian_mask),
-         mask_fwd_bwd(_ext.gaussian_mask))
+    pair(f"gaussian_mask fwd+bwd ({N} edges, r=4)",
+         mask_fwd_bwd(C.gaussian_mask, pyr[0], mean, cov), mask_fwd_bwd(_ext.gaussian_mask, pyr[0], mean, cov))
     del pyr
     fpyr = C.feature_pyramid(f2)
     pair(f"corr_features fwd ({N} edges, 4 levels, r=3)",
          lambda: C.lookup_on_the_fly(f1, fpyr, coords, 3),
          lambda: _ext.lookup_on_the_fly(f1, fpyr, coords, 3))
 
-    def feat_fwd_bwd(fn):
-        def run():
-            a = f1.detach().requires_grad_()
-            levels = [t.detach().requires_grad_() for t in fpyr]
-            o = [t.detach().requires_grad_() for t in offs]
-            fn(a, levels, coords, 3, o).sum().backward()
-        return run
-
-    pair(f"corr_features deformable fwd+bwd ({N} edges)", feat_fwd_bwd(C.lookup_on_the_fly),
-         feat_fwd_bwd(_ext.lookup_on_the_fly))
+    pair(f"corr_features deformable fwd+bwd ({N} edges)",
+         features_fwd_bwd(C.lookup_on_the_fly, f1, fpyr, coords, offs),
+         features_fwd_bwd(_ext.lookup_on_the_fly, f1, fpyr, coords, offs))
     pair("dense_ba(iters=2) (20 kf, 90 edges, 48x64)", lambda: ba.dense_ba(**pb),
          lambda: ba.dense_ba(**pb))
     return rows
