@@ -15,9 +15,9 @@ problem sizes of the SLAM frontend (1/8 grid of 384x512 = 48x64):
   plain forward, and deformable forward and backward to both feature maps and the offsets;
 * ``ba_linearize``: ``ops.ba._linearize`` of a 20-keyframe window, 90 edges;
 * ``dense_ba``: a whole ``dense_ba(iters=2)`` call on that window, the torch reference against
-  the compiled linearisation, Schur complement and depth back-substitution (``ba_schur``; the
-  damped Cholesky solve of the pose system is torch's in both rows); the issue's bar is >= 3x
-  here.
+  the compiled system (``ba_schur``: linearisation, depth blocks and Schur complement in one
+  pass over each depth frame's pixels) and depth back-substitution; the damped Cholesky solve
+  of the pose system is torch's in both rows.  The issue's bar is >= 3x here.
 
 The first run builds the extension (about 35 s); timings on a shared machine are only meaningful
 when nothing else runs.

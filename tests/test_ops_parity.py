@@ -441,15 +441,18 @@ def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("case", ["window", "all_free", "fixed_tail", "sensor", "motion_only"])
+@pytest.mark.parametrize("case", ["window", "all_free", "fixed_tail", "sensor", "motion_only",
+                                  "huber_edge_intrinsics", "negative_weights"])
 def test_ba_schur(ext, dtype, case, monkeypatch):
     """The compiled pose system with the depths eliminated and the back-substitution: the matrix
-    and right-hand side handed to the pose solve, and the step, against the torch reference."""
+    and right-hand side handed to the pose solve, and the step, against the torch reference
+    (which reorders the edges by depth frame; the compiled one keeps them in place)."""
     P, h, w = 8, 12, 20
     poses, disps, intr, g = random_scene(P, h, w, torch.float64, seed=9, step=0.15)
     ii, jj = torch.meshgrid(torch.arange(P), torch.arange(P), indexing="ij")
     keep = (ii != jj) & ((ii - jj).abs() <= 3)
-    ii, jj = ii[keep], jj[keep]
+    shuffle = torch.randperm(int(keep.sum()), generator=g)  # edges in no particular order
+    ii, jj = ii[keep][shuffle], jj[keep][shuffle]
     targets = projective.projective_transform(poses, disps, intr, ii, jj).coords
     targets = targets + 0.3 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
     weights = torch.rand(targets.shape, generator=g, dtype=torch.float64)
@@ -460,6 +463,12 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
     pb = dict(poses=cast(noisy), disps=cast(disps * 1.05), intrinsics=cast(intr),
               targets=cast(targets), weights=cast(weights), eta=cast(eta), ii=ii, jj=jj, t0=t0,
               t1=t1, options=ba.BAOptions(iters=1, motion_only=case == "motion_only"))
+    if case == "huber_edge_intrinsics":
+        pb["options"] = ba.BAOptions(iters=1, huber=1.0)
+        scale = 1 + 0.05 * torch.rand(len(ii), 1, generator=g, dtype=torch.float64)
+        pb["intrinsics"] = cast(intr[None] * scale)
+    if case == "negative_weights":  # a few rows (all negative, C^-1 is badly conditioned)
+        pb["weights"][::5, :2] = -0.3
     if case == "sensor":
         sens = disps.clone()
         sens[:, ::3] = 0  # missing sensor depth

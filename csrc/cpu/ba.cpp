@@ -1,10 +1,12 @@
 // C++ (CPU) dense bundle adjustment, twins of lgu_recon/ops/ba.py: the per-edge linearisation
-// (ba_linearize), the pose system with the depths eliminated by the Schur complement
-// (ba_reduce) and the depth back-substitution (ba_backsub).  The pose solve stays in torch
-// (a damped Cholesky of a (6F, 6F) matrix).  The per-pixel maths is csrc/include/lgu/kernels.h.
+// (ba_linearize), one Gauss-Newton system with the depths eliminated by the Schur complement
+// (ba_assemble: linearisation, depth blocks and Schur complement in one pass) and the depth
+// back-substitution (ba_backsub).  The pose solve stays in torch (a damped Cholesky of a
+// (6F, 6F) matrix).  The per-pixel maths is csrc/include/lgu/kernels.h.
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cstdint>
 #include <vector>
 
@@ -25,71 +27,87 @@ std::vector<T> pixel_rays(const lgu::Intr<T>& k, int64_t hw, int64_t w) {
   return r;
 }
 
-// One edge of ba_linearize, in blocks of kBlock pixels: the per-pixel pieces into small
-// arrays (a vectorisable loop), then the 27 sums of the block as SIMD dot products in T,
-// added to double accumulators.
+// One block of n <= kBlock pixels of one edge (pointers at the block's first pixel): the
+// per-pixel pieces into small arrays (a vectorisable loop), then the block's 27 sums as SIMD
+// dot products in T, added to the double accumulators acc (21 of the upper triangle of
+// J_j^T W J_j by lgu::tri, then 6 of J_j^T W r).  With E given: the 6 rows of J_j^T W J_z
+// (row a at E + a * es) and the depth pieces J_z^T W J_z, J_z^T W r into Cz, bz (stored, or
+// added when Accumulate).
 constexpr int kBlock = 128;
 
+template <typename T, bool Accumulate>
+void edge_block(const T* Gl, const lgu::Intr<T>& k, const T* rx, const T* ry, const T* d,
+                const T* tu, const T* tv, const T* wu, const T* wv, int n, double huber,
+                double* acc, T* E, int64_t es, T* Cz, T* bz) {
+  alignas(64) T Ju[6][kBlock], Jv[6][kBlock], wJu[6][kBlock], wJv[6][kBlock];
+  alignas(64) T R0[kBlock], R1[kBlock], Z0[kBlock], Z1[kBlock], W0[kBlock], W1[kBlock];
+#pragma omp simd
+  for (int q = 0; q < n; ++q) {
+    lgu::BAPixel<T> px;
+    lgu::ba_pixel_ray<T>(Gl, k, rx[q], ry[q], d[q], tu[q], tv[q], wu[q], wv[q], huber, px);
+#pragma GCC unroll 6
+    for (int a = 0; a < 6; ++a) {
+      Ju[a][q] = px.Ju[a];
+      Jv[a][q] = px.Jv[a];
+      wJu[a][q] = px.w0 * px.Ju[a];
+      wJv[a][q] = px.w1 * px.Jv[a];
+    }
+    R0[q] = px.r0;
+    R1[q] = px.r1;
+    Z0[q] = px.jz0;
+    Z1[q] = px.jz1;
+    W0[q] = px.w0;
+    W1[q] = px.w1;
+  }
+  for (int a = 0; a < 6; ++a) {
+    for (int b = a; b < 6; ++b) {
+      T s = T(0);
+#pragma omp simd reduction(+ : s)
+      for (int q = 0; q < n; ++q) s += wJu[a][q] * Ju[b][q] + wJv[a][q] * Jv[b][q];
+      acc[lgu::tri(a, b)] += double(s);
+    }
+    T s = T(0);
+#pragma omp simd reduction(+ : s)
+    for (int q = 0; q < n; ++q) s += wJu[a][q] * R0[q] + wJv[a][q] * R1[q];
+    acc[21 + a] += double(s);
+  }
+  if (!E) return;
+  for (int a = 0; a < 6; ++a) {
+    T* out = E + a * es;
+#pragma omp simd
+    for (int q = 0; q < n; ++q) out[q] = wJu[a][q] * Z0[q] + wJv[a][q] * Z1[q];
+  }
+#pragma omp simd
+  for (int q = 0; q < n; ++q) {
+    const T wz0 = W0[q] * Z0[q], wz1 = W1[q] * Z1[q];
+    const T c = wz0 * Z0[q] + wz1 * Z1[q], b = wz0 * R0[q] + wz1 * R1[q];
+    Cz[q] = Accumulate ? Cz[q] + c : c;
+    bz[q] = Accumulate ? bz[q] + b : b;
+  }
+}
+
+// the 27 sums of edge_block as Hjj (6, 6) and gj (6,)
+inline void unpack_sums(const double* acc, double* H, double* g) {
+  for (int a = 0; a < 6; ++a) {
+    for (int b = a; b < 6; ++b) H[a * 6 + b] = H[b * 6 + a] = acc[lgu::tri(a, b)];
+    g[a] = acc[21 + a];
+  }
+}
+
+// One edge of ba_linearize: targets and weights planar (2, hw), outputs at the edge's rows
 template <typename T>
 void ba_edge(const T* G, lgu::Intr<T> k, const T* ray, const T* d, const T* tg, const T* wt,
              int64_t hw, double huber, double* Hout, double* gout, T* Ee, T* Cze, T* bze) {
-  alignas(64) T Ju[6][kBlock], Jv[6][kBlock], wJu[6][kBlock], wJv[6][kBlock];
-  alignas(64) T R0[kBlock], R1[kBlock], Z0[kBlock], Z1[kBlock], W0[kBlock], W1[kBlock];
   double acc[27] = {0};
   T Gl[12];
   for (int c = 0; c < 12; ++c) Gl[c] = G[c];
   for (int64_t p0 = 0; p0 < hw; p0 += kBlock) {
     const int n = int(hw - p0 < kBlock ? hw - p0 : kBlock);
-#pragma omp simd
-    for (int q = 0; q < n; ++q) {
-      const int64_t p = p0 + q;
-      lgu::BAPixel<T> px;
-      lgu::ba_pixel_ray<T>(Gl, k, ray[p], ray[hw + p], d[p], tg[p], tg[hw + p], wt[p],
-                           wt[hw + p], huber, px);
-#pragma GCC unroll 6
-      for (int a = 0; a < 6; ++a) {
-        Ju[a][q] = px.Ju[a];
-        Jv[a][q] = px.Jv[a];
-        wJu[a][q] = px.w0 * px.Ju[a];
-        wJv[a][q] = px.w1 * px.Jv[a];
-      }
-      R0[q] = px.r0;
-      R1[q] = px.r1;
-      Z0[q] = px.jz0;
-      Z1[q] = px.jz1;
-      W0[q] = px.w0;
-      W1[q] = px.w1;
-    }
-    for (int a = 0; a < 6; ++a) {
-      for (int b = a; b < 6; ++b) {
-        T s = T(0);
-#pragma omp simd reduction(+ : s)
-        for (int q = 0; q < n; ++q) s += wJu[a][q] * Ju[b][q] + wJv[a][q] * Jv[b][q];
-        acc[lgu::tri(a, b)] += double(s);
-      }
-      T s = T(0);
-#pragma omp simd reduction(+ : s)
-      for (int q = 0; q < n; ++q) s += wJu[a][q] * R0[q] + wJv[a][q] * R1[q];
-      acc[21 + a] += double(s);
-    }
-    if (Ee) {
-      for (int a = 0; a < 6; ++a) {
-        T* out = Ee + a * hw + p0;
-#pragma omp simd
-        for (int q = 0; q < n; ++q) out[q] = wJu[a][q] * Z0[q] + wJv[a][q] * Z1[q];
-      }
-#pragma omp simd
-      for (int q = 0; q < n; ++q) {
-        const T wz0 = W0[q] * Z0[q], wz1 = W1[q] * Z1[q];
-        Cze[p0 + q] = wz0 * Z0[q] + wz1 * Z1[q];
-        bze[p0 + q] = wz0 * R0[q] + wz1 * R1[q];
-      }
-    }
+    edge_block<T, false>(Gl, k, ray + p0, ray + hw + p0, d + p0, tg + p0, tg + hw + p0,
+                         wt + p0, wt + hw + p0, n, huber, acc, Ee ? Ee + p0 : nullptr, hw,
+                         Cze ? Cze + p0 : nullptr, bze ? bze + p0 : nullptr);
   }
-  for (int a = 0; a < 6; ++a) {
-    for (int b = a; b < 6; ++b) Hout[a * 6 + b] = Hout[b * 6 + a] = acc[lgu::tri(a, b)];
-    gout[a] = acc[21 + a];
-  }
+  unpack_sums(acc, Hout, gout);
 }
 
 }  // namespace
@@ -210,49 +228,214 @@ void frame_edges(const int64_t* kidx, int64_t E, int64_t K, std::vector<int64_t>
   for (int64_t e = 0; e < E; ++e) order[fill[kidx[e]]++] = e;
 }
 
-// The Gram blocks of one depth frame's m edges (edge numbers `edges`): G (6m x 6m) =
-// E C^-1 E^T and u (6m) = E C^-1 bz, in float64 from float sums over blocks of 256 pixels.
-// Qk, Qbzk: the frame's C^-1 and C^-1 bz (hw); scratch: a reused buffer.  (A register-tiled
-// 4x4 kernel and MKL's GEMM, which needs a transposed copy, measured no faster here.)
+// SIMD vectors of the widest width the build targets, for the register-tiled Gram kernel
+#if defined(__AVX512F__)
+constexpr int kVecBytes = 64;
+#else
+constexpr int kVecBytes = 32;
+#endif
 template <typename T>
-void frame_gram(const T* Eij, const T* Qk, const T* Qbzk, const int64_t* edges, int64_t m,
-                int64_t hw, std::vector<T>& scratch, std::vector<double>& G,
-                std::vector<double>& u) {
-  constexpr int64_t kB = 256;
-  const int64_t R = 6 * m;
-  std::vector<const T*> rows(R);
-  for (int64_t q = 0; q < m; ++q)
-    for (int a = 0; a < 6; ++a) rows[6 * q + a] = Eij + (edges[q] * 6 + a) * hw;
-  scratch.resize(R * hw);
-  for (int64_t a = 0; a < R; ++a) {
-    T* out = scratch.data() + a * hw;
-    const T* in = rows[a];
-#pragma omp simd
-    for (int64_t p = 0; p < hw; ++p) out[p] = in[p] * Qk[p];
-  }
-  G.assign(R * R, 0.0);
-  u.assign(R, 0.0);
-  for (int64_t p0 = 0; p0 < hw; p0 += kB) {
-    const int64_t n = std::min(kB, hw - p0);
-    for (int64_t a = 0; a < R; ++a) {
-      const T* wa = scratch.data() + a * hw + p0;
-      for (int64_t b = a; b < R; ++b) {
-        const T* eb = rows[b] + p0;
-        T s = T(0);
-#pragma omp simd reduction(+ : s)
-        for (int64_t p = 0; p < n; ++p) s += wa[p] * eb[p];
-        G[a * R + b] += double(s);
+struct VecOf;
+template <>
+struct VecOf<float> {
+  typedef float type __attribute__((vector_size(kVecBytes), aligned(4)));
+};
+template <>
+struct VecOf<double> {
+  typedef double type __attribute__((vector_size(kVecBytes), aligned(8)));
+};
+template <typename T>
+using Vec = typename VecOf<T>::type;  // loads need no alignment
+
+// The Gram matrix of one depth frame from its rows over all hw pixels:
+//   G[a * ld + b] = sum_p Q[p] X_a[p] X_b[p]  for a < n - 1, b >= (a's tile of 4 rows),
+// with rows X (n pointers, hw each): the frame's 6m rows of E, then bz, so that column 6m is
+// E C^-1 bz.  Tiles of 4 x 4 rows, each lane summing its pixels in T (16 vector accumulators);
+// the lower triangle of diagonal tiles is written too, the rest of it is left to the caller.
+template <typename T>
+void frame_gram(const T* const* X, const T* Q, int64_t n, int64_t hw, double* G, int64_t ld) {
+  constexpr int L = kVecBytes / int(sizeof(T));
+  const int64_t R = n - 1, nv = hw / L * L;
+  for (int64_t a0 = 0; a0 < R; a0 += 4) {
+    for (int64_t b0 = a0; b0 < n; b0 += 4) {
+      const int na = int(std::min<int64_t>(4, R - a0)), nb = int(std::min<int64_t>(4, n - b0));
+      const T *A[4], *B[4];
+      for (int i = 0; i < 4; ++i) {  // a short tile repeats its last row
+        A[i] = X[a0 + std::min(i, na - 1)];
+        B[i] = X[b0 + std::min(i, nb - 1)];
       }
-      const T* ea = rows[a] + p0;
-      const T* bq = Qbzk + p0;
-      T s = T(0);
-#pragma omp simd reduction(+ : s)
-      for (int64_t p = 0; p < n; ++p) s += ea[p] * bq[p];
-      u[a] += double(s);
+      Vec<T> acc[4][4] = {};
+      for (int64_t p = 0; p < nv; p += L) {
+        const Vec<T> q = *reinterpret_cast<const Vec<T>*>(Q + p);
+        Vec<T> xa[4], xb[4];
+        for (int i = 0; i < 4; ++i) {
+          xa[i] = *reinterpret_cast<const Vec<T>*>(A[i] + p) * q;
+          xb[i] = *reinterpret_cast<const Vec<T>*>(B[i] + p);
+        }
+        for (int i = 0; i < 4; ++i)
+          for (int j = 0; j < 4; ++j) acc[i][j] += xa[i] * xb[j];
+      }
+      for (int i = 0; i < na; ++i)
+        for (int j = 0; j < nb; ++j) {
+          T s = T(0);
+          for (int l = 0; l < L; ++l) s += acc[i][j][l];
+          for (int64_t p = nv; p < hw; ++p) s += Q[p] * A[i][p] * B[j][p];
+          G[(a0 + i) * ld + b0 + j] = double(s);
+        }
     }
   }
-  for (int64_t a = 0; a < R; ++a)
-    for (int64_t b = 0; b < a; ++b) G[a * R + b] = G[b * R + a];
+}
+
+// What ba_assemble's per-frame kernel reads and writes (see there)
+template <typename T>
+struct Assembly {
+  const T *G, *intr, *rays, *disps, *targets, *weights, *eta, *sens;
+  int64_t kstride, hw, w;
+  double sensor_weight, huber;
+  const int64_t* kx;
+  double *H, *g;  // (E, 36), (E, 6)
+  T *E, *Q, *bz;  // (E, 6, hw), (K, hw), (K, hw); null without depth
+};
+
+// One depth frame k with m edges (edge numbers `edges`): linearise its edges block by block,
+// sum their depth pieces into C = sum Cz + eta + 1e-7 (+ the sensor prior) and bz, and, when
+// `gram`, the frame's Gram matrix G (6m x (6m + 1), see frame_gram) from its rows while
+// they are in cache.  Writes the edges' Hjj, gj and E rows and the frame's C^-1 and bz.
+template <typename T>
+void frame_assemble(const Assembly<T>& c, int64_t k, const int64_t* edges, int64_t m, bool gram,
+                    std::vector<double>& G) {
+  const int64_t hw = c.hw, f = c.kx[k], R = 6 * m;
+  const T* d = c.disps + f * hw;
+  const bool depth = c.E != nullptr;
+  std::vector<double> acc(27 * m, 0.0);
+  std::vector<T> Gl(12 * m);
+  std::vector<lgu::Intr<T>> K(m);
+  for (int64_t q = 0; q < m; ++q) {
+    for (int i = 0; i < 12; ++i) Gl[12 * q + i] = c.G[12 * edges[q] + i];
+    K[q] = lgu::load_intr(c.intr + c.kstride * edges[q]);
+  }
+  alignas(64) T tu[kBlock], tv[kBlock], wu[kBlock], wv[kBlock], lx[kBlock], ly[kBlock];
+  alignas(64) T Cz[kBlock], bz[kBlock];
+  for (int64_t p0 = 0; p0 < hw; p0 += kBlock) {
+    const int n = int(hw - p0 < kBlock ? hw - p0 : kBlock);
+    if (depth) {
+      for (int i = 0; i < n; ++i) Cz[i] = bz[i] = T(0);
+    }
+    for (int64_t q = 0; q < m; ++q) {
+      const int64_t e = edges[q];
+      const T* t = c.targets + (e * hw + p0) * 2;
+      const T* wt = c.weights + (e * hw + p0) * 2;
+      for (int i = 0; i < n; ++i) {
+        tu[i] = t[2 * i];
+        tv[i] = t[2 * i + 1];
+        wu[i] = wt[2 * i];
+        wv[i] = wt[2 * i + 1];
+      }
+      const T *rx = c.rays + p0, *ry = c.rays + hw + p0;
+      if (c.kstride != 0) {  // per-edge intrinsics
+        for (int i = 0; i < n; ++i) {
+          lx[i] = (T((p0 + i) % c.w) - K[q].cx) / K[q].fx;
+          ly[i] = (T((p0 + i) / c.w) - K[q].cy) / K[q].fy;
+        }
+        rx = lx;
+        ry = ly;
+      }
+      edge_block<T, true>(Gl.data() + 12 * q, K[q], rx, ry, d + p0, tu, tv, wu, wv, n, c.huber,
+                          acc.data() + 27 * q, depth ? c.E + e * 6 * hw + p0 : nullptr, hw, Cz,
+                          bz);
+    }
+    if (!depth) continue;
+    const T* eta = c.eta + f * hw + p0;
+    T* Qo = c.Q + k * hw + p0;
+    T* bo = c.bz + k * hw + p0;
+    for (int i = 0; i < n; ++i) {
+      T C = Cz[i] + eta[i] + T(1e-7), b = bz[i];
+      if (c.sens) {
+        const T s = c.sens[f * hw + p0 + i];
+        const T has = s > T(0) ? T(c.sensor_weight) : T(0);
+        C += has;
+        b -= has * (d[p0 + i] - s);
+      }
+      Qo[i] = T(1) / C;
+      bo[i] = b;
+    }
+  }
+  for (int64_t q = 0; q < m; ++q)
+    unpack_sums(acc.data() + 27 * q, c.H + 36 * edges[q], c.g + 6 * edges[q]);
+  if (!gram) return;
+  std::vector<const T*> rows(R + 1);
+  for (int64_t q = 0; q < m; ++q)
+    for (int a = 0; a < 6; ++a) rows[6 * q + a] = c.E + (edges[q] * 6 + a) * hw;
+  rows[R] = c.bz + k * hw;
+  const int64_t ld = R + 1;
+  G.assign(R * ld, 0.0);
+  frame_gram<T>(rows.data(), c.Q + k * hw, R + 1, hw, G.data(), ld);
+  for (int64_t a = 0; a < R; ++a)  // the lower triangle
+    for (int64_t b = 0; b < a; ++b) G[a * ld + b] = G[b * ld + a];
+}
+
+// The pose blocks of every edge into S and rhs: J_i = -J_j A, so H_ii = A^T H_jj A,
+// H_ij = -A^T H_jj, g_i = -A^T g_j
+void add_pose_blocks(double* S, double* rhs, int64_t F, int64_t E, const double* Ad,
+                     const double* Hjj, const double* gj, const int64_t* pi, const int64_t* pj) {
+  double AtH[36], Hii[36], gi[6];
+  for (int64_t e = 0; e < E; ++e) {
+    const double* A = Ad + 36 * e;
+    const double* H = Hjj + 36 * e;
+    mat_tn(A, H, AtH);
+    mat_nn(AtH, A, Hii);
+    add_block(S, F, pi[e], pi[e], Hii, 1.0);
+    add_block(S, F, pi[e], pj[e], AtH, -1.0);
+    add_block(S, F, pj[e], pi[e], AtH, -1.0, true);
+    add_block(S, F, pj[e], pj[e], H, 1.0);
+    for (int a = 0; a < 6; ++a) {
+      double s = 0.0;
+      for (int c = 0; c < 6; ++c) s += A[c * 6 + a] * gj[6 * e + c];
+      gi[a] = s;
+    }
+    add_vec(rhs, F, pi[e], gi, -1.0);
+    add_vec(rhs, F, pj[e], gj + 6 * e, 1.0);
+  }
+}
+
+// The Schur complement of one depth frame (pose window index pk) from its Gram matrix G
+// (6m x (6m + 1), see frame_assemble): the coupling of edge e = (k -> j) is E_e for pose j and
+// -A_e^T E_e for pose k, so S_jj -= G[e, f], S_kj += T_f = sum_e A_e^T G[e, f],
+// S_kk -= sum_f T_f A_f; rhs -= u_e at pose j, += A_e^T u_e at pose k (u_e = G[e, R]).
+void add_frame_schur(double* S, double* rhs, int64_t F, const double* G, const int64_t* edges,
+                     int64_t m, int64_t pk, const double* Ad, const int64_t* pj) {
+  const int64_t R = 6 * m, Rp = R + 1;
+  double Gef[36], AtG[36], Tf[36], Skk[36] = {0}, tmp[36], ua[6];
+  for (int64_t f = 0; f < m; ++f) {
+    const int64_t ef = edges[f];
+    for (int i = 0; i < 36; ++i) Tf[i] = 0.0;
+    for (int64_t e = 0; e < m; ++e) {
+      const int64_t ee = edges[e];
+      for (int a = 0; a < 6; ++a)
+        for (int b = 0; b < 6; ++b) Gef[a * 6 + b] = G[(6 * e + a) * Rp + 6 * f + b];
+      add_block(S, F, pj[ee], pj[ef], Gef, -1.0);
+      mat_tn(Ad + 36 * ee, Gef, AtG);
+      for (int i = 0; i < 36; ++i) Tf[i] += AtG[i];
+    }
+    add_block(S, F, pk, pj[ef], Tf, 1.0);
+    add_block(S, F, pj[ef], pk, Tf, 1.0, true);
+    mat_nn(Tf, Ad + 36 * ef, tmp);
+    for (int i = 0; i < 36; ++i) Skk[i] += tmp[i];
+  }
+  add_block(S, F, pk, pk, Skk, -1.0);
+  for (int64_t e = 0; e < m; ++e) {
+    const int64_t ee = edges[e];
+    double u[6];
+    for (int a = 0; a < 6; ++a) u[a] = G[(6 * e + a) * Rp + R];
+    add_vec(rhs, F, pj[ee], u, -1.0);
+    const double* A = Ad + 36 * ee;
+    for (int a = 0; a < 6; ++a) {
+      double s = 0.0;
+      for (int c = 0; c < 6; ++c) s += A[c * 6 + a] * u[c];
+      ua[a] = s;
+    }
+    add_vec(rhs, F, pk, ua, 1.0);
+  }
 }
 
 // dz of one depth frame: Qk (bzk - sum_e y_e^T E_e), y (m x 6) the edges' pose steps
@@ -273,172 +456,135 @@ void frame_backsub(const T* Eij, const T* Qk, const T* bzk, const int64_t* edges
   for (int64_t p = 0; p < hw; ++p) out[p] = Qk[p] * (bzk[p] - ap[p]);
 }
 
-struct ReduceArgs {
-  int64_t E, K, hw, F;
-};
-
-ReduceArgs reduce_args(const at::Tensor& Ad, const at::Tensor& Eij, const at::Tensor& Q,
-                       const at::Tensor& kidx, const at::Tensor& pi, const at::Tensor& pj,
-                       const at::Tensor& pk, int64_t F) {
-  check_cpu(Ad, "Ad");
-  const int64_t E = Ad.size(0);
-  TORCH_CHECK(Ad.scalar_type() == at::kDouble && Ad.numel() == 36 * E,
-              "Ad must be (E, 6, 6) float64");
-  TORCH_CHECK(F >= 0, "F must be >= 0");
-  check_index(pi, E, "pi");
-  check_index(pj, E, "pj");
-  const int64_t K = Q.numel() > 0 ? Q.size(0) : 0;
-  if (Eij.numel() > 0) {
-    check_cpu(Eij, "Eij");
-    check_cpu(Q, "Q");
-    TORCH_CHECK(Q.dim() == 2, "Q must be (K, hw)");
-    check_float(Q, Eij, "Q");
-    TORCH_CHECK(Eij.numel() == E * 6 * Q.size(1), "Eij must be (E, 6, hw)");
-    check_index(kidx, E, "kidx");
-    check_index(pk, K, "pk");
-  }
-  return ReduceArgs{E, K, Q.numel() > 0 ? Q.size(1) : 0, F};
-}
-
 }  // namespace
 
-// Dense-BA pose system with the depths eliminated, twin of ops.ba._pose_system followed by
-// the Schur complement of ops.ba._schur_step:
-//   S = H - E C^-1 E^T  (6F, 6F) and rhs = v - E C^-1 bz (6F,), both float64.
-// Inputs are the linearisation (Hjj (E, 6, 6), gj (E, 6), Ad (E, 6, 6) float64; Eij (E, 6, hw)
-// in the per-pixel dtype), Q = C^-1 and Qbz = C^-1 bz per depth frame (K, hw), the depth frame
-// of each edge kidx (E,), and the window indices of the poses (F for a fixed one): pi, pj (E,)
-// of each edge's source and target, pk (K,) of each depth frame.  Eij empty: no depth (motion
-// only), S = H and rhs = v.
-std::vector<at::Tensor> ba_reduce(const at::Tensor& Hjj, const at::Tensor& gj,
-                                  const at::Tensor& Ad, const at::Tensor& Eij,
-                                  const at::Tensor& Q, const at::Tensor& Qbz,
-                                  const at::Tensor& kidx, const at::Tensor& pi,
-                                  const at::Tensor& pj, const at::Tensor& pk, int64_t F) {
-  const ReduceArgs r = reduce_args(Ad, Eij, Q, kidx, pi, pj, pk, F);
-  check_cpu(Hjj, "Hjj");
-  check_cpu(gj, "gj");
-  TORCH_CHECK(Hjj.scalar_type() == at::kDouble && Hjj.numel() == 36 * r.E,
-              "Hjj must be (E, 6, 6) float64");
-  TORCH_CHECK(gj.scalar_type() == at::kDouble && gj.numel() == 6 * r.E,
-              "gj must be (E, 6) float64");
-  const bool depth = Eij.numel() > 0;
-  if (depth) {
-    check_cpu(Qbz, "Qbz");
-    check_float(Qbz, Eij, "Qbz");
-    TORCH_CHECK(Qbz.sizes() == Q.sizes(), "Qbz must be (K, hw)");
+// One Gauss-Newton system of dense BA with the depths eliminated, twin of ops.ba._assemble
+// (the linearisation, the depth blocks and the Schur complement in one pass over the pixels):
+//   S = H - E C^-1 E^T (6F, 6F) and rhs = v - E C^-1 bz (6F,), both float64.
+// Inputs: G (E, 12) and Ad (E, 6, 6) float64 of every edge's G_ij, disps (P, h, w),
+// intrinsics (1 or E, 4), targets and weights (E, h, w, 2) as the BA takes them, the depth frame
+// of each edge kidx (E,) and the frame number of each depth frame kx (K,), eta (P, h, w),
+// sens (P, h, w) or empty (no sensor prior), huber < 0 for off, the window indices of the poses
+// (F for a fixed one): pi, pj (E,) of each edge's source and target, pk (K,) of each depth frame.
+// Returns S, rhs and, when depth, what ba_backsub needs: Eij (E, 6, hw), C^-1 and bz (K, hw);
+// without depth (motion only) S = H and rhs = v.  Frames run in parallel, largest first.
+std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
+                                    const at::Tensor& disps, const at::Tensor& intr,
+                                    const at::Tensor& targets, const at::Tensor& weights,
+                                    const at::Tensor& kidx, const at::Tensor& kx,
+                                    const at::Tensor& eta, const at::Tensor& sens,
+                                    double sensor_weight, double huber, const at::Tensor& pi,
+                                    const at::Tensor& pj, const at::Tensor& pk, int64_t F,
+                                    bool depth) {
+  for (const auto* t : {&G, &Ad, &disps, &intr, &targets, &weights, &eta}) check_cpu(*t, "inputs");
+  TORCH_CHECK(disps.dim() == 3, "disps must be (P, h, w)");
+  const int64_t E = G.size(0), P = disps.size(0), w = disps.size(2);
+  const int64_t hw = disps.size(1) * w, K = kx.numel();
+  TORCH_CHECK(G.dim() == 2 && G.size(1) == 12, "G must be (E, 12)");
+  TORCH_CHECK(Ad.scalar_type() == at::kDouble && Ad.numel() == 36 * E,
+              "Ad must be (E, 6, 6) float64");
+  TORCH_CHECK(intr.dim() == 2 && intr.size(1) == 4 && (intr.size(0) == 1 || intr.size(0) == E),
+              "intrinsics must be (1 or E, 4)");
+  TORCH_CHECK(targets.numel() == E * hw * 2 && weights.numel() == E * hw * 2,
+              "targets and weights must be (E, h, w, 2)");
+  TORCH_CHECK(eta.sizes() == disps.sizes(), "eta must be (P, h, w)");
+  const bool has_sens = sens.numel() > 0;
+  if (has_sens) {
+    check_cpu(sens, "sens");
+    TORCH_CHECK(sens.sizes() == disps.sizes(), "sens must be (P, h, w)");
+    check_float(sens, disps, "sens");
   }
+  for (const auto* t : {&G, &intr, &targets, &weights, &eta}) check_float(*t, disps, "inputs");
+  check_index(kidx, E, "kidx");
+  check_index(kx, K, "kx");
+  check_index(pi, E, "pi");
+  check_index(pj, E, "pj");
+  check_index(pk, K, "pk");
+  TORCH_CHECK(F >= 0, "F must be >= 0");
+  const int64_t* kxp = kx.data_ptr<int64_t>();
+  for (int64_t k = 0; k < K; ++k) TORCH_CHECK(kxp[k] >= 0 && kxp[k] < P, "kx out of range");
+
   auto f64 = Ad.options();
   auto S = at::zeros({6 * F, 6 * F}, f64);
   auto rhs = at::zeros({6 * F}, f64);
-  if (F == 0) return {S, rhs};
-  double* Sp = S.data_ptr<double>();
-  double* vp = rhs.data_ptr<double>();
-  const double* Ap = Ad.data_ptr<double>();
+  auto H = at::empty({E, 36}, f64);
+  auto gj = at::empty({E, 6}, f64);
+  auto opt = disps.options();
+  at::Tensor Eij = depth ? at::empty({E, 6, hw}, opt) : at::empty({0}, opt);
+  at::Tensor Q = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
+  at::Tensor bz = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
+  std::vector<int64_t> start, order;
+  frame_edges(kidx.data_ptr<int64_t>(), E, K, start, order);
   const int64_t* pip = pi.data_ptr<int64_t>();
   const int64_t* pjp = pj.data_ptr<int64_t>();
-  {  // pose blocks: J_i = -J_j A, so H_ii = A^T H_jj A, H_ij = -A^T H_jj, g_i = -A^T g_j
-    const double* Hp = Hjj.data_ptr<double>();
-    const double* gp = gj.data_ptr<double>();
-    double AtH[36], Hii[36], gi[6];
-    for (int64_t e = 0; e < r.E; ++e) {
-      const double* A = Ap + 36 * e;
-      const double* H = Hp + 36 * e;
-      mat_tn(A, H, AtH);
-      mat_nn(AtH, A, Hii);
-      add_block(Sp, F, pip[e], pip[e], Hii, 1.0);
-      add_block(Sp, F, pip[e], pjp[e], AtH, -1.0);
-      add_block(Sp, F, pjp[e], pip[e], AtH, -1.0, true);
-      add_block(Sp, F, pjp[e], pjp[e], H, 1.0);
-      for (int a = 0; a < 6; ++a) {
-        double s = 0.0;
-        for (int c = 0; c < 6; ++c) s += A[c * 6 + a] * gp[6 * e + c];
-        gi[a] = s;
-      }
-      add_vec(vp, F, pip[e], gi, -1.0);
-      add_vec(vp, F, pjp[e], gp + 6 * e, 1.0);
-    }
-  }
-  if (!depth) return {S, rhs};
-
-  std::vector<int64_t> start, order;
-  frame_edges(kidx.data_ptr<int64_t>(), r.E, r.K, start, order);
   const int64_t* pkp = pk.data_ptr<int64_t>();
-  const int64_t hw = r.hw;
-  // per frame (in parallel): the Gram blocks G[e, f] = E_e C^-1 E_f^T of its m edges and
-  // u_e = E_e C^-1 bz, as (6m, 6m) and (6m,) float64
-  std::vector<char> needed(r.K, 0);  // frames whose depths touch a free pose
-  for (int64_t e = 0; e < r.E; ++e) {
-    if (pjp[e] < F) needed[kidx.data_ptr<int64_t>()[e]] = 1;
+  // the Gram matrix is needed where the frame's depths touch a free pose
+  std::vector<char> gram_needed(K, 0);
+  for (int64_t k = 0; k < K; ++k) {
+    gram_needed[k] = depth && F > 0 && pkp[k] < F;
+    for (int64_t q = start[k]; q < start[k + 1]; ++q) gram_needed[k] |= depth && pjp[order[q]] < F;
   }
-  for (int64_t k = 0; k < r.K; ++k) needed[k] |= pkp[k] < F;
-  std::vector<std::vector<double>> gram(r.K), ue(r.K);
-  AT_DISPATCH_FLOATING_TYPES(Eij.scalar_type(), "ba_reduce", [&] {
+  // frames by decreasing edge count, handed out one at a time
+  std::vector<int64_t> work(K);
+  for (int64_t k = 0; k < K; ++k) work[k] = k;
+  std::stable_sort(work.begin(), work.end(), [&](int64_t a, int64_t b) {
+    return start[a + 1] - start[a] > start[b + 1] - start[b];
+  });
+  std::vector<std::vector<double>> gram(K);
+  AT_DISPATCH_FLOATING_TYPES(disps.scalar_type(), "ba_assemble", [&] {
     using T = scalar_t;
-    at::parallel_for(0, r.K, 1, [&](int64_t k0, int64_t k1) {
-      std::vector<T> scratch;
-      for (int64_t k = k0; k < k1; ++k) {
-        if (!needed[k] || start[k + 1] == start[k]) continue;
-        frame_gram<T>(Eij.data_ptr<T>(), Q.data_ptr<T>() + k * hw, Qbz.data_ptr<T>() + k * hw,
-                      order.data() + start[k], start[k + 1] - start[k], hw, scratch, gram[k],
-                      ue[k]);
+    const int64_t kstride = intr.size(0) == 1 ? 0 : 4;
+    std::vector<T> rays;
+    if (kstride == 0) rays = pixel_rays<T>(lgu::load_intr(intr.data_ptr<T>()), hw, w);
+    const Assembly<T> c{G.data_ptr<T>(), intr.data_ptr<T>(), rays.data(), disps.data_ptr<T>(),
+                        targets.data_ptr<T>(), weights.data_ptr<T>(), eta.data_ptr<T>(),
+                        has_sens ? sens.data_ptr<T>() : nullptr, kstride, hw, w, sensor_weight,
+                        huber, kxp, H.data_ptr<double>(), gj.data_ptr<double>(),
+                        depth ? Eij.data_ptr<T>() : nullptr, depth ? Q.data_ptr<T>() : nullptr,
+                        depth ? bz.data_ptr<T>() : nullptr};
+    std::atomic<int64_t> next{0};
+    at::parallel_for(0, at::get_num_threads(), 1, [&](int64_t, int64_t) {
+      for (int64_t i = next++; i < K; i = next++) {
+        const int64_t k = work[i];
+        frame_assemble<T>(c, k, order.data() + start[k], start[k + 1] - start[k],
+                          gram_needed[k], gram[k]);
       }
     });
   });
-  // the blocks into S and rhs (serial: they overlap)
-  double Gef[36], AtG[36], Tf[36], Skk[36], tmp[36], ua[6];
-  for (int64_t k = 0; k < r.K; ++k) {
-    if (gram[k].empty()) continue;
-    const int64_t m = start[k + 1] - start[k], R = 6 * m, pkk = pkp[k];
-    const double* G = gram[k].data();
-    for (int i = 0; i < 36; ++i) Skk[i] = 0.0;
-    for (int64_t f = 0; f < m; ++f) {
-      const int64_t ef = order[start[k] + f];
-      for (int i = 0; i < 36; ++i) Tf[i] = 0.0;
-      for (int64_t e = 0; e < m; ++e) {
-        const int64_t ee = order[start[k] + e];
-        for (int a = 0; a < 6; ++a)
-          for (int b = 0; b < 6; ++b) Gef[a * 6 + b] = G[(6 * e + a) * R + 6 * f + b];
-        add_block(Sp, F, pjp[ee], pjp[ef], Gef, -1.0);  // S_jj -= G
-        mat_tn(Ap + 36 * ee, Gef, AtG);
-        for (int i = 0; i < 36; ++i) Tf[i] += AtG[i];  // T_f = sum_e A_e^T G[e, f]
-      }
-      add_block(Sp, F, pkk, pjp[ef], Tf, 1.0);
-      add_block(Sp, F, pjp[ef], pkk, Tf, 1.0, true);
-      mat_nn(Tf, Ap + 36 * ef, tmp);
-      for (int i = 0; i < 36; ++i) Skk[i] += tmp[i];
-    }
-    add_block(Sp, F, pkk, pkk, Skk, -1.0);
-    for (int64_t e = 0; e < m; ++e) {  // rhs -= u: u_e at pose j, -A_e^T u_e at pose k
-      const int64_t ee = order[start[k] + e];
-      const double* u = ue[k].data() + 6 * e;
-      add_vec(vp, F, pjp[ee], u, -1.0);
-      const double* A = Ap + 36 * ee;
-      for (int a = 0; a < 6; ++a) {
-        double s = 0.0;
-        for (int c = 0; c < 6; ++c) s += A[c * 6 + a] * u[c];
-        ua[a] = s;
-      }
-      add_vec(vp, F, pkk, ua, 1.0);
-    }
+  if (F == 0) return {S, rhs, Eij, Q, bz};
+  double* Sp = S.data_ptr<double>();
+  double* vp = rhs.data_ptr<double>();
+  const double* Ap = Ad.data_ptr<double>();
+  add_pose_blocks(Sp, vp, F, E, Ap, H.data_ptr<double>(), gj.data_ptr<double>(), pip, pjp);
+  for (int64_t k = 0; k < K; ++k) {  // serial: the frames' blocks overlap
+    if (gram_needed[k])
+      add_frame_schur(Sp, vp, F, gram[k].data(), order.data() + start[k],
+                      start[k + 1] - start[k], pkp[k], Ap, pjp);
   }
-  return {S, rhs};
+  return {S, rhs, Eij, Q, bz};
 }
 
 // Depth back-substitution of ops.ba._schur_step: dz = C^-1 (bz - sum_e E_e^T (dx_j - A_e dx_k))
 // per depth frame -> (K, hw) in the dtype of Eij.  dx (F, 6) float64 (fixed poses: a zero step);
-// Q, bz (K, hw); other inputs as ba_reduce.
+// Q, bz (K, hw) from ba_assemble; other inputs as there.
 at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tensor& Eij,
                       const at::Tensor& Q, const at::Tensor& bz, const at::Tensor& kidx,
                       const at::Tensor& pi, const at::Tensor& pj, const at::Tensor& pk,
                       int64_t F) {
-  const ReduceArgs r = reduce_args(Ad, Eij, Q, kidx, pi, pj, pk, F);
-  check_cpu(dx, "dx");
-  check_cpu(bz, "bz");
+  for (const auto* t : {&dx, &Ad, &Eij, &Q, &bz}) check_cpu(*t, "inputs");
+  const int64_t E = Ad.size(0);
+  TORCH_CHECK(Ad.scalar_type() == at::kDouble && Ad.numel() == 36 * E,
+              "Ad must be (E, 6, 6) float64");
+  TORCH_CHECK(F >= 0, "F must be >= 0");
   TORCH_CHECK(dx.scalar_type() == at::kDouble && dx.numel() == 6 * F, "dx must be (F, 6) float64");
-  TORCH_CHECK(Eij.numel() > 0, "ba_backsub needs the depth pieces");
-  check_float(bz, Eij, "bz");
-  TORCH_CHECK(bz.sizes() == Q.sizes(), "bz must be (K, hw)");
+  TORCH_CHECK(Q.dim() == 2 && bz.sizes() == Q.sizes(), "Q and bz must be (K, hw)");
+  for (const auto* t : {&Q, &bz}) check_float(*t, Eij, "Q and bz");
+  TORCH_CHECK(Eij.numel() == E * 6 * Q.size(1) && E > 0, "Eij must be (E, 6, hw)");
+  check_index(kidx, E, "kidx");
+  check_index(pi, E, "pi");
+  check_index(pj, E, "pj");
+  check_index(pk, Q.size(0), "pk");
+  const struct { int64_t E, K, hw; } r{E, Q.size(0), Q.size(1)};
   auto dz = at::empty({r.K, r.hw}, Eij.options());
   std::vector<int64_t> start, order;
   frame_edges(kidx.data_ptr<int64_t>(), r.E, r.K, start, order);

@@ -55,11 +55,14 @@ std::vector<at::Tensor> ba_linearize(const at::Tensor& G, const at::Tensor& disp
                                      const at::Tensor& intr, const at::Tensor& targets,
                                      const at::Tensor& weights, const at::Tensor& ii,
                                      double huber, bool depth);
-std::vector<at::Tensor> ba_reduce(const at::Tensor& Hjj, const at::Tensor& gj,
-                                  const at::Tensor& Ad, const at::Tensor& Eij,
-                                  const at::Tensor& Q, const at::Tensor& Qbz,
-                                  const at::Tensor& kidx, const at::Tensor& pi,
-                                  const at::Tensor& pj, const at::Tensor& pk, int64_t F);
+std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
+                                    const at::Tensor& disps, const at::Tensor& intr,
+                                    const at::Tensor& targets, const at::Tensor& weights,
+                                    const at::Tensor& kidx, const at::Tensor& kx,
+                                    const at::Tensor& eta, const at::Tensor& sens,
+                                    double sensor_weight, double huber, const at::Tensor& pi,
+                                    const at::Tensor& pj, const at::Tensor& pk, int64_t F,
+                                    bool depth);
 at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tensor& Eij,
                       const at::Tensor& Q, const at::Tensor& bz, const at::Tensor& kidx,
                       const at::Tensor& pi, const at::Tensor& pj, const at::Tensor& pk,

@@ -129,7 +129,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("gaussian_mask_backward", &lgu_cpu::gaussian_mask_backward,
         "LGU Gaussian mask, backward");
   m.def("ba_linearize", &lgu_cpu::ba_linearize, "dense-BA linearisation (ops.ba._linearize)");
-  m.def("ba_reduce", &lgu_cpu::ba_reduce,
-        "dense-BA pose system with the depths eliminated (ops.ba._schur_step)");
+  m.def("ba_assemble", &lgu_cpu::ba_assemble,
+        "dense-BA pose system with the depths eliminated (ops.ba._assemble)");
   m.def("ba_backsub", &lgu_cpu::ba_backsub, "dense-BA depth back-substitution");
 }

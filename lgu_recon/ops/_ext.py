@@ -26,8 +26,10 @@ Ops (the reference each one computes):
                   of ``sample_points`` (on-the-fly correlation), forward and backward
 ``gaussian_mask``  :func:`lgu_recon.ops.correlation.gaussian_mask`, forward and backward
 ``ba_linearize``  ``lgu_recon.ops.ba._linearize`` (per-edge normal-equation pieces)
-``ba_schur``      ``lgu_recon.ops.ba._pose_system`` and the Schur complement and depth
-                  back-substitution of ``ba._schur_step`` (the pose solve stays in torch)
+``ba_schur``      one Gauss-Newton system of ``lgu_recon.ops.ba.dense_ba`` with the depths
+                  eliminated (``ba._linearize``, ``_pose_system`` and the Schur complement of
+                  ``_schur_step`` in one pass) and its depth back-substitution (the pose
+                  solve stays in torch)
 ================  =================================================================
 """
 
@@ -57,7 +59,7 @@ KINDS = ("cpu", "cuda")
 _ENTRY = {"induced_flow": "induced_flow", "depth_filter": "depth_filter",
           "corr_lookup": "corr_lookup_forward", "corr_features": "corr_features_forward",
           "gaussian_mask": "gaussian_mask_forward", "ba_linearize": "ba_linearize",
-          "ba_schur": "ba_reduce"}
+          "ba_schur": "ba_assemble"}
 """The function of each op in a built module: a kind whose module lacks it runs the reference
 (the CUDA build has no ``ba_schur``: on a GPU the reference's batched products are the
 kernels)."""
@@ -564,35 +566,46 @@ def ba_linearize(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tens
     return Ad, Hjj, gj, Eij, Cz, bz
 
 
-def ba_reduce(Hjj: Tensor, gj: Tensor, Ad: Tensor, Eij: Tensor | None, Q: Tensor | None,
-              Qbz: Tensor | None, kidx: Tensor, pi: Tensor, pj: Tensor, pk: Tensor,
-              F: int) -> tuple[Tensor, Tensor]:
-    """The dense pose system ``S (6F, 6F)`` and right-hand side ``(6F,)`` (float64) with the
-    depths eliminated: ``H - E C^-1 E^T`` and ``v - E C^-1 bz``; with ``Eij`` None (motion
-    only) just ``H`` and ``v``.
+def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
+                weights: Tensor, eta: Tensor, disps_sens: Tensor | None, ii: Tensor, jj: Tensor,
+                kidx: Tensor, kx: Tensor, pi: Tensor, pj: Tensor, pk: Tensor, F: int,
+                huber: float | None, sensor_weight: float, depth: bool):
+    """One Gauss-Newton system of ``ops.ba.dense_ba`` with the depths eliminated:
+    ``(S (6F, 6F), rhs (6F,), Ad (E, 6, 6), Eij (E, 6, hw), Q (K, hw), bz (K, hw))``, float64
+    for the first three, where ``S = H - E C^-1 E^T``, ``rhs = v - E C^-1 bz``,
+    ``Q = C^-1`` (damping and sensor prior included); without ``depth`` (motion only) just
+    ``H`` and ``v`` (the last three None).
 
-    ``Hjj, gj, Ad`` as ``ops.ba._Linearization``, ``Eij (E, 6, hw)``, ``Q = C^-1`` and
-    ``Qbz = C^-1 bz`` ``(K, hw)``, ``kidx (E,)`` the depth frame of each edge, ``pi, pj (E,)``
-    and ``pk (K,)`` window indices of the poses (``F`` where fixed).  Call only where
-    :func:`use` said yes for ``("ba_schur", Hjj)``.
+    Inputs as ``dense_ba`` takes them (``targets``/``weights (E, h, w, 2)``, ``eta`` and
+    ``disps_sens (P, h, w)``), plus the depth frame of each edge ``kidx (E,)``, the frame of each
+    depth frame ``kx (K,)`` and the window indices of the poses (``F`` where fixed) ``pi, pj
+    (E,)``, ``pk (K,)``.  Call only where :func:`use` said yes for ``("ba_schur", disps)``.
     """
-    mod = _module_for(Hjj)
-    if mod is None or not hasattr(mod, "ba_reduce"):
+    mod = _module_for(disps, poses, targets, weights)
+    if mod is None or not hasattr(mod, "ba_assemble"):
         raise ExtensionUnavailable("ba_schur: no extension for these tensors")
-    none = Hjj.new_empty(0)
-    long = dict(device=Hjj.device, dtype=torch.long)
-    return mod.ba_reduce(Hjj.contiguous(), gj.contiguous(), Ad.contiguous(),
-                         none if Eij is None else Eij.contiguous(),
-                         none if Q is None else Q.contiguous(),
-                         none if Qbz is None else Qbz.contiguous(), kidx.to(**long).contiguous(),
-                         pi.to(**long).contiguous(), pj.to(**long).contiguous(),
-                         pk.to(**long).contiguous(), int(F))
+    dtype = disps.dtype
+    G, Gij = _edge_transforms(poses, ii, jj, dtype)
+    Ad = se3.adjoint(Gij.double()).contiguous()
+    long = dict(device=disps.device, dtype=torch.long)
+    sens = disps.new_empty(0) if disps_sens is None else disps_sens.to(dtype).contiguous()
+    S, rhs, Eij, Q, bz = mod.ba_assemble(
+        G, Ad, disps.contiguous(), intrinsics.reshape(-1, 4).to(dtype).contiguous(),
+        targets.to(dtype).contiguous(), weights.to(dtype).contiguous(),
+        kidx.to(**long).contiguous(), kx.to(**long).contiguous(),
+        eta.to(dtype).expand_as(disps).contiguous(), sens, float(sensor_weight),
+        -1.0 if huber is None else float(huber), pi.to(**long).contiguous(),
+        pj.to(**long).contiguous(), pk.to(**long).contiguous(), int(F), bool(depth))
+    if not depth:
+        return S, rhs, Ad, None, None, None
+    return S, rhs, Ad, Eij, Q, bz
 
 
 def ba_backsub(dx: Tensor, Ad: Tensor, Eij: Tensor, Q: Tensor, bz: Tensor, kidx: Tensor,
                pi: Tensor, pj: Tensor, pk: Tensor, F: int) -> Tensor:
     """Depth steps ``(K, hw)``: ``C^-1 (bz - E^T dx)`` for the pose step ``dx (F, 6)``
-    (float64; fixed poses step 0); other arguments as :func:`ba_reduce`."""
+    (float64; fixed poses step 0); other arguments as :func:`ba_assemble` takes and
+    returns them."""
     mod = _module_for(Ad)
     if mod is None or not hasattr(mod, "ba_backsub"):
         raise ExtensionUnavailable("ba_schur: no extension for these tensors")

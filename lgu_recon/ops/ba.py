@@ -15,6 +15,11 @@ the per-edge Hessian and gradient come from one batched product per chunk of edg
 Schur complement ``E C^-1 E^T`` from one ``(6m, hw) @ (hw, 6m)`` product per depth frame with
 ``m`` edges.  Per-pixel tensors are float32 (the input dtype); the pose system is assembled and
 solved in float64.
+
+Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
+(``_ext.ba_assemble``, then the same solve, then ``_ext.ba_backsub``): each depth frame's edges
+are linearised, their depth blocks summed and the frame's Gram matrix formed in one pass, with
+the edges left in their order.
 """
 
 from __future__ import annotations
@@ -96,6 +101,10 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
     E = len(ii)
     ii = ii.to(device=disps.device, dtype=torch.long)
     jj = jj.to(device=disps.device, dtype=torch.long)
+    if _ext.use("ba_schur", disps, poses, targets, weights) and (
+            options.huber is None or options.huber >= 0):
+        return _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
+                            options, disps_sens)
     graph = _Graph(ii, jj, t0, F, h * w, options.chunk)
     # the observations as planar (E, 2, hw) copies, in graph order
     order = graph.perm if graph.perm is not None else torch.arange(E, device=disps.device)
@@ -110,13 +119,8 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
                          options, not options.motion_only, ws)
         if options.motion_only:
             if F > 0:
-                if _ext.use("ba_schur", lin.Hjj):
-                    S, v = _ext.ba_reduce(lin.Hjj, lin.gj, lin.Ad, None, None, None, graph.kidx,
-                                          graph.pi, graph.pj, graph.pk, F)
-                else:
-                    H, v = _pose_system(lin, graph)
-                    S = _dense(H, F)
-                dx = _solve(S, v, options.lm, options.ep).view(F, 6)
+                H, v = _pose_system(lin, graph)
+                dx = _solve(_dense(H, F), v, options.lm, options.ep).view(F, 6)
                 poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
             continue
         dx, dz = _schur_step(lin, graph, disps, eta, disps_sens, options)
@@ -125,6 +129,39 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
         kx = graph.kx
         disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
     return poses, disps
+
+
+def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F, options,
+                 disps_sens) -> tuple[Tensor, Tensor]:
+    """The iterations of :func:`dense_ba` with the compiled system and back-substitution
+    (``_ext.ba_assemble``/``ba_backsub``: the function of ``_linearize`` and ``_schur_step``,
+    in the edges' own order); inputs already copied and checked by the caller."""
+    P, h, w = disps.shape
+    kx, kidx, pi, pj, pk = _frame_index(ii, jj, t0, F)
+    depth = not options.motion_only
+    # the extension's layouts and dtype, once for all iterations
+    dtype = disps.dtype
+    targets, weights, eta = (t.to(dtype).contiguous() for t in (targets, weights, eta))
+    intrinsics = intrinsics.reshape(-1, 4).to(dtype).contiguous()
+    for _ in range(options.iters):
+        S, rhs, Ad, Eij, Q, bz = _ext.ba_assemble(
+            poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
+            pj, pk, F, options.huber, options.sensor_weight, depth)
+        dx = _solve(S, rhs, options.lm, options.ep).view(F, 6) if F > 0 else S.new_zeros(0, 6)
+        if F > 0:
+            poses[t0:t0 + F] = se3.retr(dx.to(poses.dtype), poses[t0:t0 + F])
+        if depth:
+            dz = _ext.ba_backsub(dx, Ad, Eij, Q, bz, kidx, pi, pj, pk, F).view(-1, h, w)
+            disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
+    return poses, disps
+
+
+def _frame_index(ii: Tensor, jj: Tensor, t0: int, F: int) -> tuple[Tensor, ...]:
+    """The depth frames of edges ``ii -> jj``: ``kx (K,)`` the frames with outgoing edges,
+    ``kidx (E,)`` each edge's index into ``kx``, and the window indices (``F`` where fixed) of
+    each edge's source and target ``pi, pj (E,)`` and of each depth frame ``pk (K,)``."""
+    kx, kidx = torch.unique(ii, return_inverse=True)
+    return kx, kidx, _free_index(ii - t0, F), _free_index(jj - t0, F), _free_index(kx - t0, F)
 
 
 class _Workspace:
@@ -153,7 +190,7 @@ class _Graph:
     def __init__(self, ii: Tensor, jj: Tensor, t0: int, F: int, hw: int, chunk: int):
         dev = ii.device
         self.F = F
-        kx, kidx = torch.unique(ii, return_inverse=True)
+        kx, kidx, pi, pj, pk = _frame_index(ii, jj, t0, F)
         K = len(kx)
         counts = torch.bincount(kidx, minlength=K)
         # frames by (edge count, frame), edges by frame (stable)
@@ -165,10 +202,8 @@ class _Graph:
             self.perm = None
         else:
             self.perm = perm
-            ii, jj = ii[perm], jj[perm]
-            kidx = kidx[perm]
+            ii, jj, kidx, pi, pj = ii[perm], jj[perm], kidx[perm], pi[perm], pj[perm]
         self.ii, self.jj, self.kx, self.kidx, self.K = ii, jj, kx, kidx, K
-        pi, pj, pk = _free_index(ii - t0, F), _free_index(jj - t0, F), _free_index(kx - t0, F)
         self.pi, self.pj, self.pk = pi, pj, pk
         # pose Hessian blocks [H_ii, H_ij, H_ji, H_jj] of every edge into (F*F + 1) blocks
         fi, fj = pi < F, pj < F
@@ -361,12 +396,6 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
     Q = 1.0 / C
     if F == 0:
         return None, (Q * bz).view(K, h, w)
-    if _ext.use("ba_schur", lin.Hjj, lin.Eij):  # the compiled reduction and back-substitution
-        args = (graph.kidx, graph.pi, graph.pj, graph.pk, F)
-        S, rhs = _ext.ba_reduce(lin.Hjj, lin.gj, lin.Ad, lin.Eij, Q, Q * bz, *args)
-        dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
-        return dx, _ext.ba_backsub(dx, lin.Ad, lin.Eij, Q, bz, *args).view(K, h, w)
-
     S, v = _pose_system(lin, graph)  # S = H - E C^-1 E^T, accumulated in place
     Eij, A = lin.Eij, lin.Ad
     AT = A.transpose(1, 2)
