@@ -488,3 +488,25 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
                        ("disps", d, d_ref)):
         assert rel_err(a, b) < TOL[dtype], name
     assert (p != pb["poses"]).any() and (case == "motion_only") == bool((d == pb["disps"]).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_ba_schur_depth_only(ext, dtype):
+    """Every pose fixed (F = 0): the compiled step moves the depths only, as the reference."""
+    P, h, w = 6, 12, 20
+    poses, disps, intr, g = random_scene(P, h, w, torch.float64, seed=10, step=0.15)
+    ii, jj = torch.meshgrid(torch.arange(P), torch.arange(P), indexing="ij")
+    keep = (ii != jj) & ((ii - jj).abs() <= 2)
+    ii, jj = ii[keep], jj[keep]
+    targets = projective.projective_transform(poses, disps, intr, ii, jj).coords
+    targets = targets + 0.3 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
+    weights = torch.rand(targets.shape, generator=g, dtype=torch.float64)
+    pb = dict(poses=poses.to(dtype), disps=(disps * 1.05).to(dtype), intrinsics=intr.to(dtype),
+              targets=targets.to(dtype), weights=weights.to(dtype), eta=1e-3, ii=ii, jj=jj,
+              t0=3, t1=3)
+    with _ext.reference_only():
+        p_ref, d_ref = ba.dense_ba(**pb)
+    with poisoned():
+        p, d = ba.dense_ba(**pb)
+    assert torch.equal(p, pb["poses"]) and torch.equal(p_ref, pb["poses"])
+    assert rel_err(d, d_ref) < TOL[dtype] and not torch.equal(d, pb["disps"])
