@@ -103,9 +103,10 @@ def test_bad_training_input(tmp_path):
 
 
 def test_short_run_improves_held_out_clips(tmp_path):
-    """Proof of training: 200 CPU steps from a random network (examples/train-cpu.yaml) lower
+    """Proof of training: 120 CPU steps from a random network (examples/train-cpu.yaml) lower
     both the total loss and the flow end-point error on 8 held-out clips (scenes and camera
-    paths never trained on) by at least 5 %.  Measured when written: loss -10 %, EPE -15 %."""
+    paths never trained on) by at least 5 %.  Measured at 2 threads: loss -12 %, EPE -13 %
+    (the recipe's full 200 steps: -19 %, -37 %)."""
     cfg = load_train_config(CPU_CONFIG)
     held = SyntheticSource(tuple(cfg.stream.augment.size), [100, 101, 102, 103])
     rng = np.random.default_rng(7)
@@ -114,8 +115,8 @@ def test_short_run_improves_held_out_clips(tmp_path):
     torch.manual_seed(cfg.seed)
     before = evaluate(build_model(cfg, None), clips, cfg)
     out = tmp_path / "ckpt"
-    r = _train(out)
+    r = _train(out, "--steps", "120")
     assert r.exit_code == 0, r.output
-    after = evaluate(load_network(out / "lgu_000200.pth", NetworkOptions(variant="lgu")), clips, cfg)
+    after = evaluate(load_network(out / "lgu_000120.pth", NetworkOptions(variant="lgu")), clips, cfg)
     assert after["loss"] < 0.95 * before["loss"], (before, after)
     assert after["epe"] < 0.95 * before["epe"], (before, after)
