@@ -462,13 +462,14 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
     t0, t1 = {"window": (1, P), "all_free": (0, P), "fixed_tail": (2, 6)}.get(case, (1, P))
     pb = dict(poses=cast(noisy), disps=cast(disps * 1.05), intrinsics=cast(intr),
               targets=cast(targets), weights=cast(weights), eta=cast(eta), ii=ii, jj=jj, t0=t0,
-              t1=t1, options=ba.BAOptions(iters=1, motion_only=case == "motion_only"))
+              t1=t1, options=ba.BAOptions(iters=2, motion_only=case == "motion_only"))
     if case == "huber_edge_intrinsics":
-        pb["options"] = ba.BAOptions(iters=1, huber=1.0)
+        pb["options"] = ba.BAOptions(iters=2, huber=1.0)
         scale = 1 + 0.05 * torch.rand(len(ii), 1, generator=g, dtype=torch.float64)
         pb["intrinsics"] = cast(intr[None] * scale)
-    if case == "negative_weights":  # a few rows (all negative, C^-1 is badly conditioned)
-        pb["weights"][::5, :2] = -0.3
+    if case == "negative_weights":  # a few rows (all negative, C^-1 is badly conditioned:
+        pb["weights"][::5, :2] = -0.3  # in float32 a second step drifts past 1e-5)
+        pb["options"] = ba.BAOptions(iters=1)
     if case == "sensor":
         sens = disps.clone()
         sens[:, ::3] = 0  # missing sensor depth
@@ -482,10 +483,14 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
     with poisoned():
         assert _ext.use("ba_schur", torch.zeros(1, dtype=torch.float64))
         p, d = ba.dense_ba(**pb)
-    (S_ref, r_ref), (S, r) = solves
-    assert S.shape == S_ref.shape == (6 * (t1 - t0),) * 2
-    for name, a, b in (("S", S, S_ref), ("rhs", r, r_ref), ("poses", p, p_ref),
-                       ("disps", d, d_ref)):
+    # two iterations each, the second reusing the compiled buffers; in float32 its inputs already
+    # differ by rounding, which the small gradient of the second step amplifies past 1e-5
+    assert len(solves) == 2 * pb["options"].iters
+    for it, ((S_ref, r_ref), (S, r)) in enumerate(zip(solves[:len(solves) // 2], solves[len(solves) // 2:])):
+        assert S.shape == S_ref.shape == (6 * (t1 - t0),) * 2
+        if it == 0 or dtype == torch.float64:
+            assert rel_err(S, S_ref) < TOL[dtype] and rel_err(r, r_ref) < TOL[dtype], it
+    for name, a, b in (("poses", p, p_ref), ("disps", d, d_ref)):
         assert rel_err(a, b) < TOL[dtype], name
     assert (p != pb["poses"]).any() and (case == "motion_only") == bool((d == pb["disps"]).all())
 

@@ -27,13 +27,82 @@ std::vector<T> pixel_rays(const lgu::Intr<T>& k, int64_t hw, int64_t w) {
   return r;
 }
 
+// Pixels per block of the linearisation (its per-pixel arrays stay in L1)
+constexpr int kBlock = 128;
+
+// SIMD vectors of the widest width the build targets, for the register-tiled sums
+#if defined(__AVX512F__)
+constexpr int kVecBytes = 64;
+#else
+constexpr int kVecBytes = 32;
+#endif
+template <typename T>
+struct VecOf;
+template <>
+struct VecOf<float> {
+  typedef float type __attribute__((vector_size(kVecBytes), aligned(4)));
+};
+template <>
+struct VecOf<double> {
+  typedef double type __attribute__((vector_size(kVecBytes), aligned(8)));
+};
+template <typename T>
+using Vec = typename VecOf<T>::type;  // loads need no alignment
+
+// The block sums of rows A0 <= a < A1 of edge_block's 27 (see there) from its per-pixel arrays:
+// vector accumulators over the block (one load of each array per vector of pixels), reduced
+// once at the end and added to acc in double.
+template <typename T, int A0, int A1>
+inline void row_sums(const T (*wJu)[kBlock], const T (*wJv)[kBlock], const T (*Ju)[kBlock],
+                     const T (*Jv)[kBlock], const T* R0, const T* R1, int n, double* acc) {
+  constexpr int L = kVecBytes / int(sizeof(T));
+  constexpr int NS = (A1 - A0) * 7 - (A1 * (A1 - 1) - A0 * (A0 - 1)) / 2;  // sum of 7 - a
+  using V = Vec<T>;
+  auto ld = [](const T* x) { return *reinterpret_cast<const V*>(x); };
+  V s[NS] = {};
+  int q = 0;
+  for (; q + L <= n; q += L) {
+    V ju[6], jv[6];
+#pragma GCC unroll 6
+    for (int b = A0; b < 6; ++b) {
+      ju[b] = ld(Ju[b] + q);
+      jv[b] = ld(Jv[b] + q);
+    }
+    const V r0 = ld(R0 + q), r1 = ld(R1 + q);
+    int i = 0;
+#pragma GCC unroll 6
+    for (int a = A0; a < A1; ++a) {
+      const V wu = ld(wJu[a] + q), wv = ld(wJv[a] + q);
+#pragma GCC unroll 6
+      for (int b = a; b < 6; ++b) s[i++] += wu * ju[b] + wv * jv[b];
+      s[i++] += wu * r0 + wv * r1;
+    }
+  }
+  T t[NS];
+  for (int i = 0; i < NS; ++i) {
+    t[i] = T(0);
+    for (int l = 0; l < L; ++l) t[i] += s[i][l];
+  }
+  for (; q < n; ++q) {  // the tail, one pixel at a time
+    int i = 0;
+    for (int a = A0; a < A1; ++a) {
+      for (int b = a; b < 6; ++b) t[i++] += wJu[a][q] * Ju[b][q] + wJv[a][q] * Jv[b][q];
+      t[i++] += wJu[a][q] * R0[q] + wJv[a][q] * R1[q];
+    }
+  }
+  int i = 0;
+  for (int a = A0; a < A1; ++a) {
+    for (int b = a; b < 6; ++b) acc[lgu::tri(a, b)] += double(t[i++]);
+    acc[21 + a] += double(t[i++]);
+  }
+}
+
 // One block of n <= kBlock pixels of one edge (pointers at the block's first pixel): the
-// per-pixel pieces into small arrays (a vectorisable loop), then the block's 27 sums as SIMD
-// dot products in T, added to the double accumulators acc (21 of the upper triangle of
+// per-pixel pieces into small arrays (a vectorisable loop), then the block's 27 sums by
+// row_sums, added to the double accumulators acc (21 of the upper triangle of
 // J_j^T W J_j by lgu::tri, then 6 of J_j^T W r).  With E given: the 6 rows of J_j^T W J_z
 // (row a at E + a * es) and the depth pieces J_z^T W J_z, J_z^T W r into Cz, bz (stored, or
 // added when Accumulate).
-constexpr int kBlock = 128;
 
 template <typename T, bool Accumulate>
 void edge_block(const T* Gl, const lgu::Intr<T>& k, const T* rx, const T* ry, const T* d,
@@ -59,18 +128,9 @@ void edge_block(const T* Gl, const lgu::Intr<T>& k, const T* rx, const T* ry, co
     W0[q] = px.w0;
     W1[q] = px.w1;
   }
-  for (int a = 0; a < 6; ++a) {
-    for (int b = a; b < 6; ++b) {
-      T s = T(0);
-#pragma omp simd reduction(+ : s)
-      for (int q = 0; q < n; ++q) s += wJu[a][q] * Ju[b][q] + wJv[a][q] * Jv[b][q];
-      acc[lgu::tri(a, b)] += double(s);
-    }
-    T s = T(0);
-#pragma omp simd reduction(+ : s)
-    for (int q = 0; q < n; ++q) s += wJu[a][q] * R0[q] + wJv[a][q] * R1[q];
-    acc[21 + a] += double(s);
-  }
+  // rows 0-2 (18 sums) and 3-5 (9): few enough accumulators to stay in registers
+  row_sums<T, 0, 3>(wJu, wJv, Ju, Jv, R0, R1, n, acc);
+  row_sums<T, 3, 6>(wJu, wJv, Ju, Jv, R0, R1, n, acc);
   if (!E) return;
   for (int a = 0; a < 6; ++a) {
     T* out = E + a * es;
@@ -227,25 +287,6 @@ void frame_edges(const int64_t* kidx, int64_t E, int64_t K, std::vector<int64_t>
   order.resize(E);
   for (int64_t e = 0; e < E; ++e) order[fill[kidx[e]]++] = e;
 }
-
-// SIMD vectors of the widest width the build targets, for the register-tiled Gram kernel
-#if defined(__AVX512F__)
-constexpr int kVecBytes = 64;
-#else
-constexpr int kVecBytes = 32;
-#endif
-template <typename T>
-struct VecOf;
-template <>
-struct VecOf<float> {
-  typedef float type __attribute__((vector_size(kVecBytes), aligned(4)));
-};
-template <>
-struct VecOf<double> {
-  typedef double type __attribute__((vector_size(kVecBytes), aligned(8)));
-};
-template <typename T>
-using Vec = typename VecOf<T>::type;  // loads need no alignment
 
 // The Gram matrix of one depth frame from its rows over all hw pixels:
 //   G[a * ld + b] = sum_p Q[p] X_a[p] X_b[p]  for a < n - 1, b >= (a's tile of 4 rows),
@@ -466,6 +507,7 @@ void frame_backsub(const T* Eij, const T* Qk, const T* bzk, const int64_t* edges
 // of each edge kidx (E,) and the frame number of each depth frame kx (K,), eta (P, h, w),
 // sens (P, h, w) or empty (no sensor prior), huber < 0 for off, the window indices of the poses
 // (F for a fixed one): pi, pj (E,) of each edge's source and target, pk (K,) of each depth frame.
+// Eij_out: the Eij an earlier call returned, overwritten (or anything else: a new one).
 // Returns S, rhs and, when depth, what ba_backsub needs: Eij (E, 6, hw), C^-1 and bz (K, hw);
 // without depth (motion only) S = H and rhs = v.  Frames run in parallel, largest first.
 std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
@@ -475,7 +517,7 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                                     const at::Tensor& eta, const at::Tensor& sens,
                                     double sensor_weight, double huber, const at::Tensor& pi,
                                     const at::Tensor& pj, const at::Tensor& pk, int64_t F,
-                                    bool depth) {
+                                    bool depth, const at::Tensor& Eij_out) {
   for (const auto* t : {&G, &Ad, &disps, &intr, &targets, &weights, &eta}) check_cpu(*t, "inputs");
   TORCH_CHECK(disps.dim() == 3, "disps must be (P, h, w)");
   const int64_t E = G.size(0), P = disps.size(0), w = disps.size(2);
@@ -510,7 +552,12 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
   auto H = at::empty({E, 36}, f64);
   auto gj = at::empty({E, 6}, f64);
   auto opt = disps.options();
-  at::Tensor Eij = depth ? at::empty({E, 6, hw}, opt) : at::empty({0}, opt);
+  // Eij_out: the Eij of an earlier call, reused (a fresh buffer of this size page-faults)
+  const bool reuse = depth && Eij_out.defined() && Eij_out.numel() == E * 6 * hw &&
+                     Eij_out.scalar_type() == disps.scalar_type() && Eij_out.is_contiguous() &&
+                     Eij_out.device().is_cpu();
+  at::Tensor Eij = reuse ? Eij_out.view({E, 6, hw})
+                         : depth ? at::empty({E, 6, hw}, opt) : at::empty({0}, opt);
   at::Tensor Q = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
   at::Tensor bz = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
   std::vector<int64_t> start, order;

@@ -569,7 +569,8 @@ def ba_linearize(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tens
 def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
                 weights: Tensor, eta: Tensor, disps_sens: Tensor | None, ii: Tensor, jj: Tensor,
                 kidx: Tensor, kx: Tensor, pi: Tensor, pj: Tensor, pk: Tensor, F: int,
-                huber: float | None, sensor_weight: float, depth: bool):
+                huber: float | None, sensor_weight: float, depth: bool,
+                reuse: Tensor | None = None):
     """One Gauss-Newton system of ``ops.ba.dense_ba`` with the depths eliminated:
     ``(S (6F, 6F), rhs (6F,), Ad (E, 6, 6), Eij (E, 6, hw), Q (K, hw), bz (K, hw))``, float64
     for the first three, where ``S = H - E C^-1 E^T``, ``rhs = v - E C^-1 bz``,
@@ -579,7 +580,8 @@ def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tenso
     Inputs as ``dense_ba`` takes them (``targets``/``weights (E, h, w, 2)``, ``eta`` and
     ``disps_sens (P, h, w)``), plus the depth frame of each edge ``kidx (E,)``, the frame of each
     depth frame ``kx (K,)`` and the window indices of the poses (``F`` where fixed) ``pi, pj
-    (E,)``, ``pk (K,)``.  Call only where :func:`use` said yes for ``("ba_schur", disps)``.
+    (E,)``, ``pk (K,)``.  ``reuse``: the ``Eij`` of an earlier call, overwritten instead of a new
+    buffer (fresh large buffers page-fault).  Call only where :func:`use` said yes for ``("ba_schur", disps)``.
     """
     mod = _module_for(disps, poses, targets, weights)
     if mod is None or not hasattr(mod, "ba_assemble"):
@@ -595,7 +597,8 @@ def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tenso
         kidx.to(**long).contiguous(), kx.to(**long).contiguous(),
         eta.to(dtype).expand_as(disps).contiguous(), sens, float(sensor_weight),
         -1.0 if huber is None else float(huber), pi.to(**long).contiguous(),
-        pj.to(**long).contiguous(), pk.to(**long).contiguous(), int(F), bool(depth))
+        pj.to(**long).contiguous(), pk.to(**long).contiguous(), int(F), bool(depth),
+        disps.new_empty(0) if reuse is None else reuse)
     if not depth:
         return S, rhs, Ad, None, None, None
     return S, rhs, Ad, Eij, Q, bz

@@ -143,10 +143,11 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
     dtype = disps.dtype
     targets, weights, eta = (t.to(dtype).contiguous() for t in (targets, weights, eta))
     intrinsics = intrinsics.reshape(-1, 4).to(dtype).contiguous()
+    Eij = None
     for _ in range(options.iters):
         S, rhs, Ad, Eij, Q, bz = _ext.ba_assemble(
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
-            pj, pk, F, options.huber, options.sensor_weight, depth)
+            pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij)
         dx = _solve(S, rhs, options.lm, options.ep).view(F, 6) if F > 0 else S.new_zeros(0, 6)
         if F > 0:
             poses[t0:t0 + F] = se3.retr(dx.to(poses.dtype), poses[t0:t0 + F])
