@@ -412,17 +412,27 @@ def test_ba_linearize_negative_weights(ext):
         assert rel_err(a, b) < 1e-5
 
 
-def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
-    """``dense_ba`` with the compiled linearisation in place of the torch one gives the same
-    poses and depths (the drop-in the BA's dispatch relies on)."""
-    P, h, w = 8, 12, 20
-    poses, disps, intr, g = random_scene(P, h, w, torch.float64, seed=8, step=0.15)
+def ba_scene(P, seed, near, shuffle=False, h=12, w=20):
+    """A float64 BA problem: a random scene, edges ``0 < |i-j| <= near`` (in random order with
+    ``shuffle``), noisy reprojections as targets and random weights."""
+    poses, disps, intr, g = random_scene(P, h, w, torch.float64, seed=seed, step=0.15)
     ii, jj = torch.meshgrid(torch.arange(P), torch.arange(P), indexing="ij")
-    keep = (ii != jj) & ((ii - jj).abs() <= 2)
+    keep = (ii != jj) & ((ii - jj).abs() <= near)
     ii, jj = ii[keep], jj[keep]
+    if shuffle:
+        order = torch.randperm(len(ii), generator=g)
+        ii, jj = ii[order], jj[order]
     targets = projective.projective_transform(poses, disps, intr, ii, jj).coords
     targets = targets + 0.3 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
     weights = torch.rand(targets.shape, generator=g, dtype=torch.float64)
+    return poses, disps, intr, ii, jj, targets, weights, g
+
+
+def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
+    """``dense_ba`` with the compiled linearisation in place of the torch one gives the same
+    poses and depths (the drop-in the BA's dispatch relies on)."""
+    P = 8
+    poses, disps, intr, ii, jj, targets, weights, g = ba_scene(P, seed=8, near=2)
     noisy = se3.retr(0.01 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
     f32 = lambda t: t.to(torch.float32)  # noqa: E731
     pb = dict(poses=f32(noisy), disps=f32(disps * 1.05), intrinsics=f32(intr), targets=f32(targets),
@@ -448,14 +458,7 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
     and right-hand side handed to the pose solve, and the step, against the torch reference
     (which reorders the edges by depth frame; the compiled one keeps them in place)."""
     P, h, w = 8, 12, 20
-    poses, disps, intr, g = random_scene(P, h, w, torch.float64, seed=9, step=0.15)
-    ii, jj = torch.meshgrid(torch.arange(P), torch.arange(P), indexing="ij")
-    keep = (ii != jj) & ((ii - jj).abs() <= 3)
-    shuffle = torch.randperm(int(keep.sum()), generator=g)  # edges in no particular order
-    ii, jj = ii[keep][shuffle], jj[keep][shuffle]
-    targets = projective.projective_transform(poses, disps, intr, ii, jj).coords
-    targets = targets + 0.3 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
-    weights = torch.rand(targets.shape, generator=g, dtype=torch.float64)
+    poses, disps, intr, ii, jj, targets, weights, g = ba_scene(P, seed=9, near=3, shuffle=True)
     noisy = se3.retr(0.01 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
     eta = 1e-3 * (1 + torch.rand(P, h, w, generator=g, dtype=torch.float64))
     cast = lambda t: t.to(dtype)  # noqa: E731
@@ -498,14 +501,7 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_ba_schur_depth_only(ext, dtype):
     """Every pose fixed (F = 0): the compiled step moves the depths only, as the reference."""
-    P, h, w = 6, 12, 20
-    poses, disps, intr, g = random_scene(P, h, w, torch.float64, seed=10, step=0.15)
-    ii, jj = torch.meshgrid(torch.arange(P), torch.arange(P), indexing="ij")
-    keep = (ii != jj) & ((ii - jj).abs() <= 2)
-    ii, jj = ii[keep], jj[keep]
-    targets = projective.projective_transform(poses, disps, intr, ii, jj).coords
-    targets = targets + 0.3 * torch.randn(targets.shape, generator=g, dtype=torch.float64)
-    weights = torch.rand(targets.shape, generator=g, dtype=torch.float64)
+    poses, disps, intr, ii, jj, targets, weights, _ = ba_scene(6, seed=10, near=2)
     pb = dict(poses=poses.to(dtype), disps=(disps * 1.05).to(dtype), intrinsics=intr.to(dtype),
               targets=targets.to(dtype), weights=weights.to(dtype), eta=1e-3, ii=ii, jj=jj,
               t0=3, t1=3)
