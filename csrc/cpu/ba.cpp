@@ -372,14 +372,15 @@ void frame_assemble(const Assembly<T>& c, int64_t k, const int64_t* edges, int64
         wu[i] = wt[2 * i];
         wv[i] = wt[2 * i + 1];
       }
-      const T *rx = c.rays + p0, *ry = c.rays + hw + p0;
-      if (c.kstride != 0) {  // per-edge intrinsics
+      const T *rx = lx, *ry = ly;
+      if (c.kstride == 0) {  // the shared rays
+        rx = c.rays + p0;
+        ry = c.rays + hw + p0;
+      } else {  // per-edge intrinsics
         for (int i = 0; i < n; ++i) {
           lx[i] = (T((p0 + i) % c.w) - K[q].cx) / K[q].fx;
           ly[i] = (T((p0 + i) / c.w) - K[q].cy) / K[q].fy;
         }
-        rx = lx;
-        ry = ly;
       }
       edge_block<T, true>(Gl.data() + 12 * q, K[q], rx, ry, d + p0, tu, tv, wu, wv, n, c.huber,
                           acc.data() + 27 * q, depth ? c.E + e * 6 * hw + p0 : nullptr, hw, Cz,
@@ -499,8 +500,8 @@ void frame_backsub(const T* Eij, const T* Qk, const T* bzk, const int64_t* edges
 
 }  // namespace
 
-// One Gauss-Newton system of dense BA with the depths eliminated, twin of ops.ba._assemble
-// (the linearisation, the depth blocks and the Schur complement in one pass over the pixels):
+// One Gauss-Newton system of dense BA with the depths eliminated, twin of ops.ba._linearize
+// followed by the system of ops.ba._schur_step (in one pass over each depth frame's pixels):
 //   S = H - E C^-1 E^T (6F, 6F) and rhs = v - E C^-1 bz (6F,), both float64.
 // Inputs: G (E, 12) and Ad (E, 6, 6) float64 of every edge's G_ij, disps (P, h, w),
 // intrinsics (1 or E, 4), targets and weights (E, h, w, 2) as the BA takes them, the depth frame
@@ -552,7 +553,6 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
   auto H = at::empty({E, 36}, f64);
   auto gj = at::empty({E, 6}, f64);
   auto opt = disps.options();
-  // Eij_out: the Eij of an earlier call, reused (a fresh buffer of this size page-faults)
   const bool reuse = depth && Eij_out.defined() && Eij_out.numel() == E * 6 * hw &&
                      Eij_out.scalar_type() == disps.scalar_type() && Eij_out.is_contiguous() &&
                      Eij_out.device().is_cpu();

@@ -130,6 +130,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "LGU Gaussian mask, backward");
   m.def("ba_linearize", &lgu_cpu::ba_linearize, "dense-BA linearisation (ops.ba._linearize)");
   m.def("ba_assemble", &lgu_cpu::ba_assemble,
-        "dense-BA pose system with the depths eliminated (ops.ba._assemble)");
+        "dense-BA pose system with the depths eliminated (ops.ba._linearize and _schur_step)");
   m.def("ba_backsub", &lgu_cpu::ba_backsub, "dense-BA depth back-substitution");
 }

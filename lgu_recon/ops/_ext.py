@@ -581,7 +581,8 @@ def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tenso
     ``disps_sens (P, h, w)``), plus the depth frame of each edge ``kidx (E,)``, the frame of each
     depth frame ``kx (K,)`` and the window indices of the poses (``F`` where fixed) ``pi, pj
     (E,)``, ``pk (K,)``.  ``reuse``: the ``Eij`` of an earlier call, overwritten instead of a new
-    buffer (fresh large buffers page-fault).  Call only where :func:`use` said yes for ``("ba_schur", disps)``.
+    buffer (fresh large buffers page-fault).  Call only where :func:`use` said yes for
+    ``("ba_schur", disps)``.
     """
     mod = _module_for(disps, poses, targets, weights)
     if mod is None or not hasattr(mod, "ba_assemble"):

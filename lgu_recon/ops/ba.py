@@ -148,9 +148,11 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
         S, rhs, Ad, Eij, Q, bz = _ext.ba_assemble(
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
             pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij)
-        dx = _solve(S, rhs, options.lm, options.ep).view(F, 6) if F > 0 else S.new_zeros(0, 6)
         if F > 0:
+            dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
             poses[t0:t0 + F] = se3.retr(dx.to(poses.dtype), poses[t0:t0 + F])
+        else:
+            dx = S.new_zeros(0, 6)
         if depth:
             dz = _ext.ba_backsub(dx, Ad, Eij, Q, bz, kidx, pi, pj, pk, F).view(-1, h, w)
             disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
