@@ -2,9 +2,10 @@
 
 Each op runs with its outputs poisoned: under ``torch.use_deterministic_algorithms(True)`` every
 tensor the extension allocates with ``at::empty`` starts filled with NaN, so an element the
-kernel forgets to write fails the comparison.  The error measure is the largest absolute
-difference over the largest absolute reference value of each output tensor, under 1e-5 in
-float32 (1e-10 in float64).  Skips, with the reason, where the extension cannot be built here.
+kernel forgets to write fails the comparison.  The error measure (:func:`rel_err`) is
+element-wise: each difference relative to its own reference element (floored at 1 % of the
+tensor's largest), under 1e-5 in float32 (1e-10 in float64), with the non-finite elements
+required at the same places.  Skips, with the reason, where the extension cannot be built here.
 
 The first test in a process builds the extension (about 35 s on 2 cores; later processes load
 it from the cache in ``~/.cache/lgu_recon`` in well under a second).
@@ -25,6 +26,10 @@ from lgu_recon.ops import correlation as C
 from lgu_recon.recon import filter as F
 
 TOL = {torch.float32: 1e-5, torch.float64: 1e-10}
+FLOOR = 1e-2  # see rel_err
+# Gauss-Newton sums (H, g, E, C, b, S) add thousands of mixed-sign terms; float32 rounding is
+# relative to the terms, which are of the tensor's own scale, not to a small cancelled sum
+SUM_FLOOR = 0.1
 
 
 @pytest.fixture(scope="module")
@@ -54,14 +59,39 @@ def poisoned():
         det.fill_uninitialized_memory = prev_fill
 
 
-def rel_err(out: torch.Tensor, ref: torch.Tensor) -> float:
+def rel_err(out: torch.Tensor, ref: torch.Tensor, floor: float = FLOOR) -> float:
+    """Largest element-wise relative error ``|out - ref| / (|ref| + floor * max|ref|)``.
+
+    Small elements are held to their own magnitude, down to ``floor`` of the tensor's largest
+    (below that, float rounding of the larger terms that cancelled into them dominates).  The
+    non-finite elements must sit at the same places with the same values (NaN where NaN).
+    """
     assert out.shape == ref.shape and out.dtype == ref.dtype, (out.shape, ref.shape, out.dtype)
     if ref.numel() == 0:
         return 0.0
-    assert torch.isfinite(out).all() == torch.isfinite(ref).all(), "finite pattern differs"
-    o, r = out.double(), ref.double()
+    finite = torch.isfinite(ref)
+    assert torch.equal(torch.isfinite(out), finite), \
+        f"non-finite at {(torch.isfinite(out) != finite).sum().item()} elements where the reference differs"
+    assert torch.equal(torch.isnan(out), torch.isnan(ref)), "NaN pattern differs"
+    assert torch.equal(out[~finite & ~torch.isnan(ref)], ref[~finite & ~torch.isnan(ref)]), "inf signs differ"
+    o, r = out[finite].double(), ref[finite].double()
+    if r.numel() == 0:
+        return 0.0
     scale = r.abs().max().item()
-    return (o - r).abs().max().item() / (scale if scale > 0 else 1.0)
+    return ((o - r).abs() / (r.abs() + floor * scale + 1e-300)).max().item()
+
+
+def test_rel_err_is_element_wise():
+    ref = torch.tensor([1000.0, 1.0, math.nan, math.inf])
+    assert rel_err(ref.clone(), ref) == 0.0
+    small_off = ref.clone()
+    small_off[1] = 1.1  # 1e-4 of the largest value, but 10 % of its own
+    assert rel_err(small_off, ref) == pytest.approx(0.1 / 11.0)
+    moved = torch.tensor([1000.0, math.nan, 1.0, math.inf])  # as many NaNs, elsewhere
+    with pytest.raises(AssertionError, match="non-finite|NaN"):
+        rel_err(moved, ref)
+    with pytest.raises(AssertionError, match="inf"):
+        rel_err(torch.tensor([1000.0, 1.0, math.nan, -math.inf]), ref)
 
 
 def test_poisoning_fills_new_outputs_with_nan():
@@ -393,10 +423,10 @@ def test_ba_linearize(ext, dtype, huber, depth):
     assert rel_err(Ad, ref.Ad) < 1e-12
     for name, a, b in (("Hjj", Hjj, ref.Hjj), ("gj", gj, ref.gj)):
         assert a.dtype == torch.float64
-        assert rel_err(a, b) < TOL[dtype], name
+        assert rel_err(a, b, SUM_FLOOR) < TOL[dtype], name
     if depth:
         for name, a, b in (("Eij", Eij, ref.Eij), ("Cz", Cz, ref.Cz), ("bz", bz, ref.bz)):
-            assert rel_err(a, b) < TOL[dtype], name
+            assert rel_err(a, b, SUM_FLOOR) < TOL[dtype], name
     else:
         assert Eij is None and Cz is None and bz is None
 
@@ -447,7 +477,8 @@ def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
     monkeypatch.setattr(ba, "_linearize", compiled)
     with poisoned():
         p, d = ba.dense_ba(**pb)
-    assert rel_err(p, p_ref) < 1e-5 and rel_err(d, d_ref) < 1e-5
+    # float32 solves: the depths differ by 1.3e-5 of their own value at most (measured)
+    assert rel_err(p, p_ref) < 1e-5 and rel_err(d, d_ref) < 2e-5
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -492,7 +523,7 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
     for it, ((S_ref, r_ref), (S, r)) in enumerate(zip(solves[:len(solves) // 2], solves[len(solves) // 2:])):
         assert S.shape == S_ref.shape == (6 * (t1 - t0),) * 2
         if it == 0 or dtype == torch.float64:
-            assert rel_err(S, S_ref) < TOL[dtype] and rel_err(r, r_ref) < TOL[dtype], it
+            assert rel_err(S, S_ref, SUM_FLOOR) < TOL[dtype] and rel_err(r, r_ref, SUM_FLOOR) < TOL[dtype], it
     for name, a, b in (("poses", p, p_ref), ("disps", d, d_ref)):
         assert rel_err(a, b) < TOL[dtype], name
     assert (p != pb["poses"]).any() and (case == "motion_only") == bool((d == pb["disps"]).all())
