@@ -23,6 +23,7 @@ from lgu_recon.batch.manifest import BatchDefaults, ManifestError, load_manifest
 from lgu_recon.cli import main
 from lgu_recon.io.trajectory import read_tum
 from lgu_recon.synthetic import render_sequence, write_tum_folder
+from limits import HANG_TIMEOUT_S  # each batch child here runs seconds
 
 SMALL = """\
 tracking: {filter_thresh: 0.5, warmup: 4, init_iters: 2, iters1: 1, iters2: 1}
@@ -54,7 +55,7 @@ def batch_args(manifest, out, data, *extra):
 def run_batch(*args, cwd):
     """``python -m lgu_recon.cli batch ...`` in a subprocess, as a user would run it."""
     return subprocess.run([sys.executable, "-m", "lgu_recon.cli", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=HANG_TIMEOUT_S)
 
 
 def invoke(*args):
@@ -101,7 +102,7 @@ def test_killed_batch_resumes(data, tmp_path):
     cmd = [sys.executable, "-m", "lgu_recon.cli", *batch_args(manifest, out, data)]
     proc = subprocess.Popen(cmd, cwd=tmp_path, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + HANG_TIMEOUT_S
     while not ((status(out, "second") or {}).get("pid")):
         assert proc.poll() is None and time.monotonic() < deadline, "second sequence never started"
         time.sleep(0.02)
@@ -220,7 +221,7 @@ def test_crashed_child_is_a_failed_row(data, tmp_path):
     out = tmp_path / "out"
 
     def kill_child():  # what the kernel's OOM killer would do to the sequence's process
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + HANG_TIMEOUT_S
         while time.monotonic() < deadline and not (status(out, "a") or {}).get("pid"):
             time.sleep(0.01)
         os.kill(status(out, "a")["pid"], signal.SIGKILL)

@@ -14,11 +14,11 @@ import pytest
 from lgu_recon.eval.colmap import image_timestamps, read_colmap_trajectory
 from lgu_recon.eval.metrics import evaluate
 from lgu_recon.io.trajectory import read_tum
+from limits import HANG_TIMEOUT_S  # the benchmark children below take 20-60 s idle
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ROOT / "benchmarks" / "run.py"
 EXAMPLE = ROOT / "examples" / "room"
-CHILD_TIMEOUT_S = 180
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import colmap_sfm  # noqa: E402
@@ -28,7 +28,7 @@ def run_benchmark(tmp_path: Path, *args: str) -> tuple[subprocess.CompletedProce
     table = tmp_path / "results.md"
     proc = subprocess.run(
         [sys.executable, str(RUN), *args, "--out", str(tmp_path / "runs"), "--table", str(table)],
-        capture_output=True, text=True, timeout=CHILD_TIMEOUT_S, cwd=ROOT,
+        capture_output=True, text=True, timeout=HANG_TIMEOUT_S, cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert table.is_file(), proc.stdout

@@ -16,6 +16,7 @@ from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
 from lgu_recon.recon.maps import MapsOptions, build_maps
 from lgu_recon.recon.oracle import ground_truth_inputs
+from limits import HANG_TIMEOUT_S  # COLMAP's tools take under 10 s here
 
 N_FRAMES, SIZE = 12, (120, 160)
 KEYFRAMES = np.arange(0, N_FRAMES, 3)
@@ -151,7 +152,7 @@ def test_workspace_names():
 def test_colmap_model_analyzer_reads_the_model(workspace):
     out, report, _, _ = workspace
     run = subprocess.run([COLMAP, "model_analyzer", "--path", str(out / "sparse" / "0")],
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=HANG_TIMEOUT_S)
     assert run.returncode == 0, run.stderr
     text = run.stdout + run.stderr
     lines = re.findall(r"^([A-Za-z ]+):\s*([0-9.]+)", text, re.M)
@@ -171,7 +172,7 @@ def test_colmap_image_undistorter_prepares_a_dense_workspace(workspace, tmp_path
     dense = tmp_path / "dense"
     run = subprocess.run([COLMAP, "image_undistorter", "--image_path", str(out / "images"),
                           "--input_path", str(out / "sparse" / "0"), "--output_path", str(dense)],
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=HANG_TIMEOUT_S)
     assert run.returncode == 0, run.stderr
     assert len(list((dense / "images").iterdir())) == N_FRAMES
     assert (dense / "sparse" / "cameras.bin").is_file()
