@@ -40,13 +40,11 @@ def _model(out):
 
 
 def test_model_holds_every_frame_with_its_pose(workspace):
-    out, report, scene, seq = workspace
+    out, report, scene, _ = workspace
     rec = _model(out)
     assert rec.num_reg_images() == N_FRAMES == report["colmap"]["registered_images"]
     cam = rec.cameras[1]
     assert cam.model_name == "PINHOLE" and (cam.height, cam.width) == SIZE
-    fx, fy, cx, cy = seq.intrinsics
-    np.testing.assert_allclose(cam.params, [fx, fy, cx + 0.5, cy + 0.5])
     for image_id in rec.reg_image_ids():
         image = rec.images[image_id]
         k = int(image.name.split(".")[0])
@@ -55,20 +53,57 @@ def test_model_holds_every_frame_with_its_pose(workspace):
         np.testing.assert_allclose(world_from_cam, scene.c2w_matrices()[k][:3], atol=1e-9)
 
 
-def test_every_image_observes_points_and_reprojects_under_a_pixel(workspace):
+def test_camera_projects_the_rendered_pixel_centres(workspace):
+    """The renderer casts the ray of pixel ``(row, col)`` through its centre; COLMAP puts that
+    centre at ``(col + 0.5, row + 0.5)``.  The surface point the ray hits, projected by the
+    exported camera and pose, must land there: this pins focal length and principal point
+    (and the half-pixel shift between the conventions) without the export's own formula."""
+    out, _, scene, _ = workspace
+    rec = _model(out)
+    rows, cols = np.meshgrid(np.arange(0, SIZE[0], 7), np.arange(0, SIZE[1], 9), indexing="ij")
+    for image_id in rec.reg_image_ids()[::3]:
+        image = rec.images[image_id]
+        k = int(image.name.split(".")[0])
+        hit = syn.backproject(scene.depths[k], scene.c2w_matrices()[k], scene.intrinsics)[rows, cols]
+        uv = np.stack([image.project_point(p) for p in hit.reshape(-1, 3)])
+        want = np.stack([cols, rows], -1).reshape(-1, 2) + 0.5
+        np.testing.assert_allclose(uv, want, atol=1e-12)  # px; measured 5.7e-14 (float64 rounding)
+
+
+def test_every_image_observes_points_with_long_tracks(workspace):
     out, report, _, _ = workspace
     rec = _model(out)
     per_image = [rec.images[i].num_points3D for i in rec.reg_image_ids()]
-    assert min(per_image) >= 200
-    assert rec.compute_mean_reprojection_error() < 1.0
-    assert rec.compute_mean_track_length() >= 3
+    assert min(per_image) >= 8800  # measured 13165
+    assert rec.compute_mean_track_length() >= 7.4  # measured 11.04
     assert report["colmap"]["points3D"] == rec.num_points3D()
-    # the stored 2D points are where COLMAP projects the 3D points
-    image = rec.images[rec.reg_image_ids()[5]]
-    for p2d in image.points2D[:50]:
-        if p2d.has_point3D():
-            xyz = rec.points3D[p2d.point3D_id].xyz
-            np.testing.assert_allclose(image.project_point(xyz), p2d.xy, atol=1e-3)
+
+
+def test_points_lie_on_the_true_surface_and_are_observed_where_the_renderer_sees_them(workspace):
+    """Measured against the synthetic room itself: every Point3D is on a true surface, and every
+    observation of it is the renderer's pixel position of that point (plus COLMAP's half pixel)."""
+    out, report, scene, _ = workspace
+    rec = _model(out)
+    ids = list(rec.points3D.keys())
+    xyz = np.stack([rec.points3D[i].xyz for i in ids])
+    off_surface = syn.surface_distance(scene.scene, xyz)
+    # exact depth in float32: measured median 7.7e-8 m, 99th percentile 6.1e-7 m (the last
+    # percent are points on silhouettes, up to 1.2 cm)
+    assert np.median(off_surface) < 1.1e-7 and np.percentile(off_surface, 99) < 9e-7, \
+        (np.median(off_surface), np.percentile(off_surface, 99))
+    T = scene.c2w_matrices()
+    errors = []
+    for image_id in rec.reg_image_ids():
+        image = rec.images[image_id]
+        k = int(image.name.split(".")[0])
+        obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
+        uv = np.stack([o[0] for o in obs])
+        true_uv, z = syn.project(np.stack([o[1] for o in obs]), T[k], scene.intrinsics)
+        assert (z > 0).all()
+        errors.append(np.linalg.norm(uv - 0.5 - true_uv, axis=1))
+    errors = np.concatenate(errors)
+    assert len(errors) == report["colmap"]["observations"]
+    assert errors.max() < 7.5e-6, errors.max()  # px; measured 5.1e-6 (float32 projection)
 
 
 def test_observations_follow_visibility(workspace):
@@ -86,10 +121,10 @@ def test_observations_follow_visibility(workspace):
     col, row = np.clip(np.rint(uv), 0, [SIZE[1] - 1, SIZE[0] - 1]).T.astype(int)
     visible = inside & (np.abs(scene.depths[k][row, col] - z) < 0.03 * z)
     seen = np.isin(ids, list(observed))
-    assert seen.sum() > 200
+    assert seen.sum() > 11300  # measured 16937
     assert not (seen & ~inside).any()  # never observed outside the image or behind the camera
-    assert (seen & ~visible).mean() < 0.01  # nor behind a true surface
-    assert (visible & ~seen).sum() < 0.2 * visible.sum()
+    assert (seen & ~visible).mean() < 0.0057  # nor behind a true surface; measured 0.0038
+    assert (visible & ~seen).sum() < 0.0012 * visible.sum()  # measured 0.00077
 
 
 def test_binary_and_text_round_trip_identical(workspace, tmp_path):
@@ -163,7 +198,7 @@ def test_colmap_model_analyzer_reads_the_model(workspace):
     track = report["colmap"]["mean_track_length"]
     assert stats["Mean track length"] == pytest.approx(track, rel=1e-5)
     error = float(re.search(r"Mean reprojection error:\s*([0-9.e+-]+)px", text).group(1))
-    assert error < 1.0
+    assert error < 3e-6  # px; measured 2e-6 (the float32 rounding of the observations)
 
 
 @needs_colmap
