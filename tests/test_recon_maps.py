@@ -166,8 +166,10 @@ def test_single_keyframe_is_reported(scene, tmp_path):
 
 
 def test_keyframes_only_text_model_and_depth_export(scene, tmp_path):
+    """A monocular run saves the depth it estimated (the 1/8-grid state, upsampled and filtered)
+    in its own scale: compared with the true depth times the run's scale."""
     keyframes = KEYFRAMES[:4]
-    report = _run(_first(scene, 12), tmp_path, metric=True, keyframes=keyframes, mesh=False,
+    report = _run(_first(scene, 12), tmp_path, metric=False, keyframes=keyframes, mesh=False,
                   colmap_images="keyframes", colmap_format="text", save_depth="npy",
                   colmap_max_points=3000)
     names = sorted(p.name for p in (tmp_path / "images").iterdir())
@@ -180,8 +182,10 @@ def test_keyframes_only_text_model_and_depth_export(scene, tmp_path):
     assert depth.shape == SIZE and depth.dtype == np.float32
     k = 1  # keyframe 1 is frame 3
     valid = depth > 0
-    assert valid.mean() > 0.5
-    np.testing.assert_allclose(depth[valid], scene.depths[KEYFRAMES[k]][valid], rtol=1e-5)
+    rel = np.abs(depth[valid] / (SIM3[0] * scene.depths[KEYFRAMES[k]][valid]) - 1.0)
+    assert valid.mean() > 0.39  # measured 0.59 (the filter keeps depth that 2 neighbours confirm)
+    # measured median 1.0e-4, 90th percentile 0.0127 (the grid blurs depth edges)
+    assert np.median(rel) < 1.5e-4 and np.percentile(rel, 90) < 0.019
     assert not (tmp_path / "mesh.ply").exists() and "mesh" not in report
 
 
