@@ -1,8 +1,8 @@
 """Benchmark lgu-recon against COLMAP (incremental) and GLOMAP (global) SfM on real sequences.
 
 ``python benchmarks/run.py [DATASET ...] [--out DIR] [--table FILE] [--skip-colmap] [--skip-lgu]
-[--colmap-mappers incremental,global] [--lgu-modes rgbd,mono] [--end N] [--stride S]
-[--timeout S]``
+[--colmap-mappers incremental,global] [--lgu-modes rgbd,mono] [--reference-ops] [--end N]
+[--stride S] [--timeout S]``
 
 Datasets default to every folder of ``<repo>/../shared/data`` (skipped with a message when it
 is absent) plus ``examples/room``.  For each dataset, one after the other, every run is its own
@@ -11,6 +11,8 @@ child process (``OUT/<dataset>/<method>/``, its output in ``<method>.log``):
 * ``lgu-recon run`` with each matcher of :data:`lgu_recon.pipeline.MATCHERS`, with the preset
   ``kitti`` for datasets named ``kitti*``; a dataset with depth is run twice, RGB-D and
   ``--mono`` (the monocular run is the like-for-like comparison with SfM; ``--lgu-modes``);
+  with ``--reference-ops`` each trajectory-only run is repeated with the plain-torch reference
+  ops (``LGU_RECON_EXT=0``), which measures what the compiled ops in ``csrc/`` buy;
 * ``benchmarks/colmap_sfm.py`` with each ``--colmap-mappers`` entry (known intrinsics, SIFT at
   1024 px, sequential matching, see that module).
 
@@ -77,6 +79,7 @@ class Run:
     command: list[str]
     out: Path
     kind: str  # "lgu" or "colmap"
+    env: dict[str, str] = field(default_factory=dict)  # set for the child on top of ours
     wall_s: float = math.nan
     peak_rss_mb: float = math.nan
     registered: int | None = None
@@ -159,8 +162,10 @@ benchmark's own peak; this ~10 MB interpreter (``python -S``, no imports beyond 
 the spawning process instead."""
 
 
-def run_child(cmd: list[str], log: Path, timeout_s: float) -> tuple[int | None, float, float]:
-    """Run ``cmd`` through :data:`WRAPPER` (stdout and stderr to ``log``) and wait for it.
+def run_child(cmd: list[str], log: Path, timeout_s: float,
+              env: dict[str, str] | None = None) -> tuple[int | None, float, float]:
+    """Run ``cmd`` through :data:`WRAPPER` (stdout and stderr to ``log``), with ``env`` added
+    to this process's environment, and wait for it.
 
     Returns:
         ``(exit code or None on timeout, wall seconds, peak RSS in MB)``; the RSS is NaN when
@@ -172,7 +177,7 @@ def run_child(cmd: list[str], log: Path, timeout_s: float) -> tuple[int | None, 
     with open(log, "wb") as fh:
         t0 = time.perf_counter()
         proc = subprocess.Popen(wrapped, stdout=fh, stderr=subprocess.STDOUT, cwd=REPO,
-                                start_new_session=True)
+                                start_new_session=True, env={**os.environ, **(env or {})})
         try:
             proc.wait(timeout=timeout_s)
             timed_out = False
@@ -194,7 +199,7 @@ def run_child(cmd: list[str], log: Path, timeout_s: float) -> tuple[int | None, 
 def execute(run: Run, timeout_s: float) -> None:
     """Run ``run.command`` and fill in time, memory and (on failure) the error."""
     log = run.out.with_name(run.out.name + ".log")
-    code, run.wall_s, run.peak_rss_mb = run_child(run.command, log, timeout_s)
+    code, run.wall_s, run.peak_rss_mb = run_child(run.command, log, timeout_s, run.env)
     if code is None:
         run.error = f"timeout after {timeout_s:g} s (log {log.name})"
     elif code != 0 and not (run.kind == "colmap" and code == 1):  # 1: nothing registered
@@ -273,8 +278,13 @@ def plan(
             print(f"[{dataset.name}] lgu-recon {matcher}: skipped (needs --weights FILE)")
             continue
         for mode in modes:
-            # the full run (maps and exports), and the trajectory only, which is what SfM delivers
-            for suffix, extra in (("", []), (", trajectory only", ["--no-maps"])):
+            # the full run (maps and exports), and the trajectory only, which is what SfM
+            # delivers; that one also with the reference ops where asked
+            variants = [("", [], {}), (", trajectory only", ["--no-maps"], {})]
+            if args.reference_ops:
+                variants.append((", trajectory only, torch reference ops", ["--no-maps"],
+                                 {"LGU_RECON_EXT": "0"}))
+            for suffix, extra, env in variants:
                 tag = f"lgu-recon {matcher} {mode}{suffix}"
                 out = base / tag.replace(" ", "_").replace(",", "")
                 cmd = [sys.executable, "-m", "lgu_recon.cli", "run", str(dataset), "--out", str(out),
@@ -285,7 +295,7 @@ def plan(
                     cmd += ["--pipeline", preset]
                 if mode == "mono" and has_depth(dataset):
                     cmd.append("--mono")
-                run = Run(tag, cmd, out, "lgu")
+                run = Run(tag, cmd, out, "lgu", env)
                 if preset:
                     run.notes.append(f"preset {preset}")
                 runs.append(run)
@@ -376,6 +386,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--lgu-modes", default="rgbd,mono",
                     help="lgu-recon runs for a dataset with depth: rgbd, mono or both "
                          "(default rgbd,mono); a dataset without depth always gets one mono run")
+    ap.add_argument("--reference-ops", action="store_true",
+                    help="repeat each trajectory-only lgu-recon run with the torch reference ops "
+                         "(LGU_RECON_EXT=0)")
     ap.add_argument("--end", type=int, help="use the frames before this index only (all runs)")
     ap.add_argument("--stride", type=int, default=1, help="use every N-th frame (all runs)")
     ap.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,

@@ -145,3 +145,15 @@ def test_colmap_sfm_cli(tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
     assert colmap_sfm.main([str(tmp_path / "nothing"), str(tmp_path / "o2")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_reference_ops_rows_run_the_torch_ops(tmp_path):
+    import run as bench
+
+    args = bench.parse_args([str(EXAMPLE), "--skip-colmap", "--lgu-modes", "mono", "--reference-ops"])
+    runs = bench.plan(EXAMPLE, tmp_path, args, ("classical",))
+    by_method = {r.method: r for r in runs}
+    ref = by_method["lgu-recon classical mono, trajectory only, torch reference ops"]
+    assert ref.env == {"LGU_RECON_EXT": "0"} and "--no-maps" in ref.command
+    assert ref.out != by_method["lgu-recon classical mono, trajectory only"].out
+    assert all(r.env == {} for r in runs if r is not ref)
