@@ -1,6 +1,8 @@
 """The weight-free matcher against ground-truth flow of the synthetic room, at full and reduced
-flow resolution, and its motion-filter value."""
+flow resolution, its motion-filter value, and its confidence where a match cannot be trusted
+(occlusion, no texture) or must still be trusted (a change of exposure)."""
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -17,36 +19,84 @@ def seq():
     return synthetic.render_sequence(4, size=SIZE, seed=1)
 
 
-def _grid_flow_error(seq, options):
-    """Mean error (grid px) of the targets of edge 0 -> 2 (started at zero motion) against the
-    ground-truth flow at the grid cell centres, over cells with confidence; and the motion value."""
+@pytest.fixture(scope="module")
+def truth(seq):
+    """Ground-truth targets ``(h, w, 2)`` (grid px) of the cells of frame 0 in frame 2, and
+    which cells have them ``(h, w)``."""
+    c2w = seq.c2w_matrices()
+    flow, valid = synthetic.ground_truth_flow(seq.depths[0], seq.depths[2], c2w[0], c2w[2], seq.intrinsics)
+    cy, cx = np.mgrid[3:SIZE[0]:8, 3:SIZE[1]:8]  # the pixel nearest each cell centre (8k + 3.5)
+    return (np.stack([cx, cy], -1) + 0.5 + flow[cy, cx] - 3.5) / 8.0, valid[cy, cx]
+
+
+def _match(seq, image_i, image_j, options=ClassicalOptions()):
+    """Targets ``(h, w, 2)`` and confidence ``(h, w)`` of the edge ``i -> j`` started at zero
+    motion, and the matcher's motion value."""
     matcher = ClassicalMatcher(options)
     buf = KeyframeBuffer(4, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32))
     feats = []
-    for k in (0, 2):
-        img = torch.from_numpy(seq.images[k]).permute(2, 0, 1).contiguous()
+    for k, image in enumerate((image_i, image_j)):
+        img = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous()
         feats.append(matcher.features(img))
         buf.append(k, float(k), img, feats[-1])
     ii, jj = torch.tensor([0]), torch.tensor([1])
     out = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
-    c2w = seq.c2w_matrices()
-    flow, valid = synthetic.ground_truth_flow(seq.depths[0], seq.depths[2], c2w[0], c2w[2], seq.intrinsics)
-    cy, cx = np.mgrid[3:SIZE[0]:8, 3:SIZE[1]:8]  # the pixel nearest each cell centre (8k + 3.5)
-    gt = (np.stack([cx, cy], -1) + 0.5 + flow[cy, cx] - 3.5) / 8.0
-    w = out.weights[0, ..., 0].numpy()
-    keep = valid[cy, cx] & (w > 0.1)
-    err = np.linalg.norm(out.targets[0].numpy() - gt, axis=-1)[keep]
-    return float(err.mean()), matcher.motion(feats[0], feats[1]), float(keep.mean())
+    return out.targets[0].numpy(), out.weights[0, ..., 0].numpy(), matcher.motion(*feats)
 
 
-def test_targets_match_ground_truth_flow_at_full_and_half_resolution(seq):
-    full, motion_full, kept_full = _grid_flow_error(seq, ClassicalOptions())
-    half, motion_half, kept_half = _grid_flow_error(seq, ClassicalOptions(scale=0.5))
-    assert kept_full > 0.5 and kept_half > 0.5
-    assert full < 0.1  # grid px: under a working pixel
-    assert half < 0.15
+def _error(truth, targets, weights):
+    """Mean target error (grid px) over the cells with confidence, and the fraction kept."""
+    gt, valid = truth
+    keep = valid & (weights > 0.1)
+    return float(np.linalg.norm(targets - gt, axis=-1)[keep].mean()), float(keep.mean())
+
+
+def test_targets_match_ground_truth_flow_at_full_and_half_resolution(seq, truth):
+    t_full, w_full, motion_full = _match(seq, seq.images[0], seq.images[2])
+    t_half, w_half, motion_half = _match(seq, seq.images[0], seq.images[2], ClassicalOptions(scale=0.5))
+    full, kept_full = _error(truth, t_full, w_full)
+    half, kept_half = _error(truth, t_half, w_half)
+    assert kept_full > 0.57 and kept_half > 0.57  # measured 0.86, 0.855
+    assert full < 0.069  # grid px; measured 0.046
+    assert half < 0.138  # measured 0.092
     assert motion_half == pytest.approx(motion_full, rel=0.1)
     assert motion_full > 1.0  # two frames of the walk move the image by grid pixels
+
+
+@pytest.mark.parametrize("gain", [0.6, 1.4])
+def test_a_change_of_exposure_keeps_confidence_and_accuracy(seq, truth, gain):
+    """Auto-exposure: frame 2 darker or brighter as a whole.  Without the gain fit the
+    confidence fell to 0.12-0.14 and the error tripled (0.16 grid px)."""
+    exposed = np.clip(seq.images[2].astype(np.float32) * gain, 0, 255).astype(np.uint8)
+    targets, weights, _ = _match(seq, seq.images[0], exposed)
+    err, _ = _error(truth, targets, weights)
+    assert err < 0.077  # measured 0.046 (gain 0.6), 0.051 (gain 1.4)
+    assert weights[truth[1]].mean() > 0.54  # measured 0.84, 0.81 (0.84 at the true exposure)
+
+
+def test_no_confidence_without_texture(seq):
+    blank = seq.images[0].copy()
+    blank[64:128, 96:192] = 128  # grid cells rows 8-15, columns 12-23
+    _, weights, _ = _match(seq, blank, seq.images[2])
+    inside = np.zeros(weights.shape, bool)
+    inside[9:15, 13:23] = True  # a cell away from the block's border
+    assert weights[inside].max() < 1e-3  # measured 0.0: the texture check
+    assert weights[~inside].mean() > 0.48  # measured 0.72
+
+
+def test_occluded_cells_lose_confidence(seq, truth):
+    """A textured square pasted into frame 2 only hides what frame 0's cells would match."""
+    rng = np.random.default_rng(5)
+    square = cv2.resize(rng.integers(0, 255, (12, 12, 3), dtype=np.uint8), (80, 80),
+                        interpolation=cv2.INTER_NEAREST)
+    occluded_image = seq.images[2].copy()
+    occluded_image[80:160, 120:200] = square
+    _, weights, _ = _match(seq, seq.images[0], occluded_image)
+    x, y = truth[0][..., 0] * 8 + 3.5, truth[0][..., 1] * 8 + 3.5  # true targets, pixels
+    hidden = (x > 128) & (x < 192) & (y > 88) & (y < 152)  # a cell inside the square's border
+    assert hidden.sum() >= 40  # measured 64 cells
+    assert weights[hidden].mean() < 0.18  # measured 0.12
+    assert weights[~hidden].mean() > 0.49  # measured 0.73
 
 
 def test_scale_must_divide_the_grid():

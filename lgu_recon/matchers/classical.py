@@ -77,6 +77,34 @@ def guided_flow(dis, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarr
                          borderMode=cv2.BORDER_REPLICATE)
 
 
+def match_exposure(a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
+    """Grey image ``b (H, W)`` uint8 with its exposure matched to ``a (H, W)``.
+
+    Auto-exposure scales the brightness of a whole frame; DIS and the photometric check both
+    assume it constant.  The gain is the ratio of the mean intensities over the pixels of ``a``
+    whose predicted flow ``init (H, W, 2)`` lands inside ``b`` (means, unlike contrasts, survive
+    the warp's interpolation), kept within [1/4, 4].  A gain within 3 % is left alone: the
+    photometric check tolerates it (3 % of mid-grey is 0.015, ``photo_sigma`` is 0.1), and the
+    ratio wanders by about that much with none: within 2.2 % for 90 % of the pairs of the
+    synthetic room, whose exposure is constant (4.6 % at most); KITTI's pairs: 3.8 % median,
+    18 % at the 90th percentile.
+    """
+    H, W = a.shape
+    xs, ys = pixel_grid(H, W)
+    mx, my = xs + init[..., 0], ys + init[..., 1]
+    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+    if inside.sum() < 16:
+        return b
+    warped = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mean_a, mean_b = float(a[inside].mean()), float(warped[inside].mean())
+    if mean_a < 1.0 or mean_b < 1.0:
+        return b
+    gain = float(np.clip(mean_a / mean_b, 0.25, 4.0))
+    if abs(gain - 1.0) < 0.03:
+        return b
+    return np.clip(b.astype(np.float32) * gain + 0.5, 0, 255).astype(np.uint8)
+
+
 def upsample_flow(coords: np.ndarray, stride: int = GRID_STRIDE) -> np.ndarray:
     """Grid reprojection ``(h, w, 2)`` -> flow ``(stride h, stride w, 2)`` float32 in the pixels
     of an image with ``stride`` pixels per grid cell (8: the working resolution)."""
@@ -189,7 +217,8 @@ class ClassicalMatcher(Matcher):
     def _measure(self, fa, fb, init_ab: np.ndarray, init_ba: np.ndarray):
         """Both directions of one frame pair, seeded with the predicted flows ``(H, W, 2)``:
         ``((target_ab, weight_ab), (target_ba, weight_ba))``."""
-        a, b = fa["gray"].numpy(), fb["gray"].numpy()
+        a = fa["gray"].numpy()
+        b = match_exposure(a, fb["gray"].numpy(), init_ab)
         fwd = guided_flow(self._dis, a, b, init_ab)
         bwd = guided_flow(self._dis, b, a, init_ba)
         out = []
