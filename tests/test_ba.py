@@ -35,10 +35,11 @@ def test_recovers_poses_and_depth():
     for _ in range(10):
         p, d = dense_ba(p, d, INTR, targets, weights, 1e-4, ii, jj, t0=2, t1=5,
                         options=BAOptions(iters=2, lm=1e-4, ep=1e-4))
-    assert se3.log(se3.compose(p, se3.inv(poses))).abs().max() < 1e-6
-    assert (d - disps).abs().max() < 1e-6
+    # measured 5.6e-17, float rounding
+    assert se3.log(se3.compose(p, se3.inv(poses))).abs().max() < 1e-12
+    assert (d - disps).abs().max() < 1e-12  # measured 8.9e-16, float rounding
     err0 = se3.log(se3.compose(init_p, se3.inv(poses))).abs().max()
-    assert err0 > 1e-2  # the start really was off
+    assert err0 > 0.040  # the start really was off: measured 0.060
 
 
 def test_fixed_window_untouched():
@@ -58,7 +59,8 @@ def test_motion_only_recovers_pose():
         p, d = dense_ba(p, d, INTR, targets, weights, 0.0, ii, jj, t0=4, t1=5,
                         options=BAOptions(motion_only=True, ep=1e-4))
     assert torch.equal(d, disps)
-    assert se3.log(se3.compose(p[4], se3.inv(poses[4]))).abs().max() < 1e-7
+    # measured 2.2e-17, float rounding
+    assert se3.log(se3.compose(p[4], se3.inv(poses[4]))).abs().max() < 1e-12
 
 
 def test_sensor_prior_pulls_depth():
@@ -68,13 +70,15 @@ def test_sensor_prior_pulls_depth():
     d = disps
     for _ in range(20):
         _, d = dense_ba(poses, d, INTR, targets, zero_w, 1e-3, ii, jj, 1, 5, disps_sens=sens)
-    assert torch.allclose(d, sens, rtol=1e-3)
+    assert torch.allclose(d, sens, rtol=1e-12, atol=0)  # measured 0 difference, float rounding
 
 
 def test_zero_weights_and_no_parallax_are_finite():
     poses, disps, ii, jj, targets, weights, _ = make_problem()
     p, d = dense_ba(poses, disps, INTR, targets, torch.zeros_like(weights), 1e-7, ii, jj, 1, 5)
-    assert torch.allclose(p, poses) and torch.allclose(d, disps)
+    # measured 0 difference for both, float rounding
+    assert torch.allclose(p, poses, rtol=0, atol=1e-12)
+    assert torch.allclose(d, disps, rtol=0, atol=1e-12)
     still = se3.identity((5,), dtype=torch.float64)  # camera never moves: depth unobservable
     coords = projective.projective_transform(still, disps, INTR, ii, jj).coords
     p, d = dense_ba(still, disps, INTR, coords, weights, 1e-7, ii, jj, 1, 5)
@@ -100,7 +104,7 @@ def test_huber_rejects_outliers():
                             options=BAOptions(huber=huber, ep=1e-4))
         return se3.log(se3.compose(p, se3.inv(poses)))[2:, :3].norm(dim=-1).max()
 
-    assert run(0.1) < 0.1 * run(None)
+    assert run(0.1) < 0.013 * run(None)  # measured 0.0021 against 0.229: ratio 0.0092
 
 
 def _reference_step(poses, disps, intr, targets, weights, eta, ii, jj, t0, t1, opts, sens=None):
@@ -172,7 +176,8 @@ def test_step_matches_dense_reference():
     for opts, t0, t1, s in cases:
         p, d = dense_ba(p0, d0, INTR, targets, weights, eta, ii, jj, t0, t1, opts, disps_sens=s)
         pr, dr = _reference_step(p0, d0, INTR, targets, weights, eta, ii, jj, t0, t1, opts, s)
-        assert (p - pr).abs().max() < 1e-10, (t0, t1)
+        assert (p - pr).abs().max() < 1e-10, (t0, t1)  # measured 8.1e-15, float rounding
+        # measured 5.3e-15 rel, float rounding
         assert (d - dr).abs().max() < 1e-9 * dr.abs().max(), (t0, t1)
         assert not torch.equal(d, d0)
 
@@ -184,12 +189,14 @@ def test_edge_order_and_float32():
     perm = torch.randperm(len(ii), generator=g)
     ps, ds = dense_ba(p0, d0, INTR, targets[perm], weights[perm], eta, ii[perm], jj[perm], 1, 5,
                       opts)
+    # measured 4.8e-16 and 1.5e-15 rel: float rounding
     assert (ps - p).abs().max() < 1e-12 and (ds - d).abs().max() < 1e-12 * d.abs().max()
     f32 = [x.float() for x in (p0, d0, INTR, targets, weights, eta)]
     p32, d32 = dense_ba(*f32[:5], f32[5], ii, jj, 1, 5, opts)
     assert p32.dtype == d32.dtype == torch.float32
-    assert (p32.double() - p).abs().max() < 1e-4
-    assert (d32.double() - d).abs().max() < 1e-4 * d.abs().max()
+    assert (p32.double() - p).abs().max() < 1e-6  # measured 1.2e-7, float32 rounding
+    # measured 5.6e-7 rel, float32 rounding
+    assert (d32.double() - d).abs().max() < 5e-6 * d.abs().max()
 
 
 def test_motion_only_matches_pose_only_reference():
@@ -209,5 +216,6 @@ def test_motion_only_matches_pose_only_reference():
     Hm = J.T @ (wts[:, None] * J)
     Hm = Hm + torch.diag(opts.ep + opts.lm * torch.diagonal(Hm))
     dx = torch.linalg.solve(Hm, J.T @ (wts * res))
+    # measured 3.5e-15, float rounding
     assert (p[2:] - se3.retr(dx.view(3, 6), p0[2:])).abs().max() < 1e-10
     assert torch.equal(p[:2], p0[:2])

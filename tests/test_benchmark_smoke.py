@@ -60,7 +60,7 @@ def test_room_table_has_finite_ate(tmp_path):
     rows = table_rows(text)
     row = rows["lgu-recon classical mono"]
     ate = float(row["ATE RMSE m"])
-    assert math.isfinite(ate) and 0 <= ate < 0.05, row
+    assert math.isfinite(ate) and 0 <= ate < 0.0023, row  # m; measured 0.0015
     assert row["registered"] == "12/12"
     assert float(row["wall s"]) > 0 and float(row["peak RSS MB"]) > 0
     assert row["ATE/path"].endswith("%")
@@ -87,7 +87,7 @@ def test_colmap_rows_and_ratios(tmp_path):
     assert set(rows) == {"colmap incremental", "colmap global"}
     for row in rows.values():
         assert row["registered"] == "8/8", row
-        assert float(row["ATE RMSE m"]) < 0.02
+        assert float(row["ATE RMSE m"]) < 0.0015  # measured 0.0009 (incremental), 0.0010 (global)
     ref = rows["colmap incremental"]
     assert ref["time x colmap incremental"] == "1.00" and ref["ATE x colmap incremental"] == "1.00"
     assert float(rows["colmap global"]["time x colmap incremental"]) > 0
@@ -121,7 +121,7 @@ def test_colmap_sfm_registers_room_frames(tmp_path, mapper):
     out = tmp_path / mapper
     res = colmap_sfm.run_sfm(EXAMPLE, out, mapper, end=30, stride=4)
     assert res.total == 8
-    assert res.registered >= 6, res
+    assert res.registered >= 6, res  # measured 8
     model = Path(res.model)
     assert model == out / "sparse" and (model / "images.bin").is_file()
     rec = pycolmap.Reconstruction(str(model))
@@ -132,7 +132,7 @@ def test_colmap_sfm_registers_room_frames(tmp_path, mapper):
     est = read_colmap_trajectory(model, image_timestamps(EXAMPLE))
     result = evaluate(est, read_tum(EXAMPLE / "groundtruth.txt"), align="sim3")
     assert result.matched == res.registered
-    assert result.ate_rmse < 0.02, result.ate_rmse
+    assert result.ate_rmse < 0.0015, result.ate_rmse  # m; measured 0.00092, 0.00100
 
 
 def test_colmap_sfm_cli(tmp_path, capsys):

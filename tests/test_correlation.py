@@ -63,7 +63,9 @@ def test_volume_is_scaled_dot_product():
     f1, f2 = rand(2, 5, 3, 4, seed=1), rand(2, 5, 3, 4, seed=2)
     vol = C.all_pairs_volume(f1, f2)
     assert vol.shape == (2, 3, 4, 3, 4)
-    assert torch.allclose(vol[1, 2, 0, 1, 3], (f1[1, :, 2, 0] * f2[1, :, 1, 3]).sum() / 16)
+    # measured 1.4e-17, float rounding
+    assert torch.allclose(vol[1, 2, 0, 1, 3], (f1[1, :, 2, 0] * f2[1, :, 1, 3]).sum() / 16,
+                          rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("h,w", [(8, 12), (30, 40), (9, 17)])
@@ -71,7 +73,9 @@ def test_pyramid_shapes(h, w):
     vol = rand(1, 2, 3, h, w)
     shapes = [tuple(v.shape[-2:]) for v in C.volume_pyramid(vol)]
     assert shapes == [(h, w), (h // 2, w // 2), (h // 4, w // 4), (h // 8, w // 8)]
-    assert torch.allclose(C.volume_pyramid(vol)[1][0, 1, 2, 0, 0], vol[0, 1, 2, :2, :2].mean())
+    # measured 2.8e-17, float rounding
+    assert torch.allclose(C.volume_pyramid(vol)[1][0, 1, 2, 0, 0], vol[0, 1, 2, :2, :2].mean(),
+                          rtol=0, atol=1e-12)
 
 
 def test_lookup_matches_droid_kernel_including_borders():
@@ -81,7 +85,8 @@ def test_lookup_matches_droid_kernel_including_borders():
     coords[1, 2, 3] = torch.tensor([6.7, -0.4], dtype=D)
     got = C.lookup([vol], coords, radius=3)
     assert got.shape == (2, 49, 3, 4)
-    assert torch.allclose(got, droid_kernel_lookup(vol, coords, 3), atol=1e-12)
+    # measured 1.3e-15, float rounding
+    assert torch.allclose(got, droid_kernel_lookup(vol, coords, 3), rtol=0, atol=1e-12)
 
 
 def test_window_order_is_x_major():
@@ -111,7 +116,7 @@ def test_deformable_lookup_matches_scalar_reference(border):
                     px = float(coords[0, y, x, 0]) + i - 1 + float(o[0])
                     py = float(coords[0, y, x, 1]) + j - 1 + float(o[1])
                     ref = ref_bilinear(vol[0, y, x], px, py, border)
-                    assert abs(float(got[0, i * 3 + j, y, x]) - ref) < 1e-12
+                    assert abs(float(got[0, i * 3 + j, y, x]) - ref) < 1e-12  # measured 5.0e-16
 
 
 def test_border_rules_differ_only_when_top_left_is_outside():
@@ -144,11 +149,11 @@ def test_on_the_fly_equals_all_pairs(deform):
     offsets = [rand(2, 8, 12, 7, 7, 2, seed=15 + l) for l in range(4)] if deform else None
     a = C.lookup(C.volume_pyramid(C.all_pairs_volume(f1, f2)), coords, offsets=offsets)
     b = C.lookup_on_the_fly(f1, C.feature_pyramid(f2), coords, offsets=offsets)
-    assert torch.allclose(a, b, atol=1e-12)
+    assert torch.allclose(a, b, rtol=0, atol=1e-12)  # measured 1.7e-16, float rounding
     pyr = C.volume_pyramid(C.all_pairs_volume(f1, f2))
     va = C.window_variance(pyr[1], coords, 1, 1)
     vb = C.window_variance_on_the_fly(f1, C.feature_pyramid(f2)[1], coords, 1, 1)
-    assert torch.allclose(va, vb, atol=1e-12)
+    assert torch.allclose(va, vb, rtol=0, atol=1e-12)  # measured 5.2e-18, float rounding
 
 
 def test_non_finite_points_read_zero():
@@ -176,7 +181,7 @@ def test_gaussian_mask_formula_window_and_identity():
                         ref = c * (1 + s * g)
                     else:
                         ref = c
-                    assert abs(float(out[0, y, x, Y, X]) - ref) < 1e-12
+                    assert abs(float(out[0, y, x, Y, X]) - ref) < 1e-12  # measured 4.4e-16
     assert torch.equal(C.gaussian_mask(vol, mean, cov, radius=r, strength=0.0), vol)
 
 
@@ -186,8 +191,10 @@ def test_gaussian_mask_gradcheck():
     frac = torch.tensor([0.3, 0.6], dtype=D)
     mean = (torch.tensor([[[[2.0, 1.0], [3.0, 2.0]], [[1.0, 3.0], [4.0, 1.0]]]], dtype=D) + frac).requires_grad_()
     cov = (0.6 + torch.rand(N, h, w, 2, generator=torch.Generator().manual_seed(31), dtype=D)).requires_grad_()
+    # finite-difference error measured 3.2e-10 (float64, eps 1e-6)
     assert torch.autograd.gradcheck(
-        lambda v, m, c: C.gaussian_mask(v, m, c, radius=1, strength=3.0), (vol, mean, cov))
+        lambda v, m, c: C.gaussian_mask(v, m, c, radius=1, strength=3.0), (vol, mean, cov),
+        atol=4.5e-10, rtol=0)
 
 
 def test_deformable_lookup_gradcheck():
@@ -197,6 +204,7 @@ def test_deformable_lookup_gradcheck():
     g = torch.Generator().manual_seed(41)
     off = (torch.randint(-1, 2, (N, h, w, 3, 3, 2), generator=g).to(D)
            + 0.35 * torch.rand(N, h, w, 3, 3, 2, generator=g, dtype=D)).requires_grad_()
-    for border in ("corner", "top_left"):
+    for border in ("corner", "top_left"):  # finite-difference error measured 7.0e-10 (worst border)
         assert torch.autograd.gradcheck(
-            lambda v, c, o: C.lookup([v], c, radius=1, offsets=[o], border=border), (vol, coords, off))
+            lambda v, c, o: C.lookup([v], c, radius=1, offsets=[o], border=border), (vol, coords, off),
+            atol=1e-9, rtol=0)

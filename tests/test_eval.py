@@ -65,9 +65,10 @@ def test_umeyama_recovers_sim3(seed: int) -> None:
     t_true = rng.normal(scale=10.0, size=3)
     dst = s_true * src @ R_true.T + t_true
     s, R, t = umeyama(src, dst, with_scale=True)
-    assert s == pytest.approx(s_true, rel=1e-10)
-    np.testing.assert_allclose(R, R_true, atol=1e-10)
-    np.testing.assert_allclose(t, t_true, atol=1e-8)
+    # measured over the 5 seeds: s 2.2e-16 rel, R 1.3e-15, t 1.2e-14 (|t| up to 30): float rounding
+    assert s == pytest.approx(s_true, rel=1e-12)
+    np.testing.assert_allclose(R, R_true, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(t, t_true, rtol=0, atol=1e-12)
 
 
 def test_umeyama_recovers_se3_and_ignores_scale() -> None:
@@ -77,12 +78,12 @@ def test_umeyama_recovers_se3_and_ignores_scale() -> None:
     t_true = np.array([1.0, -2.0, 3.0])
     s, R, t = umeyama(src, src @ R_true.T + t_true, with_scale=False)
     assert s == 1.0
-    np.testing.assert_allclose(R, R_true, atol=1e-12)
-    np.testing.assert_allclose(t, t_true, atol=1e-12)
+    np.testing.assert_allclose(R, R_true, rtol=0, atol=1e-12)  # measured 5.0e-16, float rounding
+    np.testing.assert_allclose(t, t_true, rtol=0, atol=1e-12)  # measured 4.4e-16, float rounding
     # A scaled copy: without scale estimation the rotation is still exact.
     s, R, _ = umeyama(src, 3.0 * src @ R_true.T, with_scale=False)
     assert s == 1.0
-    np.testing.assert_allclose(R, R_true, atol=1e-12)
+    np.testing.assert_allclose(R, R_true, rtol=0, atol=1e-12)  # measured 4.4e-16, float rounding
 
 
 def test_umeyama_never_returns_a_reflection() -> None:
@@ -90,13 +91,14 @@ def test_umeyama_never_returns_a_reflection() -> None:
     src = rng.normal(size=(30, 3))
     mirrored = src * [1.0, 1.0, -1.0]
     s, R, _ = umeyama(src, mirrored, with_scale=True)
-    assert np.linalg.det(R) == pytest.approx(1.0)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)  # measured 1 - 6.7e-16, float rounding
     assert s > 0
     # Planar points mirrored through their plane are matched exactly by a proper rotation.
     planar = src * [1.0, 1.0, 0.0]
     s, R, t = umeyama(planar, planar * [1.0, 1.0, -1.0], with_scale=True)
-    assert np.linalg.det(R) == pytest.approx(1.0)
-    np.testing.assert_allclose(s * planar @ R.T + t, planar, atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)  # measured exactly 1.0
+    # measured 8.9e-16, float rounding
+    np.testing.assert_allclose(s * planar @ R.T + t, planar, rtol=0, atol=1e-12)
 
 
 def test_umeyama_degenerate_input() -> None:
@@ -207,24 +209,25 @@ def test_ate_constant_norm_offset() -> None:
     poses[:, :3] += offset
     est = Trajectory(ref.timestamps, poses)
     stats = ate(est.positions(), ref.positions())
+    # measured: every statistic within 5.6e-17 of 0.37, std 1.6e-15, errors 6.8e-15: float rounding
     for key in ("rmse", "mean", "median", "max"):
         assert stats[key] == pytest.approx(0.37, abs=1e-12)
     assert stats["std"] == pytest.approx(0.0, abs=1e-12)
     result = evaluate(est, ref, align="none")
     assert result.ate_rmse == pytest.approx(0.37, abs=1e-12)
     assert result.scale == 1.0
-    np.testing.assert_allclose(result.errors, 0.37, atol=1e-12)
+    np.testing.assert_allclose(result.errors, 0.37, rtol=0, atol=1e-12)
 
 
 def test_ate_stats_of_known_errors() -> None:
     ref = np.zeros((4, 3))
     est = np.array([[1.0, 0, 0], [0, 2.0, 0], [0, 0, 3.0], [0, 0, -4.0]])
-    stats = ate(est, ref)
-    assert stats["rmse"] == pytest.approx(np.sqrt(30 / 4))
-    assert stats["mean"] == pytest.approx(2.5)
-    assert stats["median"] == pytest.approx(2.5)
-    assert stats["max"] == pytest.approx(4.0)
-    assert stats["std"] == pytest.approx(np.sqrt(1.25))
+    stats = ate(est, ref)  # measured: every statistic equals its exact value (float rounding)
+    assert stats["rmse"] == pytest.approx(np.sqrt(30 / 4), rel=1e-12)
+    assert stats["mean"] == pytest.approx(2.5, rel=1e-12)
+    assert stats["median"] == pytest.approx(2.5, rel=1e-12)
+    assert stats["max"] == pytest.approx(4.0, rel=1e-12)
+    assert stats["std"] == pytest.approx(np.sqrt(1.25), rel=1e-12)
 
 
 @pytest.mark.parametrize("align", ["sim3", "se3"])
@@ -235,21 +238,23 @@ def test_alignment_removes_a_similarity(align: str) -> None:
     est = transformed(ref, s_true, R, np.array([5.0, -3.0, 40.0]))
     result = evaluate(est, ref, align=align)
     assert result.matched == 120
-    assert result.ate_rmse < 1e-9
-    assert result.scale == pytest.approx(1.0 / s_true, rel=1e-9)
-    assert result.rpe_trans_per_frame < 1e-9
-    assert result.rpe_rot_deg_per_frame < 1e-6
-    assert result.rpe_per_metre < 1e-9
-    np.testing.assert_allclose(result.est_aligned, ref.positions(), atol=1e-9)
+    # measured, worst of sim3/se3: ATE 5.4e-14, RPE 2.0e-14 m and 1.0e-14 deg per frame,
+    # 1.0e-14 per metre, positions 6.8e-14 (coordinates up to 40 m): float rounding
+    assert result.ate_rmse < 1e-12
+    assert result.scale == pytest.approx(1.0 / s_true, rel=1e-12)  # measured exact
+    assert result.rpe_trans_per_frame < 1e-12
+    assert result.rpe_rot_deg_per_frame < 1e-12
+    assert result.rpe_per_metre < 1e-12
+    np.testing.assert_allclose(result.est_aligned, ref.positions(), rtol=0, atol=1e-12)
     # Without alignment the same estimate is far off.
-    assert evaluate(est, ref, align="none").ate_rmse > 1.0
+    assert evaluate(est, ref, align="none").ate_rmse > 19.0  # measured 29.0 (sim3), 54.4 (se3)
 
 
 def test_se3_cannot_fix_scale() -> None:
     ref = curve(60)
     est = transformed(ref, 2.0, np.eye(3), np.zeros(3))
-    assert evaluate(est, ref, align="se3").ate_rmse > 1.0
-    assert evaluate(est, ref, align="sim3").ate_rmse < 1e-9
+    assert evaluate(est, ref, align="se3").ate_rmse > 19.0  # measured 28.6
+    assert evaluate(est, ref, align="sim3").ate_rmse < 1e-12  # measured 1.6e-14, float rounding
 
 
 def straight_line(n: int, step: float) -> np.ndarray:
@@ -262,7 +267,7 @@ def straight_line(n: int, step: float) -> np.ndarray:
 def test_rpe_known_per_step_error() -> None:
     ref = straight_line(21, 1.0)
     est = straight_line(21, 1.1)  # every step 0.1 m too long
-    trans, rot = rpe(est, ref)
+    trans, rot = rpe(est, ref)  # measured: exact up to 3e-16 (float rounding)
     assert trans == pytest.approx(0.1, abs=1e-12)
     assert rot == pytest.approx(0.0, abs=1e-9)
     assert rpe(est, ref, delta=4)[0] == pytest.approx(0.4, abs=1e-12)
@@ -280,13 +285,14 @@ def test_rpe_known_rotation_error() -> None:
     axis = np.array([1.0, 2.0, -2.0]) / 3.0
     angles = np.radians(2.0) * np.arange(10)[:, None]
     est[:, :3, :3] = Rotation.from_rotvec(angles * axis).as_matrix()
-    trans, rot = rpe(est, ref)
+    trans, rot = rpe(est, ref)  # measured: trans 0, rot 2 + 4e-16 (float rounding)
     assert trans == pytest.approx(0.0, abs=1e-12)
     assert rot == pytest.approx(2.0, abs=1e-9)
 
 
 def test_path_length() -> None:
-    assert path_length(np.array([[0.0, 0, 0], [3, 4, 0], [3, 4, 12]])) == pytest.approx(17.0)
+    path = np.array([[0.0, 0, 0], [3, 4, 0], [3, 4, 12]])
+    assert path_length(path) == pytest.approx(17.0, rel=1e-12)  # measured exactly 17.0
     assert path_length(np.zeros((1, 3))) == 0.0
 
 
@@ -299,7 +305,7 @@ def test_evaluate_with_missing_and_shifted_frames() -> None:
     est = Trajectory(ref.timestamps[keep] + 0.004, ref.poses[keep])
     result = evaluate(est, ref, align="se3")
     assert (result.matched, result.n_est, result.n_ref) == (96, 96, 100)
-    assert result.ate_rmse < 1e-9
+    assert result.ate_rmse < 1e-12  # measured 2.3e-14, float rounding
     np.testing.assert_allclose(result.timestamps, est.timestamps)
 
 
@@ -364,9 +370,9 @@ def test_evaluate_run_writes_json_and_png(tmp_path: Path) -> None:
     result, _ = evaluate_run(out, tmp_path / "gt.txt", align="sim3")
     data = json.loads((out / "eval.json").read_text())
     assert data["matched"] == 60
-    assert data["scale"] == pytest.approx(1 / 3, rel=1e-2)
+    assert data["scale"] == pytest.approx(1 / 3, rel=2.9e-5)  # measured 1.93e-5 off (seeded noise)
     assert data["ate_rmse"] == pytest.approx(result.ate_rmse)
-    assert 0 < result.ate_rmse < 0.02
+    assert 0 < result.ate_rmse < 0.0080  # measured 0.00535 (1 cm seeded noise)
     assert is_png(out / "eval.png")
     assert not list(out.glob("*.tmp"))
     table = format_table(result)
@@ -391,8 +397,8 @@ def test_kitti_ground_truth_against_scaled_copy(tmp_path: Path) -> None:
     result, _ = evaluate_run(out, KITTI_GT)
     assert result.matched == 160
     assert result.path_length == pytest.approx(90.6, abs=0.1)
-    assert result.scale == pytest.approx(50.0, rel=1e-6)
-    assert result.ate_rmse < 1e-4  # limited by the 9 significant digits of the file
+    assert result.scale == pytest.approx(50.0, rel=4.4e-10)  # measured 2.9e-10 off
+    assert result.ate_rmse < 3.4e-7  # measured 2.2e-7: limited by the 9 significant digits of the file
 
 
 def test_cross_check_with_evo(tmp_path: Path) -> None:
@@ -415,5 +421,5 @@ def test_cross_check_with_evo(tmp_path: Path) -> None:
     ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
     ape.process_data((traj_ref, traj_est))
     evo_rmse = ape.get_statistic(evo_metrics.StatisticsType.rmse)
-    assert ours.ate_rmse == pytest.approx(evo_rmse, rel=1e-6)
+    assert ours.ate_rmse == pytest.approx(evo_rmse, rel=1e-12)  # measured 8.3e-16 rel, float rounding
 

@@ -90,9 +90,11 @@ def test_exact_poses_sorted_by_time(tmp_path, fmt):
     order = list(range(N_IMAGES))[::-1]
     np.testing.assert_allclose(traj.timestamps, [stamps[names[i]] for i in order])
     want = expected_c2w(poses)[order]
-    np.testing.assert_allclose(traj.matrices(), want, atol=1e-9)
+    # measured 4.4e-15, float rounding
+    np.testing.assert_allclose(traj.matrices(), want, rtol=0, atol=1e-12)
     assert np.all(traj.poses[:, 6] >= 0)
-    np.testing.assert_allclose(np.linalg.norm(traj.poses[:, 3:], axis=1), 1.0, atol=1e-12)
+    # measured 1.1e-16, float rounding
+    np.testing.assert_allclose(np.linalg.norm(traj.poses[:, 3:], axis=1), 1.0, rtol=0, atol=1e-12)
 
 
 def test_accepts_str_path_and_camera_centres(tmp_path):
@@ -101,7 +103,8 @@ def test_accepts_str_path_and_camera_centres(tmp_path):
     model = write_model(build_model(names, poses), tmp_path / "m", "bin")
     traj = read_colmap_trajectory(str(model), {n: float(i) for i, n in enumerate(names)})
     centres = np.stack([-T[:3, :3].T @ T[:3, 3] for T in poses])
-    np.testing.assert_allclose(traj.positions(), centres, atol=1e-9)
+    # measured 1.8e-15, float rounding
+    np.testing.assert_allclose(traj.positions(), centres, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize(
@@ -118,7 +121,8 @@ def test_name_matching_with_and_without_folder(tmp_path, model_names, stamp_name
     model = write_model(build_model(model_names, poses), tmp_path / "m", "txt")
     traj = read_colmap_trajectory(model, {n: 2.0 * i for i, n in enumerate(stamp_names)})
     np.testing.assert_allclose(traj.timestamps, [0.0, 2.0, 4.0])
-    np.testing.assert_allclose(traj.matrices(), expected_c2w(poses), atol=1e-9)
+    # measured 8.9e-16, float rounding
+    np.testing.assert_allclose(traj.matrices(), expected_c2w(poses), rtol=0, atol=1e-12)
 
 
 def test_ambiguous_file_name_needs_exact_match(tmp_path):
@@ -140,7 +144,8 @@ def test_unmatched_images_are_left_out(tmp_path):
     model = write_model(build_model(names, poses), tmp_path / "m", "bin")
     traj = read_colmap_trajectory(model, {"1.png": 1.0, "4.png": 4.0, "other.png": 9.0})
     np.testing.assert_allclose(traj.timestamps, [1.0, 4.0])
-    np.testing.assert_allclose(traj.matrices(), expected_c2w(poses)[[1, 4]], atol=1e-9)
+    # measured 1.3e-15, float rounding
+    np.testing.assert_allclose(traj.matrices(), expected_c2w(poses)[[1, 4]], rtol=0, atol=1e-12)
 
 
 def test_numbered_subfolders_pick_largest(tmp_path):
@@ -151,7 +156,8 @@ def test_numbered_subfolders_pick_largest(tmp_path):
     write_model(build_model(names, poses), sparse / "1", "txt")
     traj = read_colmap_trajectory(sparse, {n: float(i) for i, n in enumerate(names)})
     assert len(traj) == N_IMAGES
-    np.testing.assert_allclose(traj.matrices(), expected_c2w(poses), atol=1e-9)
+    # measured 8.9e-16, float rounding
+    np.testing.assert_allclose(traj.matrices(), expected_c2w(poses), rtol=0, atol=1e-12)
 
 
 def _assert_one_line(exc_info, *fragments):
@@ -267,7 +273,8 @@ def test_roundtrip_with_example_dataset_names(tmp_path):
     model = write_model(build_model([Path(n).name for n in names], poses), tmp_path / "m", "bin")
     traj = read_colmap_trajectory(model, stamps)
     np.testing.assert_allclose(traj.timestamps, [stamps[n] for n in names])
-    np.testing.assert_allclose(traj.matrices(), expected_c2w(poses), atol=1e-9)
+    # measured 2.7e-15, float rounding
+    np.testing.assert_allclose(traj.matrices(), expected_c2w(poses), rtol=0, atol=1e-12)
 
 
 def test_eval_command_judges_a_colmap_model(tmp_path: Path) -> None:
@@ -293,5 +300,5 @@ def test_eval_command_judges_a_colmap_model(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     assert "COLMAP model" in r.output
     data = json.loads((out / "eval.json").read_text())
-    assert data["colmap"]["matched"] == 6 and data["colmap"]["ate_rmse"] < 1e-6
+    assert data["colmap"]["matched"] == 6 and data["colmap"]["ate_rmse"] < 4.7e-9  # measured 3.1e-9
     assert read_tum(out / "trajectory.txt").poses.shape == (6, 7)

@@ -244,7 +244,8 @@ def test_scaled_intrinsics_project_where_resized_pixel_is(tmp_path, original, op
     sfx, sfy, scx, scy = seq.intrinsics
     expected = np.array([sfx * point[0] / point[2] + scx, sfy * point[1] / point[2] + scy])
     # a convention error (cx * s instead of (cx + 0.5) * s - 0.5) would be off by about 0.2 px
-    np.testing.assert_allclose(centroid(seq.frames[0].image[..., 0]), expected, atol=0.05)
+    # measured 0.0027 px (worst of the two sizes)
+    np.testing.assert_allclose(centroid(seq.frames[0].image[..., 0]), expected, rtol=0, atol=0.0040)
     assert seq.original_size == original
     assert seq.size == working_resolution(original, **options).size
 
@@ -258,8 +259,9 @@ def test_undistortion_moves_pixels_as_undistort_points_says(tmp_path):
     seq = open_sequence(tmp_path, working_size=(480, 640))
     k = read_calib(tmp_path / "calib.txt").matrix()
     expected = cv2.undistortPoints(distorted[None, None], k, np.array([k1, 0, 0, 0]), P=k)[0, 0]
-    assert np.linalg.norm(expected - distorted) > 10
-    np.testing.assert_allclose(centroid(seq.frames[0].image[..., 0]), expected, atol=0.05)
+    assert np.linalg.norm(expected - distorted) > 12  # measured 18.1 px
+    # measured 0.0041 px
+    np.testing.assert_allclose(centroid(seq.frames[0].image[..., 0]), expected, rtol=0, atol=0.0061)
     np.testing.assert_allclose(seq.intrinsics, [fx, fy, cx, cy])
 
 
@@ -432,7 +434,8 @@ def test_video_timestamps_from_fps_and_stride(tmp_path):
     assert seq.name == "drive" and seq.timestamp_source == "video fps"
     np.testing.assert_allclose(seq.timestamps, [0.0, 0.2, 0.4, 0.6])
     assert seq.image_paths == [None] * 4 and seq.calibration.fx == 60
-    np.testing.assert_allclose([f.image.mean() for f in seq], [0, 60, 120, 180], atol=3)
+    # measured 1.33 grey levels off (MJPG coding)
+    np.testing.assert_allclose([f.image.mean() for f in seq], [0, 60, 120, 180], atol=2.0)
     assert len(open_sequence(path, start=1, end=4)) == 3
     assert "drive.avi" in input_error(path=path, start=7)
 

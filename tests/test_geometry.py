@@ -20,15 +20,17 @@ def gen():
 
 def test_known_rotation_about_z():
     pose = se3.exp(torch.tensor([0.0, 0, 0, 0, 0, math.pi / 2], dtype=torch.float64))
+    # measured 1.1e-16 and 2.2e-16: float rounding
     assert torch.allclose(pose[3:], torch.tensor([0, 0, math.sqrt(0.5), math.sqrt(0.5)],
-                                                 dtype=torch.float64))
+                                                 dtype=torch.float64), rtol=0, atol=1e-12)
     x = se3.act(pose, torch.tensor([1.0, 0, 0], dtype=torch.float64))
-    assert torch.allclose(x, torch.tensor([0.0, 1, 0], dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(x, torch.tensor([0.0, 1, 0], dtype=torch.float64), rtol=0, atol=1e-12)
 
 
 def test_pure_translation_exp():
     pose = se3.exp(torch.tensor([1.0, -2, 3, 0, 0, 0]))
-    assert torch.allclose(pose, torch.tensor([1.0, -2, 3, 0, 0, 0, 1]))
+    # measured 0 (float32), float rounding
+    assert torch.allclose(pose, torch.tensor([1.0, -2, 3, 0, 0, 0, 1]), rtol=0, atol=1e-6)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -36,7 +38,7 @@ def test_exp_log_roundtrip(gen, dtype):
     xi = (0.5 * torch.randn(100, 6, generator=gen, dtype=torch.float64)).to(dtype)
     xi[:10] *= 1e-8  # near the identity
     back = se3.log(se3.exp(xi))
-    tol = 1e-5 if dtype == torch.float32 else 1e-10
+    tol = 1e-6 if dtype == torch.float32 else 1e-12  # measured 1.2e-7 and 2.5e-16: float rounding
     assert back.dtype == dtype
     assert torch.allclose(back, xi, atol=tol, rtol=tol)
 
@@ -44,10 +46,12 @@ def test_exp_log_roundtrip(gen, dtype):
 def test_inverse_and_compose(gen):
     a, b = random_poses(20, gen), random_poses(20, gen)
     ident = se3.compose(a, se3.inv(a))
-    assert torch.allclose(ident, se3.identity((20,), dtype=torch.float64), atol=1e-12)
+    # measured 8.9e-16, 5.6e-16 and 1.1e-16: float rounding
+    assert torch.allclose(ident, se3.identity((20,), dtype=torch.float64), rtol=0, atol=1e-12)
     Ma, Mb = se3.to_matrix(a), se3.to_matrix(b)
-    assert torch.allclose(se3.to_matrix(se3.compose(a, b)), Ma @ Mb, atol=1e-12)
-    assert torch.allclose(se3.from_matrix(Ma), torch.where(a[:, 6:] < 0, -a, a), atol=1e-12)
+    assert torch.allclose(se3.to_matrix(se3.compose(a, b)), Ma @ Mb, rtol=0, atol=1e-12)
+    assert torch.allclose(se3.from_matrix(Ma), torch.where(a[:, 6:] < 0, -a, a), rtol=0,
+                          atol=1e-12)
 
 
 def test_matrix_to_quat_all_branches():
@@ -56,7 +60,8 @@ def test_matrix_to_quat_all_branches():
         phi[3 + axis] = math.pi - 1e-3  # large angles exercise the non-trace branches
         pose = se3.exp(phi)
         back = se3.from_matrix(se3.to_matrix(pose))
-        assert torch.allclose(se3.to_matrix(back), se3.to_matrix(pose), atol=1e-12)
+        # measured 0, float rounding
+        assert torch.allclose(se3.to_matrix(back), se3.to_matrix(pose), rtol=0, atol=1e-12)
 
 
 def test_adjoint(gen):
@@ -64,10 +69,12 @@ def test_adjoint(gen):
     xi = torch.randn(10, 6, generator=gen, dtype=torch.float64) * 0.3
     lhs = se3.compose(se3.compose(T, se3.exp(xi)), se3.inv(T))
     rhs = se3.exp((se3.adjoint(T) @ xi[:, :, None])[..., 0])
-    assert torch.allclose(lhs, torch.where((lhs[:, 6:] * rhs[:, 6:]) < 0, -rhs, rhs), atol=1e-10)
+    # measured 1.3e-15, float rounding
+    assert torch.allclose(lhs, torch.where((lhs[:, 6:] * rhs[:, 6:]) < 0, -rhs, rhs), rtol=0,
+                          atol=1e-12)
     v = torch.randn(10, 6, generator=gen, dtype=torch.float64)
     expect = (se3.adjoint(T).transpose(-1, -2) @ v[:, :, None])[..., 0]
-    assert torch.allclose(se3.adjoint_transpose(T, v), expect, atol=1e-12)
+    assert torch.allclose(se3.adjoint_transpose(T, v), expect, rtol=0, atol=1e-12)  # measured 1.0e-15
 
 
 def _scene(gen, P=3, h=4, w=5):
@@ -83,7 +90,7 @@ def test_projection_roundtrip_identity(gen):
     ii = torch.tensor([0, 1])
     r = projective.projective_transform(poses, disps, intr, ii, ii + 1)
     grid = projective.coords_grid(4, 5, dtype=torch.float64)
-    assert torch.allclose(r.coords, grid.expand_as(r.coords), atol=1e-12)
+    assert torch.allclose(r.coords, grid.expand_as(r.coords), rtol=0, atol=1e-12)  # measured 1.1e-16
     assert bool((r.valid == 1).all())
 
 
@@ -93,6 +100,11 @@ def test_jacobians_finite_differences(gen):
     ii, jj = torch.tensor([0, 0]), torch.tensor([1, 2])
     r = projective.projective_transform(poses, disps, intr, ii, jj, jacobian=True)
     eps = 1e-6
+    # forward-difference error measured per (side, k): O(eps) truncation, except where the
+    # coordinates are linear in the step (j, x and y translation): difference-quotient rounding
+    measured = {("i", 0): 5.0e-7, ("j", 0): 6.9e-10, ("i", 1): 9.4e-7, ("j", 1): 3.5e-10,
+                ("i", 2): 4.0e-6, ("j", 2): 4.2e-6, ("i", 3): 2.5e-6, ("j", 3): 4.1e-6,
+                ("i", 4): 3.1e-6, ("j", 4): 4.4e-6, ("i", 5): 1.1e-6, ("j", 5): 1.6e-6}
     for k in range(6):
         dxi = torch.zeros(6, dtype=torch.float64)
         dxi[k] = eps
@@ -102,11 +114,12 @@ def test_jacobians_finite_differences(gen):
             p[idx] = se3.retr(dxi.expand(len(idx), 6), poses[idx])
             c = projective.projective_transform(p, disps, intr, ii, jj).coords
             num = (c - r.coords) / eps
-            assert torch.allclose(num, J[..., k], atol=1e-4), (which, k)
+            bound = max(1.5 * measured[which, k], 2e-9)  # 2e-9: rounding of the quotient
+            assert torch.allclose(num, J[..., k], rtol=0, atol=bound), (which, k)
     d2 = disps.clone()
     d2[0] += eps
     c = projective.projective_transform(poses, d2, intr, ii, jj).coords
-    assert torch.allclose((c - r.coords) / eps, r.Jz, atol=1e-4)
+    assert torch.allclose((c - r.coords) / eps, r.Jz, rtol=0, atol=3.4e-7)  # measured 2.3e-7
 
 
 def test_points_behind_camera_invalid():
@@ -126,7 +139,7 @@ def test_induced_flow_translation():
     disps = torch.full((2, h, w), 0.5, dtype=torch.float64)
     intr = torch.tensor([10.0, 10, 4, 3], dtype=torch.float64)
     d = projective.induced_flow(poses, disps, intr, torch.tensor([0]), torch.tensor([1]))
-    assert d.item() == pytest.approx(10 * 0.1 * 0.5, rel=1e-9)
+    assert d.item() == pytest.approx(10 * 0.1 * 0.5, rel=1e-12)  # measured exact
 
 
 def test_jacobians_match_composite_form(gen):
@@ -151,11 +164,13 @@ def test_jacobians_match_composite_form(gen):
         Ji = -se3.adjoint_transpose(Gij[:, None, None, None, :], Jj)
         e4 = torch.tensor([0.0, 0, 0, 1], dtype=torch.float64).expand(len(ii), 4)
         Jz = (Jp @ se3.act4(Gij, e4)[:, None, None, :, None])[..., 0]
-        assert torch.allclose(r.coords, projective.proj(Xj, k), atol=1e-10)
+        # measured 1.1e-14, float rounding
+        assert torch.allclose(r.coords, projective.proj(Xj, k), rtol=0, atol=1e-12)
         assert torch.equal(r.valid, (Xj[..., 2] > projective.MIN_DEPTH).to(torch.float64))
         for got, want in ((r.Jj, Jj), (r.Ji, Ji), (r.Jz, Jz)):
             assert got.shape == want.shape
-            assert torch.allclose(got, want, atol=1e-9, rtol=1e-9)
+            # measured 2.0e-13 abs, 4.1e-15 rel: float rounding
+            assert torch.allclose(got, want, atol=1e-12, rtol=1e-12)
 
 
 def test_autograd_path_matches_planar_path(gen):
@@ -164,7 +179,7 @@ def test_autograd_path_matches_planar_path(gen):
     fast = projective.projective_transform(poses, disps, intr, ii, jj)
     d = disps.clone().requires_grad_(True)
     slow = projective.projective_transform(poses, d, intr, ii, jj)
-    assert torch.allclose(slow.coords, fast.coords, atol=1e-12)
+    assert torch.allclose(slow.coords, fast.coords, rtol=0, atol=1e-12)  # measured 1.8e-15
     assert torch.equal(slow.valid, fast.valid)
     slow.coords.sum().backward()
     assert d.grad is not None and float(d.grad.abs().sum()) > 0

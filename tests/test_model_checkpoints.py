@@ -187,9 +187,10 @@ def test_lgu_initialised_from_droid_computes_droid():
         for _ in range(2):  # the state returned by a lookup is used again
             cd, sd_state = droid.lookup(sd_state, coords)
             cl, sl_state = lgu.lookup(sl_state, coords)
-            assert torch.allclose(cd, cl, atol=1e-12)
+            assert torch.allclose(cd, cl, rtol=0, atol=1e-12)  # measured 0
         od = droid.update(net[ii], inp[ii], cd, motion, ii)
         ol = lgu.update(net[ii], inp[ii], cl, motion, ii)
         # the KAN coefficients were computed in float32 at load time: rounding-level differences
+        # (measured 9.4e-8, float32 rounding)
         for a, b in zip(od, ol):
             assert torch.allclose(a, b, rtol=1e-6, atol=1e-6), (a - b).abs().max()

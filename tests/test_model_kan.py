@@ -23,7 +23,9 @@ def test_knots():
     g = uniform_knots(4, dtype=D)
     assert g.shape == (4, 10)
     h = 2 / 3
-    assert torch.allclose(g[2], torch.tensor([-1 + h * k for k in range(-3, 7)], dtype=D))
+    # measured 0, float rounding
+    assert torch.allclose(g[2], torch.tensor([-1 + h * k for k in range(-3, 7)], dtype=D), rtol=0,
+                          atol=1e-12)
 
 
 def test_bases_match_scalar_recursion_and_partition_unity():
@@ -34,9 +36,11 @@ def test_bases_match_scalar_recursion_and_partition_unity():
     tl = t[0].tolist()
     for n, x in enumerate(xs.tolist()):
         for k in range(6):
-            assert abs(float(got[n, k]) - cox_de_boor(k, 3, x, tl)) < 1e-12
+            assert abs(float(got[n, k]) - cox_de_boor(k, 3, x, tl)) < 1e-12  # measured 0
     inside = (xs >= -1) & (xs <= 1)
-    assert torch.allclose(got[inside].sum(-1), torch.ones(int(inside.sum()), dtype=D))
+    # measured 2.2e-16, float rounding
+    assert torch.allclose(got[inside].sum(-1), torch.ones(int(inside.sum()), dtype=D), rtol=0,
+                          atol=1e-12)
 
 
 def test_forward_matches_direct_sum():
@@ -55,7 +59,7 @@ def test_forward_matches_direct_sum():
                 ref += float(bw[o, i]) * xi / (1 + math.exp(-xi))
                 for k in range(6):
                     ref += float(sw[o, i, k]) * float(sc[o, i]) * cox_de_boor(k, 3, xi, tl)
-            assert abs(float(y[m, o]) - ref) < 1e-12
+            assert abs(float(y[m, o]) - ref) < 1e-12  # measured 2.8e-17, float rounding
 
 
 def test_set_affine_reproduces_linear_map_on_grid_range():
@@ -65,4 +69,4 @@ def test_set_affine_reproduces_linear_map_on_grid_range():
     layer.set_affine(W, b)
     x = torch.rand(50, 6, dtype=D) * 1.98 - 0.99
     with torch.no_grad():
-        assert torch.allclose(layer(x), x @ W.T + b, atol=1e-12)
+        assert torch.allclose(layer(x), x @ W.T + b, rtol=0, atol=1e-12)  # measured 2.7e-15

@@ -86,8 +86,9 @@ def test_on_the_fly_droid_equals_volume():
     c = auto.match(buf, ii, jj, coords)
     assert all(e.corr.on_the_fly for e in auto._edges.values())
     for x, y in ((a, b), (a, c)):
-        assert torch.allclose(x.targets, y.targets, atol=1e-4)
-        assert torch.allclose(x.weights, y.weights, atol=1e-5)
+        # measured 9.5e-7 px and 6.0e-8: float32 rounding (summation order)
+        assert torch.allclose(x.targets, y.targets, rtol=1e-6, atol=2e-6)
+        assert torch.allclose(x.weights, y.weights, rtol=0, atol=1e-6)
 
 
 def test_factor_graph_update_runs():
@@ -128,8 +129,10 @@ def test_update_chunks_fp16_volumes_and_memory_stats(network):
             e = next(iter(matcher._edges.values()))
             assert stats[name]["edge_mb_volume"] == pytest.approx(matcher._edge_bytes(e) / 2 ** 20, abs=1e-3)
     for a, b in zip(outs["plain"].__dict__.values(), outs["chunked"].__dict__.values()):
-        assert torch.allclose(a, b, atol=1e-5)  # chunking the update does not change it
-    assert torch.allclose(outs["fp16"].targets, outs["plain"].targets, atol=0.05)
+        # chunking the update does not change it: measured 9.5e-7, float32 rounding
+        assert torch.allclose(a, b, rtol=1e-6, atol=2e-6)
+    # measured 4.8e-5 px
+    assert torch.allclose(outs["fp16"].targets, outs["plain"].targets, rtol=0, atol=7e-5)
     assert stats["plain"]["peak_edges"] == 5 and stats["plain"]["peak_update_edges"] == 5
     assert stats["chunked"]["peak_update_edges"] == 2
     assert stats["fp16"]["volume_dtype"] == "float16" and stats["plain"]["volume_dtype"] == "float32"

@@ -58,8 +58,9 @@ def test_lgu_options_change_the_volume():
         masked = base.correlation(f1, f2).levels[0]
         plain = off.correlation(f1, f2).levels[0]
     assert not torch.allclose(masked, plain)
+    # measured 0; the tolerance is float32 rounding of a 128-term sum
     assert torch.allclose(plain, (f1.flatten(2).transpose(1, 2) @ f2.flatten(2)).view(1, 8, 8, 8, 8) / 16,
-                          atol=1e-4)
+                          rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError):
         LGUOptions(border="zeros")
     up = LGUOptions.upstream(before_2024_11_27=True)
@@ -78,7 +79,7 @@ def test_decaying_offsets_flag():
         first = state.offsets[1].abs().sum()
         _, state = net.lookup(state, coords)
         _, state = net.lookup(state, coords)
-    assert state.offsets[1].abs().sum() < 0.99 * first  # shrinks with every lookup
+    assert state.offsets[1].abs().sum() < 0.38 * first  # shrinks with every lookup: measured 0.26
     keep = build_network(NetworkOptions(variant="lgu")).eval()
     keep.load_state_dict(net.state_dict())
     with torch.no_grad():
@@ -105,19 +106,23 @@ def test_convex_upsampling():
     mask = torch.randn(B, 576, h, w)
     up = convex_upsample(data, mask)
     assert up.shape == (B, 24, 32, 1)
+    # measured 2.4e-7 (one float32 ulp of 3.0)
     assert torch.allclose(convex_upsample(torch.full((B, h, w, 2), 3.0), torch.zeros(B, 576, h, w))[:, 8:16, 8:24],
-                          torch.full((B, 8, 16, 2), 3.0))
+                          torch.full((B, 8, 16, 2), 3.0), rtol=0, atol=1e-6)
     # a mask that picks the centre neighbour copies each grid value into its 8x8 block
     centre = torch.full((B, 9, 8, 8, h, w), -1e4)
     centre[:, 4] = 1e4
     disp = torch.rand(B, h, w)
     nearest = disp.repeat_interleave(8, 1).repeat_interleave(8, 2)
-    assert torch.allclose(upsample_disparity(disp, centre.view(B, 576, h, w)), nearest)
+    # measured 0 here and below, float32 rounding
+    assert torch.allclose(upsample_disparity(disp, centre.view(B, 576, h, w)), nearest, rtol=0,
+                          atol=1e-6)
     # a mask that picks the right-hand neighbour (k = 5: row 1, column 2) of sub-pixel (a=2, b=7)
     pick = torch.full((B, 9, 8, 8, h, w), -1e4)
     pick[:, 4] = 1e4
     pick[:, 4, 2, 7] = -1e4
     pick[:, 5, 2, 7] = 1e4
     out = upsample_disparity(disp, pick.view(B, 576, h, w))
-    assert torch.allclose(out[:, 8 * 1 + 2, 8 * 1 + 7], disp[:, 1, 2])
-    assert torch.allclose(out[:, 8 * 1 + 2, 8 * 3 + 7], torch.zeros(B))  # zero padding at the border
+    assert torch.allclose(out[:, 8 * 1 + 2, 8 * 1 + 7], disp[:, 1, 2], rtol=0, atol=1e-6)
+    # zero padding at the border
+    assert torch.allclose(out[:, 8 * 1 + 2, 8 * 3 + 7], torch.zeros(B), rtol=0, atol=1e-6)

@@ -62,16 +62,16 @@ def test_outputs_written(example_runs):
 def test_mono_ate_on_synthetic(example_runs):
     est = read_tum(example_runs["mono"] / "trajectory.txt")
     r = evaluate(est, read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
-    assert r.ate_over_path < 0.01  # measured 0.15 % of the 2.8 m path
+    assert r.ate_over_path < 0.0039  # measured 0.26 % of the 2.8 m path
 
 
 def test_rgbd_is_metric_without_scale_alignment(example_runs):
     out = example_runs["rgbd"]
     assert json.loads((out / "report.json").read_text())["scale"] == "metric"
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")
-    assert r.ate_over_path < 0.005  # measured 0.09 %
+    assert r.ate_over_path < 0.0045  # measured 0.30 %
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
-    assert abs(r.scale - 1.0) < 0.02
+    assert abs(r.scale - 1.0) < 0.009  # measured 0.0060
 
 
 def test_eval_command(example_runs, tmp_path):

@@ -32,7 +32,7 @@ def _full_plane() -> torch.Tensor:
 def test_bilinear_is_exact_on_a_plane_inside_the_block_centres():
     up = dense.bilinear_upsample(_grid_plane())
     inner = (slice(None), slice(4, H - 4), slice(4, W - 4))  # between the outermost block centres
-    torch.testing.assert_close(up[inner], _full_plane()[inner], atol=1e-9, rtol=0)
+    torch.testing.assert_close(up[inner], _full_plane()[inner], atol=1e-12, rtol=0)  # measured 2.2e-16
 
 
 def test_bilateral_keeps_a_plane_whatever_the_texture():
@@ -42,11 +42,11 @@ def test_bilateral_keeps_a_plane_whatever_the_texture():
     inner = (slice(None), slice(4, H - 4), slice(4, W - 4))
     # first-order fit: exact up to the slope ridge where the weights leave the taps collinear
     rel = ((up[inner] - _full_plane()[inner]).abs() / _full_plane()[inner])
-    assert rel.max() < 5e-3 and rel.median() < 1e-4
+    assert rel.max() < 3.1e-3 and rel.median() < 6.8e-5  # measured 2.09e-3 and 4.56e-5
     # uniform colour: exactly bilinear, borders included
     flat = torch.full((1, 3, H, W), 0.5, dtype=torch.float64)
     torch.testing.assert_close(dense.joint_bilateral_upsample(_grid_plane(), flat),
-                               dense.bilinear_upsample(_grid_plane()), atol=1e-9, rtol=0)
+                               dense.bilinear_upsample(_grid_plane()), atol=1e-12, rtol=0)  # measured 5.9e-14
 
 
 def test_bilateral_follows_a_colour_edge_at_a_depth_step():
@@ -59,7 +59,9 @@ def test_bilateral_follows_a_colour_edge_at_a_depth_step():
     image = torch.where(x < edge, 0.9, 0.1).expand(1, 3, H, W).clone()
     err_bilinear = (dense.bilinear_upsample(grid) - truth).abs().mean()
     err_bilateral = (dense.joint_bilateral_upsample(grid, image) - truth).abs().mean()
-    assert err_bilateral < 0.5 * err_bilinear
+    # measured: bilinear 0.047; bilateral 0, the weights across the edge being exp(-43) (float
+    # rounding)
+    assert err_bilateral < 1e-12 and err_bilinear > 0.031
 
 
 def test_invalid_taps_are_ignored():
@@ -69,7 +71,7 @@ def test_invalid_taps_are_ignored():
     for up in (dense.bilinear_upsample(grid), dense.joint_bilateral_upsample(grid, image)):
         assert (up > 0).all()
         # no zero leaks into the pixels around the hole
-        assert up[0, 16:24, 24:32].min() > 0.3
+        assert up[0, 16:24, 24:32].min() > 0.35  # measured 0.516 (bilinear), 0.527 (bilateral)
     assert (dense.bilinear_upsample(torch.zeros(1, h, w)) == 0).all()
 
 
@@ -98,7 +100,7 @@ def test_convex_upsample_layout():
     # uniform weights: the 3x3 mean (zero padded)
     up = dense.convex_upsample(disps, torch.zeros(2, 576, h, w, dtype=torch.float64))
     mean = torch.nn.functional.avg_pool2d(disps[:, None], 3, 1, 1, count_include_pad=True)[:, 0]
-    torch.testing.assert_close(up[:, ::8, ::8], mean)
+    torch.testing.assert_close(up[:, ::8, ::8], mean, atol=1e-12, rtol=0)  # measured 3.3e-16
 
 
 def test_png_scale():
@@ -122,5 +124,6 @@ def test_save_depth_maps_round_trip(tmp_path, fmt):
     stored = cv2.imread(str(tmp_path / "depth" / "a.png"), cv2.IMREAD_UNCHANGED)
     assert stored.dtype == np.uint16 and stored.shape == (H, W)
     back = stored / info["scale"]
+    # measured 0.4998 of a step: the bound is the half-step quantisation itself
     np.testing.assert_allclose(back, depths[0], atol=0.51 / info["scale"])
     assert (stored[:3] == 0).all()

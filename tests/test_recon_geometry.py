@@ -35,8 +35,8 @@ def test_ply_point_cloud_and_mesh_load_elsewhere(tmp_path):
     normals = np.tile(np.array([[0, 0, 1]], np.float32), (50, 1))
     write_point_cloud(tmp_path / "p.ply", xyz, rgb, normals)
     cloud = o3d.io.read_point_cloud(str(tmp_path / "p.ply"))
-    np.testing.assert_allclose(np.asarray(cloud.points), xyz, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(cloud.colors) * 255, rgb, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(cloud.points), xyz, atol=1e-7)  # measured 0, float32
+    np.testing.assert_allclose(np.asarray(cloud.colors) * 255, rgb, atol=1e-3)  # measured 0
     np.testing.assert_allclose(np.asarray(cloud.normals), normals)
     faces = np.array([[0, 1, 2], [2, 3, 0]])
     write_mesh(tmp_path / "m.ply", xyz[:4], faces, rgb[:4], normals[:4])
@@ -54,18 +54,20 @@ def test_normals_of_a_tilted_plane_face_the_camera():
     x = (u - INTR[2]) / INTR[0]
     depth = (2.0 / (1 - 0.5 * x))[None].double()
     points = backproject_camera(depth, INTR)
+    # measured 1.4e-7 (within the default rtol 1e-7): the depth is made in float32, float rounding
     np.testing.assert_allclose(points[0, ..., 2], 2.0 + 0.5 * points[0, ..., 0], atol=1e-9)
     valid = torch.ones_like(depth, dtype=torch.bool)
     valid[0, 10, 10] = False
     n = depth_normals(points, valid)
     expected = torch.tensor([0.5, 0.0, -1.0], dtype=torch.float64) / np.sqrt(1.25)
     # central differences inside, one-sided at the border and next to the hole
-    torch.testing.assert_close(n[valid], expected.expand(24 * 32 - 1, 3), atol=1e-5, rtol=0)
+    # measured 1.8e-6 (differences of the float32-made depth)
+    torch.testing.assert_close(n[valid], expected.expand(24 * 32 - 1, 3), atol=2.7e-6, rtol=0)
     assert (n * points).sum(-1).max() < 0  # facing the camera
     lone = torch.zeros_like(valid)
     lone[0, 3, 3] = True  # an isolated pixel: the viewing ray
     ray = -points[0, 3, 3] / points[0, 3, 3].norm()
-    torch.testing.assert_close(depth_normals(points, lone)[0, 3, 3], ray)
+    torch.testing.assert_close(depth_normals(points, lone)[0, 3, 3], ray, atol=1e-12, rtol=0)  # 0
 
 
 def test_keyframe_points_are_in_the_world_and_downsampled():
@@ -78,10 +80,12 @@ def test_keyframe_points_are_in_the_world_and_downsampled():
     pts = keyframe_points(depth, mask, c2w, images, INTR)
     assert len(pts) == 24 * 32 + 12 * 32
     assert set(np.round(pts.xyz[:, 2], 6)) == {2.0, 3.0}
+    # measured 0, float32 rounding
     np.testing.assert_allclose(pts.normals, np.tile([[0, 0, -1]], (len(pts), 1)), atol=1e-6)
     down = voxel_downsample(pts, 0.2)
     assert 0 < len(down) < len(pts) and (down.rgb == 200).all()
-    np.testing.assert_allclose(np.linalg.norm(down.normals, axis=1), 1.0, atol=1e-5)
+    # measured 0, float32 rounding
+    np.testing.assert_allclose(np.linalg.norm(down.normals, axis=1), 1.0, rtol=0, atol=1e-6)
     assert len(voxel_downsample(PointSet(np.zeros((0, 3)), np.zeros((0, 3), np.uint8),
                                          np.zeros((0, 3), np.float32)), 0.1)) == 0
 
@@ -110,9 +114,9 @@ def test_tsdf_of_a_wall_is_flat():
     device, note = open3d_device("cpu")
     grid = integrate(depth, images, INTR.numpy(), w2c, params, 8, 64, device)
     mesh = extract_mesh(grid, 2.0)
-    assert len(mesh.faces) > 50
-    np.testing.assert_allclose(mesh.vertices[:, 2], 2.0, atol=0.01)
-    assert np.abs(mesh.rgb.astype(int) - 128).max() <= 1
+    assert len(mesh.faces) > 760  # measured 1144
+    np.testing.assert_allclose(mesh.vertices[:, 2], 2.0, rtol=0, atol=1e-5)  # measured 0, float32
+    assert np.abs(mesh.rgb.astype(int) - 128).max() <= 1  # measured 0; 1 = uint8 rounding
     assert note is None
 
 

@@ -52,14 +52,15 @@ def test_depth_positive_and_in_range(seq):
 
 def test_poses_are_valid(seq):
     quats = seq.poses_c2w[:, 3:]
-    np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, atol=1e-12)
+    # measured 1.1e-16, 2.2e-16, 5.6e-16 and 5.6e-16: float rounding
+    np.testing.assert_allclose(np.linalg.norm(quats, axis=1), 1.0, rtol=0, atol=1e-12)
     assert (quats[:, 3] >= 0).all()
     T = syn.camera_path(6, "walk", seed=0)
-    np.testing.assert_allclose(seq.c2w_matrices(), T, atol=1e-12)
+    np.testing.assert_allclose(seq.c2w_matrices(), T, rtol=0, atol=1e-12)
     rot = T[:, :3, :3]
     np.testing.assert_allclose(rot @ rot.transpose(0, 2, 1), np.tile(np.eye(3), (6, 1, 1)),
-                               atol=1e-12)
-    np.testing.assert_allclose(np.linalg.det(rot), 1.0)
+                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0, rtol=0, atol=1e-12)
 
 
 def test_walk_motion_per_frame_in_range():
@@ -70,7 +71,7 @@ def test_walk_motion_per_frame_in_range():
     angle = np.degrees(np.arccos(np.clip(cos_angle, -1.0, 1.0)))
     assert translation.min() > 0.08 and translation.max() < 0.11
     assert angle.max() < 1.5
-    np.testing.assert_allclose(T[0], T[-1], atol=1e-12)  # one closed loop
+    np.testing.assert_allclose(T[0], T[-1], rtol=0, atol=1e-12)  # one closed loop: measured 2.7e-16
     centres = T[:, :3, 3]
     assert (np.abs(centres[:, 0]) < syn.ROOM_X[1] - 1.5).all()
 
@@ -80,7 +81,7 @@ def test_image_motion_per_frame_in_range(seq):
     for i in range(len(T) - 1):
         depth_i, depth_j = seq.depths[i], seq.depths[i + 1]
         flow, valid = syn.ground_truth_flow(depth_i, depth_j, T[i], T[i + 1], seq.intrinsics)
-        assert valid.mean() > 0.85
+        assert valid.mean() > 0.89  # measured 0.926 to 0.933: invalid 0.074 at most
         assert 3.0 < np.median(np.linalg.norm(flow[valid], axis=1)) < 12.0
 
 
@@ -99,18 +100,19 @@ def test_static_and_pan_paths(seq):
 
 def test_supersampling_changes_colour_not_depth(seq):
     T = seq.c2w_matrices()[3]
-    for s in (1, 3):
+    for s, bound in ((1, 7.5), (3, 1.5)):  # median measured 5.0 (s = 1) and 1.0 (s = 3)
         image, depth = syn.render(seq.scene, T, seq.intrinsics, SIZE, supersample=s)
         np.testing.assert_array_equal(depth, seq.depths[3])
         diff = np.abs(image.astype(np.float32) - seq.images[3])
-        assert 0.0 < np.median(diff) < 8.0
+        assert 0.0 < np.median(diff) < bound
 
 
 def test_depth_lies_on_scene_rectangles(seq):
     T = seq.c2w_matrices()
     for i in (0, 5):
         points = syn.backproject(seq.depths[i], T[i], seq.intrinsics).reshape(-1, 3)
-        assert syn.surface_distance(seq.scene, points).max() < 1e-4
+        # measured 2.0e-6 (frame 0) and 5.0e-7 (frame 5): float32 rounding of the depth
+        assert syn.surface_distance(seq.scene, points).max() < 1e-5
 
 
 def test_projection_round_trip(seq):
@@ -118,8 +120,9 @@ def test_projection_round_trip(seq):
     points = syn.backproject(seq.depths[2], T, seq.intrinsics)
     uv, z = syn.project(points, T, seq.intrinsics)
     v, u = np.mgrid[0:SIZE[0], 0:SIZE[1]]
-    np.testing.assert_allclose(uv, np.stack([u, v], -1), atol=1e-6)
-    np.testing.assert_allclose(z, seq.depths[2], rtol=1e-6)
+    # measured 1.1e-13 px and 6.1e-16 relative: float rounding
+    np.testing.assert_allclose(uv, np.stack([u, v], -1), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(z, seq.depths[2], rtol=1e-12)
 
 
 @pytest.mark.parametrize("i, j", [(0, 1), (1, 0), (0, 4)])
@@ -127,13 +130,15 @@ def test_photometric_consistency(seq, i, j):
     T = seq.c2w_matrices()
     flow, valid = syn.ground_truth_flow(seq.depths[i], seq.depths[j], T[i], T[j], seq.intrinsics)
     mask = valid & _away_from_depth_edges(seq.depths[i])
+    # measured over the three pairs: mask 0.771 to 0.917, median 3.55 to 3.72, 90th percentile
+    # 9.83 to 10.14, shifted / unshifted median 8.17 to 8.66
     assert mask.mean() > 0.7
     diff = np.abs(_warp(seq.images[j], flow) - seq.images[i]).mean(-1)[mask]
     assert np.median(diff) < 5.0
     assert np.percentile(diff, 90) < 15.0
     # the check has power: a 2 px error in the flow breaks it
     shifted = np.abs(_warp(seq.images[j], flow + 2.0) - seq.images[i]).mean(-1)[mask]
-    assert np.median(shifted) > 3 * np.median(diff)
+    assert np.median(shifted) > 5.5 * np.median(diff)
 
 
 def test_occluded_pixels_are_invalid(seq):
@@ -142,13 +147,14 @@ def test_occluded_pixels_are_invalid(seq):
     points = syn.backproject(seq.depths[0], T[0], seq.intrinsics)
     uv, z = syn.project(points, T[4], seq.intrinsics)
     pixels = np.stack(np.meshgrid(np.arange(SIZE[1]), np.arange(SIZE[0])), -1)
-    np.testing.assert_allclose(flow, uv - pixels, atol=1e-4)
+    np.testing.assert_allclose(flow, uv - pixels, rtol=0, atol=5e-6)  # measured 1.9e-6, float32 flow
     inside = (uv >= 0).all(-1) & (uv <= (SIZE[1] - 1, SIZE[0] - 1)).all(-1)
     occluded = inside & ~valid
-    assert 0.01 < occluded.mean() < 0.1  # boxes hide parts of the room as the camera moves
+    # boxes hide parts of the room as the camera moves: measured 0.0441
+    assert 0.030 < occluded.mean() < 0.066
     col, row = np.rint(uv[occluded]).T.astype(int)
     in_front = seq.depths[4][row, col] < 0.99 * z[occluded]
-    assert in_front.mean() > 0.6  # the rest lands on a depth edge in frame 4
+    assert in_front.mean() > 0.6  # the rest lands on a depth edge in frame 4: measured 0.712
 
 
 def test_texture_is_rich_everywhere(seq):
@@ -168,22 +174,23 @@ def test_dis_optical_flow_matches_ground_truth(seq, i, j):
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     flow = dis.calc(_gray(seq.images[i]), _gray(seq.images[j]), None)
     epe = np.linalg.norm(flow - gt, axis=-1)[valid]
-    assert np.median(epe) < 0.5
-    assert np.mean(epe < 1.0) > 0.9
+    assert np.median(epe) < 0.22  # measured 0.122 (0, 1) and 0.147 (3, 5)
+    # outliers measured 0.0116 (0, 1) and 0.0427 (3, 5): bounds 1.5x the outlier fraction
+    assert np.mean(epe < 1.0) > {(0, 1): 0.982, (3, 5): 0.936}[i, j]
 
 
 def test_sample_surface(seq):
     scene = seq.scene
     points = syn.sample_surface(scene, 20000, np.random.default_rng(0))
     assert points.shape == (20000, 3)
-    assert syn.surface_distance(scene, points).max() < 1e-9
+    assert syn.surface_distance(scene, points).max() < 1e-12  # measured 2.0e-15, float rounding
     lo = np.array([syn.ROOM_X[0], syn.CEILING_Y, syn.ROOM_Z[0]])
     hi = np.array([syn.ROOM_X[1], syn.FLOOR_Y, syn.ROOM_Z[1]])
     assert ((points >= lo - 1e-9) & (points <= hi + 1e-9)).all()
     floor_area = (syn.ROOM_X[1] - syn.ROOM_X[0]) * (syn.ROOM_Z[1] - syn.ROOM_Z[0])
     total_area = np.linalg.norm(np.cross(scene.edges_u, scene.edges_v), axis=1).sum()
     on_floor = np.abs(points[:, 1] - syn.FLOOR_Y) < 1e-9
-    assert abs(on_floor.mean() - floor_area / total_area) < 0.02
+    assert abs(on_floor.mean() - floor_area / total_area) < 0.0092  # measured 0.0062 (seeded)
     again = syn.sample_surface(scene, 20000, np.random.default_rng(0))
     np.testing.assert_array_equal(points, again)
 
@@ -191,7 +198,8 @@ def test_sample_surface(seq):
 def test_surface_distance_off_surface(seq):
     centre = np.array([[0.0, 0.0, 0.0]])
     expected = min(-syn.CEILING_Y, syn.FLOOR_Y, -syn.ROOM_Z[0], syn.ROOM_X[1])
-    np.testing.assert_allclose(syn.surface_distance(seq.scene, centre), expected)
+    # measured 0, float rounding
+    np.testing.assert_allclose(syn.surface_distance(seq.scene, centre), expected, rtol=0, atol=1e-12)
 
 
 def test_seeds_are_deterministic(seq):
@@ -216,19 +224,23 @@ def test_write_tum_folder_round_trip(seq, tmp_path):
     rgb, depth, gt = (_data_lines(tmp_path / name) for name in names)
     assert len(rgb) == len(depth) == len(gt) == n
     stamps = [float(row[0]) for row in rgb]
-    np.testing.assert_allclose(stamps, seq.timestamps, atol=1e-6)
+    # measured 3.3e-7: the 6 decimals of the file (at most 5e-7)
+    np.testing.assert_allclose(stamps, seq.timestamps, rtol=0, atol=5e-7)
     assert [float(row[0]) for row in depth] == stamps == [float(row[0]) for row in gt]
     assert [row[1] for row in rgb] == [f"rgb/{i:06d}.png" for i in range(n)]
     assert [row[1] for row in depth] == [f"depth/{i:06d}.png" for i in range(n)]
-    np.testing.assert_allclose(np.array([row[1:] for row in gt], float), seq.poses_c2w, atol=1e-8)
+    # measured 4.8e-10: the 9 decimals of the file (at most 5e-10)
+    np.testing.assert_allclose(np.array([row[1:] for row in gt], float), seq.poses_c2w, rtol=0,
+                               atol=6e-10)
     calib = np.array((tmp_path / "calib.txt").read_text().split(), float)
-    np.testing.assert_allclose(calib, seq.intrinsics, atol=1e-6)
+    np.testing.assert_allclose(calib, seq.intrinsics, rtol=0, atol=3.2e-7)  # measured 2.1e-7
     for i in range(n):
         image = cv2.imread(str(tmp_path / rgb[i][1]), cv2.IMREAD_COLOR)[..., ::-1]
         np.testing.assert_array_equal(image, seq.images[i])
         stored = cv2.imread(str(tmp_path / depth[i][1]), cv2.IMREAD_UNCHANGED)
         assert stored.dtype == np.uint16 and stored.shape == SIZE
-        np.testing.assert_allclose(stored / syn.DEPTH_SCALE, seq.depths[i], atol=1e-3)
+        # measured 1.0e-4: half the depth PNG's step of 1 / DEPTH_SCALE
+        np.testing.assert_allclose(stored / syn.DEPTH_SCALE, seq.depths[i], rtol=0, atol=1.5e-4)
 
 
 def test_write_tum_folder_without_depth(seq, tmp_path):

@@ -36,15 +36,18 @@ def test_geodesic_error_is_the_relative_pose_error():
     gt = se3.exp(0.3 * torch.randn(4, 6, generator=g, dtype=torch.float64))
     ii, jj = torch.tensor([0, 1, 2]), torch.tensor([1, 2, 3])
     tau, phi = geodesic_error(gt, gt, ii, jj)
-    assert float(tau.max()) < 1e-12 and float(phi.max()) < 1e-7
+    # measured 1.2e-16 and 1.1e-17, float rounding
+    assert float(tau.max()) < 1e-12 and float(phi.max()) < 1e-12
     # a common world transform leaves relative poses unchanged; a rotated frame 3 does not
     W = se3.exp(torch.tensor([0.5, -1.0, 2.0, 0.1, 0.2, -0.3], dtype=torch.float64))
     moved = se3.compose(gt, W.expand(4, 7))
-    assert float(sum(x.max() for x in geodesic_error(moved, gt, ii, jj))) < 1e-6
+    # measured 6.6e-16, float rounding
+    assert float(sum(x.max() for x in geodesic_error(moved, gt, ii, jj))) < 1e-12
     bent = gt.clone()
     bent[3] = se3.retr(torch.tensor([0, 0, 0, 0.0, 0.1, 0], dtype=torch.float64), gt[3])
     tau, phi = geodesic_error(bent, gt, ii, jj)
-    assert phi[2] == pytest.approx(0.1, abs=1e-6) and float(phi[:2].max()) < 1e-7
+    # measured 1.2e-16 off and 1.1e-17, float rounding
+    assert phi[2] == pytest.approx(0.1, abs=1e-12) and float(phi[:2].max()) < 1e-12
 
 
 def test_self_supervised_loss_forms():
@@ -89,9 +92,10 @@ def test_frame_graph_radius_and_flow_edges(clip):
 
 
 def test_normalize_scale_keeps_the_flow(clip):
-    assert float(clip.disps[clip.disps > D.MIN_DISP].mean()) == pytest.approx(1.0, rel=1e-5)
+    # measured 1.2e-7 off (one float32 ulp) and 7.6e-8 relative: float32 rounding
+    assert float(clip.disps[clip.disps > D.MIN_DISP].mean()) == pytest.approx(1.0, rel=1e-6)
     raw = D.SyntheticSource(SIZE, [3]).load(0, [0, 3, 6, 9])
-    assert torch.allclose(D.clip_flow(raw), D.clip_flow(clip), rtol=1e-4)
+    assert torch.allclose(D.clip_flow(raw), D.clip_flow(clip), rtol=1e-6, atol=0)
     assert float(D.clip_flow(clip).min()) > 1.0
 
 
@@ -102,17 +106,20 @@ def test_augment_identity_and_intrinsics():
     same = D.augment(clip, D.AugmentOptions(size=SIZE, jitter=0, hue=0, grayscale_prob=0,
                                             log2_scale=(0, 0)), rng)
     assert torch.equal(same.images, clip.images) and torch.equal(same.disps, clip.disps)
-    assert torch.allclose(same.intrinsics, clip.intrinsics)
+    assert torch.allclose(same.intrinsics, clip.intrinsics, rtol=1e-6, atol=0)  # measured 0
     # twice the size: the intrinsics of a camera rendering at twice the size
     big = D.augment(clip, D.AugmentOptions(size=(128, 192), jitter=0, hue=0, grayscale_prob=0,
                                            log2_scale=(0, 0)), rng)
     assert big.images.shape[-2:] == (128, 192)
-    assert np.allclose(big.intrinsics.numpy(), synthetic.intrinsics_for((128, 192)), atol=1e-4)
+    # measured 4.1e-8 relative, float32 rounding
+    assert np.allclose(big.intrinsics.numpy(), synthetic.intrinsics_for((128, 192)), rtol=1e-6,
+                       atol=0)
     # zoom 2x and centre crop: focal doubles, the principal point stays at the centre
     zoom = D.augment(clip, D.AugmentOptions(size=SIZE, jitter=0, hue=0, grayscale_prob=0,
                                             log2_scale=(1, 1)), rng)
     f0, _, cx0, cy0 = clip.intrinsics.tolist()
-    assert zoom.intrinsics.tolist() == pytest.approx([2 * f0, 2 * f0, cx0, cy0], abs=1e-4)
+    # measured 0, float32 rounding
+    assert zoom.intrinsics.tolist() == pytest.approx([2 * f0, 2 * f0, cx0, cy0], rel=1e-6)
     gray = D.augment(clip, D.AugmentOptions(size=SIZE, grayscale_prob=1.0), rng)
     assert torch.equal(gray.images[:, 0], gray.images[:, 1])
     with pytest.raises(ValueError, match="multiples of 8"):
@@ -120,10 +127,13 @@ def test_augment_identity_and_intrinsics():
 
 
 def test_color_jitter_factors():
-    x = torch.rand(2, 3, 8, 8) * 200 + 20
-    assert torch.allclose(D.color_jitter(x, 1, 1, 1, 0, False), x, atol=1e-4)
-    assert torch.allclose(D.color_jitter(x, 1, 1, 1, 1.0, False), x, atol=1e-2)  # a full turn
-    assert torch.allclose(D.color_jitter(x, 1.1, 1, 1, 0, False), (x * 1.1).clamp(0, 255), atol=1e-4)
+    x = torch.rand(2, 3, 8, 8, generator=torch.Generator().manual_seed(0)) * 200 + 20
+    # float32 rounding, measured relative: 1.9e-7, 5.4e-7 and 1.6e-7 (at most 5.7e-7, 1.05e-6
+    # and 4.3e-7 over seeds 0 to 199)
+    assert torch.allclose(D.color_jitter(x, 1, 1, 1, 0, False), x, rtol=1e-6, atol=0)
+    assert torch.allclose(D.color_jitter(x, 1, 1, 1, 1.0, False), x, rtol=2e-6, atol=0)  # a full turn
+    assert torch.allclose(D.color_jitter(x, 1.1, 1, 1, 0, False), (x * 1.1).clamp(0, 255), rtol=1e-6,
+                          atol=0)
     assert not torch.allclose(D.color_jitter(x, 1, 1, 1, 0.2, False), x, atol=1.0)
 
 
@@ -143,9 +153,11 @@ def test_tartanair_layout(tmp_path):
     assert isinstance(src, D.TartanAirSource) and src.lengths() == [5]
     clip = src.load(0, [0, 2])
     assert clip.images.shape == (2, 3, 48, 64)
-    assert torch.allclose(clip.disps, torch.full_like(clip.disps, 0.5))  # 10 m / 5 -> 2
+    # 10 m / 5 -> 2; measured 0, float32 rounding
+    assert torch.allclose(clip.disps, torch.full_like(clip.disps, 0.5), rtol=0, atol=1e-6)
     # world-to-camera of a camera 2 units forward (z) of the origin
-    assert torch.allclose(clip.poses[1], torch.tensor([0, 0, -2.0, 0, 0, 0, 1]), atol=1e-6)
+    # measured 0, float32 rounding
+    assert torch.allclose(clip.poses[1], torch.tensor([0, 0, -2.0, 0, 0, 0, 1]), rtol=0, atol=1e-6)
     assert clip.intrinsics.tolist() == list(D.TARTAN_INTRINSICS)
     np.savetxt(d / "pose_left.txt", np.array(rows[:4]))
     with pytest.raises(InputError, match="must match"):
@@ -159,9 +171,10 @@ def test_tum_source_reads_synthetic_folder(tmp_path):
     assert isinstance(src, D.TUMSource) and src.lengths() == [6]
     clip = src.load(0, [1, 4])
     w2c = se3.inv(torch.as_tensor(seq.poses_c2w[[1, 4]])).float()
-    assert torch.allclose(clip.poses, w2c, atol=1e-5)
+    assert torch.allclose(clip.poses, w2c, rtol=1e-6, atol=1e-7)  # measured 2.3e-7 rel, 3.7e-9 abs
     depth = torch.as_tensor(seq.depths[[1, 4]])
-    assert torch.allclose(clip.disps, 1 / depth, rtol=1e-3)
+    # measured 3.1e-5 relative: the depth PNG's quantisation
+    assert torch.allclose(clip.disps, 1 / depth, rtol=4.6e-5)
     (tmp_path / "seq" / "calib.txt").unlink()
     with pytest.raises(InputError, match="calib.txt"):
         D.open_source(tmp_path / "seq")
@@ -207,8 +220,8 @@ def test_gradients_reach_the_trainable_modules(clip, trainable):
 
 def test_autocast_path_keeps_ba_in_float32(clip):
     """The AMP path (autocast for the network; float16 on CUDA) through the CPU's autocast, in
-    bfloat16 (CPU float16 backward is very slow): loss within 2 %, poses and depths stay
-    float32, gradients finite."""
+    bfloat16 (CPU float16 backward is very slow): loss within 0.013 % (measured 0.0092 %, the
+    same at 1 and 2 threads), poses and depths stay float32, gradients finite."""
     torch.manual_seed(0)
     net = build_network(NetworkOptions(variant="lgu"))
     K = grid_intrinsics(clip.intrinsics)
@@ -225,4 +238,4 @@ def test_autocast_path_keeps_ba_in_float32(clip):
         loss.backward()
         assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
         losses.append(float(loss.detach()))
-    assert losses[1] == pytest.approx(losses[0], rel=0.02)
+    assert losses[1] == pytest.approx(losses[0], rel=1.3e-4)  # measured 9.2e-5

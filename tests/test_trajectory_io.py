@@ -33,9 +33,12 @@ def test_round_trip(tmp_path: Path) -> None:
     assert len(path.read_text().splitlines()) == 50
     back = read_tum(path)
     assert len(back) == 50
-    np.testing.assert_allclose(back.timestamps, traj.timestamps, atol=1e-6)
-    np.testing.assert_allclose(back.poses[:, :3], traj.poses[:, :3], rtol=1e-8, atol=1e-8)
-    np.testing.assert_allclose(back.poses[:, 3:], traj.poses[:, 3:], atol=1e-8)
+    # the file keeps 6 decimals of time and 9 significant digits of the pose
+    np.testing.assert_allclose(back.timestamps, traj.timestamps, atol=1e-6)  # measured 0
+    # measured 4.1e-9 relative (the 9-digit rounding, at most 5e-9)
+    np.testing.assert_allclose(back.poses[:, :3], traj.poses[:, :3], rtol=5.5e-9, atol=0)
+    # measured 6.2e-10 (rounding to 9 digits, then normalised)
+    np.testing.assert_allclose(back.poses[:, 3:], traj.poses[:, 3:], rtol=0, atol=9e-10)
 
 
 def test_write_replaces_existing_file(tmp_path: Path) -> None:
@@ -74,8 +77,9 @@ def test_matrices_and_from_matrices(tmp_path: Path) -> None:
     assert np.all(back.poses[:, 6] >= 0)
     # q and -q are the same rotation: compare up to sign.
     sign = np.sign(np.sum(back.poses[:, 3:] * traj.poses[:, 3:], axis=1, keepdims=True))
-    np.testing.assert_allclose(back.poses[:, 3:] * sign, traj.poses[:, 3:], atol=1e-12)
-    np.testing.assert_allclose(back.matrices(), T, atol=1e-12)
+    # measured 1.1e-16 and 2.8e-16, float rounding
+    np.testing.assert_allclose(back.poses[:, 3:] * sign, traj.poses[:, 3:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(back.matrices(), T, rtol=0, atol=1e-12)
 
 
 def test_empty_trajectory() -> None:
@@ -144,6 +148,7 @@ def test_kitti_ground_truth() -> None:
     traj = read_tum(KITTI_GT)
     assert len(traj) == 160
     assert np.all(np.diff(traj.timestamps) > 0)
-    np.testing.assert_allclose(np.linalg.norm(traj.poses[:, 3:], axis=1), 1.0, atol=1e-12)
-    np.testing.assert_allclose(traj.matrices()[0], np.eye(4), atol=1e-9)
+    # measured 2.2e-16, float rounding
+    np.testing.assert_allclose(np.linalg.norm(traj.poses[:, 3:], axis=1), 1.0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(traj.matrices()[0], np.eye(4), rtol=0, atol=1e-12)  # measured 0
     assert path_length(traj.positions()) == pytest.approx(90.6, abs=0.1)
