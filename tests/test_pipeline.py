@@ -184,4 +184,4 @@ def test_kitti_end_to_end(tmp_path):
     est = read_tum(out / "trajectory.txt")
     assert len(est) == 160
     res = evaluate(est, read_tum(KITTI / "groundtruth.txt"), "sim3")
-    assert res.ate_rmse < 0.5, res.ate_rmse  # the bar: COLMAP reaches 0.50 m
+    assert res.ate_rmse < 0.45, res.ate_rmse  # m; measured 0.304 (COLMAP: 0.50 m)
