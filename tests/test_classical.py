@@ -21,7 +21,7 @@ def _grid_flow_error(seq, options):
     """Mean error (grid px) of the targets of edge 0 -> 2 (started at zero motion) against the
     ground-truth flow at the grid cell centres, over cells with confidence; and the motion value."""
     matcher = ClassicalMatcher(options)
-    buf = KeyframeBuffer(4, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32))
+    buf = KeyframeBuffer(4, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32), matcher.grid)
     feats = []
     for k in (0, 2):
         img = torch.from_numpy(seq.images[k]).permute(2, 0, 1).contiguous()

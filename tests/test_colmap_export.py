@@ -15,7 +15,7 @@ from lgu_recon import synthetic as syn
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
 from lgu_recon.recon.maps import MapsOptions, build_maps
-from lgu_recon.recon.oracle import ground_truth_inputs
+from helpers.oracle import ground_truth_inputs
 
 N_FRAMES, SIZE = 12, (120, 160)
 KEYFRAMES = np.arange(0, N_FRAMES, 3)

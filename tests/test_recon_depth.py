@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from lgu_recon.geometry.grid import BLOCKS
 from lgu_recon.recon import depth as dense
 
 H, W = 48, 64
@@ -30,7 +31,7 @@ def _full_plane() -> torch.Tensor:
 
 
 def test_bilinear_is_exact_on_a_plane_inside_the_block_centres():
-    up = dense.bilinear_upsample(_grid_plane())
+    up = dense.bilinear_upsample(_grid_plane(), BLOCKS)
     inner = (slice(None), slice(4, H - 4), slice(4, W - 4))  # between the outermost block centres
     torch.testing.assert_close(up[inner], _full_plane()[inner], atol=1e-9, rtol=0)
 
@@ -38,15 +39,15 @@ def test_bilinear_is_exact_on_a_plane_inside_the_block_centres():
 def test_bilateral_keeps_a_plane_whatever_the_texture():
     rng = np.random.default_rng(0)
     image = torch.from_numpy(rng.random((1, 3, H, W)))  # colour weights all over the place
-    up = dense.joint_bilateral_upsample(_grid_plane(), image)
+    up = dense.joint_bilateral_upsample(_grid_plane(), image, BLOCKS)
     inner = (slice(None), slice(4, H - 4), slice(4, W - 4))
     # first-order fit: exact up to the slope ridge where the weights leave the taps collinear
     rel = ((up[inner] - _full_plane()[inner]).abs() / _full_plane()[inner])
     assert rel.max() < 5e-3 and rel.median() < 1e-4
     # uniform colour: exactly bilinear, borders included
     flat = torch.full((1, 3, H, W), 0.5, dtype=torch.float64)
-    torch.testing.assert_close(dense.joint_bilateral_upsample(_grid_plane(), flat),
-                               dense.bilinear_upsample(_grid_plane()), atol=1e-9, rtol=0)
+    torch.testing.assert_close(dense.joint_bilateral_upsample(_grid_plane(), flat, BLOCKS),
+                               dense.bilinear_upsample(_grid_plane(), BLOCKS), atol=1e-9, rtol=0)
 
 
 def test_bilateral_follows_a_colour_edge_at_a_depth_step():
@@ -57,8 +58,8 @@ def test_bilateral_follows_a_colour_edge_at_a_depth_step():
     truth = torch.where(x < edge, 1.0, 0.25).expand(H, W)[None]
     grid = truth.reshape(1, h, 8, w, 8).mean((2, 4))
     image = torch.where(x < edge, 0.9, 0.1).expand(1, 3, H, W).clone()
-    err_bilinear = (dense.bilinear_upsample(grid) - truth).abs().mean()
-    err_bilateral = (dense.joint_bilateral_upsample(grid, image) - truth).abs().mean()
+    err_bilinear = (dense.bilinear_upsample(grid, BLOCKS) - truth).abs().mean()
+    err_bilateral = (dense.joint_bilateral_upsample(grid, image, BLOCKS) - truth).abs().mean()
     assert err_bilateral < 0.5 * err_bilinear
 
 
@@ -66,21 +67,21 @@ def test_invalid_taps_are_ignored():
     grid = _grid_plane().clone()
     grid[0, 2, 3] = 0.0
     image = torch.full((1, 3, H, W), 0.5, dtype=torch.float64)
-    for up in (dense.bilinear_upsample(grid), dense.joint_bilateral_upsample(grid, image)):
+    for up in (dense.bilinear_upsample(grid, BLOCKS), dense.joint_bilateral_upsample(grid, image, BLOCKS)):
         assert (up > 0).all()
         # no zero leaks into the pixels around the hole
         assert up[0, 16:24, 24:32].min() > 0.3
-    assert (dense.bilinear_upsample(torch.zeros(1, h, w)) == 0).all()
+    assert (dense.bilinear_upsample(torch.zeros(1, h, w), BLOCKS) == 0).all()
 
 
 def test_smooth_mask_drops_blocks_next_to_a_step():
     grid = torch.ones(1, h, w)
     grid[:, :, 4:] = 0.5
-    mask = dense.smooth_mask(grid, 1.3)
+    mask = dense.smooth_mask(grid, 1.3, BLOCKS)
     assert mask.shape == (1, H, W)
     assert mask[0, :, :24].all() and mask[0, :, 48:].all()
     assert not mask[0, :, 24:40].any()  # blocks 3 and 4 see both sides
-    assert dense.smooth_mask(grid, 2.5).all()
+    assert dense.smooth_mask(grid, 2.5, BLOCKS).all()
 
 
 def test_convex_upsample_layout():

@@ -1,6 +1,6 @@
 """The maps stage end to end on the synthetic room with ground-truth tracking.
 
-Poses and depth are exact (:mod:`lgu_recon.recon.oracle`), so the measured errors belong to the
+Poses and depth are exact (``tests/helpers/oracle.py``), so the measured errors belong to the
 maps stage alone: grid reduction and upsampling of the depth, the filter, and the TSDF.
 
 Bars, relative to the room's diagonal ``D`` (12.6 m), measured over the mesh (accuracy: mesh
@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 from lgu_recon import synthetic as syn
 from lgu_recon.geometry import se3
 from lgu_recon.recon.maps import MapsOptions, build_maps
-from lgu_recon.recon.oracle import ground_truth_inputs, undo_sim3
+from helpers.oracle import ground_truth_inputs, undo_sim3
 
 LOG = logging.getLogger("test_recon_maps")
 N_FRAMES, SIZE = 24, (240, 320)

@@ -9,14 +9,14 @@ import torch
 from lgu_recon import synthetic
 from lgu_recon.errors import InputError
 from lgu_recon.geometry import se3
+from lgu_recon.geometry.grid import NETWORK
 from lgu_recon.model.network import build_network
 from lgu_recon.model.options import NetworkOptions
 from lgu_recon.train import data as D
 from lgu_recon.train.losses import (LossWeights, Truth, discounts, geodesic_error, self_supervised,
                                     training_loss)
 from lgu_recon.train.trainer import set_trainable
-from lgu_recon.train.unroll import (GraphOptions, frame_graph, grid_disparity, grid_intrinsics,
-                                    initial_estimate, unroll)
+from lgu_recon.train.unroll import GraphOptions, frame_graph, initial_estimate, unroll
 
 SIZE = (64, 96)
 
@@ -76,8 +76,8 @@ def test_self_supervised_loss_forms():
 
 
 def test_frame_graph_radius_and_flow_edges(clip):
-    K = grid_intrinsics(clip.intrinsics)
-    disps = grid_disparity(clip.disps)
+    K = NETWORK.intrinsics(clip.intrinsics)
+    disps = NETWORK.pick(clip.disps)
     ii, jj = frame_graph(clip.poses, disps, K, GraphOptions(radius=1), use_flow=False)
     assert sorted(zip(ii.tolist(), jj.tolist())) == [(0, 1), (1, 0), (1, 2), (2, 1), (2, 3), (3, 2)]
     ii, jj = frame_graph(clip.poses, disps, K, GraphOptions(radius=1, flow_thresh=1e6, max_edges=24))
@@ -186,8 +186,8 @@ def test_gradients_reach_the_trainable_modules(clip, trainable):
     names = {n for n, p in net.named_parameters() if p.requires_grad}
     assert ("fnet.conv1.weight" in names) == (trainable == "all")
     assert {"GA.covMap.weight", "ofsMap.weight", "update.gru.kanz_glo.spline_weight"} <= names
-    K = grid_intrinsics(clip.intrinsics)
-    ii, jj = frame_graph(clip.poses, grid_disparity(clip.disps), K, GraphOptions(), use_flow=False)
+    K = NETWORK.intrinsics(clip.intrinsics)
+    ii, jj = frame_graph(clip.poses, NETWORK.pick(clip.disps), K, GraphOptions(), use_flow=False)
     poses, disps = initial_estimate(clip.poses, (8, 12))
     assert torch.equal(poses[:2], clip.poses[:2]) and torch.equal(poses[3], clip.poses[1])
     result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=2)
@@ -211,8 +211,8 @@ def test_autocast_path_keeps_ba_in_float32(clip):
     float32, gradients finite."""
     torch.manual_seed(0)
     net = build_network(NetworkOptions(variant="lgu"))
-    K = grid_intrinsics(clip.intrinsics)
-    ii, jj = frame_graph(clip.poses, grid_disparity(clip.disps), K, GraphOptions(), use_flow=False)
+    K = NETWORK.intrinsics(clip.intrinsics)
+    ii, jj = frame_graph(clip.poses, NETWORK.pick(clip.disps), K, GraphOptions(), use_flow=False)
     poses, disps = initial_estimate(clip.poses, (8, 12))
     truth = Truth(clip.poses, clip.disps, clip.intrinsics)
     losses = []

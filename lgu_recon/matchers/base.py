@@ -6,33 +6,35 @@ where those pixels really are in ``j`` (flow targets), how much to trust each (w
 per-pixel damping for frame ``i``'s depth.  The learned LGU-SLAM / DROID network implements the
 same contract (it refines the reprojection); the classical matcher measures optical flow.
 
-Grid convention: grid pixel ``(u, v)`` is the centre of the 8x8 block of working-resolution
-pixels ``8u .. 8u+7``, i.e. working pixel ``8u + 3.5``; :func:`grid_intrinsics` gives the
-matching intrinsics.
+Grid convention: each matcher declares the :class:`~lgu_recon.geometry.grid.Grid` its
+correspondences live on (``Matcher.grid``); the SLAM state and the maps of a run take it from there.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import torch
 
-if TYPE_CHECKING:
-    from ..slam.buffer import KeyframeBuffer
+from ..geometry.grid import Grid
+from ..geometry.projective import Reprojection
 
 Tensor = torch.Tensor
 
-GRID_STRIDE = 8
 
+class Keyframes(Protocol):
+    """What a matcher reads of the SLAM's keyframe buffer (:class:`lgu_recon.slam.buffer.KeyframeBuffer`)."""
 
-def grid_intrinsics(intrinsics: Tensor) -> Tensor:
-    """Working-resolution ``[fx, fy, cx, cy]`` ``(4,)`` -> the 1/8 grid's intrinsics ``(4,)``."""
-    s = float(GRID_STRIDE)
-    off = (s - 1) / 2
-    return torch.stack([intrinsics[0] / s, intrinsics[1] / s,
-                        (intrinsics[2] - off) / s, (intrinsics[3] - off) / s])
+    n: int  # slots in use
+    frame_ids: Tensor  # (capacity,) input frame index of each slot
+
+    def features_of(self, k: int) -> dict[str, Tensor]:
+        """The matcher's own features of slot ``k``."""
+
+    def reproject(self, ii: Tensor, jj: Tensor) -> Reprojection:
+        """The current reprojection of slots ``ii`` into ``jj``."""
 
 
 @dataclass
@@ -48,6 +50,7 @@ class Matcher(ABC):
     """Interface of a correspondence model used by the SLAM loop."""
 
     name: str
+    grid: Grid  # the grid its correspondences live on
 
     @abstractmethod
     def features(self, image: Tensor) -> dict[str, Tensor]:
@@ -58,7 +61,7 @@ class Matcher(ABC):
         """Mean motion in grid pixels from frame ``ref`` to frame ``new`` (motion filter)."""
 
     @abstractmethod
-    def match(self, buffer: KeyframeBuffer, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:
+    def match(self, buffer: Keyframes, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:
         """Correspondences for edges ``ii -> jj`` (buffer slots) given the current reprojection
         ``coords (E, h, w, 2)``."""
 

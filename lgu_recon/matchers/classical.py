@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 import torch
 
-from .base import GRID_STRIDE, Correspondences, Matcher
+from ..geometry.grid import BLOCKS
+from .base import Correspondences, Matcher
 
 Tensor = torch.Tensor
 
@@ -77,7 +78,7 @@ def guided_flow(dis, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarr
                          borderMode=cv2.BORDER_REPLICATE)
 
 
-def upsample_flow(coords: np.ndarray, stride: int = GRID_STRIDE) -> np.ndarray:
+def upsample_flow(coords: np.ndarray, stride: int = BLOCKS.stride) -> np.ndarray:
     """Grid reprojection ``(h, w, 2)`` -> flow ``(stride h, stride w, 2)`` float32 in the pixels
     of an image with ``stride`` pixels per grid cell (8: the working resolution)."""
     h, w = coords.shape[:2]
@@ -118,7 +119,7 @@ def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarr
 
 
 def pool_to_grid(flow: np.ndarray, conf: np.ndarray,
-                 stride: int = GRID_STRIDE) -> tuple[np.ndarray, np.ndarray]:
+                 stride: int = BLOCKS.stride) -> tuple[np.ndarray, np.ndarray]:
     """Pool flow ``(H, W, 2)`` and confidence ``(H, W)`` onto the SLAM grid, ``stride`` x
     ``stride`` pixels per cell (8 at the working resolution).
 
@@ -146,6 +147,7 @@ class ClassicalMatcher(Matcher):
     """Weight-free matcher: DIS optical flow plus consistency checks (see module docstring)."""
 
     name = "classical"
+    grid = BLOCKS  # flow pooled over 8x8 blocks: grid pixel u is the block centre 8u + 3.5
 
     def __init__(self, options: ClassicalOptions = ClassicalOptions()):
         if options.preset not in PRESETS:
@@ -158,14 +160,14 @@ class ClassicalMatcher(Matcher):
     @property
     def stride(self) -> int:
         """Flow pixels per grid cell."""
-        return int(GRID_STRIDE * self.options.scale)
+        return int(BLOCKS.stride * self.options.scale)
 
     def features(self, image: Tensor) -> dict[str, Tensor]:
         rgb = image.permute(1, 2, 0).contiguous().cpu().numpy()
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         if self.options.scale != 1.0:
             H, W = gray.shape
-            size = (W * self.stride // GRID_STRIDE, H * self.stride // GRID_STRIDE)
+            size = (W * self.stride // BLOCKS.stride, H * self.stride // BLOCKS.stride)
             gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         # gradients per pixel grow as the pixels shrink
         tex = texture_confidence(gray, self.options.texture_sigma / self.options.scale)
@@ -174,7 +176,7 @@ class ClassicalMatcher(Matcher):
     def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
         """Texture-weighted mean DIS flow, measured at half the working resolution or less (a
         keyframe decision needs no sub-pixel accuracy)."""
-        shrink = max(self.stride // (GRID_STRIDE // 2), 1)
+        shrink = max(self.stride // (BLOCKS.stride // 2), 1)
 
         def small(x):
             if shrink == 1:

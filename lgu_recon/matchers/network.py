@@ -22,13 +22,14 @@ from typing import Literal
 import torch
 
 from ..errors import InputError
+from ..geometry.grid import NETWORK
 from ..geometry.projective import coords_grid
 from ..model.checkpoints import WEIGHTS_HELP, load_network
 from ..model.network import FEATURE_DIM, MIN_GRID, CorrState, DroidNet
 from ..model.update import HIDDEN
 from ..model.options import LGUOptions, NetworkOptions
 from ..ops.correlation import LEVELS, RADIUS
-from .base import GRID_STRIDE, Correspondences, Matcher
+from .base import Correspondences, Matcher
 
 Tensor = torch.Tensor
 CorrImpl = Literal["volume", "on_the_fly", "auto"]
@@ -78,6 +79,8 @@ class _Edge:
 class NetworkMatcher(Matcher):
     """The DROID or LGU network as a :class:`Matcher`; see the module docstring."""
 
+    grid = NETWORK  # the weights were trained with intrinsics / 8
+
     def __init__(self, network: DroidNet, options: NetworkMatcherOptions = NetworkMatcherOptions(), *,
                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
         self.network = network.to(device=device, dtype=dtype).eval()
@@ -91,15 +94,16 @@ class NetworkMatcher(Matcher):
         else:
             self.volume_dtype = getattr(torch, options.volume_dtype)
         self._peak = {"edges": 0, "state_bytes": 0, "update_edges": 0}
-        self._grid: tuple[int, int] | None = None
+        self._grid_size: tuple[int, int] | None = None
 
     # -- per frame ---------------------------------------------------------------------------
     @torch.no_grad()
     def features(self, image: Tensor) -> dict[str, Tensor]:
         H, W = image.shape[-2:]
-        if H % GRID_STRIDE or W % GRID_STRIDE or H < GRID_STRIDE * MIN_GRID or W < GRID_STRIDE * MIN_GRID:
+        s = self.grid.stride
+        if H % s or W % s or H < s * MIN_GRID or W < s * MIN_GRID:
             raise InputError(f"the {self.name} network needs a working size that is a multiple of "
-                             f"{GRID_STRIDE} and at least {GRID_STRIDE * MIN_GRID} px per side; got {W}x{H} "
+                             f"{s} and at least {s * MIN_GRID} px per side; got {W}x{H} "
                              "(choose another --image-size)")
         image = image.to(self.device)
         return {"image": image, "fmap": self.network.encode_features(image[None])[0]}
@@ -142,8 +146,8 @@ class NetworkMatcher(Matcher):
                "peak_edges": self._peak["edges"],
                "peak_edge_state_mb": round(self._peak["state_bytes"] / 2 ** 20, 1),
                "peak_update_edges": self._peak["update_edges"]}
-        if self._grid is not None:
-            h, w = self._grid
+        if self._grid_size is not None:
+            h, w = self._grid_size
             for mode in ("volume", "on_the_fly"):
                 n = edge_state_bytes(self.network, h, w, on_the_fly=mode == "on_the_fly",
                                      itemsize=torch.empty((), dtype=self.dtype).element_size(),
@@ -198,7 +202,7 @@ class NetworkMatcher(Matcher):
         motion = torch.cat([coords_n - grid, target - coords_n], dim=-1).permute(0, 3, 1, 2)
         ii_dev = ii.to(self.device)
         out = self.network.update(net, inp, corr, motion, ii_dev, chunk=self.options.update_chunk)
-        self._grid = (h, w)
+        self._grid_size = (h, w)
         p = self._peak
         p["edges"] = max(p["edges"], len(self._edges))
         p["state_bytes"] = max(p["state_bytes"], sum(self._edge_bytes(e) for e in self._edges.values()))

@@ -1,10 +1,10 @@
 """Dense keyframe depth: the 1/8-grid inverse depth of the SLAM state at the working resolution.
 
-Grid convention (:mod:`lgu_recon.matchers.base`): grid pixel ``(u, v)`` is the centre of the 8x8
-block of working pixels ``8u .. 8u+7``, i.e. working pixel ``8u + 3.5``.  Working pixel ``x``
-therefore sits at grid coordinate ``(x - 3.5) / 8``; :func:`bilinear_upsample` and
-:func:`joint_bilateral_upsample` both use that mapping, and :func:`convex_upsample` fills each
-8x8 block from the 3x3 grid neighbourhood of its centre (the learned matcher's mask layout).
+Grid convention: the run's :class:`~lgu_recon.geometry.grid.Grid` (the matcher's) places grid
+pixel ``u`` at working pixel ``stride u + offset``, so working pixel ``x`` sits at grid coordinate
+``(x - offset) / stride``; :func:`bilinear_upsample`, :func:`joint_bilateral_upsample` and
+:func:`smooth_mask` all use that mapping, and :func:`convex_upsample` fills each 8x8 block from the
+3x3 grid neighbourhood of its grid pixel (the learned matcher's mask layout).
 
 Inverse depth ``0`` marks an invalid pixel everywhere in this package; depth is ``1 / disp``.
 """
@@ -20,13 +20,15 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from lgu_recon.geometry.grid import Grid
 from lgu_recon.io.ply import write_bytes_atomic
-from lgu_recon.matchers.base import GRID_STRIDE
 
 Tensor = torch.Tensor
 
 CONVEX_TAPS = 9
 """A convex-upsampling mask weighs the 3x3 grid neighbourhood of each block."""
+CONVEX_STRIDE = 8
+"""...for each of the 8x8 working pixels of the block (the network's mask layout)."""
 
 PNG_MAX = 65535
 METRIC_PNG_SCALE = 1000.0
@@ -49,34 +51,39 @@ class UpsampleOptions:
     chunk: int = 4
 
 
-def bilinear_upsample(disps: Tensor) -> Tensor:
-    """Grid inverse depth ``(K, h, w)`` -> ``(K, 8h, 8w)``, bilinear between block centres.
+def bilinear_upsample(disps: Tensor, grid: Grid) -> Tensor:
+    """Grid inverse depth ``(K, h, w)`` -> ``(K, sh, sw)``, bilinear between grid pixels at
+    their working positions (:meth:`~lgu_recon.geometry.grid.Grid.linear_taps`: clamped to the
+    outermost ones at the border).  Invalid (0) taps are excluded by normalising with the valid
+    weight."""
+    K, h, w = disps.shape
+    y0, y1, fy = grid.linear_taps(h, disps.device, disps.dtype)
+    x0, x1, fx = grid.linear_taps(w, disps.device, disps.dtype)
 
-    ``align_corners=False`` maps working pixel ``x`` to grid
-    ``(x + 0.5) / 8 - 0.5 = (x - 3.5) / 8``, the grid convention.  Invalid (0) taps are excluded
-    by normalising with the valid weight.
-    """
-    valid = (disps > 0).to(disps.dtype)[:, None]
-    num = F.interpolate(disps[:, None] * valid, scale_factor=GRID_STRIDE, mode="bilinear",
-                        align_corners=False)
-    den = F.interpolate(valid, scale_factor=GRID_STRIDE, mode="bilinear", align_corners=False)
-    return torch.where(den > 1e-3, num / den.clamp(min=1e-3), torch.zeros_like(num))[:, 0]
+    def interp(x: Tensor) -> Tensor:
+        rows = x[:, y0] * (1 - fy)[:, None] + x[:, y1] * fy[:, None]
+        return rows[:, :, x0] * (1 - fx) + rows[:, :, x1] * fx
+
+    valid = (disps > 0).to(disps.dtype)
+    num, den = interp(disps * valid), interp(valid)
+    return torch.where(den > 1e-3, num / den.clamp(min=1e-3), torch.zeros_like(num))
 
 
-def _cell_offsets(device, dtype) -> tuple[Tensor, Tensor]:
-    """Grid offsets ``(4, 8, 8)`` in x and y from each working pixel of a cell (the 8x8 pixels
-    between four block centres, phase ``qy, qx``) to the cell's corners ``(ty, tx)`` in
-    ``{0, 1}^2`` (row-major), in grid pixels: pixel ``q`` sits ``(q + 0.5) / 8`` past the first."""
-    s = GRID_STRIDE
+def _cell_offsets(grid: Grid, device, dtype) -> tuple[Tensor, Tensor]:
+    """Grid offsets ``(4, s, s)`` in x and y from each working pixel of a cell (the ``s x s``
+    pixels between four grid pixels, :meth:`~lgu_recon.geometry.grid.Grid.cell_layout`) to the
+    cell's corners ``(ty, tx)`` in ``{0, 1}^2`` (row-major), in grid pixels."""
+    s = grid.stride
+    _, phase = grid.cell_layout()
+    phase = phase.to(device, dtype)
     corner = torch.arange(2, device=device, dtype=dtype)
-    phase = (torch.arange(s, device=device, dtype=dtype) + 0.5) / s
     ty, tx = torch.meshgrid(corner, corner, indexing="ij")
     dx = tx.reshape(-1, 1, 1) - phase.reshape(1, 1, s)
     dy = ty.reshape(-1, 1, 1) - phase.reshape(1, s, 1)
     return dx.expand(-1, s, s), dy.expand(-1, s, s)
 
 
-def joint_bilateral_upsample(disps: Tensor, images: Tensor,
+def joint_bilateral_upsample(disps: Tensor, images: Tensor, grid: Grid,
                              options: UpsampleOptions = UpsampleOptions()) -> Tensor:
     """Edge-aware upsampling of grid inverse depth with the working image as guide.
 
@@ -90,30 +97,34 @@ def joint_bilateral_upsample(disps: Tensor, images: Tensor,
     plane is affine in the pixel), which a weighted mean would bias wherever the weights are
     lopsided.  A ridge of ``ridge * sum(w)`` on the slopes falls back to the weighted mean where
     the weighted taps are collinear.  The result is clamped to the range of the taps that carry
-    weight.  Work is done per cell of 8x8 pixels between four block centres (the image padded by
-    half a block), so each pixel touches exactly its 4 taps.
+    weight.  Work is done per cell of ``s x s`` pixels between four grid pixels (the image padded
+    to whole cells), so each pixel touches exactly its 4 taps; block colours are the means of the
+    boxes around the grid pixels (:meth:`~lgu_recon.geometry.grid.Grid.pool`).
 
     Args:
-        disps: ``(K, h, w)`` inverse depth on the grid, 0 = invalid.
-        images: ``(K, 3, 8h, 8w)`` RGB in [0, 1] (float) on the device of ``disps``.
+        disps: ``(K, h, w)`` inverse depth on ``grid``, 0 = invalid.
+        images: ``(K, 3, sh, sw)`` RGB in [0, 1] (float) on the device of ``disps``.
 
     Returns:
-        ``(K, 8h, 8w)`` inverse depth, 0 where no valid tap has weight.
+        ``(K, sh, sw)`` inverse depth, 0 where no valid tap has weight.
     """
     K, h, w = disps.shape
-    s, half = GRID_STRIDE, GRID_STRIDE // 2
+    s = grid.stride
+    pad_lo, _ = grid.cell_layout()
+    pad_hi = s - pad_lo  # pixels of padding before the first and after the last cell
     hc, wc = h + 1, w + 1  # cells
-    dx, dy = (t.reshape(1, 4, 1, s, 1, s) for t in _cell_offsets(disps.device, disps.dtype))
+    dx, dy = (t.reshape(1, 4, 1, s, 1, s) for t in _cell_offsets(grid, disps.device, disps.dtype))
     spatial = (1 - dx.abs()) * (1 - dy.abs())
     out = []
     for k0 in range(0, K, options.chunk):
         d = F.pad(disps[k0:k0 + options.chunk], (1, 1, 1, 1))  # zero: invalid
         img = images[k0:k0 + options.chunk].to(disps.dtype)
         n = len(d)
-        block_colour = F.pad(F.avg_pool2d(img, s), (1, 1, 1, 1), mode="replicate")
+        block_colour = F.pad(grid.pool(img, torch.ones_like(img, dtype=torch.bool), 0.0),
+                             (1, 1, 1, 1), mode="replicate")
         taps_d = F.unfold(d[:, None], 2).reshape(n, 4, hc, 1, wc, 1)
         taps_c = F.unfold(block_colour, 2).reshape(n, 3, 4, hc, 1, wc, 1)
-        pix = F.pad(img, (half, half, half, half), mode="replicate").reshape(n, 3, 1, hc, s, wc, s)
+        pix = F.pad(img, (pad_lo, pad_hi, pad_lo, pad_hi), mode="replicate").reshape(n, 3, 1, hc, s, wc, s)
         colour_dist = ((pix - taps_c) ** 2).sum(1)  # (n, 4, hc, 8, wc, 8)
         valid = taps_d > 0
         best = torch.where(valid, colour_dist, torch.full_like(colour_dist, float("inf")))
@@ -133,7 +144,7 @@ def joint_bilateral_upsample(disps: Tensor, images: Tensor,
         lo = torch.where(carries, taps_d, torch.full_like(wt, float("inf"))).amin(1)
         hi = torch.where(carries, taps_d, torch.zeros_like(wt)).amax(1)
         up = torch.where(ok, torch.minimum(torch.maximum(a, lo), hi), torch.zeros_like(a))
-        out.append(up.reshape(n, hc * s, wc * s)[:, half:-half, half:-half])
+        out.append(up.reshape(n, hc * s, wc * s)[:, pad_lo:pad_lo + h * s, pad_lo:pad_lo + w * s])
     return torch.cat(out)
 
 
@@ -150,16 +161,16 @@ def convex_upsample(disps: Tensor, mask: Tensor) -> Tensor:
         ``(K, 8h, 8w)`` inverse depth, each pixel a convex combination of its 9 taps.
     """
     K, h, w = disps.shape
-    s = GRID_STRIDE
+    s = CONVEX_STRIDE
     weights = torch.softmax(mask.reshape(K, CONVEX_TAPS, s, s, h, w), dim=1)
     taps = F.unfold(disps[:, None], 3, padding=1).reshape(K, CONVEX_TAPS, 1, 1, h, w)
     up = (weights * taps).sum(1)  # (K, 8, 8, h, w): (py, px, v, u)
     return up.permute(0, 3, 1, 4, 2).reshape(K, h * s, w * s)
 
 
-def smooth_mask(disps: Tensor, max_ratio: float) -> Tensor:
-    """Working pixels ``(K, 8h, 8w)`` bool whose block's 3x3 grid neighbourhood of inverse depth
-    ``(K, h, w)`` spans at most ``max_ratio`` (max / min of the valid taps).
+def smooth_mask(disps: Tensor, max_ratio: float, grid: Grid) -> Tensor:
+    """Working pixels ``(K, sh, sw)`` bool whose nearest grid pixel's 3x3 neighbourhood of
+    inverse depth ``(K, h, w)`` spans at most ``max_ratio`` (max / min of the valid taps).
 
     Upsampling bridges foreground and background across a depth discontinuity; the blocks next to
     one hold both, so their pixels are dropped (a grazing floor also spans a large ratio near the
@@ -168,8 +179,10 @@ def smooth_mask(disps: Tensor, max_ratio: float) -> Tensor:
     inf = torch.full_like(disps, float("inf"))
     hi = F.max_pool2d(disps[:, None], 3, stride=1, padding=1)
     lo = -F.max_pool2d(-torch.where(disps > 0, disps, inf)[:, None], 3, stride=1, padding=1)
-    smooth = (hi <= max_ratio * lo).to(disps.dtype)
-    return F.interpolate(smooth, scale_factor=GRID_STRIDE, mode="nearest")[:, 0] > 0
+    smooth = (hi <= max_ratio * lo)[:, 0]
+    rows = grid.nearest_index(disps.shape[1], disps.device)
+    cols = grid.nearest_index(disps.shape[2], disps.device)
+    return smooth[:, rows][:, :, cols]
 
 
 def merge_sensor_depth(disps: Tensor, sensor_depth: Tensor) -> Tensor:

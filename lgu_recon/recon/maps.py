@@ -142,11 +142,11 @@ def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
     elif options.upsample == "bilateral":
         images = torch.from_numpy(np.stack([seq[int(k)].image for k in result.keyframes]))
         guide = images.to(device).permute(0, 3, 1, 2).float() / 255.0
-        up, how = dense.joint_bilateral_upsample(disps, guide), "joint bilateral"
+        up, how = dense.joint_bilateral_upsample(disps, guide, result.grid), "joint bilateral"
     else:
-        up, how = dense.bilinear_upsample(disps), "bilinear"
+        up, how = dense.bilinear_upsample(disps, result.grid), "bilinear"
     if options.edge_ratio is not None:
-        up = torch.where(dense.smooth_mask(disps, options.edge_ratio), up, torch.zeros_like(up))
+        up = torch.where(dense.smooth_mask(disps, options.edge_ratio, result.grid), up, torch.zeros_like(up))
         how += f", discontinuities > {options.edge_ratio:g} dropped"
     sensor = [seq[int(k)].depth for k in result.keyframes]
     if options.depth_source == "auto" and result.metric and any(d is not None for d in sensor):

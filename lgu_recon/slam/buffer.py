@@ -1,6 +1,7 @@
 """The keyframe buffer: the SLAM state (poses, inverse depths, images, matcher features).
 
-Poses are world-to-camera ``[t, qxyzw]``; inverse depths live on the 1/8 grid.  Slots
+Poses are world-to-camera ``[t, qxyzw]``; inverse depths live on the matcher's 1/8 grid
+(:mod:`lgu_recon.geometry.grid`), whose intrinsics the buffer keeps.  Slots
 ``0 .. n-1`` are in use.  The capacity is sized from the input by the caller, so it never
 overflows; removing a keyframe shifts the whole tail, timestamps included (DROID-2022 keeps the
 removed frame's timestamp in the slot, which skews the trajectory filler).
@@ -11,7 +12,7 @@ from __future__ import annotations
 import torch
 
 from ..geometry import projective, se3
-from ..matchers.base import GRID_STRIDE, grid_intrinsics
+from ..geometry.grid import Grid
 from ..ops import _ext
 
 Tensor = torch.Tensor
@@ -20,18 +21,16 @@ Tensor = torch.Tensor
 class KeyframeBuffer:
     """Fixed-capacity store of keyframes and their state; see the module docstring."""
 
-    def __init__(self, capacity: int, image_size: tuple[int, int], intrinsics: Tensor, *,
+    def __init__(self, capacity: int, image_size: tuple[int, int], intrinsics: Tensor, grid: Grid, *,
                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
-        H, W = image_size
-        if H % GRID_STRIDE or W % GRID_STRIDE:
-            raise ValueError(f"working size {W}x{H} must be a multiple of {GRID_STRIDE}")
         self.capacity = capacity
-        self.image_size = (H, W)
-        self.grid_size = (H // GRID_STRIDE, W // GRID_STRIDE)
+        self.image_size = tuple(image_size)
+        self.grid = grid
+        self.grid_size = grid.size(self.image_size)
         h, w = self.grid_size
         kw = {"device": device, "dtype": dtype}
         self.device, self.dtype = torch.device(device), dtype
-        self.intrinsics = grid_intrinsics(torch.as_tensor(intrinsics, **kw))
+        self.intrinsics = grid.intrinsics(torch.as_tensor(intrinsics, **kw))
         self.n = 0
         self.tstamps = torch.zeros(capacity, dtype=torch.float64, device=device)
         self.frame_ids = torch.zeros(capacity, dtype=torch.long, device=device)

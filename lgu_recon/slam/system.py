@@ -12,7 +12,8 @@ import torch
 from ..config import Config
 from ..errors import InputError
 from ..geometry import se3
-from ..matchers.base import GRID_STRIDE, Matcher
+from ..geometry.grid import Grid
+from ..matchers.base import Matcher
 from ..ops.ba import BAOptions
 from .backend import global_ba
 from .buffer import KeyframeBuffer
@@ -35,25 +36,22 @@ class SlamResult:
     keyframes: np.ndarray  # (K,) indices of the keyframes in the input sequence
     keyframe_poses_c2w: np.ndarray  # (K, 7)
     keyframe_disps: Tensor  # (K, h, w) inverse depth on the 1/8 grid
-    grid_intrinsics: Tensor  # (4,) intrinsics of the 1/8 grid
+    grid: Grid  # the matcher's grid, on which keyframe_disps live
     metric: bool  # True when sensor depth fixed the scale
     timings: dict[str, float] = field(default_factory=dict)
     backend_edges: int = 0
 
 
-def sensor_disparity(depth: np.ndarray | None, device, dtype) -> Tensor | None:
-    """Inverse depth ``(h, w)`` on the 1/8 grid from metric depth ``(H, W)`` (0 = invalid):
-    the mean inverse depth of the valid pixels of each 8x8 block, 0 where under half are valid."""
+def sensor_disparity(depth: np.ndarray | None, grid: Grid, device, dtype) -> Tensor | None:
+    """Inverse depth ``(h, w)`` on ``grid`` from metric depth ``(H, W)`` (0 = invalid): the mean
+    inverse depth of the valid pixels in the box of each grid pixel, 0 where under half are valid
+    (:meth:`~lgu_recon.geometry.grid.Grid.pool`)."""
     if depth is None:
         return None
-    H, W = depth.shape
-    s = GRID_STRIDE
-    d = torch.as_tensor(depth, dtype=dtype, device=device).reshape(H // s, s, W // s, s)
+    d = torch.as_tensor(depth, dtype=dtype, device=device)
     valid = d > 0
     inv = torch.where(valid, 1.0 / d.clamp(min=1e-6), torch.zeros_like(d))
-    count = valid.sum(dim=(1, 3))
-    mean = inv.sum(dim=(1, 3)) / count.clamp(min=1)
-    return torch.where(count >= s * s // 2, mean, torch.zeros_like(mean))
+    return grid.pool(inv, valid)
 
 
 class Slam:
@@ -75,7 +73,7 @@ class Slam:
         metric = bool(seq.has_depth)
         dtype = torch.float32
         buffer = KeyframeBuffer(n_frames + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
-                                device=self.device, dtype=dtype)
+                                self.matcher.grid, device=self.device, dtype=dtype)
         graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
         frontend = Frontend(graph, tr)
         motion = MotionFilter(self.matcher, tr.filter_thresh)
@@ -88,7 +86,7 @@ class Slam:
             images.append(image)
             feats = self.matcher.features(image)
             if motion(feats):
-                sens = sensor_disparity(frame.depth, self.device, dtype)
+                sens = sensor_disparity(frame.depth, buffer.grid, self.device, dtype)
                 slot = buffer.append(k, float(frame.timestamp), image, feats, sens)
                 frontend.init_new_keyframe(slot)
                 frontend()
@@ -126,7 +124,7 @@ class Slam:
             keyframes=buffer.frame_ids[:n].cpu().numpy(),
             keyframe_poses_c2w=se3.inv(buffer.poses[:n].double()).cpu().numpy(),
             keyframe_disps=buffer.disps[:n].clone(),
-            grid_intrinsics=buffer.intrinsics.clone(),
+            grid=buffer.grid,
             metric=metric,
             timings=timings,
             backend_edges=edges,

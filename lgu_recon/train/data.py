@@ -21,9 +21,9 @@ import torch.nn.functional as F
 from .. import synthetic
 from ..errors import InputError
 from ..geometry import projective, se3
+from ..geometry.grid import NETWORK
 from ..io.frames import (associate_nearest, decode_depth, decode_image, read_timestamped_list)
 from ..io.trajectory import read_tum
-from .unroll import grid_disparity, grid_intrinsics
 
 Tensor = torch.Tensor
 
@@ -217,11 +217,11 @@ def clip_flow(clip: Clip) -> Tensor:
     """Mean ground-truth flow between neighbouring frames ``(T-1,)``, in image pixels."""
     T = len(clip.poses)
     i = torch.arange(T - 1)
-    disps = grid_disparity(clip.disps)
-    K = grid_intrinsics(clip.intrinsics)
+    disps = NETWORK.pick(clip.disps)
+    K = NETWORK.intrinsics(clip.intrinsics)
     fwd = projective.induced_flow(clip.poses, disps, K, i, i + 1)
     bwd = projective.induced_flow(clip.poses, disps, K, i + 1, i)
-    return 8.0 * 0.5 * (fwd + bwd)
+    return NETWORK.stride * 0.5 * (fwd + bwd)
 
 
 def sample_clip(source: ClipSource, n_frames: int, rng: np.random.Generator, *,

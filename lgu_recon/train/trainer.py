@@ -26,13 +26,14 @@ import torch
 
 from ..config import merge, read_yaml
 from ..errors import InputError
+from ..geometry.grid import NETWORK
 from ..model.checkpoints import LGU_ONLY, load_checkpoint, network_from_state_dict
 from ..model.network import DroidNet, build_network
 from ..model.options import NetworkOptions
 from ..ops.ba import BAOptions
 from .data import Clip, ClipStream, StreamOptions, open_source
 from .losses import LossWeights, Truth, training_loss
-from .unroll import GraphOptions, frame_graph, grid_disparity, grid_intrinsics, initial_estimate, unroll
+from .unroll import GraphOptions, frame_graph, initial_estimate, unroll
 
 Trainable = Literal["lgu", "all"]
 LOG_COLUMNS = ["step", "loss", "pose", "flow", "residual", "self", "epe", "1px", "rot_deg",
@@ -144,9 +145,9 @@ def clip_forward(net: DroidNet, clip: Clip, cfg: TrainConfig, rng: np.random.Gen
     truth = Truth(clip.poses, clip.disps, clip.intrinsics)
     if use_flow_graph is None:
         use_flow_graph = bool(rng.random() < cfg.graph.flow_prob)
-    ii, jj = frame_graph(clip.poses, grid_disparity(clip.disps), grid_intrinsics(clip.intrinsics),
+    ii, jj = frame_graph(clip.poses, NETWORK.pick(clip.disps), NETWORK.intrinsics(clip.intrinsics),
                          cfg.graph, use_flow_graph)
-    h, w = clip.images.shape[-2] // 8, clip.images.shape[-1] // 8
+    h, w = NETWORK.size(tuple(clip.images.shape[-2:]))
     poses, disps = initial_estimate(clip.poses, (h, w), cfg.fixed)
     while True:
         result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=cfg.iters,
@@ -168,9 +169,9 @@ def evaluate(net: DroidNet, clips: list[Clip], cfg: TrainConfig) -> dict[str, fl
     for clip in clips:
         clip = clip.to(dev)
         truth = Truth(clip.poses, clip.disps, clip.intrinsics)
-        ii, jj = frame_graph(clip.poses, grid_disparity(clip.disps), grid_intrinsics(clip.intrinsics),
+        ii, jj = frame_graph(clip.poses, NETWORK.pick(clip.disps), NETWORK.intrinsics(clip.intrinsics),
                              cfg.graph, use_flow=False)
-        h, w = clip.images.shape[-2] // 8, clip.images.shape[-1] // 8
+        h, w = NETWORK.size(tuple(clip.images.shape[-2:]))
         poses, disps = initial_estimate(clip.poses, (h, w), cfg.fixed)
         result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=cfg.iters,
                         fixed=cfg.fixed, ba=cfg.ba)

@@ -1,9 +1,10 @@
 """The differentiable update loop of training: network and dense BA unrolled over iterations.
 
-As DROID-SLAM's training forward: the clip's frames are encoded once, every edge of the frame
-graph gets its correlation volume, and each iteration looks the volume up at the current
-reprojection, runs the update operator, and takes two differentiable BA steps towards the
-revised targets.  The first ``fixed`` poses stay at ground truth (the gauge).  Poses, depths and
+Poses and depths live on the network's grid (:data:`lgu_recon.geometry.grid.NETWORK`, upstream's
+``intrinsics / 8``), the grid the runtime network matcher uses.  As DROID-SLAM's training forward:
+the clip's frames are encoded once, every edge of the frame graph gets its correlation volume, and
+each iteration looks the volume up at the current reprojection, runs the update operator, and
+takes two differentiable BA steps towards the revised targets.  The first ``fixed`` poses stay at ground truth (the gauge).  Poses, depths and
 targets are detached at the start of every iteration (gradients flow within an iteration, and
 through the GRU hidden state across iterations), as upstream.
 """
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from ..geometry import projective
+from ..geometry.grid import NETWORK
 from ..model.gaussian import GaussianParams
 from ..model.network import DroidNet
 from ..model.update import upsample_disparity
@@ -22,10 +24,6 @@ from ..ops.ba import BAOptions
 from ..ops.ba_autograd import dense_ba_autograd
 
 Tensor = torch.Tensor
-
-GRID = 8
-"""Feature grid stride: poses and depths are estimated on the 1/8 grid."""
-
 
 @dataclass(frozen=True)
 class GraphOptions:
@@ -65,17 +63,6 @@ class Unroll:
     jj: Tensor  # (E,) target frames
     iterations: list[Iteration]
     gaussian: GaussianParams | None  # LGU: per-edge Gaussian mean and variances, (E, h, w, 2)
-
-
-def grid_intrinsics(intrinsics: Tensor) -> Tensor:
-    """Image intrinsics ``(4,)`` -> those of the 1/8 feature grid."""
-    return intrinsics / GRID
-
-
-def grid_disparity(disps: Tensor) -> Tensor:
-    """Full-resolution inverse depth ``(T, H, W)`` -> its samples at the grid pixel centres
-    ``(T, H/8, W/8)`` (pixel ``8k + 3``, as DROID)."""
-    return disps[:, GRID // 2 - 1::GRID, GRID // 2 - 1::GRID]
 
 
 def frame_graph(poses: Tensor, disps: Tensor, intrinsics: Tensor,
@@ -128,8 +115,8 @@ def unroll(net: DroidNet, images: Tensor, intrinsics: Tensor, poses: Tensor, dis
     """
     dev = images.device
     dtype = poses.dtype
-    h, w = images.shape[-2] // GRID, images.shape[-1] // GRID
-    K = grid_intrinsics(intrinsics).to(dtype)
+    h, w = NETWORK.size(tuple(images.shape[-2:]))
+    K = NETWORK.intrinsics(intrinsics).to(dtype)
     amp = {"device_type": dev.type, "dtype": autocast or torch.float32, "enabled": autocast is not None}
     with torch.autocast(**amp):
         fmaps = net.encode_features(images)
@@ -162,5 +149,6 @@ def unroll(net: DroidNet, images: Tensor, intrinsics: Tensor, poses: Tensor, dis
 def _upsample(disps: Tensor, upmask: Tensor, frames: Tensor) -> Tensor:
     """Grid ``disps (T, h, w)`` -> ``(T, 8h, 8w)``: convex upsampling where a frame has a mask
     (every source frame), nearest otherwise."""
-    up = disps.repeat_interleave(GRID, dim=1).repeat_interleave(GRID, dim=2)
+    s = NETWORK.stride
+    up = disps.repeat_interleave(s, dim=1).repeat_interleave(s, dim=2)
     return up.index_copy(0, frames, upsample_disparity(disps[frames], upmask))

@@ -15,9 +15,9 @@ import numpy as np
 import torch
 
 from lgu_recon.geometry import se3
+from lgu_recon.geometry.grid import BLOCKS, Grid
 from lgu_recon.io.calib import Calibration
 from lgu_recon.io.frames import Frame, Sequence
-from lgu_recon.matchers.base import grid_intrinsics
 from lgu_recon.slam.system import SlamResult, sensor_disparity
 
 
@@ -40,7 +40,7 @@ def undo_sim3(sim3: tuple[float, np.ndarray], points: np.ndarray) -> np.ndarray:
 
 def ground_truth_inputs(syn, keyframes: np.ndarray, metric: bool,
                         sim3: tuple[float, np.ndarray] | None = None,
-                        name: str = "synthetic") -> tuple[SlamResult, Sequence]:
+                        name: str = "synthetic", grid: Grid = BLOCKS) -> tuple[SlamResult, Sequence]:
     """``(SlamResult, Sequence)`` of a synthetic sequence with perfect tracking.
 
     Args:
@@ -49,18 +49,17 @@ def ground_truth_inputs(syn, keyframes: np.ndarray, metric: bool,
         metric: True: RGB-D (frames carry sensor depth, metric scale); False: monocular (no sensor
             depth, poses and depth in the frame of ``sim3``).
         sim3: ``(s, T)`` similarity applied to the world for a monocular run, or None.
+        grid: the grid the depth is reduced to (the classical matcher's by default).
     """
     n, H, W = syn.depths.shape
     keyframes = np.asarray(keyframes, dtype=np.int64)
     poses = syn.poses_c2w if sim3 is None else apply_sim3(sim3, syn.poses_c2w)
     scale = 1.0 if sim3 is None else float(sim3[0])
-    disps = torch.stack([sensor_disparity(syn.depths[k], "cpu", torch.float32)
+    disps = torch.stack([sensor_disparity(syn.depths[k], grid, "cpu", torch.float32)
                          for k in keyframes]) / scale
     intrinsics = np.asarray(syn.intrinsics, dtype=np.float64)
     result = SlamResult(poses_c2w=poses, keyframes=keyframes, keyframe_poses_c2w=poses[keyframes],
-                        keyframe_disps=disps,
-                        grid_intrinsics=grid_intrinsics(torch.as_tensor(intrinsics)),
-                        metric=metric)
+                        keyframe_disps=disps, grid=grid, metric=metric)
     frames = [Frame(i, float(syn.timestamps[i]), syn.images[i], syn.depths[i] if metric else None)
               for i in range(n)]
     seq = Sequence(name=name, source=Path(name), frames=frames, intrinsics=intrinsics,
