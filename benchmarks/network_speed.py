@@ -29,7 +29,7 @@ from timing import best_ms  # noqa: E402  (benchmarks/ is on sys.path when run a
 from lgu_recon.model.deformable import level_offsets
 from lgu_recon.model.network import CorrState, build_network
 from lgu_recon.model.options import NetworkOptions
-from lgu_recon.ops import _ext
+from lgu_recon.ops import correlation_ext
 from lgu_recon.ops import correlation as C
 
 
@@ -80,7 +80,7 @@ def bench(variant: str, H: int, W: int, edges: int, reps: int) -> list[tuple[str
 
             def mask():
                 p = net.GA(pair.permute(0, 2, 3, 1))
-                return _ext.gaussian_mask(volume, p.mean, p.cov, radius=o.gaussian_radius,
+                return correlation_ext.gaussian_mask(volume, p.mean, p.cov, radius=o.gaussian_radius,
                                           strength=o.gaussian_strength, two_pi=o.two_pi)
 
             rows.append(("Gaussian mask", "per new edge", *timed(mask, reps)))

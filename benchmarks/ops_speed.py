@@ -37,16 +37,16 @@ from ba_speed import make_problem  # noqa: E402
 from timing import best_ms  # noqa: E402
 
 from lgu_recon.geometry import projective  # noqa: E402
-from lgu_recon.ops import _ext, ba  # noqa: E402
+from lgu_recon.ops import ba, ba_ext, build, correlation_ext, depth_filter_ext, projective_ext  # noqa: E402
 from lgu_recon.ops import correlation as C  # noqa: E402
-from lgu_recon.recon import filter as F  # noqa: E402
+from lgu_recon.ops import depth_filter as F  # noqa: E402
 
 H, W = 48, 64
 
 
 def compiled_linearize(poses, disps, intrinsics, targets, weights, ii, jj, options, depth, ws):
     """``ba._linearize`` through the extension (what the BA's dispatch calls)."""
-    return ba._Linearization(*_ext.ba_linearize(poses, disps, intrinsics, targets, weights, ii,
+    return ba._Linearization(*ba_ext.ba_linearize(poses, disps, intrinsics, targets, weights, ii,
                                                 jj, options.huber, depth))
 
 
@@ -86,7 +86,7 @@ def rows(reps: int):
     out = []
 
     def pair(name, size, ref_fn, ext_fn):
-        with _ext.reference_only():
+        with build.reference_only():
             t_ref = best_ms(ref_fn, reps)
         t_ext = best_ms(ext_fn, reps)
         out.append((name, size, t_ref, t_ext))
@@ -97,12 +97,12 @@ def rows(reps: int):
     ii, jj = ii[keep], jj[keep]
     pair("induced_flow", f"380 edges, {H}x{W}",
          lambda: projective.induced_flow(poses, disps, intr, ii, jj, beta=0.5),
-         lambda: _ext.induced_flow(poses, disps, intr, ii, jj, beta=0.5))
+         lambda: projective_ext.induced_flow(poses, disps, intr, ii, jj, beta=0.5))
 
     # depth filter
     pair("depth_filter", f"20 keyframes x 6 neighbours, {H}x{W}",
          lambda: F.depth_filter(poses, disps, intr, F.SYMMETRIC_OFFSETS, 0.02),
-         lambda: _ext.depth_filter(poses, disps, intr, F.SYMMETRIC_OFFSETS, 0.02))
+         lambda: depth_filter_ext.depth_filter(poses, disps, intr, F.SYMMETRIC_OFFSETS, 0.02))
 
     # correlation lookup: 8 edges, 4 levels, radius 3
     N = 8
@@ -113,12 +113,12 @@ def rows(reps: int):
     coords = coords + 2 * torch.randn(coords.shape, generator=g)
     pair("corr_lookup (forward)", f"{N} edges, 4 levels, r=3, {H}x{W}",
          lambda: C.lookup(pyr, coords, 3),
-         lambda: _ext.lookup(pyr, coords, 3))
+         lambda: correlation_ext.lookup(pyr, coords, 3))
     offs = [torch.randn(N, H, W, 7, 7, 2, generator=g) for _ in range(4)]
 
     pair("corr_lookup (deformable, fwd+bwd)", f"{N} edges, 4 levels, r=3, {H}x{W}",
          volume_fwd_bwd(C.lookup, pyr, coords, offs),
-         volume_fwd_bwd(_ext.lookup, pyr, coords, offs))
+         volume_fwd_bwd(correlation_ext.lookup, pyr, coords, offs))
 
     # LGU's Gaussian mask on the level-0 volume, forward and backward (to volume and parameters)
     mean = coords + torch.randn(coords.shape, generator=g)
@@ -126,18 +126,18 @@ def rows(reps: int):
 
     pair("gaussian_mask (fwd+bwd)", f"{N} edges, r=4, {H}x{W}",
          mask_fwd_bwd(C.gaussian_mask, pyr[0], mean, cov),
-         mask_fwd_bwd(_ext.gaussian_mask, pyr[0], mean, cov))
+         mask_fwd_bwd(correlation_ext.gaussian_mask, pyr[0], mean, cov))
     del pyr
 
     # on-the-fly correlation from features (global BA's path)
     fpyr = C.feature_pyramid(f2)
     pair("corr_features (on-the-fly, forward)", f"{N} edges, 4 levels, r=3, {H}x{W}",
          lambda: C.lookup_on_the_fly(f1, fpyr, coords, 3),
-         lambda: _ext.lookup_on_the_fly(f1, fpyr, coords, 3))
+         lambda: correlation_ext.lookup_on_the_fly(f1, fpyr, coords, 3))
 
     pair("corr_features (deformable, fwd+bwd)", f"{N} edges, 4 levels, r=3, {H}x{W}",
          features_fwd_bwd(C.lookup_on_the_fly, f1, fpyr, coords, offs),
-         features_fwd_bwd(_ext.lookup_on_the_fly, f1, fpyr, coords, offs))
+         features_fwd_bwd(correlation_ext.lookup_on_the_fly, f1, fpyr, coords, offs))
 
     # BA: the linearisation alone, in the planar layout dense_ba hands it
     E = len(pb["ii"])
@@ -166,13 +166,13 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
     t = time.perf_counter()
     try:
-        _ext.module("cpu")
-    except _ext.ExtensionUnavailable as e:
+        build.module("cpu")
+    except build.ExtensionUnavailable as e:
         print(f"the C++ ops are not available: {e}", file=sys.stderr)
         return 1
-    build = time.perf_counter() - t
+    ready = time.perf_counter() - t
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; extension ready in "
-          f"{build:.1f} s\n")
+          f"{ready:.1f} s\n")
     print("| op | size | torch reference (ms) | C++ (ms) | speed-up |")
     print("|---|---|---:|---:|---:|")
     for name, size, t_ref, t_ext in rows(args.reps):

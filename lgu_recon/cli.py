@@ -251,7 +251,7 @@ def doctor_cmd(no_build):
 
     import torch
 
-    from .ops import _ext
+    from .ops import build
 
     click.echo(f"lgu-recon {__version__}, Python {platform.python_version()}")
     click.echo(f"torch {torch.__version__} (CUDA {torch.version.cuda or 'none'})")
@@ -264,8 +264,8 @@ def doctor_cmd(no_build):
     devices = ["cpu"] + [f"cuda:{i} ({torch.cuda.get_device_name(i)})"
                          for i in range(torch.cuda.device_count())]
     click.echo("devices: " + ", ".join(devices))
-    click.echo(f"compiled ops cache: {_ext.cache_dir()}")
-    for op, impl in _ext.implementations(build=not no_build).items():
+    click.echo(f"compiled ops cache: {build.cache_dir()}")
+    for op, impl in build.implementations(build=not no_build).items():
         click.echo(f"  {op:<13} {impl}")
 
 

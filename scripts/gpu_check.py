@@ -53,9 +53,9 @@ def parity(dev) -> list[tuple[str, float, bool]]:
     import test_ops_parity as T
 
     from lgu_recon.geometry import projective, se3
-    from lgu_recon.ops import _ext
+    from lgu_recon.ops import ba_ext, correlation_ext, depth_filter_ext, projective_ext
     from lgu_recon.ops import correlation as C
-    from lgu_recon.recon import filter as F
+    from lgu_recon.ops import depth_filter as F
 
     out = []
 
@@ -71,7 +71,7 @@ def parity(dev) -> list[tuple[str, float, bool]]:
         poses, disps, intr, ii, jj = (t.to(dev) for t in (poses, disps, intr, ii, jj))
         ref = projective.induced_flow(poses, disps, intr, ii, jj, beta=0.7)
         with T.poisoned():
-            got = _ext.induced_flow(poses, disps, intr, ii, jj, beta=0.7)
+            got = projective_ext.induced_flow(poses, disps, intr, ii, jj, beta=0.7)
         ok = ref < 1000
         record(f"induced_flow {dt}", [T.rel_err(got[ok], ref[ok]),
                                       0.0 if bool((got[~ok] == 1000).all()) else 1.0], tol)
@@ -86,7 +86,7 @@ def parity(dev) -> list[tuple[str, float, bool]]:
             w2c, d, it = (t.to(dev, dt) for t in (se3.inv(c2w), d, it))
             ref = F.depth_filter(w2c, d, it, offsets, thresh=0.02)
             with T.poisoned():
-                got = _ext.depth_filter(w2c, d, it, offsets, thresh=0.02)
+                got = depth_filter_ext.depth_filter(w2c, d, it, offsets, thresh=0.02)
             differ = int((got != ref).sum())
             out.append((f"depth_filter {offsets} {dt} (pixels differing)", float(differ),
                         differ <= max(1, ref.numel() // 10_000)))
@@ -111,7 +111,7 @@ def parity(dev) -> list[tuple[str, float, bool]]:
 
                     a = run(lambda v, c, o: C.sample_volume(v, C.sample_points(c, 2, level, o), border))
                     with T.poisoned():
-                        b = run(lambda v, c, o: _ext.sample_window(v, c, 2, level, o, border))
+                        b = run(lambda v, c, o: correlation_ext.sample_window(v, c, 2, level, o, border))
                     errs += [T.rel_err(x, y) for x, y in zip(b, a)]
         record(f"corr_lookup fwd+bwd {dt}", errs, tol)
 
@@ -134,7 +134,7 @@ def parity(dev) -> list[tuple[str, float, bool]]:
 
                     x = run(lambda a, b, c, o: C.sample_features(a, b, C.sample_points(c, 2, level, o), border))
                     with T.poisoned():
-                        y = run(lambda a, b, c, o: _ext.sample_features_window(a, b, c, 2, level, o, border))
+                        y = run(lambda a, b, c, o: correlation_ext.sample_features_window(a, b, c, 2, level, o, border))
                     errs += [T.rel_err(u, v) for u, v in zip(y, x)]
         record(f"corr_features fwd+bwd {dt}", errs, tol)
 
@@ -151,7 +151,7 @@ def parity(dev) -> list[tuple[str, float, bool]]:
 
             x = run(C.gaussian_mask)
             with T.poisoned():
-                y = run(_ext.gaussian_mask)
+                y = run(correlation_ext.gaussian_mask)
             errs += [T.rel_err(u, v) for u, v in zip(y, x)]
         record(f"gaussian_mask fwd+bwd {dt}", errs, tol)
 
@@ -161,7 +161,7 @@ def parity(dev) -> list[tuple[str, float, bool]]:
                 args = [t.to(dev) for t in T.ba_inputs(dt, seed=6, per_edge_intr=huber == 1.0)]
                 ref = T.reference_linearize(args, huber, depth)
                 with T.poisoned():
-                    got = _ext.ba_linearize(*args, huber=huber, depth=depth)
+                    got = ba_ext.ba_linearize(*args, huber=huber, depth=depth)
                 pairs = [(got[1], ref.Hjj), (got[2], ref.gj)]
                 if depth:
                     pairs += [(got[3], ref.Eij), (got[4], ref.Cz), (got[5], ref.bz)]
@@ -175,9 +175,9 @@ def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
     from ops_speed import features_fwd_bwd, mask_fwd_bwd, volume_fwd_bwd
 
     from lgu_recon.geometry import projective
-    from lgu_recon.ops import _ext, ba
+    from lgu_recon.ops import ba, build, correlation_ext, depth_filter_ext, projective_ext
     from lgu_recon.ops import correlation as C
-    from lgu_recon.recon import filter as F
+    from lgu_recon.ops import depth_filter as F
 
     Hh, Ww = 48, 64
     pb = make_problem(P=20, n_edges=90, near=3, n_long=6, h=Hh, w=Ww)
@@ -186,7 +186,7 @@ def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
     rows = []
 
     def pair(name, ref_fn, ext_fn):
-        with _ext.reference_only():
+        with build.reference_only():
             t_ref = best_ms(ref_fn, reps, sync=torch.cuda.synchronize)
         rows.append((name, t_ref, best_ms(ext_fn, reps, sync=torch.cuda.synchronize)))
 
@@ -195,10 +195,10 @@ def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
     ii, jj = ii[keep], jj[keep]
     pair("induced_flow (380 edges, 48x64)",
          lambda: projective.induced_flow(poses, disps, intr, ii, jj),
-         lambda: _ext.induced_flow(poses, disps, intr, ii, jj))
+         lambda: projective_ext.induced_flow(poses, disps, intr, ii, jj))
     pair("depth_filter (20 kf, 48x64)",
          lambda: F.depth_filter(poses, disps, intr),
-         lambda: _ext.depth_filter(poses, disps, intr))
+         lambda: depth_filter_ext.depth_filter(poses, disps, intr))
     N = 16
     f1 = torch.randn(N, 128, Hh, Ww, device=dev)
     f2 = torch.randn(N, 128, Hh, Ww, device=dev)
@@ -206,25 +206,25 @@ def op_timings(dev, reps: int) -> list[tuple[str, float, float]]:
     coords = projective.coords_grid(Hh, Ww, device=dev)[None].repeat(N, 1, 1, 1) + 2 * torch.randn(
         N, Hh, Ww, 2, device=dev)
     pair(f"corr_lookup fwd ({N} edges, 4 levels, r=3)",
-         lambda: C.lookup(pyr, coords, 3), lambda: _ext.lookup(pyr, coords, 3))
+         lambda: C.lookup(pyr, coords, 3), lambda: correlation_ext.lookup(pyr, coords, 3))
     offs = [torch.randn(N, Hh, Ww, 7, 7, 2, device=dev) for _ in range(4)]
 
     pair(f"corr_lookup deformable fwd+bwd ({N} edges)", volume_fwd_bwd(C.lookup, pyr, coords, offs),
-         volume_fwd_bwd(_ext.lookup, pyr, coords, offs))
+         volume_fwd_bwd(correlation_ext.lookup, pyr, coords, offs))
     mean = coords + torch.randn(coords.shape, device=dev)
     cov = 0.05 + 5 * torch.rand(coords.shape, device=dev)
 
     pair(f"gaussian_mask fwd+bwd ({N} edges, r=4)",
-         mask_fwd_bwd(C.gaussian_mask, pyr[0], mean, cov), mask_fwd_bwd(_ext.gaussian_mask, pyr[0], mean, cov))
+         mask_fwd_bwd(C.gaussian_mask, pyr[0], mean, cov), mask_fwd_bwd(correlation_ext.gaussian_mask, pyr[0], mean, cov))
     del pyr
     fpyr = C.feature_pyramid(f2)
     pair(f"corr_features fwd ({N} edges, 4 levels, r=3)",
          lambda: C.lookup_on_the_fly(f1, fpyr, coords, 3),
-         lambda: _ext.lookup_on_the_fly(f1, fpyr, coords, 3))
+         lambda: correlation_ext.lookup_on_the_fly(f1, fpyr, coords, 3))
 
     pair(f"corr_features deformable fwd+bwd ({N} edges)",
          features_fwd_bwd(C.lookup_on_the_fly, f1, fpyr, coords, offs),
-         features_fwd_bwd(_ext.lookup_on_the_fly, f1, fpyr, coords, offs))
+         features_fwd_bwd(correlation_ext.lookup_on_the_fly, f1, fpyr, coords, offs))
     pair("dense_ba(iters=2) (20 kf, 90 edges, 48x64)", lambda: ba.dense_ba(**pb),
          lambda: ba.dense_ba(**pb))
     return rows
@@ -288,15 +288,15 @@ def main(argv=None) -> int:
     if "TORCH_CUDA_ARCH_LIST" not in os.environ:
         major, minor = torch.cuda.get_device_capability(dev)
         os.environ["TORCH_CUDA_ARCH_LIST"] = f"{major}.{minor}"
-    from lgu_recon.ops import _ext
+    from lgu_recon.ops import build
 
     print(f"gpu_check: {torch.cuda.get_device_name(dev)}, torch {torch.__version__}, "
           f"CUDA {torch.version.cuda}")
     t = time.perf_counter()
     try:
-        _ext.module("cuda")
-        _ext.module("cpu")
-    except _ext.ExtensionUnavailable as e:
+        build.module("cuda")
+        build.module("cpu")
+    except build.ExtensionUnavailable as e:
         fail(f"the CUDA ops did not build: {e}", 1)
     print(f"extensions ready in {time.perf_counter() - t:.1f} s\n")
 

@@ -20,9 +20,9 @@ import pytest
 import torch
 
 from lgu_recon.geometry import projective, se3
-from lgu_recon.ops import _ext, ba
+from lgu_recon.ops import ba, ba_ext, build, correlation_ext, depth_filter_ext, projective_ext
 from lgu_recon.ops import correlation as C
-from lgu_recon.recon import filter as F
+from lgu_recon.ops import depth_filter as F
 
 TOL = {torch.float32: 1e-5, torch.float64: 1e-10}
 
@@ -31,10 +31,10 @@ TOL = {torch.float32: 1e-5, torch.float64: 1e-10}
 def ext():
     t0 = time.perf_counter()
     try:
-        mod = _ext.module("cpu")
-    except _ext.ExtensionUnavailable as e:
+        mod = build.module("cpu")
+    except build.ExtensionUnavailable as e:
         pytest.skip(f"C++ extension not available here: {e}")
-    print(f"\nC++ ops ready in {time.perf_counter() - t0:.1f} s (cache {_ext.cache_dir()})")
+    print(f"\nC++ ops ready in {time.perf_counter() - t0:.1f} s (cache {build.cache_dir()})")
     return mod
 
 
@@ -71,16 +71,16 @@ def test_poisoning_fills_new_outputs_with_nan():
 
 def test_reference_only_and_disable_switch(ext, monkeypatch):
     x = torch.zeros(1, 4, 4)
-    assert _ext.use("induced_flow", x)
-    with _ext.reference_only():
-        assert not _ext.use("induced_flow", x)
+    assert build.use("induced_flow", x)
+    with build.reference_only():
+        assert not build.use("induced_flow", x)
     monkeypatch.setenv("LGU_RECON_EXT", "0")
-    assert not _ext.use("induced_flow", x)
-    assert all(v.startswith("cpu: reference") for v in _ext.implementations().values())
+    assert not build.use("induced_flow", x)
+    assert all(v.startswith("cpu: reference") for v in build.implementations().values())
     monkeypatch.delenv("LGU_RECON_EXT")
-    assert not _ext.use("induced_flow", x.half())  # no half kernels: reference
-    imp = _ext.implementations(build=False)
-    assert set(imp) == set(_ext.OPS) and all("cpu: C++ extension" in v for v in imp.values())
+    assert not build.use("induced_flow", x.half())  # no half kernels: reference
+    imp = build.implementations(build=False)
+    assert set(imp) == set(build.OPS) and all("cpu: C++ extension" in v for v in imp.values())
 
 
 # -- geometry --------------------------------------------------------------------------------
@@ -109,7 +109,7 @@ def test_induced_flow(ext, dtype):
     ii[0], jj[0] = 0, 6
     ref = projective.induced_flow(poses, disps, intr, ii, jj, beta=0.7)
     with poisoned():
-        out = _ext.induced_flow(poses, disps, intr, ii, jj, beta=0.7)
+        out = projective_ext.induced_flow(poses, disps, intr, ii, jj, beta=0.7)
     ok = ref < 1000
     assert not ok[0] and ok.sum() >= 15
     assert (out[~ok] == 1000).all()
@@ -133,7 +133,7 @@ def test_depth_filter(ext, dtype, offsets):
     w2c, disps, intr = w2c.to(dtype), disps.to(dtype), intr.to(dtype)
     ref = F.depth_filter(w2c, disps, intr, offsets, thresh=0.02)
     with poisoned():
-        out = _ext.depth_filter(w2c, disps, intr, offsets, thresh=0.02)
+        out = depth_filter_ext.depth_filter(w2c, disps, intr, offsets, thresh=0.02)
     assert out.dtype == ref.dtype == torch.int32 and out.shape == ref.shape
     hist = torch.bincount(ref.flatten(), minlength=7)
     assert (hist[1:6] > 0).all(), hist  # a non-trivial mix of counts
@@ -180,7 +180,7 @@ def test_corr_lookup_forward_backward(ext, dtype, border, with_offsets, level):
 
     ref = run(lambda v, c, o: C.sample_volume(v, C.sample_points(c, radius, level, o), border))
     with poisoned():
-        got = run(lambda v, c, o: _ext.sample_window(v, c, radius, level, o, border))
+        got = run(lambda v, c, o: correlation_ext.sample_window(v, c, radius, level, o, border))
     names = ["forward", "grad volume", "grad coords", "grad offsets"]
     for name, a, b in zip(names, got, ref):
         assert rel_err(a, b) < TOL[dtype], name
@@ -195,7 +195,7 @@ def test_corr_lookup_pyramid_matches_reference_lookup(ext):
     offs = [None, torch.randn(3, 6, 8, 7, 7, 2), None]
     ref = C.lookup(pyr, coords, 3, offs)
     with poisoned():
-        out = _ext.lookup(pyr, coords, 3, offs)
+        out = correlation_ext.lookup(pyr, coords, 3, offs)
     assert out.shape == ref.shape == (3, 3 * 49, 6, 8)
     assert rel_err(out, ref) < 1e-5
 
@@ -203,7 +203,7 @@ def test_corr_lookup_pyramid_matches_reference_lookup(ext):
 def test_corr_lookup_only_needed_grads(ext):
     vol, coords, off = corr_inputs(torch.float32, seed=5, with_offsets=True)
     v = vol.clone().requires_grad_()
-    out = _ext.sample_window(v, coords, 2, 0, off)  # only the volume needs a gradient
+    out = correlation_ext.sample_window(v, coords, 2, 0, off)  # only the volume needs a gradient
     out.sum().backward()
     ref_v = vol.clone().requires_grad_()
     C.sample_volume(ref_v, C.sample_points(coords, 2, 0, off)).sum().backward()
@@ -244,7 +244,7 @@ def test_corr_features_forward_backward(ext, dtype, border, with_offsets, level)
 
     ref = run(lambda a, b, c, o: C.sample_features(a, b, C.sample_points(c, radius, level, o), border))
     with poisoned():
-        got = run(lambda a, b, c, o: _ext.sample_features_window(a, b, c, radius, level, o, border))
+        got = run(lambda a, b, c, o: correlation_ext.sample_features_window(a, b, c, radius, level, o, border))
     names = ["forward", "grad f1", "grad f2", "grad coords", "grad offsets"]
     for name, a, b in zip(names, got, ref):
         assert rel_err(a, b) < TOL[dtype], name
@@ -259,20 +259,20 @@ def test_lookup_on_the_fly_matches_reference(ext):
     offs = [torch.randn(3, 6, 8, 7, 7, 2), torch.randn(3, 6, 8, 7, 7, 2), None]
     ref = C.lookup_on_the_fly(f1, pyr, coords, 3, offs)
     with poisoned():
-        out = _ext.lookup_on_the_fly(f1, pyr, coords, 3, offs)
+        out = correlation_ext.lookup_on_the_fly(f1, pyr, coords, 3, offs)
     assert out.shape == ref.shape == (3, 3 * 49, 6, 8)
     assert rel_err(out, ref) < 1e-5
     # and both equal the all-pairs lookup
     vol = C.lookup(C.volume_pyramid(C.all_pairs_volume(f1, f2), levels=3), coords, 3, offs)
     assert rel_err(out, vol) < 1e-5
-    var = _ext.window_variance_on_the_fly(f1, pyr[1], coords, 2, 1)
+    var = correlation_ext.window_variance_on_the_fly(f1, pyr[1], coords, 2, 1)
     assert rel_err(var, C.window_variance_on_the_fly(f1, pyr[1], coords, 2, 1)) < 1e-5
 
 
 def test_corr_features_only_needed_grads(ext):
     f1, f2, coords, off = feature_inputs(torch.float32, 14, True, 0)
     b = f2.clone().requires_grad_()
-    _ext.sample_features_window(f1, b, coords, 2, 0, off).sum().backward()  # only f2 needs one
+    correlation_ext.sample_features_window(f1, b, coords, 2, 0, off).sum().backward()  # only f2 needs one
     ref_b = f2.clone().requires_grad_()
     C.sample_features(f1, ref_b, C.sample_points(coords, 2, 0, off)).sum().backward()
     assert rel_err(b.grad, ref_b.grad) < 1e-5
@@ -308,7 +308,7 @@ def test_gaussian_mask_forward_backward(ext, dtype, radius):
 
     ref = run(lambda v, m, c: C.gaussian_mask(v, m, c, **kw))
     with poisoned():
-        got = run(lambda v, m, c: _ext.gaussian_mask(v, m, c, **kw))
+        got = run(lambda v, m, c: correlation_ext.gaussian_mask(v, m, c, **kw))
     for name, a, b in zip(["forward", "grad volume", "grad mean", "grad cov"], got, ref):
         assert rel_err(a, b) < TOL[dtype], name
     assert (ref[0] != vol).any() and ref[2].abs().sum() > 0
@@ -322,7 +322,7 @@ def test_gaussian_mask_non_finite_parameters(ext):
     cov[1, 2, 3, 0] = 0.0
     ref = C.gaussian_mask(vol, mean, cov)
     with poisoned():
-        out = _ext.gaussian_mask(vol, mean, cov)
+        out = correlation_ext.gaussian_mask(vol, mean, cov)
     assert torch.isnan(ref[1, 0, 0]).all() and torch.isnan(ref[1, 2, 3]).all()
     assert torch.equal(torch.isnan(out), torch.isnan(ref))
     ok = ~torch.isnan(ref)
@@ -333,7 +333,7 @@ def test_gaussian_mask_gradcheck(ext):
     vol, mean, cov = mask_inputs(torch.float64, 18, N=1, h=2, w=3, H=6, W=7)
     mean = mean.clamp(0.3, 5.7)  # away from the integer steps of the window
     args = [t.clone().requires_grad_() for t in (vol, mean, cov)]
-    assert torch.autograd.gradcheck(lambda v, m, c: _ext.gaussian_mask(v, m, c, radius=2), args)
+    assert torch.autograd.gradcheck(lambda v, m, c: correlation_ext.gaussian_mask(v, m, c, radius=2), args)
 
 
 def test_dispatch_per_op_when_a_build_lacks_a_kernel(ext, monkeypatch):
@@ -341,10 +341,10 @@ def test_dispatch_per_op_when_a_build_lacks_a_kernel(ext, monkeypatch):
     reference, and doctor's table says so for that op only."""
     import types
 
-    monkeypatch.setitem(_ext._modules, "cpu", types.SimpleNamespace(ba_linearize=None))
+    monkeypatch.setitem(build._modules, "cpu", types.SimpleNamespace(ba_linearize=None))
     x = torch.zeros(1, 4, 4)
-    assert _ext.use("ba_linearize", x) and not _ext.use("ba_schur", x)
-    impl = _ext.implementations(build=False)
+    assert build.use("ba_linearize", x) and not build.use("ba_schur", x)
+    impl = build.implementations(build=False)
     assert impl["ba_schur"].startswith("cpu: reference (no kernel in this build)")
     assert impl["ba_linearize"].startswith("cpu: C++ extension")
 
@@ -377,7 +377,7 @@ def ba_inputs(dtype, seed, per_edge_intr=False, P=6, h=12, w=20):
 
 def reference_linearize(args, huber, depth):
     poses, disps, intr, targets, weights, ii, jj = args
-    with _ext.reference_only():
+    with build.reference_only():
         return ba._linearize(poses, disps, intr, targets.clone(), weights.clone(), ii, jj,
                              ba.BAOptions(huber=huber), depth, ba._Workspace(disps.dtype, disps.device))
 
@@ -389,7 +389,7 @@ def test_ba_linearize(ext, dtype, huber, depth):
     args = ba_inputs(dtype, seed=6, per_edge_intr=huber == 1.0)
     ref = reference_linearize(args, huber, depth)
     with poisoned():
-        Ad, Hjj, gj, Eij, Cz, bz = _ext.ba_linearize(*args, huber=huber, depth=depth)
+        Ad, Hjj, gj, Eij, Cz, bz = ba_ext.ba_linearize(*args, huber=huber, depth=depth)
     assert rel_err(Ad, ref.Ad) < 1e-12
     for name, a, b in (("Hjj", Hjj, ref.Hjj), ("gj", gj, ref.gj)):
         assert a.dtype == torch.float64
@@ -407,7 +407,7 @@ def test_ba_linearize_negative_weights(ext):
     args[4] = args[4] - 0.2
     ref = reference_linearize(args, None, True)
     with poisoned():
-        _, Hjj, gj, Eij, Cz, bz = _ext.ba_linearize(*args, huber=None, depth=True)
+        _, Hjj, gj, Eij, Cz, bz = ba_ext.ba_linearize(*args, huber=None, depth=True)
     for a, b in ((Hjj, ref.Hjj), (gj, ref.gj), (Eij, ref.Eij), (Cz, ref.Cz), (bz, ref.bz)):
         assert rel_err(a, b) < 1e-5
 
@@ -437,11 +437,11 @@ def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
     f32 = lambda t: t.to(torch.float32)  # noqa: E731
     pb = dict(poses=f32(noisy), disps=f32(disps * 1.05), intrinsics=f32(intr), targets=f32(targets),
               weights=f32(weights), eta=1e-3, ii=ii, jj=jj, t0=1, t1=P)
-    with _ext.reference_only():
+    with build.reference_only():
         p_ref, d_ref = ba.dense_ba(**pb)
 
     def compiled(poses, disps, intrinsics, targets, weights, ii, jj, options, depth, ws):
-        return ba._Linearization(*_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
+        return ba._Linearization(*ba_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
                                                     ii, jj, options.huber, depth))
 
     monkeypatch.setattr(ba, "_linearize", compiled)
@@ -481,10 +481,10 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
     solve = ba._solve
     monkeypatch.setattr(ba, "_solve", lambda S, rhs, lm, ep: solves.append(
         (S.clone(), rhs.clone())) or solve(S, rhs, lm, ep))
-    with _ext.reference_only():
+    with build.reference_only():
         p_ref, d_ref = ba.dense_ba(**pb)
     with poisoned():
-        assert _ext.use("ba_schur", torch.zeros(1, dtype=torch.float64))
+        assert build.use("ba_schur", torch.zeros(1, dtype=torch.float64))
         p, d = ba.dense_ba(**pb)
     # two iterations each, the second reusing the compiled buffers; in float32 its inputs already
     # differ by rounding, which the small gradient of the second step amplifies past 1e-5
@@ -505,7 +505,7 @@ def test_ba_schur_depth_only(ext, dtype):
     pb = dict(poses=poses.to(dtype), disps=(disps * 1.05).to(dtype), intrinsics=intr.to(dtype),
               targets=targets.to(dtype), weights=weights.to(dtype), eta=1e-3, ii=ii, jj=jj,
               t0=3, t1=3)
-    with _ext.reference_only():
+    with build.reference_only():
         p_ref, d_ref = ba.dense_ba(**pb)
     with poisoned():
         p, d = ba.dense_ba(**pb)

@@ -3,7 +3,7 @@
 import torch
 
 from lgu_recon.geometry import se3
-from lgu_recon.recon.filter import (
+from lgu_recon.ops.depth_filter import (
     DROID_OFFSETS,
     SYMMETRIC_OFFSETS,
     consistency_mask,

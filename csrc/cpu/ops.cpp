@@ -1,7 +1,7 @@
 // C++ (CPU) twins of the torch reference ops, parallel with at::parallel_for.
 //
-// Built lazily by lgu_recon/ops/_ext.py with torch.utils.cpp_extension.load; the Python side
-// (lgu_recon/ops/_ext.py) keeps the reference signatures and passes the small per-edge inputs
+// Built lazily by lgu_recon/ops/build.py with torch.utils.cpp_extension.load; the Python side
+// (lgu_recon/ops/*_ext.py) keeps the reference signatures and passes the small per-edge inputs
 // (G_ij, adjoints) computed with the reference se3 functions, so that only the per-pixel loops
 // live here.  This file holds the geometry ops and the module; correlation.cpp the correlation
 // ops, ba.cpp the dense bundle adjustment.  The maths is in csrc/include/lgu/kernels.h, shared
@@ -67,7 +67,7 @@ at::Tensor induced_flow(const at::Tensor& G, const at::Tensor& disps, const at::
 
 // Depth filter counts: G (E, 12) as above, disps (K, H, W), intrinsics (4,), edges sorted by
 // source frame with row pointers start (K + 1,) into jj (E,) -> counts (K, H, W) int32.
-// Twin of recon.filter.depth_filter (the edges and G come from the reference functions).
+// Twin of ops.depth_filter.depth_filter (the edges and G come from the reference functions).
 at::Tensor depth_filter(const at::Tensor& G, const at::Tensor& disps, const at::Tensor& intr,
                         const at::Tensor& start, const at::Tensor& jj, double thresh) {
   check_cpu(G, "G");
@@ -117,7 +117,7 @@ at::Tensor depth_filter(const at::Tensor& G, const at::Tensor& disps, const at::
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "lgu_recon C++ (CPU) ops: twins of the torch reference ops";
   m.def("induced_flow", &induced_flow, "frame distance per edge (projective.induced_flow)");
-  m.def("depth_filter", &depth_filter, "depth-filter counts (recon.filter.depth_filter)");
+  m.def("depth_filter", &depth_filter, "depth-filter counts (ops.depth_filter.depth_filter)");
   m.def("corr_lookup_forward", &lgu_cpu::corr_lookup_forward, "volume window lookup");
   m.def("corr_lookup_backward", &lgu_cpu::corr_lookup_backward, "volume window lookup, backward");
   m.def("corr_features_forward", &lgu_cpu::corr_features_forward,

@@ -16,7 +16,7 @@ template <typename T>
 int induced_flow(const T* G, const T* disps, const T* intr, const int64_t* ii, int64_t E,
                  int64_t h, int64_t w, double beta, T* out, void* stream);
 
-// recon.filter.depth_filter: counts (K, H, W) must be zeroed; edges (ii, jj) with G (E, 12)
+// ops.depth_filter.depth_filter: counts (K, H, W) must be zeroed; edges (ii, jj) with G (E, 12)
 template <typename T>
 int depth_filter(const T* G, const T* disps, const T* intr, const int64_t* ii,
                  const int64_t* jj, int64_t E, int64_t K, int64_t H, int64_t W, double thresh,

@@ -1,6 +1,6 @@
 // Torch glue of the CUDA ops: checks the tensors, passes raw pointers and the current stream
 // to the launchers of kernels.cu.  Same functions and arguments as the CPU module
-// (csrc/cpu/), so lgu_recon/ops/_ext.py calls either the same way.
+// (csrc/cpu/), so lgu_recon/ops/*_ext.py call either the same way.
 #include <torch/extension.h>
 
 #include <c10/cuda/CUDAGuard.h>
@@ -313,7 +313,7 @@ std::vector<at::Tensor> ba_linearize(const at::Tensor& G, const at::Tensor& disp
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "lgu_recon CUDA ops: twins of the torch reference ops";
   m.def("induced_flow", &induced_flow, "frame distance per edge (projective.induced_flow)");
-  m.def("depth_filter", &depth_filter, "depth-filter counts (recon.filter.depth_filter)");
+  m.def("depth_filter", &depth_filter, "depth-filter counts (ops.depth_filter.depth_filter)");
   m.def("corr_lookup_forward", &corr_lookup_forward, "volume window lookup");
   m.def("corr_lookup_backward", &corr_lookup_backward, "volume window lookup, backward");
   m.def("corr_features_forward", &corr_features_forward, "on-the-fly correlation window");

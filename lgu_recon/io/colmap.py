@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 import torch
 
+from lgu_recon.config.options import COLMAP_FORMATS
 from lgu_recon.geometry import se3
 from lgu_recon.io.ply import write_bytes_atomic
 
@@ -41,7 +42,6 @@ Tensor = torch.Tensor
 COLMAP_PIXEL_OFFSET = 0.5
 """COLMAP image coordinate = lgu-recon pixel coordinate + 0.5."""
 
-FORMATS = ("binary", "text")
 JPEG_QUALITY = 95
 
 
@@ -227,7 +227,7 @@ def model_stats(rec) -> dict:
 def write_model(rec, model_dir: Path, fmt: str = "binary") -> None:
     """Write ``rec`` into ``model_dir`` (``sparse/0``) as ``binary`` or ``text``, atomically: into
     a sibling temporary folder first, which then replaces ``model_dir``."""
-    if fmt not in FORMATS:
+    if fmt not in COLMAP_FORMATS:
         raise ValueError(f"unknown COLMAP format {fmt!r}; use 'binary' or 'text'")
     model_dir = Path(model_dir)
     model_dir.parent.mkdir(parents=True, exist_ok=True)

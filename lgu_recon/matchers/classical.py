@@ -13,13 +13,13 @@ estimate has moved by more than ``remeasure`` grid pixels since.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
 import numpy as np
 import torch
 
+from ..config.options import ClassicalOptions
 from ..geometry.grid import BLOCKS
 from .base import Correspondences, Matcher
 
@@ -30,24 +30,6 @@ PRESETS = {
     "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
-
-
-@dataclass(frozen=True)
-class ClassicalOptions:
-    """Settings of :class:`ClassicalMatcher` (``matcher.classical`` in config.yaml)."""
-
-    preset: str = "medium"  # DIS preset: ultrafast | fast | medium
-    fb_sigma: float = 1.0  # forward-backward error (px) at which confidence falls to 1/e
-    photo_sigma: float = 0.1  # intensity difference (fraction of 255) at which it falls to 1/e
-    texture_sigma: float = 4.0  # gradient magnitude (grey levels/px) below which it fades
-    damping: float = 1e-3  # depth damping (eta) passed to the BA
-    remeasure: float = 1.0  # re-measure an edge once its reprojection moved this far (grid px)
-    scale: float = 1.0  # resolution of the flow relative to the working size: 1, 0.5 or 0.25
-
-    def __post_init__(self):
-        if self.scale not in (1.0, 0.5, 0.25):
-            raise ValueError(f"classical scale must be 1, 0.5 or 0.25 (a whole number of flow pixels "
-                             f"per grid cell); got {self.scale}")
 
 
 def _flow(dis, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -17,10 +17,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import torch
 
+from ..config.options import NetworkMatcherOptions
 from ..errors import InputError
 from ..geometry.grid import NETWORK
 from ..geometry.projective import coords_grid
@@ -32,43 +32,6 @@ from ..ops.correlation import LEVELS, RADIUS
 from .base import Correspondences, Matcher
 
 Tensor = torch.Tensor
-CorrImpl = Literal["volume", "on_the_fly", "auto"]
-VolumeDtype = Literal["auto", "float32", "float16"]
-
-
-@dataclass(frozen=True)
-class NetworkMatcherOptions:
-    """Settings of :class:`NetworkMatcher`."""
-
-    corr_impl: CorrImpl = "auto"
-    """``volume``: all-pairs pyramid per edge (DROID/LGU frontend; 47.8 MiB per edge at 384x512 in
-    fp32).  ``on_the_fly``: feature pyramid, memory linear in pixels (their backend; LGU applies no
-    Gaussian mask there, as upstream).  ``auto``: volumes while they fit ``volume_budget_mb``,
-    then on the fly for further new edges."""
-    volume_budget_mb: float = 2048.0
-    damping_scale: float = 0.2
-    """DROID's inference BA damps depth with ``0.2 * eta`` (the BA adds its own 1e-7)."""
-    chunk: int = 8
-    """New edges whose correlation is built in one batch (bounds the peak memory)."""
-    update_chunk: int = 64
-    """Edges per batch of the update operator's per-edge layers: its activations, ~25 MB per
-    edge at 384x512 in fp32, stay bounded however many edges global BA has."""
-    volume_dtype: VolumeDtype = "auto"
-    """Storage of the correlation volumes: ``float16`` halves their memory (DROID keeps them in
-    fp16); ``auto`` is float16 on CUDA and float32 on the CPU, where fp16 arithmetic is slow."""
-    keep_upsample_masks: bool = True
-    """Keep each frame's latest convex-upsampling logits for :meth:`NetworkMatcher.upsample_mask`
-    (576 x h x w values per keyframe)."""
-
-    def __post_init__(self):
-        if self.corr_impl not in ("volume", "on_the_fly", "auto"):
-            raise ValueError(f"unknown corr_impl {self.corr_impl!r}; use volume, on_the_fly or auto")
-        if self.volume_dtype not in ("auto", "float32", "float16"):
-            raise ValueError(f"unknown volume_dtype {self.volume_dtype!r}; use auto, float32 or float16")
-        if self.chunk < 1 or self.update_chunk < 1:
-            raise ValueError("chunk and update_chunk must be >= 1")
-
-
 @dataclass
 class _Edge:
     corr: CorrState  # of this edge alone (batch of 1)

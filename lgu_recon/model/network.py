@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
-from ..ops import _ext
+from ..ops import correlation_ext
 from ..ops import correlation as corr_ops
 from .deformable import level_offsets, offset_decoder, soft_mask
 from .encoders import BasicEncoder, normalize_images
@@ -111,8 +111,8 @@ class DroidNet(nn.Module):
     def lookup(self, state: CorrState, coords: Tensor) -> tuple[Tensor, CorrState]:
         """Correlation features ``(E, 196, h, w)`` at ``coords (E, h, w, 2)``, and the state to keep."""
         if state.on_the_fly:
-            return _ext.lookup_on_the_fly(state.fmap1, state.levels, coords), state
-        return _ext.lookup(state.levels, coords), state
+            return correlation_ext.lookup_on_the_fly(state.fmap1, state.levels, coords), state
+        return correlation_ext.lookup(state.levels, coords), state
 
 
 class LGUNet(DroidNet):
@@ -141,7 +141,7 @@ class LGUNet(DroidNet):
             return CorrState(corr_ops.feature_pyramid(fmap2), fmap1, offsets)
         volume = corr_ops.all_pairs_volume(fmap1, fmap2)
         params = self.GA(pair.permute(0, 2, 3, 1))
-        filtered = _ext.gaussian_mask(volume, params.mean, params.cov, radius=o.gaussian_radius,
+        filtered = correlation_ext.gaussian_mask(volume, params.mean, params.cov, radius=o.gaussian_radius,
                                       strength=o.gaussian_strength, two_pi=o.two_pi)
         theta = corr_ops.volume_pyramid(volume, 2)[1] if o.theta_source == "original" else None
         return CorrState(_cast(corr_ops.volume_pyramid(filtered), volume_dtype), None, offsets,
@@ -152,13 +152,13 @@ class LGUNet(DroidNet):
         off0, off1 = state.offsets
         rest = [None] * (len(state.levels) - 2)
         if state.on_the_fly:
-            var = _ext.window_variance_on_the_fly(state.fmap1, state.levels[1], coords, o.theta_radius, 1)
+            var = correlation_ext.window_variance_on_the_fly(state.fmap1, state.levels[1], coords, o.theta_radius, 1)
             off1 = soft_mask(off1, var)
-            out = _ext.lookup_on_the_fly(state.fmap1, state.levels, coords, offsets=[off0, off1, *rest])
+            out = correlation_ext.lookup_on_the_fly(state.fmap1, state.levels, coords, offsets=[off0, off1, *rest])
             return out, state
         level1 = state.theta_level if state.theta_level is not None else state.levels[1]
-        off1 = soft_mask(off1, _ext.window_variance(level1, coords, o.theta_radius, 1, o.border))
-        out = _ext.lookup(state.levels, coords, offsets=[off0, off1, *rest], border=o.border)
+        off1 = soft_mask(off1, correlation_ext.window_variance(level1, coords, o.theta_radius, 1, o.border))
+        out = correlation_ext.lookup(state.levels, coords, offsets=[off0, off1, *rest], border=o.border)
         return out, (replace(state, offsets=(off0, off1)) if o.decay_level1_offsets else state)
 
 

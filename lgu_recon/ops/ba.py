@@ -17,7 +17,7 @@ Schur complement ``E C^-1 E^T`` from one ``(6m, hw) @ (hw, 6m)`` product per dep
 solved in float64.
 
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
-(``_ext.ba_assemble``, then the same solve, then ``_ext.ba_backsub``): each depth frame's edges
+(``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
 are linearised, their depth blocks summed and the frame's Gram matrix formed in one pass, with
 the edges left in their order.
 """
@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from ..geometry import projective, se3
-from . import _ext
+from . import ba_ext, build
 
 Tensor = torch.Tensor
 
@@ -101,7 +101,7 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
     E = len(ii)
     ii = ii.to(device=disps.device, dtype=torch.long)
     jj = jj.to(device=disps.device, dtype=torch.long)
-    if _ext.use("ba_schur", disps, poses, targets, weights) and (
+    if build.use("ba_schur", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
         return _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
                             options, disps_sens)
@@ -134,7 +134,7 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
 def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F, options,
                  disps_sens) -> tuple[Tensor, Tensor]:
     """The iterations of :func:`dense_ba` with the compiled system and back-substitution
-    (``_ext.ba_assemble``/``ba_backsub``: the function of ``_linearize`` and ``_schur_step``,
+    (``ba_ext.ba_assemble``/``ba_backsub``: the function of ``_linearize`` and ``_schur_step``,
     in the edges' own order); inputs already copied and checked by the caller."""
     P, h, w = disps.shape
     kx, kidx, pi, pj, pk = _frame_index(ii, jj, t0, F)
@@ -145,7 +145,7 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
     intrinsics = intrinsics.reshape(-1, 4).to(dtype).contiguous()
     Eij = None
     for _ in range(options.iters):
-        S, rhs, Ad, Eij, Q, bz = _ext.ba_assemble(
+        S, rhs, Ad, Eij, Q, bz = ba_ext.ba_assemble(
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
             pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij)
         if F > 0:
@@ -154,7 +154,7 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
         else:
             dx = S.new_zeros(0, 6)
         if depth:
-            dz = _ext.ba_backsub(dx, Ad, Eij, Q, bz, kidx, pi, pj, pk, F).view(-1, h, w)
+            dz = ba_ext.ba_backsub(dx, Ad, Eij, Q, bz, kidx, pi, pj, pk, F).view(-1, h, w)
             disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
     return poses, disps
 
@@ -281,9 +281,9 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
     ``depth``: also the per-pixel depth pieces.  Edges are processed in chunks that fit in
     cache, into buffers of ``ws``.  The compiled twin (csrc/) runs instead when it is built.
     """
-    if _ext.use("ba_linearize", disps, poses, targets, weights) and (
+    if build.use("ba_linearize", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
-        return _Linearization(*_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
+        return _Linearization(*ba_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
                                                  ii, jj, options.huber, depth))
     P, h, w = disps.shape
     hw = h * w

@@ -20,21 +20,20 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from lgu_recon.config.options import MapsOptions
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
 from lgu_recon.io.ply import write_mesh, write_point_cloud
 from lgu_recon.recon import depth as dense
-from lgu_recon.ops import _ext
-from lgu_recon.recon.filter import NEIGHBOURS, consistency_mask
+from lgu_recon.ops import depth_filter_ext
+from lgu_recon.ops.depth_filter import NEIGHBOURS, consistency_mask
 from lgu_recon.recon.pointcloud import keyframe_points, voxel_downsample
 from lgu_recon.recon.tsdf import (
-    TsdfOptions,
     extract_mesh,
     fit_memory,
     integrate,
@@ -50,86 +49,6 @@ MESH_FILE = "mesh.ply"
 IMAGES_DIR = "images"
 MODEL_DIR = "sparse/0"
 DEPTH_DIR = "depth"
-
-DEPTH_SOURCES = ("auto", "estimate")
-UPSAMPLERS = ("bilateral", "bilinear")
-COLMAP_IMAGES = ("all", "keyframes")
-DEPTH_FORMATS = ("png", "npy")
-
-
-@dataclass
-class MapsOptions:
-    """Settings of the maps stage (lengths in scene units; ``None``: derived from the scene).
-
-    ``depth_source``: ``auto`` uses valid sensor depth for metric input, ``estimate`` never.
-    ``upsample``: ``bilateral`` (edge-aware, image-guided) or ``bilinear``.
-    ``edge_ratio``: estimated pixels next to a depth discontinuity (3x3 grid inverse depth spanning
-    more than this ratio, :func:`lgu_recon.recon.depth.smooth_mask`) are dropped; None keeps them.
-    ``filter_*``: :func:`lgu_recon.recon.filter.depth_filter` relative threshold, minimum count of
-    agreeing neighbours, the fraction of the mean inverse depth to keep, and the neighbour set
-    (``symmetric``: -3..+3, ``droid``: -1, -2, -3, +3, +4, +5).
-    ``points_voxel``: voxel of ``points.ply`` (default ``points_voxel_px`` pixel footprints at the
-    median depth).  ``tsdf_*`` / ``mesh_*``: :class:`lgu_recon.recon.tsdf.TsdfOptions`.
-    ``colmap_format``: ``binary`` | ``text``; ``colmap_images``: ``all`` input frames or
-    ``keyframes``; ``colmap_max_points``: Points3D drawn from the point cloud;
-    ``colmap_min_track``: observations a point needs; ``colmap_visibility_thresh``: relative depth
-    tolerance of an observation.  ``save_depth``: None, ``png`` or ``npy``.  ``device``: torch
-    device of the depth work and open3d device of the TSDF (``cpu``, ``cuda``, ``cuda:1``).
-    """
-
-    enabled: bool = True
-    depth_source: str = "auto"
-    upsample: str = "bilateral"
-    edge_ratio: float | None = 1.3
-    filter_thresh: float = 0.02
-    filter_count: int = 2
-    filter_frac: float = 0.5
-    filter_neighbours: str = "symmetric"
-    points: bool = True
-    points_voxel: float | None = None
-    points_voxel_px: float = 1.5
-    mesh: bool = True
-    tsdf_voxel: float | None = None
-    tsdf_voxel_metric: float = 0.02
-    tsdf_voxel_px: float = 3.0
-    tsdf_trunc_voxels: float = 4.0
-    tsdf_depth_max: float | None = None
-    tsdf_min_weight: float = 2.0
-    tsdf_max_memory_mb: float = 4096.0
-    mesh_min_component_frac: float = 0.002
-    colmap: bool = True
-    colmap_format: str = "binary"
-    colmap_images: str = "all"
-    colmap_max_points: int = 50000
-    colmap_min_track: int = 2
-    colmap_visibility_thresh: float = 0.03
-    save_depth: str | None = None
-    device: str = "cpu"
-    seed: int = 0
-
-    def check(self) -> None:
-        """ValueError naming the first invalid setting."""
-        choices = {"depth_source": DEPTH_SOURCES, "upsample": UPSAMPLERS,
-                   "filter_neighbours": tuple(NEIGHBOURS), "colmap_format": colmap.FORMATS,
-                   "colmap_images": COLMAP_IMAGES}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"maps.{name} = {getattr(self, name)!r}; use one of "
-                                 f"{', '.join(allowed)}")
-        if self.save_depth is not None and self.save_depth not in DEPTH_FORMATS:
-            raise ValueError(f"maps.save_depth = {self.save_depth!r}; use png or npy")
-        if self.filter_count < 0 or self.filter_thresh <= 0 or self.colmap_min_track < 1:
-            raise ValueError("maps.filter_count >= 0, maps.filter_thresh > 0 and "
-                             "maps.colmap_min_track >= 1 are required")
-
-    def tsdf(self) -> TsdfOptions:
-        """The ``tsdf_*`` / ``mesh_*`` settings as :class:`TsdfOptions`."""
-        return TsdfOptions(voxel=self.tsdf_voxel, voxel_metric=self.tsdf_voxel_metric,
-                           voxel_px=self.tsdf_voxel_px, trunc_voxels=self.tsdf_trunc_voxels,
-                           depth_max=self.tsdf_depth_max, min_weight=self.tsdf_min_weight,
-                           min_component_frac=self.mesh_min_component_frac,
-                           max_memory_mb=self.tsdf_max_memory_mb)
-
 
 def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
                     upsample_masks: Tensor | None = None) -> tuple[Tensor, str]:
@@ -192,7 +111,7 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
 
     t = time.perf_counter()
     offsets = NEIGHBOURS[options.filter_neighbours]
-    counts = _ext.depth_filter(kf_w2c, disps, intr, offsets, options.filter_thresh)
+    counts = depth_filter_ext.depth_filter(kf_w2c, disps, intr, offsets, options.filter_thresh)
     keep = consistency_mask(disps, counts, options.filter_count, options.filter_frac)
     depth = dense.disp_to_depth(disps)
     filtered = torch.where(keep, depth, torch.zeros_like(depth))

@@ -19,26 +19,13 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from lgu_recon.config.options import TsdfOptions
+
 ATTR_BYTES = 4 + 4 + 12
 """Bytes per voxel: tsdf, weight (float32) and colour (3 x float32)."""
 
 MAX_GROWTHS = 6
 """How often :func:`fit_memory` may grow the voxel."""
-
-
-@dataclass(frozen=True)
-class TsdfOptions:
-    """TSDF fusion settings (lengths in scene units: metres for metric input)."""
-
-    voxel: float | None = None
-    voxel_metric: float = 0.02
-    voxel_px: float = 3.0
-    trunc_voxels: float = 4.0
-    depth_max: float | None = None
-    min_weight: float = 2.0
-    min_component_frac: float = 0.002
-    block_resolution: int = 8
-    max_memory_mb: float = 4096.0
 
 
 @dataclass

@@ -13,7 +13,7 @@ import torch
 
 from ..geometry import projective, se3
 from ..geometry.grid import Grid
-from ..ops import _ext
+from ..ops import projective_ext
 
 Tensor = torch.Tensor
 
@@ -86,9 +86,9 @@ class KeyframeBuffer:
         out = []
         for s in range(0, len(ii), chunk):
             a, b = ii[s:s + chunk], jj[s:s + chunk]
-            d = _ext.induced_flow(poses, disps, self.intrinsics, a, b, beta=beta)
+            d = projective_ext.induced_flow(poses, disps, self.intrinsics, a, b, beta=beta)
             if bidirectional:
-                d = 0.5 * (d + _ext.induced_flow(poses, disps, self.intrinsics, b, a, beta=beta))
+                d = 0.5 * (d + projective_ext.induced_flow(poses, disps, self.intrinsics, b, a, beta=beta))
             out.append(d)
         return torch.cat(out) if out else torch.zeros(0, dtype=self.dtype, device=self.device)
 

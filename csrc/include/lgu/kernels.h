@@ -85,7 +85,7 @@ LGU_HD T flow_finish(double sum, int64_t n_valid, int64_t hw) {
 }
 
 // ---------------------------------------------------------------------------------------------
-// depth filter: lgu_recon.recon.filter.reproject + agreement, one source pixel and one edge.
+// depth filter: lgu_recon.ops.depth_filter.reproject + agreement, one source pixel and one edge.
 // G is G_ij cast to the depth dtype; dj points at the (H, W) inverse depth of frame j.
 template <typename T>
 LGU_HD bool depth_agree(const T* G, Intr<T> k, int u, int v, T di, const T* dj, int H, int W,

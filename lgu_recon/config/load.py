@@ -1,4 +1,5 @@
-"""Typed configuration: defaults here, documented in ``config.yaml``; presets and overrides merge in.
+"""Loading the configuration: the dataclass defaults (:mod:`lgu_recon.config.options`, documented in
+``config.yaml``), then presets, user files and overrides merged in with checks.
 
 Precedence, lowest first: the dataclass defaults (mirrored, with comments, by the top-level
 ``config.yaml``), a pipeline preset (``--pipeline NAME`` -> ``pipelines/NAME.yaml``), a user file
@@ -11,90 +12,14 @@ from __future__ import annotations
 import dataclasses
 import types
 import typing
-from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import yaml
 
-from .errors import InputError
-from .matchers.classical import ClassicalOptions
-from .matchers.network import NetworkMatcherOptions
-from .recon.maps import MapsOptions
-
-
-@dataclass
-class InputConfig:
-    stride: int = 1
-    start: int = 0
-    end: int | None = None
-    image_size: list[int] | None = None
-    target_area: int = 384 * 512
-    depth_scale: float = 5000.0
-    mono: bool = False
-
-
-@dataclass
-class MatcherConfig:
-    name: str = "classical"
-    weights: str | None = None
-    classical: ClassicalOptions = field(default_factory=ClassicalOptions)
-    network: NetworkMatcherOptions = field(default_factory=NetworkMatcherOptions)
-
-
-@dataclass
-class TrackingConfig:
-    warmup: int = 8
-    filter_thresh: float = 2.4
-    keyframe_thresh: float = 4.0
-    frontend_thresh: float = 16.0
-    frontend_window: int = 25
-    frontend_radius: int = 2
-    frontend_nms: int = 1
-    max_age: int = 25
-    max_factors: int = 48
-    beta: float = 0.3
-    init_iters: int = 8
-    iters1: int = 4
-    iters2: int = 2
-    motion_model: str = "constant_velocity"
-    huber: float | None = 1.0
-
-
-@dataclass
-class BackendConfig:
-    enabled: bool = True
-    thresh: float = 22.0
-    radius: int = 2
-    nms: int = 3
-    steps: int = 12
-    factors_per_frame: int = 16
-
-
-@dataclass
-class FillerConfig:
-    iters: int = 6
-
-
-@dataclass
-class OutputConfig:
-    plots: bool = True
-
-
-@dataclass
-class Config:
-    input: InputConfig = field(default_factory=InputConfig)
-    matcher: MatcherConfig = field(default_factory=MatcherConfig)
-    tracking: TrackingConfig = field(default_factory=TrackingConfig)
-    backend: BackendConfig = field(default_factory=BackendConfig)
-    filler: FillerConfig = field(default_factory=FillerConfig)
-    maps: MapsOptions = field(default_factory=MapsOptions)
-    output: OutputConfig = field(default_factory=OutputConfig)
-    device: str = "cpu"
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+from ..errors import InputError
+from .options import Config
 
 
 def _check_value(value: Any, tp: Any, where: str) -> Any:

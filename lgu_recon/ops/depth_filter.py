@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import torch
 
+from lgu_recon.config.options import FILTER_NEIGHBOURS
 from lgu_recon.geometry import se3
 from lgu_recon.geometry.projective import iproj
 
@@ -25,8 +26,8 @@ Tensor = torch.Tensor
 
 SYMMETRIC_OFFSETS = (-3, -2, -1, 1, 2, 3)
 DROID_OFFSETS = (-1, -2, -3, 3, 4, 5)
-NEIGHBOURS = {"symmetric": SYMMETRIC_OFFSETS, "droid": DROID_OFFSETS}
-"""Named neighbour sets for options and the CLI."""
+NEIGHBOURS = dict(zip(FILTER_NEIGHBOURS, (SYMMETRIC_OFFSETS, DROID_OFFSETS)))
+"""The offsets of the named neighbour sets of the options (``maps.filter_neighbours``)."""
 
 
 def neighbour_edges(n: int, offsets: tuple[int, ...], device=None) -> tuple[Tensor, Tensor]:

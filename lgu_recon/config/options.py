@@ -1,0 +1,240 @@
+"""Every option of a run, as typed dataclasses: the defaults, documented key by key in
+``config.yaml`` (a test keeps the two equal); :mod:`lgu_recon.config.load` merges presets, user
+files and CLI flags into them.  The modules that take these options import them from here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+CorrImpl = Literal["volume", "on_the_fly", "auto"]
+VolumeDtype = Literal["auto", "float32", "float16"]
+
+DEPTH_SOURCES = ("auto", "estimate")
+UPSAMPLERS = ("bilateral", "bilinear")
+FILTER_NEIGHBOURS = ("symmetric", "droid")
+"""Named neighbour sets of the depth filter (:data:`lgu_recon.ops.depth_filter.NEIGHBOURS`)."""
+COLMAP_FORMATS = ("binary", "text")
+COLMAP_IMAGES = ("all", "keyframes")
+DEPTH_FORMATS = ("png", "npy")
+
+
+# -- matchers -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ClassicalOptions:
+    """Settings of :class:`lgu_recon.matchers.classical.ClassicalMatcher` (``matcher.classical``)."""
+
+    preset: str = "medium"  # DIS preset: ultrafast | fast | medium
+    fb_sigma: float = 1.0  # forward-backward error (px) at which confidence falls to 1/e
+    photo_sigma: float = 0.1  # intensity difference (fraction of 255) at which it falls to 1/e
+    texture_sigma: float = 4.0  # gradient magnitude (grey levels/px) below which it fades
+    damping: float = 1e-3  # depth damping (eta) passed to the BA
+    remeasure: float = 1.0  # re-measure an edge once its reprojection moved this far (grid px)
+    scale: float = 1.0  # resolution of the flow relative to the working size: 1, 0.5 or 0.25
+
+    def __post_init__(self):
+        if self.scale not in (1.0, 0.5, 0.25):
+            raise ValueError(f"classical scale must be 1, 0.5 or 0.25 (a whole number of flow pixels "
+                             f"per grid cell); got {self.scale}")
+
+
+@dataclass(frozen=True)
+class NetworkMatcherOptions:
+    """Settings of :class:`lgu_recon.matchers.network.NetworkMatcher` (``matcher.network``)."""
+
+    corr_impl: CorrImpl = "auto"
+    """``volume``: all-pairs pyramid per edge (DROID/LGU frontend; 47.8 MiB per edge at 384x512 in
+    fp32).  ``on_the_fly``: feature pyramid, memory linear in pixels (their backend; LGU applies no
+    Gaussian mask there, as upstream).  ``auto``: volumes while they fit ``volume_budget_mb``,
+    then on the fly for further new edges."""
+    volume_budget_mb: float = 2048.0
+    damping_scale: float = 0.2
+    """DROID's inference BA damps depth with ``0.2 * eta`` (the BA adds its own 1e-7)."""
+    chunk: int = 8
+    """New edges whose correlation is built in one batch (bounds the peak memory)."""
+    update_chunk: int = 64
+    """Edges per batch of the update operator's per-edge layers: its activations, ~25 MB per
+    edge at 384x512 in fp32, stay bounded however many edges global BA has."""
+    volume_dtype: VolumeDtype = "auto"
+    """Storage of the correlation volumes: ``float16`` halves their memory (DROID keeps them in
+    fp16); ``auto`` is float16 on CUDA and float32 on the CPU, where fp16 arithmetic is slow."""
+    keep_upsample_masks: bool = True
+    """Keep each frame's latest convex-upsampling logits for :meth:`lgu_recon.matchers.network.NetworkMatcher.upsample_mask`
+    (576 x h x w values per keyframe)."""
+
+    def __post_init__(self):
+        if self.corr_impl not in ("volume", "on_the_fly", "auto"):
+            raise ValueError(f"unknown corr_impl {self.corr_impl!r}; use volume, on_the_fly or auto")
+        if self.volume_dtype not in ("auto", "float32", "float16"):
+            raise ValueError(f"unknown volume_dtype {self.volume_dtype!r}; use auto, float32 or float16")
+        if self.chunk < 1 or self.update_chunk < 1:
+            raise ValueError("chunk and update_chunk must be >= 1")
+
+
+# -- maps -----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TsdfOptions:
+    """TSDF fusion settings (lengths in scene units: metres for metric input)."""
+
+    voxel: float | None = None
+    voxel_metric: float = 0.02
+    voxel_px: float = 3.0
+    trunc_voxels: float = 4.0
+    depth_max: float | None = None
+    min_weight: float = 2.0
+    min_component_frac: float = 0.002
+    block_resolution: int = 8
+    max_memory_mb: float = 4096.0
+
+
+@dataclass
+class MapsOptions:
+    """Settings of the maps stage (lengths in scene units; ``None``: derived from the scene).
+
+    ``depth_source``: ``auto`` uses valid sensor depth for metric input, ``estimate`` never.
+    ``upsample``: ``bilateral`` (edge-aware, image-guided) or ``bilinear``.
+    ``edge_ratio``: estimated pixels next to a depth discontinuity (3x3 grid inverse depth spanning
+    more than this ratio, :func:`lgu_recon.recon.depth.smooth_mask`) are dropped; None keeps them.
+    ``filter_*``: :func:`lgu_recon.ops.depth_filter.depth_filter` relative threshold, minimum count of
+    agreeing neighbours, the fraction of the mean inverse depth to keep, and the neighbour set
+    (``symmetric``: -3..+3, ``droid``: -1, -2, -3, +3, +4, +5).
+    ``points_voxel``: voxel of ``points.ply`` (default ``points_voxel_px`` pixel footprints at the
+    median depth).  ``tsdf_*`` / ``mesh_*``: :class:`TsdfOptions`.
+    ``colmap_format``: ``binary`` | ``text``; ``colmap_images``: ``all`` input frames or
+    ``keyframes``; ``colmap_max_points``: Points3D drawn from the point cloud;
+    ``colmap_min_track``: observations a point needs; ``colmap_visibility_thresh``: relative depth
+    tolerance of an observation.  ``save_depth``: None, ``png`` or ``npy``.  ``device``: torch
+    device of the depth work and open3d device of the TSDF (``cpu``, ``cuda``, ``cuda:1``).
+    """
+
+    enabled: bool = True
+    depth_source: str = "auto"
+    upsample: str = "bilateral"
+    edge_ratio: float | None = 1.3
+    filter_thresh: float = 0.02
+    filter_count: int = 2
+    filter_frac: float = 0.5
+    filter_neighbours: str = "symmetric"
+    points: bool = True
+    points_voxel: float | None = None
+    points_voxel_px: float = 1.5
+    mesh: bool = True
+    tsdf_voxel: float | None = None
+    tsdf_voxel_metric: float = 0.02
+    tsdf_voxel_px: float = 3.0
+    tsdf_trunc_voxels: float = 4.0
+    tsdf_depth_max: float | None = None
+    tsdf_min_weight: float = 2.0
+    tsdf_max_memory_mb: float = 4096.0
+    mesh_min_component_frac: float = 0.002
+    colmap: bool = True
+    colmap_format: str = "binary"
+    colmap_images: str = "all"
+    colmap_max_points: int = 50000
+    colmap_min_track: int = 2
+    colmap_visibility_thresh: float = 0.03
+    save_depth: str | None = None
+    device: str = "cpu"
+    seed: int = 0
+
+    def check(self) -> None:
+        """ValueError naming the first invalid setting."""
+        choices = {"depth_source": DEPTH_SOURCES, "upsample": UPSAMPLERS,
+                   "filter_neighbours": FILTER_NEIGHBOURS, "colmap_format": COLMAP_FORMATS,
+                   "colmap_images": COLMAP_IMAGES}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"maps.{name} = {getattr(self, name)!r}; use one of "
+                                 f"{', '.join(allowed)}")
+        if self.save_depth is not None and self.save_depth not in DEPTH_FORMATS:
+            raise ValueError(f"maps.save_depth = {self.save_depth!r}; use png or npy")
+        if self.filter_count < 0 or self.filter_thresh <= 0 or self.colmap_min_track < 1:
+            raise ValueError("maps.filter_count >= 0, maps.filter_thresh > 0 and "
+                             "maps.colmap_min_track >= 1 are required")
+
+    def tsdf(self) -> TsdfOptions:
+        """The ``tsdf_*`` / ``mesh_*`` settings as :class:`TsdfOptions`."""
+        return TsdfOptions(voxel=self.tsdf_voxel, voxel_metric=self.tsdf_voxel_metric,
+                           voxel_px=self.tsdf_voxel_px, trunc_voxels=self.tsdf_trunc_voxels,
+                           depth_max=self.tsdf_depth_max, min_weight=self.tsdf_min_weight,
+                           min_component_frac=self.mesh_min_component_frac,
+                           max_memory_mb=self.tsdf_max_memory_mb)
+
+
+# -- the run --------------------------------------------------------------------------------
+
+@dataclass
+class InputConfig:
+    stride: int = 1
+    start: int = 0
+    end: int | None = None
+    image_size: list[int] | None = None
+    target_area: int = 384 * 512
+    depth_scale: float = 5000.0
+    mono: bool = False
+
+
+@dataclass
+class MatcherConfig:
+    name: str = "classical"
+    weights: str | None = None
+    classical: ClassicalOptions = field(default_factory=ClassicalOptions)
+    network: NetworkMatcherOptions = field(default_factory=NetworkMatcherOptions)
+
+
+@dataclass
+class TrackingConfig:
+    warmup: int = 8
+    filter_thresh: float = 2.4
+    keyframe_thresh: float = 4.0
+    frontend_thresh: float = 16.0
+    frontend_window: int = 25
+    frontend_radius: int = 2
+    frontend_nms: int = 1
+    max_age: int = 25
+    max_factors: int = 48
+    beta: float = 0.3
+    init_iters: int = 8
+    iters1: int = 4
+    iters2: int = 2
+    motion_model: str = "constant_velocity"
+    huber: float | None = 1.0
+
+
+@dataclass
+class BackendConfig:
+    enabled: bool = True
+    thresh: float = 22.0
+    radius: int = 2
+    nms: int = 3
+    steps: int = 12
+    factors_per_frame: int = 16
+
+
+@dataclass
+class FillerConfig:
+    iters: int = 6
+
+
+@dataclass
+class OutputConfig:
+    plots: bool = True
+
+
+@dataclass
+class Config:
+    input: InputConfig = field(default_factory=InputConfig)
+    matcher: MatcherConfig = field(default_factory=MatcherConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    filler: FillerConfig = field(default_factory=FillerConfig)
+    maps: MapsOptions = field(default_factory=MapsOptions)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    device: str = "cpu"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)

@@ -1,0 +1,92 @@
+"""Compiled twins of the dense BA's inner loops (:mod:`lgu_recon.ops.ba`): the per-edge
+linearisation and the Schur-complement system with its depth back-substitution.  Call them only
+where :func:`lgu_recon.ops.build.use` said yes; they raise
+:class:`~lgu_recon.ops.build.ExtensionUnavailable` otherwise."""
+
+from __future__ import annotations
+
+import torch
+
+from ..geometry import se3
+from .build import ExtensionUnavailable, edge_transforms, module_for
+
+Tensor = torch.Tensor
+
+
+def ba_linearize(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
+                 weights: Tensor, ii: Tensor, jj: Tensor, huber: float | None, depth: bool):
+    """The pieces of ``lgu_recon.ops.ba._Linearization`` ``(Ad, Hjj, gj, Eij, Cz, bz)``
+    computed by the extension (the per-depth ones None unless ``depth``).
+
+    Inputs as ``_linearize`` takes them: ``targets``/``weights`` planar ``(E, 2, h*w)``,
+    ``intrinsics (1 or E, 4)``, ``ii``/``jj (E,)``.  Call only where :func:`use` said yes
+    for ``("ba_linearize", disps)``.
+    """
+    mod = module_for(disps, poses, targets, weights)
+    if mod is None:
+        raise ExtensionUnavailable("ba_linearize: no extension for these tensors")
+    dtype = disps.dtype
+    G, Gij = edge_transforms(poses, ii, jj, dtype)
+    Hjj, gj, Eij, Cz, bz = mod.ba_linearize(
+        G, disps.contiguous(), intrinsics.reshape(-1, 4).to(dtype).contiguous(),
+        targets.to(dtype).contiguous(), weights.to(dtype).contiguous(),
+        ii.to(device=disps.device, dtype=torch.long).contiguous(),
+        -1.0 if huber is None else float(huber), bool(depth))
+    Ad = se3.adjoint(Gij.double())
+    if not depth:
+        return Ad, Hjj, gj, None, None, None
+    return Ad, Hjj, gj, Eij, Cz, bz
+
+
+def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
+                weights: Tensor, eta: Tensor, disps_sens: Tensor | None, ii: Tensor, jj: Tensor,
+                kidx: Tensor, kx: Tensor, pi: Tensor, pj: Tensor, pk: Tensor, F: int,
+                huber: float | None, sensor_weight: float, depth: bool,
+                reuse: Tensor | None = None):
+    """One Gauss-Newton system of ``ops.ba.dense_ba`` with the depths eliminated:
+    ``(S (6F, 6F), rhs (6F,), Ad (E, 6, 6), Eij (E, 6, hw), Q (K, hw), bz (K, hw))``, float64
+    for the first three, where ``S = H - E C^-1 E^T``, ``rhs = v - E C^-1 bz``,
+    ``Q = C^-1`` (damping and sensor prior included); without ``depth`` (motion only) just
+    ``H`` and ``v`` (the last three None).
+
+    Inputs as ``dense_ba`` takes them (``targets``/``weights (E, h, w, 2)``, ``eta`` and
+    ``disps_sens (P, h, w)``), plus the depth frame of each edge ``kidx (E,)``, the frame of each
+    depth frame ``kx (K,)`` and the window indices of the poses (``F`` where fixed) ``pi, pj
+    (E,)``, ``pk (K,)``.  ``reuse``: the ``Eij`` of an earlier call, overwritten instead of a new
+    buffer (fresh large buffers page-fault).  Call only where :func:`use` said yes for
+    ``("ba_schur", disps)``.
+    """
+    mod = module_for(disps, poses, targets, weights)
+    if mod is None or not hasattr(mod, "ba_assemble"):
+        raise ExtensionUnavailable("ba_schur: no extension for these tensors")
+    dtype = disps.dtype
+    G, Gij = edge_transforms(poses, ii, jj, dtype)
+    Ad = se3.adjoint(Gij.double()).contiguous()
+    long = dict(device=disps.device, dtype=torch.long)
+    sens = disps.new_empty(0) if disps_sens is None else disps_sens.to(dtype).contiguous()
+    S, rhs, Eij, Q, bz = mod.ba_assemble(
+        G, Ad, disps.contiguous(), intrinsics.reshape(-1, 4).to(dtype).contiguous(),
+        targets.to(dtype).contiguous(), weights.to(dtype).contiguous(),
+        kidx.to(**long).contiguous(), kx.to(**long).contiguous(),
+        eta.to(dtype).expand_as(disps).contiguous(), sens, float(sensor_weight),
+        -1.0 if huber is None else float(huber), pi.to(**long).contiguous(),
+        pj.to(**long).contiguous(), pk.to(**long).contiguous(), int(F), bool(depth),
+        disps.new_empty(0) if reuse is None else reuse)
+    if not depth:
+        return S, rhs, Ad, None, None, None
+    return S, rhs, Ad, Eij, Q, bz
+
+
+def ba_backsub(dx: Tensor, Ad: Tensor, Eij: Tensor, Q: Tensor, bz: Tensor, kidx: Tensor,
+               pi: Tensor, pj: Tensor, pk: Tensor, F: int) -> Tensor:
+    """Depth steps ``(K, hw)``: ``C^-1 (bz - E^T dx)`` for the pose step ``dx (F, 6)``
+    (float64; fixed poses step 0); other arguments as :func:`ba_assemble` takes and
+    returns them."""
+    mod = module_for(Ad)
+    if mod is None or not hasattr(mod, "ba_backsub"):
+        raise ExtensionUnavailable("ba_schur: no extension for these tensors")
+    long = dict(device=Ad.device, dtype=torch.long)
+    return mod.ba_backsub(dx.double().contiguous(), Ad.contiguous(), Eij.contiguous(),
+                          Q.contiguous(), bz.contiguous(), kidx.to(**long).contiguous(),
+                          pi.to(**long).contiguous(), pj.to(**long).contiguous(),
+                          pk.to(**long).contiguous(), int(F))
