@@ -63,7 +63,8 @@ import colmap_sfm  # noqa: E402  (benchmarks/ is not a package)
 from lgu_recon.errors import InputError  # noqa: E402
 from lgu_recon.eval.colmap import image_timestamps, read_colmap_trajectory  # noqa: E402
 from lgu_recon.eval.metrics import evaluate  # noqa: E402
-from lgu_recon.io.trajectory import read_tum, write_text_atomic  # noqa: E402
+from lgu_recon.io.atomic import write_text_atomic  # noqa: E402
+from lgu_recon.io.trajectory import read_tum  # noqa: E402
 
 REFERENCE = "colmap incremental"
 """The method that the ratio columns divide by."""

@@ -29,7 +29,8 @@ from .config import Config
 from .errors import InputError
 from .eval.plots import plot_trajectory
 from .io.frames import Sequence, open_sequence
-from .io.trajectory import Trajectory, write_text_atomic, write_tum
+from .io.atomic import write_text_atomic
+from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
 from .recon.maps import build_maps

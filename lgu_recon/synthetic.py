@@ -27,7 +27,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 from scipy.spatial.transform import Rotation
+
+from .geometry import projective
 
 ROOM_X = (-3.2, 3.2)
 """Room extent along world x (metres): the left and right walls."""
@@ -540,11 +543,10 @@ def backproject(depth: np.ndarray, c2w: np.ndarray, intrinsics: np.ndarray) -> n
 def project(points: np.ndarray, c2w: np.ndarray,
             intrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates ``(..., 2)`` and camera z ``(...)`` of world points ``(..., 3)``."""
-    fx, fy, cx, cy = intrinsics
     cam = (points - c2w[:3, 3]) @ c2w[:3, :3]
     z = cam[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([fx * cam[..., 0] / z + cx, fy * cam[..., 1] / z + cy], -1)
+    uv = projective.pinhole(torch.from_numpy(cam), torch.from_numpy(z),
+                            torch.as_tensor(intrinsics, dtype=torch.float64)).numpy()
     return uv, z
 
 

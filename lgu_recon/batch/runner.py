@@ -53,7 +53,7 @@ import yaml
 from tqdm import tqdm
 
 from ..errors import InputError
-from ..io.trajectory import write_text_atomic
+from ..io.atomic import write_text_atomic
 from .manifest import BatchDefaults, Entry, ManifestError, entry_settings, load_manifest
 
 CHILD = ("-m", "lgu_recon.cli")

@@ -8,7 +8,6 @@ so that up is up.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -17,19 +16,15 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from lgu_recon.eval.metrics import EvalResult
+from lgu_recon.io.atomic import replacing
 from lgu_recon.io.trajectory import Trajectory
 
 
 def _save_png(fig: Figure, path_png: Path) -> None:
-    """Render ``fig`` to ``path_png`` via ``path_png.tmp`` and :func:`os.replace`."""
-    path_png = Path(path_png)
-    tmp = path_png.with_name(path_png.name + ".tmp")
+    """Render ``fig`` to ``path_png`` atomically."""
     FigureCanvasAgg(fig)
-    try:
+    with replacing(path_png) as tmp:
         fig.savefig(tmp, format="png", dpi=120)
-        os.replace(tmp, path_png)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _top_view(ax: Axes) -> None:

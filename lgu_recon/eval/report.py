@@ -9,7 +9,8 @@ from pathlib import Path
 from lgu_recon.eval.colmap import read_colmap_trajectory
 from lgu_recon.eval.metrics import EvalResult, evaluate
 from lgu_recon.eval.plots import plot_eval
-from lgu_recon.io.trajectory import read_tum, write_text_atomic
+from lgu_recon.io.atomic import write_text_atomic
+from lgu_recon.io.trajectory import read_tum
 
 
 def evaluate_run(

@@ -42,18 +42,25 @@ def iproj(disps: Tensor, intrinsics: Tensor) -> Tensor:
     return torch.stack([x, y, torch.ones_like(d), d], dim=-1)
 
 
+def pinhole(X: Tensor, Z: Tensor, intrinsics: Tensor) -> Tensor:
+    """The pinhole projection, the package's only one: camera-frame points ``X (..., >=2)`` (x, y)
+    at depth ``Z (...)`` (nonzero; callers guard it) -> pixels ``(..., 2)``
+    ``[fx x / Z + cx, fy y / Z + cy]``.  ``intrinsics`` is ``(4,)`` or ``(..., 4)`` matching the
+    leading dimensions of ``X``."""
+    fx, fy, cx, cy = (intrinsics[..., k] for k in range(4))
+    while fx.dim() < Z.dim():
+        fx, fy, cx, cy = fx[..., None], fy[..., None], cx[..., None], cy[..., None]
+    return torch.stack([fx * X[..., 0] / Z + cx, fy * X[..., 1] / Z + cy], dim=-1)
+
+
 def proj(X: Tensor, intrinsics: Tensor) -> Tensor:
     """Project homogeneous points ``(..., 4)`` to pixels ``(..., 2)``.
 
     Depths below 0.1 are replaced by 1 to keep the result finite; such points are marked
     invalid by :func:`projective_transform`.
     """
-    fx, fy, cx, cy = (intrinsics[..., k] for k in range(4))
-    while fx.dim() < X.dim() - 1:
-        fx, fy, cx, cy = fx[..., None], fy[..., None], cx[..., None], cy[..., None]
     Z = X[..., 2]
-    Z = torch.where(Z < 0.1, torch.ones_like(Z), Z)
-    return torch.stack([fx * X[..., 0] / Z + cx, fy * X[..., 1] / Z + cy], dim=-1)
+    return pinhole(X, torch.where(Z < 0.1, torch.ones_like(Z), Z), intrinsics)
 
 
 def proj_jacobian(X: Tensor, intrinsics: Tensor) -> Tensor:

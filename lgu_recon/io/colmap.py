@@ -34,8 +34,8 @@ import numpy as np
 import torch
 
 from lgu_recon.config.options import COLMAP_FORMATS
-from lgu_recon.geometry import se3
-from lgu_recon.io.ply import write_bytes_atomic
+from lgu_recon.geometry import projective, se3
+from lgu_recon.io.atomic import write_bytes_atomic
 
 Tensor = torch.Tensor
 
@@ -94,8 +94,7 @@ def project(points: Tensor, poses_w2c: Tensor, intrinsics: Tensor) -> tuple[Tens
     cam = se3.act(poses_w2c[:, None], points[None])
     z = cam[..., 2]
     zs = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
-    fx, fy, cx, cy = intrinsics.unbind(-1)
-    return torch.stack([fx * cam[..., 0] / zs + cx, fy * cam[..., 1] / zs + cy], -1), z
+    return projective.pinhole(cam, zs, intrinsics), z
 
 
 def inside_image(uv: Tensor, z: Tensor, size: tuple[int, int]) -> Tensor:

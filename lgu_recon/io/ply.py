@@ -7,22 +7,11 @@ These are the property names trimesh, open3d, MeshLab and CloudCompare read.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via ``path.tmp`` and :func:`os.replace`, so readers never see
-    a partial file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+from lgu_recon.io.atomic import write_bytes_atomic
 
 
 def _vertex_table(xyz: np.ndarray, rgb: np.ndarray, normals: np.ndarray | None) -> np.ndarray:

@@ -8,7 +8,6 @@ with the scalar last (the same order as :class:`scipy.spatial.transform.Rotation
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from lgu_recon.errors import InputError
+from lgu_recon.io.atomic import write_text_atomic
 
 TUM_COLUMNS = "timestamp tx ty tz qx qy qz qw"
 
@@ -127,18 +127,6 @@ def read_tum(path: Path) -> Trajectory:
     poses = data[:, 1:]
     poses[:, 3:] /= np.linalg.norm(poses[:, 3:], axis=1, keepdims=True)
     return Trajectory(data[:, 0], poses)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via ``path.tmp`` and :func:`os.replace`, so readers never see
-    a partial file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def write_tum(path: Path, traj: Trajectory) -> None:

@@ -20,7 +20,7 @@ import torch
 
 from lgu_recon.config.options import FILTER_NEIGHBOURS
 from lgu_recon.geometry import se3
-from lgu_recon.geometry.projective import iproj
+from lgu_recon.geometry.projective import iproj, pinhole
 
 Tensor = torch.Tensor
 
@@ -60,9 +60,7 @@ def reproject(poses_w2c: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
     X = torch.einsum("eab,hwb->ehwa", G[:, :3, :3], rays) + G[:, None, None, :3, 3] * d[..., None]
     Z = X[..., 2]
     Zs = torch.where(Z.abs() < 1e-9, torch.full_like(Z, 1e-9), Z)
-    fx, fy, cx, cy = intrinsics.unbind(-1)
-    coords = torch.stack([fx * X[..., 0] / Zs + cx, fy * X[..., 1] / Zs + cy], dim=-1)
-    return coords, Z / d.clamp(min=1e-12)
+    return pinhole(X, Zs, intrinsics), Z / d.clamp(min=1e-12)
 
 
 def agreement(coords: Tensor, depth_ij: Tensor, disps_j: Tensor, valid_i: Tensor,

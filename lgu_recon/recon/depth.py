@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from lgu_recon.geometry.grid import Grid
-from lgu_recon.io.ply import write_bytes_atomic
+from lgu_recon.io.atomic import replacing, write_bytes_atomic
 
 Tensor = torch.Tensor
 
@@ -228,10 +228,8 @@ def save_depth_maps(folder: Path, stems: list[str], depths: np.ndarray, fmt: str
     folder.mkdir(parents=True, exist_ok=True)
     if fmt == "npy":
         for stem, depth in zip(stems, depths):
-            path = folder / f"{stem}.npy"
-            tmp = path.with_name(path.name + ".tmp.npy")
-            np.save(tmp, depth.astype(np.float32))
-            tmp.replace(path)
+            with replacing(folder / f"{stem}.npy", ".tmp.npy") as tmp:
+                np.save(tmp, depth.astype(np.float32))
         return {"format": "npy", "count": len(stems), "units": "float32, 0 = invalid"}
     if fmt != "png":
         raise ValueError(f"unknown depth format {fmt!r}; use 'png' or 'npy'")

@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,7 @@ import torch
 from ..config import merge, read_yaml
 from ..errors import InputError
 from ..geometry.grid import NETWORK
+from ..io.atomic import replacing
 from ..model.checkpoints import LGU_ONLY, load_checkpoint, network_from_state_dict
 from ..model.network import DroidNet, build_network
 from ..model.options import NetworkOptions
@@ -181,9 +181,8 @@ def evaluate(net: DroidNet, clips: list[Clip], cfg: TrainConfig) -> dict[str, fl
 
 
 def _save_atomic(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with replacing(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _plot_log(log_path: Path, out: Path) -> None:
@@ -218,10 +217,9 @@ def _plot_log(log_path: Path, out: Path) -> None:
     ax[1].set_xlabel("step")
     ax[1].set_title("flow end-point error, px (last iteration)")
     fig.tight_layout()
-    tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with replacing(out, ".tmp.png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, out)
 
 
 def train(cfg: TrainConfig, data: str | Path, out: Path, init: Path | None = None,
