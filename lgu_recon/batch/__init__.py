@@ -5,8 +5,11 @@ its own log and status record; reruns skip what finished and redo what did not; 
 (:mod:`lgu_recon.batch.ray_backend`) runs the sequences as Ray tasks instead.
 """
 
+from ..config.options import BatchOptions
 from .manifest import BatchDefaults, Entry, ManifestError, load_manifest
-from .runner import BatchOptions, Record, run_batch, run_flags
+from .jobs import Record
+from .plan import run_flags
+from .runner import run_batch
 
 __all__ = ["BatchDefaults", "BatchOptions", "Entry", "ManifestError", "Record", "load_manifest",
            "run_batch", "run_flags"]

@@ -1,6 +1,6 @@
 """``lgu-recon batch --ray ADDRESS``: every sequence a Ray task (optional extra ``lgu-recon[ray]``).
 
-Each task runs :func:`lgu_recon.batch.runner.execute` on whichever node Ray picks, with the
+Each task runs :func:`lgu_recon.batch.jobs.execute` on whichever node Ray picks, with the
 task's CPU, GPU and memory resources; that starts the same child process as a local batch
 (``python -m lgu_recon.cli ...``), so a crash or out-of-memory still stays in that sequence.
 The driver writes the final status records and the summary; a task that Ray itself loses
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..errors import InputError
-from .runner import Job, Record, Report, _job_record, _now, execute
+from .jobs import Job, Record, Report, execute, job_record, now
 
 
 @dataclass(frozen=True)
@@ -64,8 +64,8 @@ def _connect(ray: Any, address: str, local_cpus: int | None, quiet: bool) -> boo
 
 def _lost(job: Job, error: BaseException) -> Record:
     first = (str(error).strip().splitlines() or [""])[0]
-    return _job_record(job, "failed", reason=f"ray: {type(error).__name__}: {first}".rstrip(": "),
-                       finished=_now())
+    return job_record(job, "failed", reason=f"ray: {type(error).__name__}: {first}".rstrip(": "),
+                      finished=now())
 
 
 def run_ray(jobs: list[Job], address: str, resources: TaskResources, report: Report,

@@ -2,9 +2,9 @@
 ``config.yaml``) and its loading from defaults, presets, user files and CLI flags (:mod:`.load`)."""
 
 from .load import load_config, merge, preset_names, preset_path, read_yaml
-from .options import (BackendConfig, ClassicalOptions, Config, FillerConfig, InputConfig, MapsOptions,
+from .options import (BackendConfig, BatchOptions, ClassicalOptions, Config, FillerConfig, InputConfig, MapsOptions,
                       MatcherConfig, NetworkMatcherOptions, OutputConfig, TrackingConfig, TsdfOptions)
 
-__all__ = ["BackendConfig", "ClassicalOptions", "Config", "FillerConfig", "InputConfig", "MapsOptions",
+__all__ = ["BackendConfig", "BatchOptions", "ClassicalOptions", "Config", "FillerConfig", "InputConfig", "MapsOptions",
            "MatcherConfig", "NetworkMatcherOptions", "OutputConfig", "TrackingConfig", "TsdfOptions",
            "load_config", "merge", "preset_names", "preset_path", "read_yaml"]

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 CorrImpl = Literal["volume", "on_the_fly", "auto"]
@@ -238,3 +239,26 @@ class Config:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+# -- lgu-recon batch ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class BatchOptions:
+    """What ``lgu-recon batch`` was asked to do (the command's options)."""
+
+    manifest: Path
+    out: Path
+    workers: int | None = None
+    gpus: str | None = None
+    threads: int | None = None
+    timeout: float | None = None
+    force: bool = False
+    quiet: bool = False
+    pipeline: str | None = None
+    config: Path | None = None
+    flags: tuple[str, ...] = ()
+    ray_address: str | None = None
+    task_cpus: float | None = None
+    task_gpus: float | None = None
+    task_memory_mb: float | None = None
