@@ -91,7 +91,7 @@ def run_sfm(
     from lgu_recon.errors import InputError
     from lgu_recon.eval.colmap import image_timestamps
     from lgu_recon.io.calib import read_calib
-    from lgu_recon.io.frames import CALIB_FILE_NAME
+    from lgu_recon.io.calib import CALIB_FILE_NAME
 
     if mapper not in MAPPERS:
         raise ValueError(f"mapper must be one of {MAPPERS}, got {mapper!r}")

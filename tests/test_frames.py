@@ -10,16 +10,9 @@ from PIL import Image
 
 from lgu_recon.errors import InputError
 from lgu_recon.io.calib import EXIF_IFD_TAG, FOCAL_35MM_TAG, read_calib
-from lgu_recon.io.frames import (
-    WorkingResolution,
-    associate_nearest,
-    natural_sort_key,
-    open_sequence,
-    scale_intrinsics,
-    sort_frame_files,
-    to_rgb8,
-    working_resolution,
-)
+from lgu_recon.io.decode import WorkingResolution, scale_intrinsics, to_rgb8, working_resolution
+from lgu_recon.io.frames import open_sequence
+from lgu_recon.io.sources import associate_nearest, natural_sort_key, sort_frame_files
 
 KITTI = Path("/work/shared/data/kitti07_first160")
 

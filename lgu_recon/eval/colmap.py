@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from lgu_recon.errors import InputError
-from lgu_recon.io.frames import (
+from lgu_recon.io.sources import (
     IMAGE_SUFFIXES,
     RGB_DIR_NAME,
     RGB_LIST_NAME,

@@ -16,6 +16,9 @@ from PIL import Image
 
 from lgu_recon.errors import InputError
 
+CALIB_FILE_NAME = "calib.txt"
+"""The calibration file looked up in an input's folders."""
+
 CALIB_VALUE_COUNTS = (4, 8, 9, 12)
 """Allowed number of values in a calibration file: fx fy cx cy plus 0, 4, 5 or 8 distortion."""
 
@@ -151,3 +154,43 @@ def exif_focal_35mm(path: Path) -> float | None:
     except (TypeError, ValueError):
         return None
     return focal if math.isfinite(focal) and focal > 0 else None
+
+
+def find_calibration(
+    calib: Path | None, calib_dirs: list[Path], first_image: Path | None, size: tuple[int, int]
+) -> Calibration:
+    """The calibration of images of size ``(H, W)``.
+
+    Order: the ``calib`` argument (``--calib``), ``calib.txt`` in the first of ``calib_dirs`` that
+    has one, the EXIF 35 mm-equivalent focal of ``first_image``, the 1.2*max(W, H) guess.
+    """
+    if calib is not None:
+        return read_calib(Path(calib), source=f"--calib {calib}")
+    for folder in calib_dirs:
+        candidate = folder / CALIB_FILE_NAME
+        if candidate.is_file():
+            return read_calib(candidate)
+    focal_35mm = exif_focal_35mm(first_image) if first_image is not None else None
+    height, width = size
+    return guess_calibration(width, height, focal_35mm)
+
+
+def calibration_warnings(
+    calibration: Calibration, size: tuple[int, int], calib_dirs: list[Path]
+) -> list[str]:
+    """User-visible warnings about ``calibration`` for images of size ``(H, W)``."""
+    height, width = size
+    warnings = []
+    if calibration.guessed:
+        where = f" or put {CALIB_FILE_NAME} in {calib_dirs[0]}" if calib_dirs else ""
+        warnings.append(
+            f"no calibration found: assumed focal 1.2*max(W, H) = {calibration.fx:.1f} px; "
+            f"pass --calib FILE (fx fy cx cy [k1 k2 p1 p2 [k3]]){where}"
+        )
+    if not (0 <= calibration.cx < width and 0 <= calibration.cy < height):
+        warnings.append(
+            f"calibration {calibration.source}: principal point ({calibration.cx:.1f}, "
+            f"{calibration.cy:.1f}) lies outside the {width}x{height} images; "
+            "is it for another image size?"
+        )
+    return warnings

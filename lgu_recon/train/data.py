@@ -22,7 +22,8 @@ from .. import synthetic
 from ..errors import InputError
 from ..geometry import projective, se3
 from ..geometry.grid import NETWORK
-from ..io.frames import (associate_nearest, decode_depth, decode_image, read_timestamped_list)
+from ..io.decode import decode_depth, decode_image
+from ..io.sources import associate_nearest, read_timestamped_list
 from ..io.trajectory import read_tum
 
 Tensor = torch.Tensor
