@@ -1,5 +1,5 @@
 # lgu-recon defaults. Every setting, its default and what it does.
-# Precedence (lowest first): these defaults < --pipeline NAME (pipelines/NAME.yaml) < --config FILE < CLI flags.
+# Precedence (lowest first): these defaults < --pipeline NAME (lgu_recon/presets/NAME.yaml) < --config FILE < CLI flags.
 # A user file may set any subset of these keys; unknown keys are an error.
 
 input:

@@ -59,7 +59,7 @@ def main() -> None:
 @click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
 @click.option("--out", "-o", required=True, type=click.Path(path_type=Path), help="Output folder (must not exist unless --overwrite).")
 @click.option("--config", "config_file", type=click.Path(path_type=Path), help="YAML file overriding config.yaml's defaults.")
-@click.option("--pipeline", help="Named preset from pipelines/ (e.g. kitti, tum-rgbd).")
+@click.option("--pipeline", help="Named preset from lgu_recon/presets/ (e.g. kitti, tum-rgbd).")
 @click.option("--calib", type=click.Path(path_type=Path), help="Calibration file: fx fy cx cy [k1 k2 p1 p2 [k3]].")
 @click.option("--depth", "depth_dir", type=click.Path(path_type=Path), help="Folder of 16-bit depth PNGs matching the images (RGB-D).")
 @click.option("--depth-scale", type=float, help="Depth PNG units per metre (default 5000).")

@@ -2,7 +2,7 @@
 ``config.yaml``), then presets, user files and overrides merged in with checks.
 
 Precedence, lowest first: the dataclass defaults (mirrored, with comments, by the top-level
-``config.yaml``), a pipeline preset (``--pipeline NAME`` -> ``pipelines/NAME.yaml``), a user file
+``config.yaml``), a pipeline preset (``--pipeline NAME`` -> ``lgu_recon/presets/NAME.yaml``), a user file
 (``--config FILE``), then CLI flags.  Every layer is a partial nested mapping; unknown keys and
 wrongly typed values are errors that name the file and the key.
 """
@@ -85,7 +85,7 @@ def read_yaml(path: Path) -> dict[str, Any]:
 
 
 def preset_names() -> list[str]:
-    """Names of the shipped pipeline presets (``pipelines/*.yaml``)."""
+    """Names of the shipped pipeline presets (``lgu_recon/presets/*.yaml``)."""
     files = resources.files("lgu_recon.presets").iterdir()
     return sorted(p.name[:-5] for p in files if p.name.endswith(".yaml"))
 

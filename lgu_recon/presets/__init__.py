@@ -1,0 +1,1 @@
+"""Pipeline presets: ``--pipeline NAME`` reads ``NAME.yaml`` of this package."""
