@@ -47,6 +47,14 @@ tracking:                 # motion filter and frontend (local BA over a sliding 
   iters2: 2               # further updates when the keyframe is kept
   motion_model: constant_velocity   # initial pose of a new keyframe: constant_velocity | static
   huber: 1.0              # Huber threshold on BA residuals (grid px); null = plain least squares
+  init_radius: 3          # warm-up: every pair of keyframes at most this far apart is an edge
+  init_proximity_radius: 2   # warm-up proximity edges: temporal neighbours always connected
+  init_proximity_nms: 2   # warm-up proximity edges: non-maximum suppression radius
+  init_keep: 4            # after the warm-up, edges from all but the newest N keyframes become inactive
+  depth_init_window: 4    # a new keyframe's inverse depth starts as the mean over this many previous keyframes
+  frontend_sources: 5     # new proximity edges start at the newest N keyframes
+  proximity_max_flow: 100.0   # pairs with a larger induced flow (grid px) are never proximity edges
+  inactive_margin: 3      # inactive edges join the BA when both ends lie at most N keyframes before the window
 
 backend:                  # global BA over all keyframes at the end
   enabled: true
@@ -55,6 +63,8 @@ backend:                  # global BA over all keyframes at the end
   nms: 3                  # non-maximum suppression radius
   steps: 12               # update steps (each: fresh correspondences, 2 Gauss-Newton iterations)
   factors_per_frame: 16   # edge budget = factors_per_frame * keyframes
+  lm: 1.0e-05             # relative (Levenberg-Marquardt) damping of the pose system
+  ep: 0.01                # absolute damping of the pose system
 
 filler:
   iters: 6                # motion-only BA updates for each non-keyframe

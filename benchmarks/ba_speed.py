@@ -30,8 +30,9 @@ import torch
 
 from timing import best_ms  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
+from lgu_recon.config.options import BAOptions
 from lgu_recon.geometry import projective, se3
-from lgu_recon.ops.ba import BAOptions, dense_ba
+from lgu_recon.ops.ba import dense_ba
 
 H, W = 30, 100
 INTR = [90.0, 90.0, 49.5, 14.5]  # KITTI's 718 px focal length on the 1/8 grid

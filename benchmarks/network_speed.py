@@ -28,7 +28,7 @@ from timing import best_ms  # noqa: E402  (benchmarks/ is on sys.path when run a
 
 from lgu_recon.model.deformable import level_offsets
 from lgu_recon.model.network import CorrState, build_network
-from lgu_recon.model.options import NetworkOptions
+from lgu_recon.config.model import NetworkOptions
 from lgu_recon.ops import correlation_ext
 from lgu_recon.ops import correlation as C
 

@@ -240,7 +240,7 @@ from lgu_recon.io.frames import Frame, Sequence
 from lgu_recon.slam.system import Slam
 from lgu_recon.matchers.network import NetworkMatcher, load_network_matcher
 from lgu_recon.model.network import build_network
-from lgu_recon.model.options import NetworkOptions
+from lgu_recon.config.model import NetworkOptions
 n, weights = int(sys.argv[2]), sys.argv[3]
 syn = synthetic.render_sequence(n_frames=n, size=(384, 512))
 frames = [Frame(i, float(t), syn.images[i], None) for i, t in enumerate(syn.timestamps)]

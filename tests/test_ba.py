@@ -3,7 +3,8 @@
 import torch
 
 from lgu_recon.geometry import projective, se3
-from lgu_recon.ops.ba import BAOptions, dense_ba
+from lgu_recon.config.options import BAOptions
+from lgu_recon.ops.ba import dense_ba
 
 H, W = 12, 16
 INTR = torch.tensor([14.0, 14.0, 7.5, 5.5], dtype=torch.float64)

@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from lgu_recon.geometry import se3
-from lgu_recon.ops.ba import BAOptions, dense_ba
+from lgu_recon.config.options import BAOptions
+from lgu_recon.ops.ba import dense_ba
 from lgu_recon.ops.ba_autograd import dense_ba_autograd
 from test_ba import INTR, _noisy_problem, make_problem
 

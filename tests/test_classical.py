@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from lgu_recon import synthetic
-from lgu_recon.matchers.classical import ClassicalMatcher, ClassicalOptions
+from lgu_recon.config.options import ClassicalOptions
+from lgu_recon.matchers.classical import ClassicalMatcher
 from lgu_recon.slam.buffer import KeyframeBuffer
 
 SIZE = (240, 320)

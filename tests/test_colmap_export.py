@@ -14,7 +14,8 @@ import torch
 from lgu_recon import synthetic as syn
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
-from lgu_recon.recon.maps import MapsOptions, build_maps
+from lgu_recon.config.options import MapsOptions
+from lgu_recon.recon.maps import build_maps
 from helpers.oracle import ground_truth_inputs
 
 N_FRAMES, SIZE = 12, (120, 160)

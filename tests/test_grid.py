@@ -10,7 +10,7 @@ from lgu_recon.geometry.grid import BLOCKS, NETWORK, Grid
 from lgu_recon.matchers.classical import ClassicalMatcher
 from lgu_recon.matchers.network import NetworkMatcher
 from lgu_recon.model.network import build_network
-from lgu_recon.model.options import NetworkOptions
+from lgu_recon.config.model import NetworkOptions
 from lgu_recon.recon import depth as dense
 from lgu_recon.slam.buffer import KeyframeBuffer
 from lgu_recon.slam.system import sensor_disparity

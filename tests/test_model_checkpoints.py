@@ -10,7 +10,7 @@ from lgu_recon.errors import InputError
 from lgu_recon.model.checkpoints import (describe_checkpoint, detect_layout, load_checkpoint, load_network,
                                          network_from_state_dict)
 from lgu_recon.model.kan import uniform_knots
-from lgu_recon.model.options import LGUOptions, NetworkOptions
+from lgu_recon.config.model import LGUOptions, NetworkOptions
 from lgu_recon.ops.correlation import all_pairs_volume
 
 

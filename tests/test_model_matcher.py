@@ -5,10 +5,10 @@ import torch
 
 from lgu_recon.errors import InputError
 from lgu_recon.geometry import se3
-from lgu_recon.matchers.network import (NetworkMatcher, NetworkMatcherOptions, load_network_matcher,
-                                        on_the_fly_bytes, volume_bytes)
+from lgu_recon.config.options import NetworkMatcherOptions
+from lgu_recon.matchers.network import NetworkMatcher, load_network_matcher, on_the_fly_bytes, volume_bytes
 from lgu_recon.model.network import build_network
-from lgu_recon.model.options import NetworkOptions
+from lgu_recon.config.model import NetworkOptions
 from lgu_recon.slam.buffer import KeyframeBuffer
 from lgu_recon.slam.graph import FactorGraph
 

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from lgu_recon.model.network import build_network
-from lgu_recon.model.options import LGUOptions, NetworkOptions
+from lgu_recon.config.model import LGUOptions, NetworkOptions
 from lgu_recon.model.update import GradientClip, convex_upsample, scatter_mean, upsample_disparity
 
 

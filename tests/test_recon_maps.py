@@ -27,7 +27,8 @@ from scipy.spatial import cKDTree
 
 from lgu_recon import synthetic as syn
 from lgu_recon.geometry import se3
-from lgu_recon.recon.maps import MapsOptions, build_maps
+from lgu_recon.config.options import MapsOptions
+from lgu_recon.recon.maps import build_maps
 from helpers.oracle import ground_truth_inputs, undo_sim3
 
 LOG = logging.getLogger("test_recon_maps")

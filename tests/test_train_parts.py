@@ -11,12 +11,12 @@ from lgu_recon.errors import InputError
 from lgu_recon.geometry import se3
 from lgu_recon.geometry.grid import NETWORK
 from lgu_recon.model.network import build_network
-from lgu_recon.model.options import NetworkOptions
+from lgu_recon.config.model import NetworkOptions
 from lgu_recon.train import data as D
-from lgu_recon.train.losses import (LossWeights, Truth, discounts, geodesic_error, self_supervised,
-                                    training_loss)
+from lgu_recon.config.train import GraphOptions, LossWeights
+from lgu_recon.train.losses import Truth, discounts, geodesic_error, self_supervised, training_loss
 from lgu_recon.train.trainer import set_trainable
-from lgu_recon.train.unroll import GraphOptions, frame_graph, initial_estimate, unroll
+from lgu_recon.train.unroll import frame_graph, initial_estimate, unroll
 
 SIZE = (64, 96)
 

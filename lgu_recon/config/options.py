@@ -1,6 +1,8 @@
-"""Every option of a run, as typed dataclasses: the defaults, documented key by key in
-``config.yaml`` (a test keeps the two equal); :mod:`lgu_recon.config.load` merges presets, user
-files and CLI flags into them.  The modules that take these options import them from here.
+"""Every option of a run, as typed dataclasses: the defaults of :class:`Config`, documented key by
+key in ``config.yaml`` (a test keeps the two equal), which :mod:`lgu_recon.config.load` merges
+presets, user files and CLI flags into; and the settings the run derives from them or fixes in
+code (:class:`BAOptions`, :class:`UpsampleOptions`), and ``lgu-recon batch``'s options.  The
+modules that take these options import them from here.
 """
 
 from __future__ import annotations
@@ -204,6 +206,21 @@ class TrackingConfig:
     iters2: int = 2
     motion_model: str = "constant_velocity"
     huber: float | None = 1.0
+    init_radius: int = 3
+    """Warm-up: every pair of keyframes at most this far apart is an edge."""
+    init_proximity_radius: int = 2
+    """Warm-up proximity edges: temporal neighbours always connected, and the NMS radius."""
+    init_proximity_nms: int = 2
+    init_keep: int = 4
+    """After the warm-up, edges from all but the newest this many keyframes become inactive."""
+    depth_init_window: int = 4
+    """A new keyframe's inverse depth starts as the mean over this many previous keyframes."""
+    frontend_sources: int = 5
+    """New proximity edges start at the newest this many keyframes."""
+    proximity_max_flow: float = 100.0
+    """Pairs whose induced flow (grid px) exceeds this are never proximity edges."""
+    inactive_margin: int = 3
+    """Inactive edges join the BA when both ends lie at most this many keyframes before the window."""
 
 
 @dataclass
@@ -214,6 +231,10 @@ class BackendConfig:
     nms: int = 3
     steps: int = 12
     factors_per_frame: int = 16
+    lm: float = 1e-5
+    """Relative (Levenberg-Marquardt) damping of the pose system in global BA."""
+    ep: float = 0.01
+    """Absolute damping of the pose system in global BA."""
 
 
 @dataclass
@@ -262,3 +283,32 @@ class BatchOptions:
     task_cpus: float | None = None
     task_gpus: float | None = None
     task_memory_mb: float | None = None
+
+
+@dataclass(frozen=True)
+class BAOptions:
+    """Solver settings of one :func:`dense_ba` call."""
+
+    iters: int = 2
+    lm: float = 1e-4  # relative (Levenberg-Marquardt) damping of the pose system diagonal
+    ep: float = 0.1  # absolute damping of the pose system diagonal
+    huber: float | None = None  # Huber threshold on the residual norm in grid pixels (None: off)
+    sensor_weight: float = 0.05  # weight of the inverse-depth prior where disps_sens > 0
+    motion_only: bool = False  # optimise poses only, depths fixed
+    chunk: int = 1 << 24  # max elements of the E blocks in one batched Schur product
+
+
+@dataclass(frozen=True)
+class UpsampleOptions:
+    """Joint bilateral (local-linear) upsampling of grid inverse depth, guided by the image.
+
+    The spatial weight is the bilinear tent ``(1 - |dx|)(1 - |dy|)`` over the 4 block centres
+    around each pixel, so uniform colour weights give exactly bilinear upsampling.
+    ``sigma_color``: range Gaussian on RGB in [0, 1] between the working pixel and each tap's
+    8x8 block mean colour; ``ridge``: slope regularisation relative to the weight sum;
+    ``chunk``: keyframes processed at once (memory ~ ``60 chunk H W`` floats).
+    """
+
+    sigma_color: float = 0.15
+    ridge: float = 1e-3
+    chunk: int = 4

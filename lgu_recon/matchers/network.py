@@ -27,7 +27,7 @@ from ..geometry.projective import coords_grid
 from ..model.checkpoints import WEIGHTS_HELP, load_network
 from ..model.network import FEATURE_DIM, MIN_GRID, CorrState, DroidNet
 from ..model.update import HIDDEN
-from ..model.options import LGUOptions, NetworkOptions
+from ..config.model import LGUOptions, NetworkOptions
 from ..ops.correlation import LEVELS, RADIUS
 from .base import Correspondences, Matcher
 

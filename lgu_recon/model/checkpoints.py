@@ -20,7 +20,7 @@ import torch
 
 from ..errors import InputError
 from .network import DroidNet, LGUNet, build_network
-from .options import NetworkOptions
+from ..config.model import NetworkOptions
 
 Tensor = torch.Tensor
 Layout = Literal["droid", "lgu", "unknown"]

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..geometry.projective import coords_grid
-from .options import Activation
+from ..config.model import Activation
 
 Tensor = torch.Tensor
 

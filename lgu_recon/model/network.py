@@ -21,7 +21,7 @@ from ..ops import correlation as corr_ops
 from .deformable import level_offsets, offset_decoder, soft_mask
 from .encoders import BasicEncoder, normalize_images
 from .gaussian import GaussianMask, GaussianParams
-from .options import NetworkOptions
+from ..config.model import NetworkOptions
 from .update import UpdateModule
 
 Tensor = torch.Tensor

@@ -29,6 +29,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
+from ..config.options import BAOptions
 from ..geometry import projective, se3
 from . import ba_ext, build
 
@@ -38,19 +39,6 @@ WEIGHT_SCALE = 1e-3
 """DROID scales the confidences by 1e-3 before the BA, which sets the balance with ``eta``."""
 
 DISP_MIN = 1e-3
-
-
-@dataclass(frozen=True)
-class BAOptions:
-    """Solver settings of one :func:`dense_ba` call."""
-
-    iters: int = 2
-    lm: float = 1e-4  # relative (Levenberg-Marquardt) damping of the pose system diagonal
-    ep: float = 0.1  # absolute damping of the pose system diagonal
-    huber: float | None = None  # Huber threshold on the residual norm in grid pixels (None: off)
-    sensor_weight: float = 0.05  # weight of the inverse-depth prior where disps_sens > 0
-    motion_only: bool = False  # optimise poses only, depths fixed
-    chunk: int = 1 << 24  # max elements of the E blocks in one batched Schur product
 
 
 def _solve(S: Tensor, rhs: Tensor, lm: float, ep: float) -> Tensor:

@@ -16,7 +16,8 @@ from __future__ import annotations
 import torch
 
 from ..geometry import projective, se3
-from .ba import DISP_MIN, WEIGHT_SCALE, BAOptions
+from ..config.options import BAOptions
+from .ba import DISP_MIN, WEIGHT_SCALE
 
 Tensor = torch.Tensor
 

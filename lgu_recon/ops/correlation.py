@@ -23,13 +23,12 @@ Conventions shared by every function here:
 
 from __future__ import annotations
 
-from typing import Literal
-
 import torch
 import torch.nn.functional as F
 
+from ..config.model import Border
+
 Tensor = torch.Tensor
-Border = Literal["corner", "top_left"]
 
 RADIUS = 3
 LEVELS = 4

@@ -12,7 +12,6 @@ Inverse depth ``0`` marks an invalid pixel everywhere in this package; depth is 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -20,6 +19,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from lgu_recon.config.options import UpsampleOptions
 from lgu_recon.geometry.grid import Grid
 from lgu_recon.io.atomic import replacing, write_bytes_atomic
 
@@ -33,22 +33,6 @@ CONVEX_STRIDE = 8
 PNG_MAX = 65535
 METRIC_PNG_SCALE = 1000.0
 """16-bit depth PNGs of metric runs store millimetres (value = metres * 1000) when they fit."""
-
-
-@dataclass(frozen=True)
-class UpsampleOptions:
-    """Joint bilateral (local-linear) upsampling of grid inverse depth, guided by the image.
-
-    The spatial weight is the bilinear tent ``(1 - |dx|)(1 - |dy|)`` over the 4 block centres
-    around each pixel, so uniform colour weights give exactly bilinear upsampling.
-    ``sigma_color``: range Gaussian on RGB in [0, 1] between the working pixel and each tap's
-    8x8 block mean colour; ``ridge``: slope regularisation relative to the weight sum;
-    ``chunk``: keyframes processed at once (memory ~ ``60 chunk H W`` floats).
-    """
-
-    sigma_color: float = 0.15
-    ridge: float = 1e-3
-    chunk: int = 4
 
 
 def bilinear_upsample(disps: Tensor, grid: Grid) -> Tensor:

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from ..config import BackendConfig
+from ..config.options import BackendConfig, BAOptions
 from ..matchers.base import Matcher
-from ..ops.ba import BAOptions
 from .buffer import KeyframeBuffer
 from .graph import FactorGraph
 
 
 def global_ba(buffer: KeyframeBuffer, matcher: Matcher, cfg: BackendConfig, beta: float,
-              ba: BAOptions, *, normalize: bool,
+              max_flow: float, ba: BAOptions, *, normalize: bool,
               progress: Callable[[int, int], None] | None = None) -> int:
     """Optimise every keyframe pose (the first stays fixed) and depth; returns the edge count.
 
@@ -25,9 +24,9 @@ def global_ba(buffer: KeyframeBuffer, matcher: Matcher, cfg: BackendConfig, beta
         buffer.normalize()
     graph = FactorGraph(buffer, matcher, max_factors=cfg.factors_per_frame * n, ba=ba)
     graph.add_proximity_factors(0, 0, rad=cfg.radius, nms=cfg.nms, beta=beta, thresh=cfg.thresh,
-                                remove=False)
+                                max_flow=max_flow, remove=False)
     for step in range(cfg.steps):
-        graph.update(1, n, lm=1e-5, ep=1e-2)
+        graph.update(1, n, lm=cfg.lm, ep=cfg.ep)
         if progress:
             progress(step + 1, cfg.steps)
     return len(graph)

@@ -11,9 +11,9 @@ from collections.abc import Callable, Sequence
 
 import torch
 
+from ..config.options import BAOptions
 from ..geometry import se3
 from ..matchers.base import Matcher
-from ..ops.ba import BAOptions
 from .buffer import KeyframeBuffer
 from .graph import FactorGraph
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..config import TrackingConfig
+from ..config.options import TrackingConfig
 from ..geometry import se3
 from .buffer import KeyframeBuffer
 from .graph import FactorGraph
@@ -40,7 +40,7 @@ class Frontend:
         if not self.initialized or k == 0:
             return
         buf.poses[k] = predict_pose(buf, k, self.cfg.motion_model)
-        buf.disps[k] = buf.disps[max(k - 4, 0):k].mean()
+        buf.disps[k] = buf.disps[max(k - self.cfg.depth_init_window, 0):k].mean()
         sens = buf.disps_sens[k]
         buf.disps[k] = torch.where(sens > 0, sens, buf.disps[k])
 
@@ -58,25 +58,27 @@ class Frontend:
         n = buf.n
         sens = buf.disps_sens[:n]
         buf.disps[:n] = torch.where(sens > 0, sens, buf.disps[:n])
-        g.add_neighborhood_factors(0, n, r=3)
+        g.add_neighborhood_factors(0, n, r=cfg.init_radius)
         for _ in range(cfg.init_iters):
-            g.update(1, use_inactive=True)
-        g.add_proximity_factors(0, 0, rad=2, nms=2, beta=cfg.beta, thresh=cfg.frontend_thresh,
-                                remove=False)
+            g.update(1, inactive_margin=cfg.inactive_margin)
+        g.add_proximity_factors(0, 0, rad=cfg.init_proximity_radius, nms=cfg.init_proximity_nms,
+                                beta=cfg.beta, thresh=cfg.frontend_thresh,
+                                max_flow=cfg.proximity_max_flow, remove=False)
         for _ in range(cfg.init_iters):
-            g.update(1, use_inactive=True)
-        g.remove_factors(g.ii < n - 4, store=True)
+            g.update(1, inactive_margin=cfg.inactive_margin)
+        g.remove_factors(g.ii < n - cfg.init_keep, store=True)
         self.initialized = True
 
     def _update(self) -> bool:
         g, cfg, buf = self.graph, self.cfg, self.buffer
         t1 = buf.n
         g.remove_factors(g.age > cfg.max_age, store=True)
-        g.add_proximity_factors(max(t1 - 5, 0), max(t1 - cfg.frontend_window, 0),
+        g.add_proximity_factors(max(t1 - cfg.frontend_sources, 0), max(t1 - cfg.frontend_window, 0),
                                 rad=cfg.frontend_radius, nms=cfg.frontend_nms, beta=cfg.beta,
-                                thresh=cfg.frontend_thresh, remove=True)
+                                thresh=cfg.frontend_thresh, max_flow=cfg.proximity_max_flow,
+                                remove=True)
         for _ in range(cfg.iters1):
-            g.update(None, None, use_inactive=True)
+            g.update(None, None, inactive_margin=cfg.inactive_margin)
         if t1 < 3:
             return True
         ii = torch.tensor([t1 - 3], device=buf.device)
@@ -86,5 +88,5 @@ class Frontend:
             buf.remove(t1 - 2)
             return False
         for _ in range(cfg.iters2):
-            g.update(None, None, use_inactive=True)
+            g.update(None, None, inactive_margin=cfg.inactive_margin)
         return True

@@ -11,8 +11,9 @@ from dataclasses import replace
 
 import torch
 
+from ..config.options import BAOptions
 from ..matchers.base import Matcher
-from ..ops.ba import BAOptions, dense_ba
+from ..ops.ba import dense_ba
 from .buffer import KeyframeBuffer
 
 Tensor = torch.Tensor
@@ -108,12 +109,13 @@ class FactorGraph:
         self.add_factors(ii[keep], jj[keep])
 
     def add_proximity_factors(self, t0: int, t1: int, *, rad: int, nms: int, beta: float,
-                              thresh: float, remove: bool) -> None:
+                              thresh: float, max_flow: float, remove: bool) -> None:
         """DROID's proximity edges between sources ``[t0, n)`` and targets ``[t1, n)``.
 
         Temporal neighbours within ``rad`` are always added (both directions); then pairs
         further apart, in ascending induced flow up to ``thresh``, with non-maximum suppression
-        of radius ``nms`` around every chosen and existing edge.
+        of radius ``nms`` around every chosen and existing edge; pairs over ``max_flow`` are
+        never candidates.
         """
         n = self.buffer.n
         if n - t0 < 1 or n - t1 < 1:
@@ -124,7 +126,7 @@ class FactorGraph:
         ii, jj = ii.reshape(-1), jj.reshape(-1)
         d = self.buffer.distance(ii, jj, beta).cpu()
         d[(ii - rad < jj).cpu()] = float("inf")
-        d[d > 100] = float("inf")
+        d[d > max_flow] = float("inf")
         index = {(i, j): k for k, (i, j) in enumerate(zip(ii.tolist(), jj.tolist()))}
 
         def suppress(i: int, j: int) -> None:
@@ -156,10 +158,12 @@ class FactorGraph:
             e = torch.tensor(edges, device=dev)
             self.add_factors(e[:, 0], e[:, 1], remove=remove)
 
-    def update(self, t0: int | None = None, t1: int | None = None, *, use_inactive: bool = False,
+    def update(self, t0: int | None = None, t1: int | None = None, *, inactive_margin: int | None = None,
                lm: float | None = None, ep: float | None = None, iters: int | None = None,
                motion_only: bool = False) -> None:
-        """Refresh correspondences of the active edges, then run BA on the window ``[t0, t1)``."""
+        """Refresh correspondences of the active edges, then run BA on the window ``[t0, t1)``;
+        with ``inactive_margin``, the inactive edges whose ends both lie at most that many slots
+        before ``t0`` join the BA as fixed measurements."""
         if len(self.ii) == 0:
             return
         buf = self.buffer
@@ -177,8 +181,8 @@ class FactorGraph:
         if t1 is None:
             t1 = max(int(self.ii.max()), int(self.jj.max())) + 1
         ii, jj, target, weight = self.ii, self.jj, self.target, self.weight
-        if use_inactive and len(self.ii_inac):
-            m = (self.ii_inac >= t0 - 3) & (self.jj_inac >= t0 - 3)
+        if inactive_margin is not None and len(self.ii_inac):
+            m = (self.ii_inac >= t0 - inactive_margin) & (self.jj_inac >= t0 - inactive_margin)
             ii, jj = torch.cat([self.ii_inac[m], ii]), torch.cat([self.jj_inac[m], jj])
             target = torch.cat([self.target_inac[m], target])
             weight = torch.cat([self.weight_inac[m], weight])

@@ -9,12 +9,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..config import Config
+from ..config.options import BAOptions, Config
 from ..errors import InputError
 from ..geometry import se3
 from ..geometry.grid import Grid
 from ..matchers.base import Matcher
-from ..ops.ba import BAOptions
 from .backend import global_ba
 from .buffer import KeyframeBuffer
 from .filler import fill_trajectory
@@ -103,7 +102,8 @@ class Slam:
         t = time.perf_counter()
         edges = 0
         if self.cfg.backend.enabled:
-            edges = global_ba(buffer, self.matcher, self.cfg.backend, tr.beta, self.ba,
+            edges = global_ba(buffer, self.matcher, self.cfg.backend, tr.beta, tr.proximity_max_flow,
+                              self.ba,
                               normalize=not metric,
                               progress=(lambda d, n: progress("global BA", d, n)) if progress else None)
         elif not metric:

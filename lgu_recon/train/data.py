@@ -10,7 +10,7 @@ such clips forever (a ``torch`` ``IterableDataset``, one random stream per worke
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from .. import synthetic
+from ..config.train import AugmentOptions, StreamOptions
 from ..errors import InputError
 from ..geometry import projective, se3
 from ..geometry.grid import NETWORK
@@ -246,25 +247,6 @@ def sample_clip(source: ClipSource, n_frames: int, rng: np.random.Generator, *,
     return clip
 
 
-@dataclass(frozen=True)
-class AugmentOptions:
-    """DROID's RGB-D augmentation."""
-
-    size: tuple[int, int] = (384, 512)
-    """Output ``(H, W)``, multiples of 8 (the crop)."""
-    jitter: float = 0.25
-    """Brightness, contrast and saturation factors are drawn from ``[1 - jitter, 1 + jitter]``."""
-    hue: float = 0.4 / math.pi
-    """Hue shift drawn from ``[-hue, hue]`` of a full turn."""
-    grayscale_prob: float = 0.1
-    log2_scale: tuple[float, float] = (0.0, 0.25)
-    """Up-scaling ``2 ** U(lo, hi)`` on top of the scale that makes the crop fit."""
-
-    def __post_init__(self):
-        if len(self.size) != 2 or any(int(s) % 8 or int(s) < 64 for s in self.size):
-            raise ValueError(f"augment size must be (H, W), multiples of 8 and >= 64; got {self.size}")
-
-
 def _gray(x: Tensor) -> Tensor:
     return (0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2])[:, None]
 
@@ -319,17 +301,6 @@ def normalize_scale(clip: Clip) -> Clip:
     poses = clip.poses.clone()
     poses[:, :3] *= s
     return replace(clip, poses=poses, disps=clip.disps / s)
-
-
-@dataclass(frozen=True)
-class StreamOptions:
-    """How :class:`ClipStream` draws clips."""
-
-    n_frames: int = 4
-    fmin: float = 8.0
-    fmax: float = 96.0
-    max_stride: int = 8
-    augment: AugmentOptions = field(default_factory=AugmentOptions)
 
 
 class ClipStream(torch.utils.data.IterableDataset):

@@ -8,40 +8,17 @@ iteration ``k`` of ``n`` (the last counts fully).  Ground truth comes as a :clas
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 
+from ..config.train import LossWeights, SelfLossForm
 from ..geometry import projective, se3
 from .unroll import Unroll
 
 Tensor = torch.Tensor
-SelfLossForm = Literal["paper", "upstream"]
 
 UPSTREAM_SELF_STEPS = 5
 """LGU's code applies its Gaussian loss to the last 5 iterations only, undiscounted."""
-
-
-@dataclass(frozen=True)
-class LossWeights:
-    """Weights of eq. 10 (the paper's lambda_1..4) and the iteration discount."""
-
-    pose: float = 10.0
-    flow: float = 0.05
-    residual: float = 0.01
-    self_supervised: float = 0.08
-    gamma: float = 0.9
-    self_form: SelfLossForm = "paper"
-    """``paper``: eq. 9, ``|mu - P|^2 / (2 det) + log(det) / 2`` with the post-BA reprojection
-    ``P`` as a (detached) target.  ``upstream``: LGU's code, ``| |P| - |mu| | / (2 theta) +
-    log(sqrt(theta))`` with ``theta = 2 det``, norms of the position vectors, gradients into
-    ``P``, last 5 iterations only."""
-
-    def __post_init__(self):
-        if self.self_form not in ("paper", "upstream"):
-            raise ValueError(f"unknown self-supervised loss form {self.self_form!r}; use 'paper' or 'upstream'")
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError("gamma must be in (0, 1]")
 
 
 @dataclass

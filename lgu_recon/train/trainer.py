@@ -16,72 +16,25 @@ import csv
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 
 from ..config import merge, read_yaml
+from ..config.train import TrainConfig, Trainable
 from ..errors import InputError
 from ..geometry.grid import NETWORK
 from ..io.atomic import replacing
 from ..model.checkpoints import LGU_ONLY, load_checkpoint, network_from_state_dict
 from ..model.network import DroidNet, build_network
-from ..model.options import NetworkOptions
-from ..ops.ba import BAOptions
-from .data import Clip, ClipStream, StreamOptions, open_source
-from .losses import LossWeights, Truth, training_loss
-from .unroll import GraphOptions, frame_graph, initial_estimate, unroll
+from ..config.model import NetworkOptions
+from .data import Clip, ClipStream, open_source
+from .losses import Truth, training_loss
+from .unroll import frame_graph, initial_estimate, unroll
 
-Trainable = Literal["lgu", "all"]
 LOG_COLUMNS = ["step", "loss", "pose", "flow", "residual", "self", "epe", "1px", "rot_deg",
                "trans", "lr", "seconds"]
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Every training setting; ``lgu-recon train --config FILE`` overrides any of them."""
-
-    variant: Literal["lgu", "droid"] = "lgu"
-    trainable: Trainable = "lgu"
-    """``lgu``: only GA, ofsMap, ofs_residual and the KAN gate biases learn (the rest stays at
-    the --init weights); ``all``: every parameter."""
-    steps: int = 250_000
-    batch: int = 2
-    """Clips per optimiser step (gradients are accumulated clip by clip)."""
-    lr: float = 1.3e-4
-    weight_decay: float = 1e-5
-    pct_start: float = 0.01
-    clip_grad: float = 2.5
-    amp: bool = True
-    """fp16 autocast for the network on CUDA (BA and losses stay float32); ignored on the CPU."""
-    iters: int = 8
-    fixed: int = 2
-    restart_prob: float = 0.2
-    """After each forward, continue from the detached estimate with this probability."""
-    checkpoint_every: int = 1000
-    workers: int = 2
-    seed: int = 0
-    device: str = "auto"
-    data_kind: Literal["auto", "synthetic", "tartanair", "tum"] = "auto"
-    synthetic_seeds: int = 8
-    """Number of synthetic scenes to train on (seeds 0..n-1; held-out clips use others)."""
-    losses: LossWeights = field(default_factory=LossWeights)
-    graph: GraphOptions = field(default_factory=GraphOptions)
-    stream: StreamOptions = field(default_factory=StreamOptions)
-    ba: BAOptions = field(default_factory=BAOptions)
-
-    def __post_init__(self):
-        if self.variant not in ("lgu", "droid") or self.trainable not in ("lgu", "all"):
-            raise InputError("train: variant must be lgu or droid, trainable lgu or all")
-        if self.variant == "droid" and self.trainable == "lgu":
-            raise InputError("train: a DROID network has no LGU modules; use trainable: all")
-        if min(self.steps, self.batch, self.iters, self.checkpoint_every) < 1:
-            raise InputError("train: steps, batch, iters and checkpoint_every must be >= 1")
-        if self.fixed < 1 or self.fixed >= self.stream.n_frames:
-            raise InputError("train: fixed must be >= 1 and below the clip length (stream.n_frames)")
 
 
 def load_train_config(path: Path | None = None, **overrides) -> TrainConfig:

@@ -15,33 +15,16 @@ from dataclasses import dataclass
 
 import torch
 
+from ..config.options import BAOptions
+from ..config.train import GraphOptions
 from ..geometry import projective
 from ..geometry.grid import NETWORK
 from ..model.gaussian import GaussianParams
 from ..model.network import DroidNet
 from ..model.update import upsample_disparity
-from ..ops.ba import BAOptions
 from ..ops.ba_autograd import dense_ba_autograd
 
 Tensor = torch.Tensor
-
-@dataclass(frozen=True)
-class GraphOptions:
-    """Frame graph of a clip (DROID's ``build_frame_graph``)."""
-
-    radius: int = 2
-    """Frames at most this far apart are always connected (both directions)."""
-    max_edges: int = 24
-    """Further edges, nearest in ground-truth flow first, are added up to this many in total..."""
-    flow_thresh: float = 24.0
-    """...while their mean flow (grid pixels, averaged both ways) is below this."""
-    flow_prob: float = 0.5
-    """Probability of a flow-built graph per clip; otherwise only the ``radius`` edges."""
-
-    def __post_init__(self):
-        if self.radius < 1 or self.max_edges < 1 or not 0.0 <= self.flow_prob <= 1.0:
-            raise ValueError("graph radius and max_edges must be >= 1 and flow_prob in [0, 1]")
-
 
 @dataclass
 class Iteration:

@@ -11,8 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
-from ..ops.correlation import Border
-
+Border = Literal["corner", "top_left"]
+"""Which bilinear corners of a correlation sample count as inside the grid (:mod:`lgu_recon.ops.correlation`)."""
 Variant = Literal["droid", "lgu"]
 Activation = Literal["tanh", "gelu"]
 ThetaSource = Literal["filtered", "original"]
