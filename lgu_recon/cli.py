@@ -40,6 +40,32 @@ def _image_size(value: str | None) -> list[int] | None:
     return [h, w]
 
 
+def _options(*decorators):
+    """Several click options as one decorator, in the order given (as they appear in --help)."""
+    def apply(f):
+        for decorator in reversed(decorators):
+            f = decorator(f)
+        return f
+    return apply
+
+
+# the options ``run`` and ``batch`` share (batch passes them on to every sequence's run)
+MATCHERS = ("classical", "droid", "lgu")
+_SELECTION = _options(
+    click.option("--stride", type=int, help="Use every N-th frame."),
+    click.option("--start", type=int, help="First frame index."),
+    click.option("--end", type=int, help="Stop before this frame index."),
+    click.option("--image-size", help="Working resolution WIDTHxHEIGHT (multiples of 8)."),
+)
+_WEIGHTS = click.option("--weights", type=click.Path(path_type=Path),
+                        help="Network checkpoint for --matcher droid|lgu.")
+_MAP_SWITCHES = _options(
+    click.option("--no-maps", is_flag=True, default=None,
+                 help="Trajectory only: no depth, point cloud, mesh or COLMAP model."),
+    click.option("--no-mesh", is_flag=True, default=None, help="Skip the TSDF mesh."),
+)
+
+
 @click.group(cls=_DefaultRun, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="lgu-recon")
 def main() -> None:
@@ -64,18 +90,14 @@ def main() -> None:
 @click.option("--depth", "depth_dir", type=click.Path(path_type=Path), help="Folder of 16-bit depth PNGs matching the images (RGB-D).")
 @click.option("--depth-scale", type=float, help="Depth PNG units per metre (default 5000).")
 @click.option("--mono", is_flag=True, default=None, help="Ignore depth even if present.")
-@click.option("--stride", type=int, help="Use every N-th frame.")
-@click.option("--start", type=int, help="First frame index.")
-@click.option("--end", type=int, help="Stop before this frame index.")
-@click.option("--image-size", help="Working resolution WIDTHxHEIGHT (multiples of 8).")
-@click.option("--matcher", type=click.Choice(["classical", "droid", "lgu"]),
+@_SELECTION
+@click.option("--matcher", type=click.Choice(MATCHERS),
               help="Correspondence model: classical (no weights) or the droid / lgu network.")
-@click.option("--weights", type=click.Path(path_type=Path), help="Network checkpoint for --matcher droid|lgu.")
+@_WEIGHTS
 @click.option("--save-depth", type=click.Choice(["png", "npy"]), help="Also write keyframe depth maps (OUT/depth/).")
 @click.option("--colmap-format", type=click.Choice(["binary", "text"]), help="COLMAP model format (default binary).")
 @click.option("--colmap-images", type=click.Choice(["all", "keyframes"]), help="Register every input frame (default) or keyframes only.")
-@click.option("--no-maps", is_flag=True, default=None, help="Trajectory only: no depth, point cloud, mesh or COLMAP model.")
-@click.option("--no-mesh", is_flag=True, default=None, help="Skip the TSDF mesh.")
+@_MAP_SWITCHES
 @click.option("--device", help="torch device, e.g. cpu or cuda:0.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or warnings on the terminal.")
@@ -172,14 +194,10 @@ def weights_cmd(path):
 @click.option("--pipeline", help="Preset for entries that name none.")
 @click.option("--config", "config_file", type=click.Path(path_type=Path), help="YAML settings under every entry's own.")
 @click.option("--mono", is_flag=True, default=None, help="Ignore depth in every sequence.")
-@click.option("--stride", type=int, help="Use every N-th frame.")
-@click.option("--start", type=int, help="First frame index.")
-@click.option("--end", type=int, help="Stop before this frame index.")
-@click.option("--image-size", help="Working resolution WIDTHxHEIGHT (multiples of 8).")
-@click.option("--matcher", type=click.Choice(["classical", "droid", "lgu"]), help="Correspondence model.")
-@click.option("--weights", type=click.Path(path_type=Path), help="Network checkpoint for --matcher droid|lgu.")
-@click.option("--no-maps", is_flag=True, default=None, help="Trajectory only: no depth, point cloud, mesh or COLMAP model.")
-@click.option("--no-mesh", is_flag=True, default=None, help="Skip the TSDF mesh.")
+@_SELECTION
+@click.option("--matcher", type=click.Choice(MATCHERS), help="Correspondence model.")
+@_WEIGHTS
+@_MAP_SWITCHES
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no summary table on the terminal.")
 def batch_cmd(manifest, out, workers, gpus, threads, timeout, force, ray_address, task_cpus, task_gpus,
               task_memory_mb, pipeline, config_file, mono, stride, start, end, image_size, matcher,
