@@ -102,7 +102,7 @@ class Reprojection:
 
 
 @dataclass
-class _Planar:
+class Planar:
     """Reprojection of ``E`` edges in a planar (structure-of-arrays) layout: every per-pixel
     quantity is an ``(E, h*w)`` plane, which keeps the elementwise work contiguous."""
 
@@ -125,7 +125,7 @@ def _intrinsics_planes(intrinsics: Tensor) -> tuple[Tensor, Tensor, Tensor, Tens
     return k[:, 0:1], k[:, 1:2], k[:, 2:3], k[:, 3:4]
 
 
-def _rays(intrinsics: Tensor, h: int, w: int, *, dtype, device) -> Tensor:
+def planar_rays(intrinsics: Tensor, h: int, w: int, *, dtype, device) -> Tensor:
     """Normalised rays ``[(u - cx)/fx, (v - cy)/fy, 1]`` as ``(1 or E, 3, h*w)``."""
     fx, fy, cx, cy = _intrinsics_planes(intrinsics)
     gu = torch.arange(w, dtype=dtype, device=device).repeat(h)
@@ -135,12 +135,12 @@ def _rays(intrinsics: Tensor, h: int, w: int, *, dtype, device) -> Tensor:
     return torch.stack(torch.broadcast_tensors(x, y, torch.ones_like(x)), dim=-2)
 
 
-def _reproject_planar(Gij: Tensor, R: Tensor, d: Tensor, rays: Tensor,
-                      intrinsics: Tensor) -> _Planar:
+def reproject_planar(Gij: Tensor, R: Tensor, d: Tensor, rays: Tensor,
+                      intrinsics: Tensor) -> Planar:
     """The transform of :func:`projective_transform`, planar; same maths, same clamping.
 
     ``Gij (E, 7)`` and its rotation ``R (E, 3, 3)``, source inverse depth ``d (E, hw)``,
-    ``rays`` from :func:`_rays` (rows for the same edges when the intrinsics are per edge).
+    ``rays`` from :func:`planar_rays` (rows for the same edges when the intrinsics are per edge).
     Comparisons write float masks (``torch.where`` and bool tensors are slow on CPU).
     """
     E, hw = d.shape
@@ -161,10 +161,10 @@ def _reproject_planar(Gij: Tensor, R: Tensor, d: Tensor, rays: Tensor,
     torch.addcmul(cx, fx, Xa, out=uv[:, 0])
     torch.addcmul(cy, fy, Ya, out=uv[:, 1])
     valid = torch.gt(Z, MIN_DEPTH, out=m)
-    return _Planar(Gij, X, Y, Z, d, fxa, fya, Xa, Ya, uv, valid)
+    return Planar(Gij, X, Y, Z, d, fxa, fya, Xa, Ya, uv, valid)
 
 
-def _jacobians_planar(pl: _Planar, Jj: Tensor, Jz: Tensor) -> None:
+def jacobians_planar(pl: Planar, Jj: Tensor, Jz: Tensor) -> None:
     """Write ``d uv / d xi_j`` into ``Jj (E, 6, 2, hw)`` and ``d uv / d disp_i`` into
     ``Jz (E, 2, hw)`` (any strides).  The closed form of ``proj_jacobian @ act_jacobian``."""
     X, Y, Z, d, fxa, fya, Xa, Ya = pl.X, pl.Y, pl.Z, pl.d, pl.fxa, pl.fya, pl.Xa, pl.Ya
@@ -213,8 +213,8 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
         X1 = transform_points(poses, disps, intrinsics, ii, jj)[1]  # the planar path has out= ops
         return Reprojection(proj(X1, intrinsics), (X1[..., 2] > MIN_DEPTH).to(dtype))
     Gij = se3.compose(poses[jj], se3.inv(poses[ii]))  # (E, 7)
-    rays = _rays(intrinsics, h, w, dtype=dtype, device=dev)
-    pl = _reproject_planar(Gij, se3.quat_to_matrix(Gij[:, 3:]), disps[ii].reshape(E, h * w),
+    rays = planar_rays(intrinsics, h, w, dtype=dtype, device=dev)
+    pl = reproject_planar(Gij, se3.quat_to_matrix(Gij[:, 3:]), disps[ii].reshape(E, h * w),
                            rays, intrinsics)
     coords = pl.uv.transpose(1, 2).reshape(E, h, w, 2)
     valid = pl.valid.view(E, h, w)
@@ -222,7 +222,7 @@ def projective_transform(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: T
         return Reprojection(coords, valid)
     Jj = torch.empty(E, 6, 2, h * w, dtype=dtype, device=dev)
     Jz = torch.empty(E, 2, h * w, dtype=dtype, device=dev)
-    _jacobians_planar(pl, Jj, Jz)
+    jacobians_planar(pl, Jj, Jz)
     # Ji = -Jj Ad(G_ij): with G_j -> G_j, G_i -> exp(xi) G_i, G_ij -> G_ij exp(-xi)
     Ji = torch.bmm(se3.adjoint(pl.Gij).transpose(1, 2), Jj.view(E, 6, -1)).neg_()
     Ji = Ji.view(E, 6, 2, h * w).permute(0, 3, 2, 1).reshape(E, h, w, 2, 6)

@@ -279,7 +279,7 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
     dtype, dev = disps.dtype, disps.device
     Gij = se3.compose(poses[jj], se3.inv(poses[ii]))  # (E, 7)
     R = se3.quat_to_matrix(Gij[:, 3:])
-    rays = projective._rays(intrinsics, h, w, dtype=dtype, device=dev)
+    rays = projective.planar_rays(intrinsics, h, w, dtype=dtype, device=dev)
     per_edge_k = len(intrinsics) > 1
     H7 = torch.empty(E, 7, 7, dtype=dtype, device=dev)
     if depth:
@@ -291,7 +291,7 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
         e = min(s + ec, E)
         n = e - s
         k = intrinsics[s:e] if per_edge_k else intrinsics
-        pl = projective._reproject_planar(Gij[s:e], R[s:e], disps[ii[s:e]].reshape(n, hw),
+        pl = projective.reproject_planar(Gij[s:e], R[s:e], disps[ii[s:e]].reshape(n, hw),
                                           rays[s:e] if per_edge_k else rays, k)
         J, jz = JR[:n], Jz[:n]
         res = torch.sub(targets[s:e], pl.uv, out=J[:, 6])
@@ -315,11 +315,11 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
             sw = wts.sqrt_()
             pl = replace(pl, fxa=pl.fxa * sw[:, 0], fya=pl.fya * sw[:, 1])
             res.mul_(sw)
-            projective._jacobians_planar(pl, J, jz)
+            projective.jacobians_planar(pl, J, jz)
             torch.bmm(Jf, Jf.transpose(1, 2), out=H7[s:e])
             wjz = jz
         else:  # negative weights: explicit W
-            projective._jacobians_planar(pl, J, jz)
+            projective.jacobians_planar(pl, J, jz)
             WJ = ws.get("WJ", ec, 7, 2 * hw)[:n]
             torch.bmm(torch.mul(Jf, wts.view(n, 1, 2 * hw), out=WJ), Jf.transpose(1, 2),
                       out=H7[s:e])
