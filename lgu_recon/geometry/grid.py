@@ -80,15 +80,18 @@ class Grid:
         h, w = self.size((H, W))
         first, taps = self.box_taps()
         t = values.new_tensor(taps)
-        kernel = (t[:, None] * t[None, :])[None, None]
         k, s = len(taps), self.stride
         pad_lo = max(-first, 0)
         pads = (pad_lo, max(first + (w - 1) * s + k - W, 0), pad_lo, max(first + (h - 1) * s + k - H, 0))
         start = first + pad_lo
+        weight = t[:, None, None] * t[None, None, :]  # (k, 1, k) over the window's (rows, cols)
 
         def box_sum(x: Tensor) -> Tensor:
-            x = F.pad(x.reshape(-1, 1, H, W), pads)[..., start:, start:]
-            return F.conv2d(x, kernel, stride=s)[:, 0, :h, :w].reshape(*values.shape[:-2], h, w)
+            x = F.pad(x.reshape(-1, H, W), pads)[:, start:, start:].contiguous()
+            n, Hp, Wp = x.shape
+            # windows (n, h, k, w, k): under BLOCKS exactly the 8x8 blocks, summed as blocks
+            win = x.as_strided((n, h, k, w, k), (Hp * Wp, s * Wp, Wp, s, 1))
+            return (win * weight).sum(dim=(2, 4)).reshape(*values.shape[:-2], h, w)
 
         mask = valid.to(values.dtype)
         num, den = box_sum(values * mask), box_sum(mask)
