@@ -6,6 +6,7 @@ import pytest
 import torch
 import trimesh
 
+from lgu_recon.config.options import MapsOptions
 from lgu_recon.geometry import se3
 from lgu_recon.io.ply import write_mesh, write_point_cloud
 from lgu_recon.recon.pointcloud import (
@@ -17,7 +18,6 @@ from lgu_recon.recon.pointcloud import (
 )
 from lgu_recon.recon.tsdf import (
     Mesh,
-    TsdfOptions,
     extract_mesh,
     integrate,
     open3d_device,
@@ -88,14 +88,14 @@ def test_keyframe_points_are_in_the_world_and_downsampled():
 
 def test_tsdf_parameters_follow_the_scene_or_the_metric_default():
     values = np.array([1.0, 2.0, 3.0, 9.0])
-    mono = tsdf_parameters(values, 100.0, metric=False, options=TsdfOptions())
+    mono = tsdf_parameters(values, 100.0, metric=False, options=MapsOptions())
     assert mono.voxel == pytest.approx(3.0 * 2.5 / 100.0)
     assert mono.trunc == pytest.approx(4 * mono.voxel)
     assert mono.depth_max == pytest.approx(9.0 + mono.trunc)
-    assert tsdf_parameters(values, 100.0, True, TsdfOptions()).voxel == 0.02
-    given = tsdf_parameters(values, 100.0, True, TsdfOptions(voxel=0.1, depth_max=4.0))
+    assert tsdf_parameters(values, 100.0, True, MapsOptions()).voxel == 0.02
+    given = tsdf_parameters(values, 100.0, True, MapsOptions(tsdf_voxel=0.1, tsdf_depth_max=4.0))
     assert given.voxel == 0.1 and given.depth_max == pytest.approx(4.4)
-    scaled = tsdf_parameters(values * 10, 100.0, False, TsdfOptions())
+    scaled = tsdf_parameters(values * 10, 100.0, False, MapsOptions())
     assert scaled.voxel == pytest.approx(10 * mono.voxel)
 
 
@@ -106,7 +106,7 @@ def test_tsdf_of_a_wall_is_flat():
     c2w = se3.identity((3,), dtype=torch.float64)
     c2w[:, 0] = torch.tensor([-0.1, 0.0, 0.1])
     w2c = se3.to_matrix(se3.inv(c2w)).numpy()
-    params = tsdf_parameters(depth.reshape(-1), 40.0, True, TsdfOptions(voxel=0.05))
+    params = tsdf_parameters(depth.reshape(-1), 40.0, True, MapsOptions(tsdf_voxel=0.05))
     device, note = open3d_device("cpu")
     grid = integrate(depth, images, INTR.numpy(), w2c, params, 8, 64, device)
     mesh = extract_mesh(grid, 2.0)
@@ -146,11 +146,11 @@ def test_voxel_grows_to_fit_the_memory_budget():
 
     depth = np.full((1, 24, 32), 2.0, np.float32)
     w2c = np.eye(4)[None]
-    params = tsdf_parameters(depth.reshape(-1), 40.0, True, TsdfOptions(voxel=0.01))
+    params = tsdf_parameters(depth.reshape(-1), 40.0, True, MapsOptions(tsdf_voxel=0.01))
     device, _ = open3d_device("cpu")
-    fine, blocks = fit_memory(depth, INTR.numpy(), w2c, params, TsdfOptions(), device)
+    fine, blocks = fit_memory(depth, INTR.numpy(), w2c, params, MapsOptions(), device)
     assert fine.voxel == 0.01 and blocks > 0
-    budget = TsdfOptions(max_memory_mb=blocks * 8 ** 3 * 20 / 2 ** 20 / 4)
+    budget = MapsOptions(tsdf_max_memory_mb=blocks * 8 ** 3 * 20 / 2 ** 20 / 4)
     coarse, fewer = fit_memory(depth, INTR.numpy(), w2c, params, budget, device)
-    assert coarse.voxel > 0.015 and fewer * 8 ** 3 * 20 / 2 ** 20 <= budget.max_memory_mb
+    assert coarse.voxel > 0.015 and fewer * 8 ** 3 * 20 / 2 ** 20 <= budget.tsdf_max_memory_mb
     assert coarse.trunc == pytest.approx(4 * coarse.voxel) and "grown" in coarse.rule

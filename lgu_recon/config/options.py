@@ -79,21 +79,6 @@ class NetworkMatcherOptions:
 
 # -- maps -----------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class TsdfOptions:
-    """TSDF fusion settings (lengths in scene units: metres for metric input)."""
-
-    voxel: float | None = None
-    voxel_metric: float = 0.02
-    voxel_px: float = 3.0
-    trunc_voxels: float = 4.0
-    depth_max: float | None = None
-    min_weight: float = 2.0
-    min_component_frac: float = 0.002
-    block_resolution: int = 8
-    max_memory_mb: float = 4096.0
-
-
 @dataclass
 class MapsOptions:
     """Settings of the maps stage (lengths in scene units; ``None``: derived from the scene).
@@ -106,7 +91,7 @@ class MapsOptions:
     agreeing neighbours, the fraction of the mean inverse depth to keep, and the neighbour set
     (``symmetric``: -3..+3, ``droid``: -1, -2, -3, +3, +4, +5).
     ``points_voxel``: voxel of ``points.ply`` (default ``points_voxel_px`` pixel footprints at the
-    median depth).  ``tsdf_*`` / ``mesh_*``: :class:`TsdfOptions`.
+    median depth).  ``tsdf_*`` / ``mesh_*``: the TSDF fusion (:mod:`lgu_recon.recon.tsdf`).
     ``colmap_format``: ``binary`` | ``text``; ``colmap_images``: ``all`` input frames or
     ``keyframes``; ``colmap_max_points``: Points3D drawn from the point cloud;
     ``colmap_min_track``: observations a point needs; ``colmap_visibility_thresh``: relative depth
@@ -158,14 +143,6 @@ class MapsOptions:
         if self.filter_count < 0 or self.filter_thresh <= 0 or self.colmap_min_track < 1:
             raise ValueError("maps.filter_count >= 0, maps.filter_thresh > 0 and "
                              "maps.colmap_min_track >= 1 are required")
-
-    def tsdf(self) -> TsdfOptions:
-        """The ``tsdf_*`` / ``mesh_*`` settings as :class:`TsdfOptions`."""
-        return TsdfOptions(voxel=self.tsdf_voxel, voxel_metric=self.tsdf_voxel_metric,
-                           voxel_px=self.tsdf_voxel_px, trunc_voxels=self.tsdf_trunc_voxels,
-                           depth_max=self.tsdf_depth_max, min_weight=self.tsdf_min_weight,
-                           min_component_frac=self.mesh_min_component_frac,
-                           max_memory_mb=self.tsdf_max_memory_mb)
 
 
 # -- the run --------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ from lgu_recon.ops import depth_filter_ext
 from lgu_recon.ops.depth_filter import NEIGHBOURS, consistency_mask
 from lgu_recon.recon.pointcloud import keyframe_points, voxel_downsample
 from lgu_recon.recon.tsdf import (
+    BLOCK_RESOLUTION,
     extract_mesh,
     fit_memory,
     integrate,
@@ -208,23 +209,22 @@ def _no_depth_reason(result, disps: Tensor, counts: Tensor, options: MapsOptions
 def _mesh(filtered: np.ndarray, images: np.ndarray, kf_w2c: Tensor, seq, result,
           valid_values: np.ndarray, options: MapsOptions, out_dir: Path, notes: list) -> dict:
     """TSDF fusion and ``mesh.ply``; the report's mesh section."""
-    tsdf = options.tsdf()
     o3d_device, note = open3d_device(options.device)
     if note:
         notes.append(note)
     w2c = se3.to_matrix(kf_w2c).cpu().numpy()
-    params = tsdf_parameters(valid_values, float(seq.intrinsics[0]), bool(result.metric), tsdf)
-    params, blocks = fit_memory(filtered, np.asarray(seq.intrinsics), w2c, params, tsdf, o3d_device)
+    params = tsdf_parameters(valid_values, float(seq.intrinsics[0]), bool(result.metric), options)
+    params, blocks = fit_memory(filtered, np.asarray(seq.intrinsics), w2c, params, options, o3d_device)
     grid = integrate(filtered, images, np.asarray(seq.intrinsics), w2c, params,
-                     tsdf.block_resolution, int(blocks * 1.2) + 16, o3d_device)
-    mesh, removed = remove_small_components(extract_mesh(grid, tsdf.min_weight),
-                                            tsdf.min_component_frac)
+                     BLOCK_RESOLUTION, int(blocks * 1.2) + 16, o3d_device)
+    mesh, removed = remove_small_components(extract_mesh(grid, options.tsdf_min_weight),
+                                            options.mesh_min_component_frac)
     section = {"voxel": params.voxel, "trunc": params.trunc, "depth_max": params.depth_max,
                "voxel_rule": params.rule, "blocks": blocks, "device": str(o3d_device),
                "components_removed": removed}
     if len(mesh.faces) == 0:
         return {**section, "skipped": f"the TSDF holds no surface with weight >= "
-                f"{tsdf.min_weight:g} (maps.tsdf_min_weight)"}
+                f"{options.tsdf_min_weight:g} (maps.tsdf_min_weight)"}
     write_mesh(out_dir / MESH_FILE, mesh.vertices, mesh.faces, mesh.rgb, mesh.normals)
     return {**section, "file": MESH_FILE, "vertices": len(mesh.vertices),
             "triangles": len(mesh.faces)}

@@ -3,11 +3,12 @@
 open3d 0.20.0's legacy ``ScalableTSDFVolume`` integrates nothing (0 vertices whatever the
 settings), so this module uses ``open3d.t.geometry.VoxelBlockGrid`` on a CPU or CUDA device.
 
-Scale: for metric (RGB-D) input the voxel is ``voxel_metric`` metres; for monocular input, whose
-scale is arbitrary, it is ``voxel_px`` pixel footprints at the median depth
-(``voxel_px * median_depth / fx``).  The truncation is ``trunc_voxels`` voxels.  Both follow the
-scene unless ``voxel`` / ``depth_max`` override them.  When the grid would need more than
-``max_memory_mb`` the voxel grows until it fits (reported, never silent).
+Settings: the ``tsdf_*`` / ``mesh_*`` fields of :class:`~lgu_recon.config.options.MapsOptions`.
+Scale: for metric (RGB-D) input the voxel is ``tsdf_voxel_metric`` metres; for monocular input,
+whose scale is arbitrary, it is ``tsdf_voxel_px`` pixel footprints at the median depth
+(``tsdf_voxel_px * median_depth / fx``).  The truncation is ``tsdf_trunc_voxels`` voxels.  Both
+follow the scene unless ``tsdf_voxel`` / ``tsdf_depth_max`` override them.  When the grid would
+need more than ``tsdf_max_memory_mb`` the voxel grows until it fits (reported, never silent).
 """
 
 from __future__ import annotations
@@ -19,10 +20,13 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from lgu_recon.config.options import TsdfOptions
+from lgu_recon.config.options import MapsOptions
 
 ATTR_BYTES = 4 + 4 + 12
 """Bytes per voxel: tsdf, weight (float32) and colour (3 x float32)."""
+
+BLOCK_RESOLUTION = 8
+"""Voxels per side of a block of the ``VoxelBlockGrid``."""
 
 MAX_GROWTHS = 6
 """How often :func:`fit_memory` may grow the voxel."""
@@ -50,17 +54,17 @@ class Mesh:
 
 
 def tsdf_parameters(depth_values: np.ndarray, fx: float, metric: bool,
-                    options: TsdfOptions) -> TsdfParameters:
+                    options: MapsOptions) -> TsdfParameters:
     """Voxel, truncation and depth range from the valid depth values ``(n,)`` (non-empty)."""
-    if options.voxel is not None:
-        voxel, rule = float(options.voxel), "given"
+    if options.tsdf_voxel is not None:
+        voxel, rule = float(options.tsdf_voxel), "given"
     elif metric:
-        voxel, rule = options.voxel_metric, "metric default"
+        voxel, rule = options.tsdf_voxel_metric, "metric default"
     else:
-        voxel = options.voxel_px * float(np.median(depth_values)) / fx
-        rule = f"{options.voxel_px:g} px at the median depth"
-    trunc = options.trunc_voxels * voxel
-    depth_max = options.depth_max if options.depth_max is not None else float(depth_values.max())
+        voxel = options.tsdf_voxel_px * float(np.median(depth_values)) / fx
+        rule = f"{options.tsdf_voxel_px:g} px at the median depth"
+    trunc = options.tsdf_trunc_voxels * voxel
+    depth_max = options.tsdf_depth_max if options.tsdf_depth_max is not None else float(depth_values.max())
     return TsdfParameters(voxel=voxel, trunc=trunc, depth_max=depth_max + trunc, rule=rule)
 
 
@@ -113,22 +117,22 @@ def count_blocks(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
 
 
 def fit_memory(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
-               params: TsdfParameters, options: TsdfOptions, device) -> tuple[TsdfParameters, int]:
+               params: TsdfParameters, options: MapsOptions, device) -> tuple[TsdfParameters, int]:
     """``params`` with the voxel grown (and truncation with it) until the grid fits
-    ``options.max_memory_mb`` (at most :data:`MAX_GROWTHS` times); returns the parameters and
+    ``options.tsdf_max_memory_mb`` (at most :data:`MAX_GROWTHS` times); returns the parameters and
     their block count."""
-    block_bytes = options.block_resolution ** 3 * ATTR_BYTES
-    blocks = count_blocks(depths, intrinsics, w2c, params, options.block_resolution, device)
+    block_bytes = BLOCK_RESOLUTION ** 3 * ATTR_BYTES
+    blocks = count_blocks(depths, intrinsics, w2c, params, BLOCK_RESOLUTION, device)
     for _ in range(MAX_GROWTHS):
         mb = blocks * block_bytes / 2 ** 20
-        if mb <= options.max_memory_mb:
+        if mb <= options.tsdf_max_memory_mb:
             break
-        grow = 1.1 * math.sqrt(mb / options.max_memory_mb)  # blocks ~ surface / voxel^2
+        grow = 1.1 * math.sqrt(mb / options.tsdf_max_memory_mb)  # blocks ~ surface / voxel^2
         params = TsdfParameters(voxel=params.voxel * grow, trunc=params.trunc * grow,
                                 depth_max=params.depth_max - params.trunc + params.trunc * grow,
                                 rule=params.rule + f", grown x{grow:.2f} to fit "
-                                f"{options.max_memory_mb:g} MB")
-        blocks = count_blocks(depths, intrinsics, w2c, params, options.block_resolution, device)
+                                f"{options.tsdf_max_memory_mb:g} MB")
+        blocks = count_blocks(depths, intrinsics, w2c, params, BLOCK_RESOLUTION, device)
     return params, blocks
 
 
