@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from lgu_recon import synthetic
-from lgu_recon.matchers.classical import ClassicalMatcher, ClassicalOptions
+from lgu_recon.config.options import ClassicalOptions
+from lgu_recon.matchers.classical import ClassicalMatcher
 from lgu_recon.slam.buffer import KeyframeBuffer
 
 SIZE = (240, 320)
@@ -33,7 +34,7 @@ def _match(seq, image_i, image_j, options=ClassicalOptions()):
     """Targets ``(h, w, 2)`` and confidence ``(h, w)`` of the edge ``i -> j`` started at zero
     motion, and the matcher's motion value."""
     matcher = ClassicalMatcher(options)
-    buf = KeyframeBuffer(4, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32))
+    buf = KeyframeBuffer(4, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32), matcher.grid)
     feats = []
     for k, image in enumerate((image_i, image_j)):
         img = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous()

@@ -14,8 +14,9 @@ import torch
 from lgu_recon import synthetic as syn
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
-from lgu_recon.recon.maps import MapsOptions, build_maps
-from lgu_recon.recon.oracle import ground_truth_inputs
+from lgu_recon.config.options import MapsOptions
+from lgu_recon.recon.maps import build_maps
+from helpers.oracle import ground_truth_inputs
 from limits import HANG_TIMEOUT_S  # COLMAP's tools take under 10 s here
 
 N_FRAMES, SIZE = 12, (120, 160)

@@ -5,10 +5,10 @@ import torch
 
 from lgu_recon.errors import InputError
 from lgu_recon.geometry import se3
-from lgu_recon.matchers.network import (NetworkMatcher, NetworkMatcherOptions, load_network_matcher,
-                                        on_the_fly_bytes, volume_bytes)
+from lgu_recon.config.options import NetworkMatcherOptions
+from lgu_recon.matchers.network import NetworkMatcher, load_network_matcher, on_the_fly_bytes, volume_bytes
 from lgu_recon.model.network import build_network
-from lgu_recon.model.options import NetworkOptions
+from lgu_recon.config.model import NetworkOptions
 from lgu_recon.slam.buffer import KeyframeBuffer
 from lgu_recon.slam.graph import FactorGraph
 
@@ -23,7 +23,7 @@ def images(n, seed=0):
 
 
 def fill_buffer(matcher, n=3):
-    buf = KeyframeBuffer(8, (H, W), INTR)
+    buf = KeyframeBuffer(8, (H, W), INTR, matcher.grid)
     for k, img in enumerate(images(n)):
         slot = buf.append(10 + k, float(k), img, matcher.features(img))
         buf.poses[slot] = se3.exp(torch.tensor([-0.05 * k, 0, 0, 0, 0, 0.0]))

@@ -33,15 +33,15 @@ import cv2
 import numpy as np
 import torch
 
-from lgu_recon.geometry import se3
-from lgu_recon.io.ply import write_bytes_atomic
+from lgu_recon.config.options import COLMAP_FORMATS
+from lgu_recon.geometry import projective, se3
+from lgu_recon.io.atomic import write_bytes_atomic
 
 Tensor = torch.Tensor
 
 COLMAP_PIXEL_OFFSET = 0.5
 """COLMAP image coordinate = lgu-recon pixel coordinate + 0.5."""
 
-FORMATS = ("binary", "text")
 JPEG_QUALITY = 95
 
 
@@ -94,8 +94,7 @@ def project(points: Tensor, poses_w2c: Tensor, intrinsics: Tensor) -> tuple[Tens
     cam = se3.act(poses_w2c[:, None], points[None])
     z = cam[..., 2]
     zs = torch.where(z.abs() < 1e-12, torch.full_like(z, 1e-12), z)
-    fx, fy, cx, cy = intrinsics.unbind(-1)
-    return torch.stack([fx * cam[..., 0] / zs + cx, fy * cam[..., 1] / zs + cy], -1), z
+    return projective.pinhole(cam, zs, intrinsics), z
 
 
 def inside_image(uv: Tensor, z: Tensor, size: tuple[int, int]) -> Tensor:
@@ -227,7 +226,7 @@ def model_stats(rec) -> dict:
 def write_model(rec, model_dir: Path, fmt: str = "binary") -> None:
     """Write ``rec`` into ``model_dir`` (``sparse/0``) as ``binary`` or ``text``, atomically: into
     a sibling temporary folder first, which then replaces ``model_dir``."""
-    if fmt not in FORMATS:
+    if fmt not in COLMAP_FORMATS:
         raise ValueError(f"unknown COLMAP format {fmt!r}; use 'binary' or 'text'")
     model_dir = Path(model_dir)
     model_dir.parent.mkdir(parents=True, exist_ok=True)

@@ -13,14 +13,15 @@ estimate has moved by more than ``remeasure`` grid pixels since.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
 import numpy as np
 import torch
 
-from .base import GRID_STRIDE, Correspondences, Matcher
+from ..config.options import ClassicalOptions
+from ..geometry.grid import BLOCKS
+from .base import Correspondences, Matcher
 
 Tensor = torch.Tensor
 
@@ -29,24 +30,6 @@ PRESETS = {
     "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
     "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
 }
-
-
-@dataclass(frozen=True)
-class ClassicalOptions:
-    """Settings of :class:`ClassicalMatcher` (``matcher.classical`` in config.yaml)."""
-
-    preset: str = "medium"  # DIS preset: ultrafast | fast | medium
-    fb_sigma: float = 1.0  # forward-backward error (px) at which confidence falls to 1/e
-    photo_sigma: float = 0.1  # intensity difference (fraction of 255) at which it falls to 1/e
-    texture_sigma: float = 4.0  # gradient magnitude (grey levels/px) below which it fades
-    damping: float = 1e-3  # depth damping (eta) passed to the BA
-    remeasure: float = 1.0  # re-measure an edge once its reprojection moved this far (grid px)
-    scale: float = 1.0  # resolution of the flow relative to the working size: 1, 0.5 or 0.25
-
-    def __post_init__(self):
-        if self.scale not in (1.0, 0.5, 0.25):
-            raise ValueError(f"classical scale must be 1, 0.5 or 0.25 (a whole number of flow pixels "
-                             f"per grid cell); got {self.scale}")
 
 
 def _flow(dis, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -105,7 +88,7 @@ def match_exposure(a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray
     return np.clip(b.astype(np.float32) * gain + 0.5, 0, 255).astype(np.uint8)
 
 
-def upsample_flow(coords: np.ndarray, stride: int = GRID_STRIDE) -> np.ndarray:
+def upsample_flow(coords: np.ndarray, stride: int = BLOCKS.stride) -> np.ndarray:
     """Grid reprojection ``(h, w, 2)`` -> flow ``(stride h, stride w, 2)`` float32 in the pixels
     of an image with ``stride`` pixels per grid cell (8: the working resolution)."""
     h, w = coords.shape[:2]
@@ -146,7 +129,7 @@ def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarr
 
 
 def pool_to_grid(flow: np.ndarray, conf: np.ndarray,
-                 stride: int = GRID_STRIDE) -> tuple[np.ndarray, np.ndarray]:
+                 stride: int = BLOCKS.stride) -> tuple[np.ndarray, np.ndarray]:
     """Pool flow ``(H, W, 2)`` and confidence ``(H, W)`` onto the SLAM grid, ``stride`` x
     ``stride`` pixels per cell (8 at the working resolution).
 
@@ -174,6 +157,7 @@ class ClassicalMatcher(Matcher):
     """Weight-free matcher: DIS optical flow plus consistency checks (see module docstring)."""
 
     name = "classical"
+    grid = BLOCKS  # flow pooled over 8x8 blocks: grid pixel u is the block centre 8u + 3.5
 
     def __init__(self, options: ClassicalOptions = ClassicalOptions()):
         if options.preset not in PRESETS:
@@ -186,14 +170,14 @@ class ClassicalMatcher(Matcher):
     @property
     def stride(self) -> int:
         """Flow pixels per grid cell."""
-        return int(GRID_STRIDE * self.options.scale)
+        return int(BLOCKS.stride * self.options.scale)
 
     def features(self, image: Tensor) -> dict[str, Tensor]:
         rgb = image.permute(1, 2, 0).contiguous().cpu().numpy()
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         if self.options.scale != 1.0:
             H, W = gray.shape
-            size = (W * self.stride // GRID_STRIDE, H * self.stride // GRID_STRIDE)
+            size = (W * self.stride // BLOCKS.stride, H * self.stride // BLOCKS.stride)
             gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         # gradients per pixel grow as the pixels shrink
         tex = texture_confidence(gray, self.options.texture_sigma / self.options.scale)
@@ -202,7 +186,7 @@ class ClassicalMatcher(Matcher):
     def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
         """Texture-weighted mean DIS flow, measured at half the working resolution or less (a
         keyframe decision needs no sub-pixel accuracy)."""
-        shrink = max(self.stride // (GRID_STRIDE // 2), 1)
+        shrink = max(self.stride // (BLOCKS.stride // 2), 1)
 
         def small(x):
             if shrink == 1:

@@ -17,57 +17,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import torch
 
+from ..config.options import NetworkMatcherOptions
 from ..errors import InputError
+from ..geometry.grid import NETWORK
 from ..geometry.projective import coords_grid
 from ..model.checkpoints import WEIGHTS_HELP, load_network
 from ..model.network import FEATURE_DIM, MIN_GRID, CorrState, DroidNet
 from ..model.update import HIDDEN
-from ..model.options import LGUOptions, NetworkOptions
+from ..config.model import LGUOptions, NetworkOptions
 from ..ops.correlation import LEVELS, RADIUS
-from .base import GRID_STRIDE, Correspondences, Matcher
+from .base import Correspondences, Matcher
 
 Tensor = torch.Tensor
-CorrImpl = Literal["volume", "on_the_fly", "auto"]
-VolumeDtype = Literal["auto", "float32", "float16"]
-
-
-@dataclass(frozen=True)
-class NetworkMatcherOptions:
-    """Settings of :class:`NetworkMatcher`."""
-
-    corr_impl: CorrImpl = "auto"
-    """``volume``: all-pairs pyramid per edge (DROID/LGU frontend; 47.8 MiB per edge at 384x512 in
-    fp32).  ``on_the_fly``: feature pyramid, memory linear in pixels (their backend; LGU applies no
-    Gaussian mask there, as upstream).  ``auto``: volumes while they fit ``volume_budget_mb``,
-    then on the fly for further new edges."""
-    volume_budget_mb: float = 2048.0
-    damping_scale: float = 0.2
-    """DROID's inference BA damps depth with ``0.2 * eta`` (the BA adds its own 1e-7)."""
-    chunk: int = 8
-    """New edges whose correlation is built in one batch (bounds the peak memory)."""
-    update_chunk: int = 64
-    """Edges per batch of the update operator's per-edge layers: its activations, ~25 MB per
-    edge at 384x512 in fp32, stay bounded however many edges global BA has."""
-    volume_dtype: VolumeDtype = "auto"
-    """Storage of the correlation volumes: ``float16`` halves their memory (DROID keeps them in
-    fp16); ``auto`` is float16 on CUDA and float32 on the CPU, where fp16 arithmetic is slow."""
-    keep_upsample_masks: bool = True
-    """Keep each frame's latest convex-upsampling logits for :meth:`NetworkMatcher.upsample_mask`
-    (576 x h x w values per keyframe)."""
-
-    def __post_init__(self):
-        if self.corr_impl not in ("volume", "on_the_fly", "auto"):
-            raise ValueError(f"unknown corr_impl {self.corr_impl!r}; use volume, on_the_fly or auto")
-        if self.volume_dtype not in ("auto", "float32", "float16"):
-            raise ValueError(f"unknown volume_dtype {self.volume_dtype!r}; use auto, float32 or float16")
-        if self.chunk < 1 or self.update_chunk < 1:
-            raise ValueError("chunk and update_chunk must be >= 1")
-
-
 @dataclass
 class _Edge:
     corr: CorrState  # of this edge alone (batch of 1)
@@ -77,6 +41,8 @@ class _Edge:
 
 class NetworkMatcher(Matcher):
     """The DROID or LGU network as a :class:`Matcher`; see the module docstring."""
+
+    grid = NETWORK  # the weights were trained with intrinsics / 8
 
     def __init__(self, network: DroidNet, options: NetworkMatcherOptions = NetworkMatcherOptions(), *,
                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
@@ -91,15 +57,16 @@ class NetworkMatcher(Matcher):
         else:
             self.volume_dtype = getattr(torch, options.volume_dtype)
         self._peak = {"edges": 0, "state_bytes": 0, "update_edges": 0}
-        self._grid: tuple[int, int] | None = None
+        self._grid_size: tuple[int, int] | None = None
 
     # -- per frame ---------------------------------------------------------------------------
     @torch.no_grad()
     def features(self, image: Tensor) -> dict[str, Tensor]:
         H, W = image.shape[-2:]
-        if H % GRID_STRIDE or W % GRID_STRIDE or H < GRID_STRIDE * MIN_GRID or W < GRID_STRIDE * MIN_GRID:
+        s = self.grid.stride
+        if H % s or W % s or H < s * MIN_GRID or W < s * MIN_GRID:
             raise InputError(f"the {self.name} network needs a working size that is a multiple of "
-                             f"{GRID_STRIDE} and at least {GRID_STRIDE * MIN_GRID} px per side; got {W}x{H} "
+                             f"{s} and at least {s * MIN_GRID} px per side; got {W}x{H} "
                              "(choose another --image-size)")
         image = image.to(self.device)
         return {"image": image, "fmap": self.network.encode_features(image[None])[0]}
@@ -142,8 +109,8 @@ class NetworkMatcher(Matcher):
                "peak_edges": self._peak["edges"],
                "peak_edge_state_mb": round(self._peak["state_bytes"] / 2 ** 20, 1),
                "peak_update_edges": self._peak["update_edges"]}
-        if self._grid is not None:
-            h, w = self._grid
+        if self._grid_size is not None:
+            h, w = self._grid_size
             for mode in ("volume", "on_the_fly"):
                 n = edge_state_bytes(self.network, h, w, on_the_fly=mode == "on_the_fly",
                                      itemsize=torch.empty((), dtype=self.dtype).element_size(),
@@ -198,7 +165,7 @@ class NetworkMatcher(Matcher):
         motion = torch.cat([coords_n - grid, target - coords_n], dim=-1).permute(0, 3, 1, 2)
         ii_dev = ii.to(self.device)
         out = self.network.update(net, inp, corr, motion, ii_dev, chunk=self.options.update_chunk)
-        self._grid = (h, w)
+        self._grid_size = (h, w)
         p = self._peak
         p["edges"] = max(p["edges"], len(self._edges))
         p["state_bytes"] = max(p["state_bytes"], sum(self._edge_bytes(e) for e in self._edges.values()))

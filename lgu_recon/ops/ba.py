@@ -17,7 +17,7 @@ Schur complement ``E C^-1 E^T`` from one ``(6m, hw) @ (hw, 6m)`` product per dep
 solved in float64.
 
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
-(``_ext.ba_assemble``, then the same solve, then ``_ext.ba_backsub``): each depth frame's edges
+(``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
 are linearised, their depth blocks summed and the frame's Gram matrix formed in one pass, with
 the edges left in their order.
 """
@@ -29,8 +29,9 @@ from dataclasses import dataclass, replace
 
 import torch
 
+from ..config.options import BAOptions
 from ..geometry import projective, se3
-from . import _ext
+from . import ba_ext, build
 
 Tensor = torch.Tensor
 
@@ -38,19 +39,6 @@ WEIGHT_SCALE = 1e-3
 """DROID scales the confidences by 1e-3 before the BA, which sets the balance with ``eta``."""
 
 DISP_MIN = 1e-3
-
-
-@dataclass(frozen=True)
-class BAOptions:
-    """Solver settings of one :func:`dense_ba` call."""
-
-    iters: int = 2
-    lm: float = 1e-4  # relative (Levenberg-Marquardt) damping of the pose system diagonal
-    ep: float = 0.1  # absolute damping of the pose system diagonal
-    huber: float | None = None  # Huber threshold on the residual norm in grid pixels (None: off)
-    sensor_weight: float = 0.05  # weight of the inverse-depth prior where disps_sens > 0
-    motion_only: bool = False  # optimise poses only, depths fixed
-    chunk: int = 1 << 24  # max elements of the E blocks in one batched Schur product
 
 
 def _solve(S: Tensor, rhs: Tensor, lm: float, ep: float) -> Tensor:
@@ -101,7 +89,7 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
     E = len(ii)
     ii = ii.to(device=disps.device, dtype=torch.long)
     jj = jj.to(device=disps.device, dtype=torch.long)
-    if _ext.use("ba_schur", disps, poses, targets, weights) and (
+    if build.use("ba_schur", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
         return _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
                             options, disps_sens)
@@ -134,7 +122,7 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
 def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F, options,
                  disps_sens) -> tuple[Tensor, Tensor]:
     """The iterations of :func:`dense_ba` with the compiled system and back-substitution
-    (``_ext.ba_assemble``/``ba_backsub``: the function of ``_linearize`` and ``_schur_step``,
+    (``ba_ext.ba_assemble``/``ba_backsub``: the function of ``_linearize`` and ``_schur_step``,
     in the edges' own order); inputs already copied and checked by the caller."""
     P, h, w = disps.shape
     kx, kidx, pi, pj, pk = _frame_index(ii, jj, t0, F)
@@ -145,7 +133,7 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
     intrinsics = intrinsics.reshape(-1, 4).to(dtype).contiguous()
     Eij = None
     for _ in range(options.iters):
-        S, rhs, Ad, Eij, Q, bz = _ext.ba_assemble(
+        S, rhs, Ad, Eij, Q, bz = ba_ext.ba_assemble(
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
             pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij)
         if F > 0:
@@ -154,7 +142,7 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
         else:
             dx = S.new_zeros(0, 6)
         if depth:
-            dz = _ext.ba_backsub(dx, Ad, Eij, Q, bz, kidx, pi, pj, pk, F).view(-1, h, w)
+            dz = ba_ext.ba_backsub(dx, Ad, Eij, Q, bz, kidx, pi, pj, pk, F).view(-1, h, w)
             disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
     return poses, disps
 
@@ -281,9 +269,9 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
     ``depth``: also the per-pixel depth pieces.  Edges are processed in chunks that fit in
     cache, into buffers of ``ws``.  The compiled twin (csrc/) runs instead when it is built.
     """
-    if _ext.use("ba_linearize", disps, poses, targets, weights) and (
+    if build.use("ba_linearize", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
-        return _Linearization(*_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
+        return _Linearization(*ba_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
                                                  ii, jj, options.huber, depth))
     P, h, w = disps.shape
     hw = h * w
@@ -291,7 +279,7 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
     dtype, dev = disps.dtype, disps.device
     Gij = se3.compose(poses[jj], se3.inv(poses[ii]))  # (E, 7)
     R = se3.quat_to_matrix(Gij[:, 3:])
-    rays = projective._rays(intrinsics, h, w, dtype=dtype, device=dev)
+    rays = projective.planar_rays(intrinsics, h, w, dtype=dtype, device=dev)
     per_edge_k = len(intrinsics) > 1
     H7 = torch.empty(E, 7, 7, dtype=dtype, device=dev)
     if depth:
@@ -303,7 +291,7 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
         e = min(s + ec, E)
         n = e - s
         k = intrinsics[s:e] if per_edge_k else intrinsics
-        pl = projective._reproject_planar(Gij[s:e], R[s:e], disps[ii[s:e]].reshape(n, hw),
+        pl = projective.reproject_planar(Gij[s:e], R[s:e], disps[ii[s:e]].reshape(n, hw),
                                           rays[s:e] if per_edge_k else rays, k)
         J, jz = JR[:n], Jz[:n]
         res = torch.sub(targets[s:e], pl.uv, out=J[:, 6])
@@ -327,11 +315,11 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
             sw = wts.sqrt_()
             pl = replace(pl, fxa=pl.fxa * sw[:, 0], fya=pl.fya * sw[:, 1])
             res.mul_(sw)
-            projective._jacobians_planar(pl, J, jz)
+            projective.jacobians_planar(pl, J, jz)
             torch.bmm(Jf, Jf.transpose(1, 2), out=H7[s:e])
             wjz = jz
         else:  # negative weights: explicit W
-            projective._jacobians_planar(pl, J, jz)
+            projective.jacobians_planar(pl, J, jz)
             WJ = ws.get("WJ", ec, 7, 2 * hw)[:n]
             torch.bmm(torch.mul(Jf, wts.view(n, 1, 2 * hw), out=WJ), Jf.transpose(1, 2),
                       out=H7[s:e])

@@ -20,21 +20,21 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from lgu_recon.config.options import MapsOptions
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
 from lgu_recon.io.ply import write_mesh, write_point_cloud
 from lgu_recon.recon import depth as dense
-from lgu_recon.ops import _ext
-from lgu_recon.recon.filter import NEIGHBOURS, consistency_mask
+from lgu_recon.ops import depth_filter_ext
+from lgu_recon.ops.depth_filter import NEIGHBOURS, consistency_mask
 from lgu_recon.recon.pointcloud import keyframe_points, voxel_downsample
 from lgu_recon.recon.tsdf import (
-    TsdfOptions,
+    BLOCK_RESOLUTION,
     extract_mesh,
     fit_memory,
     integrate,
@@ -51,86 +51,6 @@ IMAGES_DIR = "images"
 MODEL_DIR = "sparse/0"
 DEPTH_DIR = "depth"
 
-DEPTH_SOURCES = ("auto", "estimate")
-UPSAMPLERS = ("bilateral", "bilinear")
-COLMAP_IMAGES = ("all", "keyframes")
-DEPTH_FORMATS = ("png", "npy")
-
-
-@dataclass
-class MapsOptions:
-    """Settings of the maps stage (lengths in scene units; ``None``: derived from the scene).
-
-    ``depth_source``: ``auto`` uses valid sensor depth for metric input, ``estimate`` never.
-    ``upsample``: ``bilateral`` (edge-aware, image-guided) or ``bilinear``.
-    ``edge_ratio``: estimated pixels next to a depth discontinuity (3x3 grid inverse depth spanning
-    more than this ratio, :func:`lgu_recon.recon.depth.smooth_mask`) are dropped; None keeps them.
-    ``filter_*``: :func:`lgu_recon.recon.filter.depth_filter` relative threshold, minimum count of
-    agreeing neighbours, the fraction of the mean inverse depth to keep, and the neighbour set
-    (``symmetric``: -3..+3, ``droid``: -1, -2, -3, +3, +4, +5).
-    ``points_voxel``: voxel of ``points.ply`` (default ``points_voxel_px`` pixel footprints at the
-    median depth).  ``tsdf_*`` / ``mesh_*``: :class:`lgu_recon.recon.tsdf.TsdfOptions`.
-    ``colmap_format``: ``binary`` | ``text``; ``colmap_images``: ``all`` input frames or
-    ``keyframes``; ``colmap_max_points``: Points3D drawn from the point cloud;
-    ``colmap_min_track``: observations a point needs; ``colmap_visibility_thresh``: relative depth
-    tolerance of an observation.  ``save_depth``: None, ``png`` or ``npy``.  ``device``: torch
-    device of the depth work and open3d device of the TSDF (``cpu``, ``cuda``, ``cuda:1``).
-    """
-
-    enabled: bool = True
-    depth_source: str = "auto"
-    upsample: str = "bilateral"
-    edge_ratio: float | None = 1.3
-    filter_thresh: float = 0.02
-    filter_count: int = 2
-    filter_frac: float = 0.5
-    filter_neighbours: str = "symmetric"
-    points: bool = True
-    points_voxel: float | None = None
-    points_voxel_px: float = 1.5
-    mesh: bool = True
-    tsdf_voxel: float | None = None
-    tsdf_voxel_metric: float = 0.02
-    tsdf_voxel_px: float = 3.0
-    tsdf_trunc_voxels: float = 4.0
-    tsdf_depth_max: float | None = None
-    tsdf_min_weight: float = 2.0
-    tsdf_max_memory_mb: float = 4096.0
-    mesh_min_component_frac: float = 0.002
-    colmap: bool = True
-    colmap_format: str = "binary"
-    colmap_images: str = "all"
-    colmap_max_points: int = 50000
-    colmap_min_track: int = 2
-    colmap_visibility_thresh: float = 0.03
-    save_depth: str | None = None
-    device: str = "cpu"
-    seed: int = 0
-
-    def check(self) -> None:
-        """ValueError naming the first invalid setting."""
-        choices = {"depth_source": DEPTH_SOURCES, "upsample": UPSAMPLERS,
-                   "filter_neighbours": tuple(NEIGHBOURS), "colmap_format": colmap.FORMATS,
-                   "colmap_images": COLMAP_IMAGES}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"maps.{name} = {getattr(self, name)!r}; use one of "
-                                 f"{', '.join(allowed)}")
-        if self.save_depth is not None and self.save_depth not in DEPTH_FORMATS:
-            raise ValueError(f"maps.save_depth = {self.save_depth!r}; use png or npy")
-        if self.filter_count < 0 or self.filter_thresh <= 0 or self.colmap_min_track < 1:
-            raise ValueError("maps.filter_count >= 0, maps.filter_thresh > 0 and "
-                             "maps.colmap_min_track >= 1 are required")
-
-    def tsdf(self) -> TsdfOptions:
-        """The ``tsdf_*`` / ``mesh_*`` settings as :class:`TsdfOptions`."""
-        return TsdfOptions(voxel=self.tsdf_voxel, voxel_metric=self.tsdf_voxel_metric,
-                           voxel_px=self.tsdf_voxel_px, trunc_voxels=self.tsdf_trunc_voxels,
-                           depth_max=self.tsdf_depth_max, min_weight=self.tsdf_min_weight,
-                           min_component_frac=self.mesh_min_component_frac,
-                           max_memory_mb=self.tsdf_max_memory_mb)
-
-
 def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
                     upsample_masks: Tensor | None = None) -> tuple[Tensor, str]:
     """Keyframe inverse depth ``(K, H, W)`` at the working resolution (0 = invalid) and a
@@ -142,11 +62,11 @@ def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
     elif options.upsample == "bilateral":
         images = torch.from_numpy(np.stack([seq[int(k)].image for k in result.keyframes]))
         guide = images.to(device).permute(0, 3, 1, 2).float() / 255.0
-        up, how = dense.joint_bilateral_upsample(disps, guide), "joint bilateral"
+        up, how = dense.joint_bilateral_upsample(disps, guide, result.grid), "joint bilateral"
     else:
-        up, how = dense.bilinear_upsample(disps), "bilinear"
+        up, how = dense.bilinear_upsample(disps, result.grid), "bilinear"
     if options.edge_ratio is not None:
-        up = torch.where(dense.smooth_mask(disps, options.edge_ratio), up, torch.zeros_like(up))
+        up = torch.where(dense.smooth_mask(disps, options.edge_ratio, result.grid), up, torch.zeros_like(up))
         how += f", discontinuities > {options.edge_ratio:g} dropped"
     sensor = [seq[int(k)].depth for k in result.keyframes]
     if options.depth_source == "auto" and result.metric and any(d is not None for d in sensor):
@@ -192,7 +112,7 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
 
     t = time.perf_counter()
     offsets = NEIGHBOURS[options.filter_neighbours]
-    counts = _ext.depth_filter(kf_w2c, disps, intr, offsets, options.filter_thresh)
+    counts = depth_filter_ext.depth_filter(kf_w2c, disps, intr, offsets, options.filter_thresh)
     keep = consistency_mask(disps, counts, options.filter_count, options.filter_frac)
     depth = dense.disp_to_depth(disps)
     filtered = torch.where(keep, depth, torch.zeros_like(depth))
@@ -289,23 +209,22 @@ def _no_depth_reason(result, disps: Tensor, counts: Tensor, options: MapsOptions
 def _mesh(filtered: np.ndarray, images: np.ndarray, kf_w2c: Tensor, seq, result,
           valid_values: np.ndarray, options: MapsOptions, out_dir: Path, notes: list) -> dict:
     """TSDF fusion and ``mesh.ply``; the report's mesh section."""
-    tsdf = options.tsdf()
     o3d_device, note = open3d_device(options.device)
     if note:
         notes.append(note)
     w2c = se3.to_matrix(kf_w2c).cpu().numpy()
-    params = tsdf_parameters(valid_values, float(seq.intrinsics[0]), bool(result.metric), tsdf)
-    params, blocks = fit_memory(filtered, np.asarray(seq.intrinsics), w2c, params, tsdf, o3d_device)
+    params = tsdf_parameters(valid_values, float(seq.intrinsics[0]), bool(result.metric), options)
+    params, blocks = fit_memory(filtered, np.asarray(seq.intrinsics), w2c, params, options, o3d_device)
     grid = integrate(filtered, images, np.asarray(seq.intrinsics), w2c, params,
-                     tsdf.block_resolution, int(blocks * 1.2) + 16, o3d_device)
-    mesh, removed = remove_small_components(extract_mesh(grid, tsdf.min_weight),
-                                            tsdf.min_component_frac)
+                     BLOCK_RESOLUTION, int(blocks * 1.2) + 16, o3d_device)
+    mesh, removed = remove_small_components(extract_mesh(grid, options.tsdf_min_weight),
+                                            options.mesh_min_component_frac)
     section = {"voxel": params.voxel, "trunc": params.trunc, "depth_max": params.depth_max,
                "voxel_rule": params.rule, "blocks": blocks, "device": str(o3d_device),
                "components_removed": removed}
     if len(mesh.faces) == 0:
         return {**section, "skipped": f"the TSDF holds no surface with weight >= "
-                f"{tsdf.min_weight:g} (maps.tsdf_min_weight)"}
+                f"{options.tsdf_min_weight:g} (maps.tsdf_min_weight)"}
     write_mesh(out_dir / MESH_FILE, mesh.vertices, mesh.faces, mesh.rgb, mesh.normals)
     return {**section, "file": MESH_FILE, "vertices": len(mesh.vertices),
             "triangles": len(mesh.faces)}

@@ -15,72 +15,26 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
-import os
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 
 from ..config import merge, read_yaml
+from ..config.train import TrainConfig, Trainable
 from ..errors import InputError
+from ..geometry.grid import NETWORK
+from ..io.atomic import replacing
 from ..model.checkpoints import LGU_ONLY, load_checkpoint, network_from_state_dict
 from ..model.network import DroidNet, build_network
-from ..model.options import NetworkOptions
-from ..ops.ba import BAOptions
-from .data import Clip, ClipStream, StreamOptions, open_source
-from .losses import LossWeights, Truth, training_loss
-from .unroll import GraphOptions, frame_graph, grid_disparity, grid_intrinsics, initial_estimate, unroll
+from ..config.model import NetworkOptions
+from .data import Clip, ClipStream, open_source
+from .losses import Truth, training_loss
+from .unroll import frame_graph, initial_estimate, unroll
 
-Trainable = Literal["lgu", "all"]
 LOG_COLUMNS = ["step", "loss", "pose", "flow", "residual", "self", "epe", "1px", "rot_deg",
                "trans", "lr", "seconds"]
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Every training setting; ``lgu-recon train --config FILE`` overrides any of them."""
-
-    variant: Literal["lgu", "droid"] = "lgu"
-    trainable: Trainable = "lgu"
-    """``lgu``: only GA, ofsMap, ofs_residual and the KAN gate biases learn (the rest stays at
-    the --init weights); ``all``: every parameter."""
-    steps: int = 250_000
-    batch: int = 2
-    """Clips per optimiser step (gradients are accumulated clip by clip)."""
-    lr: float = 1.3e-4
-    weight_decay: float = 1e-5
-    pct_start: float = 0.01
-    clip_grad: float = 2.5
-    amp: bool = True
-    """fp16 autocast for the network on CUDA (BA and losses stay float32); ignored on the CPU."""
-    iters: int = 8
-    fixed: int = 2
-    restart_prob: float = 0.2
-    """After each forward, continue from the detached estimate with this probability."""
-    checkpoint_every: int = 1000
-    workers: int = 2
-    seed: int = 0
-    device: str = "auto"
-    data_kind: Literal["auto", "synthetic", "tartanair", "tum"] = "auto"
-    synthetic_seeds: int = 8
-    """Number of synthetic scenes to train on (seeds 0..n-1; held-out clips use others)."""
-    losses: LossWeights = field(default_factory=LossWeights)
-    graph: GraphOptions = field(default_factory=GraphOptions)
-    stream: StreamOptions = field(default_factory=StreamOptions)
-    ba: BAOptions = field(default_factory=BAOptions)
-
-    def __post_init__(self):
-        if self.variant not in ("lgu", "droid") or self.trainable not in ("lgu", "all"):
-            raise InputError("train: variant must be lgu or droid, trainable lgu or all")
-        if self.variant == "droid" and self.trainable == "lgu":
-            raise InputError("train: a DROID network has no LGU modules; use trainable: all")
-        if min(self.steps, self.batch, self.iters, self.checkpoint_every) < 1:
-            raise InputError("train: steps, batch, iters and checkpoint_every must be >= 1")
-        if self.fixed < 1 or self.fixed >= self.stream.n_frames:
-            raise InputError("train: fixed must be >= 1 and below the clip length (stream.n_frames)")
 
 
 def load_train_config(path: Path | None = None, **overrides) -> TrainConfig:
@@ -144,9 +98,9 @@ def clip_forward(net: DroidNet, clip: Clip, cfg: TrainConfig, rng: np.random.Gen
     truth = Truth(clip.poses, clip.disps, clip.intrinsics)
     if use_flow_graph is None:
         use_flow_graph = bool(rng.random() < cfg.graph.flow_prob)
-    ii, jj = frame_graph(clip.poses, grid_disparity(clip.disps), grid_intrinsics(clip.intrinsics),
+    ii, jj = frame_graph(clip.poses, NETWORK.pick(clip.disps), NETWORK.intrinsics(clip.intrinsics),
                          cfg.graph, use_flow_graph)
-    h, w = clip.images.shape[-2] // 8, clip.images.shape[-1] // 8
+    h, w = NETWORK.size(tuple(clip.images.shape[-2:]))
     poses, disps = initial_estimate(clip.poses, (h, w), cfg.fixed)
     while True:
         result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=cfg.iters,
@@ -168,9 +122,9 @@ def evaluate(net: DroidNet, clips: list[Clip], cfg: TrainConfig) -> dict[str, fl
     for clip in clips:
         clip = clip.to(dev)
         truth = Truth(clip.poses, clip.disps, clip.intrinsics)
-        ii, jj = frame_graph(clip.poses, grid_disparity(clip.disps), grid_intrinsics(clip.intrinsics),
+        ii, jj = frame_graph(clip.poses, NETWORK.pick(clip.disps), NETWORK.intrinsics(clip.intrinsics),
                              cfg.graph, use_flow=False)
-        h, w = clip.images.shape[-2] // 8, clip.images.shape[-1] // 8
+        h, w = NETWORK.size(tuple(clip.images.shape[-2:]))
         poses, disps = initial_estimate(clip.poses, (h, w), cfg.fixed)
         result = unroll(net, clip.images, clip.intrinsics, poses, disps, ii, jj, iters=cfg.iters,
                         fixed=cfg.fixed, ba=cfg.ba)
@@ -180,9 +134,8 @@ def evaluate(net: DroidNet, clips: list[Clip], cfg: TrainConfig) -> dict[str, fl
 
 
 def _save_atomic(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with replacing(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _plot_log(log_path: Path, out: Path) -> None:
@@ -217,10 +170,9 @@ def _plot_log(log_path: Path, out: Path) -> None:
     ax[1].set_xlabel("step")
     ax[1].set_title("flow end-point error, px (last iteration)")
     fig.tight_layout()
-    tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    with replacing(out, ".tmp.png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, out)
 
 
 def train(cfg: TrainConfig, data: str | Path, out: Path, init: Path | None = None,
