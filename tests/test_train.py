@@ -117,10 +117,15 @@ def deterministic_torch():
 
 def test_short_run_improves_held_out_clips(tmp_path, deterministic_torch):
     """Proof of training: 120 CPU steps from a random network (examples/train-cpu.yaml) lower
-    both the total loss and the flow end-point error on 8 held-out clips (scenes and camera
-    paths never trained on).  Measured (2 threads, deterministic algorithms, bit for bit the
-    same checkpoint on every run, loaded or not): loss -6.6 %, EPE -11.2 %; the bounds keep
-    2/3 of each improvement."""
+    the flow loss and the flow end-point error on 8 held-out clips (scenes and camera paths
+    never trained on), and raise the share of flow under 1 px.
+
+    Measured on 2 threads with deterministic algorithms (two runs under different load gave the
+    same checkpoint bit for bit), for the test's seed 0 and for seed 1: flow loss -12.5 % and
+    -13.5 %, EPE -11.2 % and -13.6 %, share under 1 px 0.153 -> 0.180 and 0.153 -> 0.187.  The
+    bounds keep 2/3 of seed 0's figures.  The total loss is not a proof at this length: its pose
+    and self-supervised terms fell for seed 0 (-6.6 % in all) and rose for seed 1 (+2.2 %).
+    """
     cfg = load_train_config(CPU_CONFIG)
     held = SyntheticSource(tuple(cfg.stream.augment.size), [100, 101, 102, 103])
     rng = np.random.default_rng(7)
@@ -132,5 +137,6 @@ def test_short_run_improves_held_out_clips(tmp_path, deterministic_torch):
     r = _train(out, "--steps", "120")
     assert r.exit_code == 0, r.output
     after = evaluate(load_network(out / "lgu_000120.pth", NetworkOptions(variant="lgu")), clips, cfg)
-    assert after["loss"] < 0.956 * before["loss"], (before, after)
+    assert after["flow"] < 0.917 * before["flow"], (before, after)
     assert after["epe"] < 0.925 * before["epe"], (before, after)
+    assert after["1px"] > 1.117 * before["1px"], (before, after)
