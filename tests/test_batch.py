@@ -23,7 +23,7 @@ from lgu_recon.batch.manifest import BatchDefaults, ManifestError, load_manifest
 from lgu_recon.cli import main
 from lgu_recon.io.trajectory import read_tum
 from lgu_recon.synthetic import render_sequence, write_tum_folder
-from limits import HANG_TIMEOUT_S  # each batch child here runs seconds
+from helpers.limits import HANG_TIMEOUT_S  # each batch child here runs seconds
 
 SMALL = """\
 tracking: {filter_thresh: 0.5, warmup: 4, init_iters: 2, iters1: 1, iters2: 1}

@@ -14,7 +14,7 @@ import pytest
 from lgu_recon.eval.colmap import image_timestamps, read_colmap_trajectory
 from lgu_recon.eval.metrics import evaluate
 from lgu_recon.io.trajectory import read_tum
-from limits import HANG_TIMEOUT_S  # the benchmark children below take 20-60 s idle
+from helpers.limits import HANG_TIMEOUT_S  # the benchmark children below take 20-60 s idle
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ROOT / "benchmarks" / "run.py"

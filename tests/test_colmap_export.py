@@ -17,7 +17,7 @@ from lgu_recon.io import colmap
 from lgu_recon.config.options import MapsOptions
 from lgu_recon.recon.maps import build_maps
 from helpers.oracle import ground_truth_inputs
-from limits import HANG_TIMEOUT_S  # COLMAP's tools take under 10 s here
+from helpers.limits import HANG_TIMEOUT_S  # COLMAP's tools take under 10 s here
 
 N_FRAMES, SIZE = 12, (120, 160)
 KEYFRAMES = np.arange(0, N_FRAMES, 3)
