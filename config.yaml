@@ -10,6 +10,7 @@ input:
   target_area: 196608     # working pixels when image_size is null (384*512, DROID-SLAM's demo); never upscales
   depth_scale: 5000.0     # depth PNG units per metre (TUM convention) (--depth-scale)
   mono: false             # ignore sensor depth even if present (--mono)
+  kind: auto              # video | photos (every image a keyframe candidate) | auto: photos when frames are >= 0.5 s apart or have no capture times
 
 matcher:
   name: classical         # correspondence model: classical (OpenCV DIS flow, no weights needed) (--matcher)
@@ -55,6 +56,9 @@ tracking:                 # motion filter and frontend (local BA over a sliding 
   frontend_sources: 5     # new proximity edges start at the newest N keyframes
   proximity_max_flow: 100.0   # pairs with a larger induced flow (grid px) are never proximity edges
   inactive_margin: 3      # inactive edges join the BA when both ends lie at most N keyframes before the window
+  sparse_fallback: true   # place a frame by SIFT matches where dense tracking fails on it (false: mark it lost)
+  min_confidence: 0.5     # keyframe / filled frame under this share of the keyframes' median edge confidence: re-place by features, else lost
+  min_agreement: 0.8      # warm-up restarts from features if a keyframe pair's pose explains under this share of its SIFT matches
 
 backend:                  # global BA over all keyframes at the end
   enabled: true

@@ -11,9 +11,10 @@ from pathlib import Path
 import click
 
 from . import __version__
-from .errors import InputError
+from .errors import InputError, TrackingError
 
 EXIT_INPUT = 2
+EXIT_TRACKING = 3
 
 
 class _DefaultRun(click.Group):
@@ -90,6 +91,8 @@ def main() -> None:
 @click.option("--depth", "depth_dir", type=click.Path(path_type=Path), help="Folder of 16-bit depth PNGs matching the images (RGB-D).")
 @click.option("--depth-scale", type=float, help="Depth PNG units per metre (default 5000).")
 @click.option("--mono", is_flag=True, default=None, help="Ignore depth even if present.")
+@click.option("--kind", type=click.Choice(["auto", "video", "photos"]),
+              help="Photos make every image a keyframe candidate (default auto: photos when frames are 0.5 s or more apart or have no capture times).")
 @_SELECTION
 @click.option("--matcher", type=click.Choice(MATCHERS),
               help="Correspondence model: classical (no weights) or the droid / lgu network.")
@@ -101,14 +104,14 @@ def main() -> None:
 @click.option("--device", help="torch device, e.g. cpu or cuda:0.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or warnings on the terminal.")
-def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scale, mono, stride,
-            start, end, image_size, matcher, weights, save_depth, colmap_format, colmap_images,
+def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scale, mono, kind,
+            stride, start, end, image_size, matcher, weights, save_depth, colmap_format, colmap_images,
             no_maps, no_mesh, device, overwrite, quiet):
     """Track INPUT and write the trajectory, keyframes, plot and report into OUT."""
     from .config import load_config
     from .pipeline import RunPaths, run
 
-    inp = {"depth_scale": depth_scale, "mono": mono, "stride": stride, "start": start,
+    inp = {"depth_scale": depth_scale, "mono": mono, "kind": kind, "stride": stride, "start": start,
            "end": end, "image_size": _image_size(image_size)}
     overrides = {"input": {k: v for k, v in inp.items() if v is not None}}
     overrides["matcher"] = {k: v for k, v in (("name", matcher), ("weights", weights and str(weights))) if v}
@@ -122,9 +125,13 @@ def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scal
         report = run(RunPaths(input_path, out, calib, depth_dir), cfg, overwrite=overwrite, quiet=quiet)
     except InputError as e:
         _fail(str(e))
+    except TrackingError as e:
+        click.echo(f"error: tracking failed: {e}", err=True)
+        sys.exit(EXIT_TRACKING)
     if not quiet:
         t = report["wall_time_s"]["total"]
-        click.echo(f"{report['frames']} frames, {report['keyframes']} keyframes, {t:.1f} s -> {out}")
+        click.echo(f"{report['frames_placed']} of {report['frames']} frames placed, "
+                   f"{report['keyframes']} keyframes, {t:.1f} s -> {out}")
 
 
 @main.command("eval")

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from . import __version__
 from .config import Config
-from .errors import InputError
+from .errors import InputError, TrackingError
 from .eval.plots import plot_trajectory
 from .io.frames import Sequence, open_sequence
 from .io.atomic import write_text_atomic
@@ -34,6 +34,7 @@ from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
 from .recon.maps import build_maps
+from .slam.quality import STATUSES
 from .slam.system import Slam, SlamResult
 
 LOG = logging.getLogger("lgu_recon")
@@ -135,9 +136,23 @@ def _upsample_masks(matcher: Matcher, res: SlamResult) -> torch.Tensor | None:
     return None if any(m is None for m in masks) else torch.stack(masks)
 
 
+def placement_summary(res: SlamResult) -> str:
+    """One line: how many frames were placed, how, and which were lost."""
+    count = {s: sum(q.status == s for q in res.quality) for s in STATUSES}
+    lost = [i for i, q in enumerate(res.quality) if q.status == "lost"]
+    line = (f"placed {len(res.quality) - len(lost)} of {len(res.quality)} frames "
+            f"({count['keyframe']} keyframes, {count['filled']} filled, "
+            f"{count['registered']} registered by features)")
+    if lost:
+        shown = ", ".join(map(str, lost[:10])) + (", ..." if len(lost) > 10 else "")
+        line += f"; {len(lost)} lost (frames {shown}), left out of every output"
+    return line
+
+
 def write_outputs(tmp: Path, seq: Sequence, res: SlamResult, cfg: Config) -> None:
     """trajectory.txt, keyframes.txt and trajectory.png into ``tmp``."""
-    traj = Trajectory(seq.timestamps, res.poses_c2w)
+    placed = res.placed
+    traj = Trajectory(seq.timestamps[placed], res.poses_c2w[placed])
     kf = Trajectory(seq.timestamps[res.keyframes], res.keyframe_poses_c2w)
     write_tum(tmp / "trajectory.txt", traj)
     write_tum(tmp / "keyframes.txt", kf)
@@ -177,11 +192,19 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
             res = Slam(cfg, matcher, device=cfg.device).run(seq, progress)
             timings.update(res.timings)
             LOG.info("%d keyframes, %d global-BA edges", len(res.keyframes), res.backend_edges)
+            summary = placement_summary(res)
+            if res.placed.sum() * 2 < len(seq):
+                raise TrackingError(f"{paths.input}: {summary}; check that consecutive frames "
+                                    "overlap (a video, or photos taken in order) and are not blank "
+                                    "or blurred, or pass --calib if the focal length is unknown")
+            (LOG.warning if res.placed.sum() < len(seq) else LOG.info)(summary)
             report = {
                 "version": __version__,
                 "input": str(paths.input),
                 "frames": len(seq),
                 "keyframes": len(res.keyframes),
+                "frames_placed": int(res.placed.sum()),
+                "frame_status": {s: sum(q.status == s for q in res.quality) for s in STATUSES},
                 "backend_edges": res.backend_edges,
                 "matcher": matcher.name,
                 "device": str(cfg.device),
@@ -197,6 +220,8 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "warnings": list(seq.warnings),
                 "wall_time_s": {k: round(v, 3) for k, v in timings.items()},
                 "config": cfg.to_dict(),
+                "per_frame": [{"frame": i, "timestamp": float(seq.timestamps[i]), **q.to_dict()}
+                              for i, q in enumerate(res.quality)],
             }
             if cfg.maps.enabled:
                 t = time.perf_counter()

@@ -22,6 +22,7 @@ FILTER_NEIGHBOURS = ("symmetric", "droid")
 COLMAP_FORMATS = ("binary", "text")
 COLMAP_IMAGES = ("all", "keyframes")
 DEPTH_FORMATS = ("png", "npy")
+INPUT_KINDS = ("auto", "video", "photos")
 
 
 # -- matchers -------------------------------------------------------------------------------
@@ -156,6 +157,13 @@ class InputConfig:
     target_area: int = 384 * 512
     depth_scale: float = 5000.0
     mono: bool = False
+    kind: str = "auto"
+    """``video``, ``photos`` (every image a keyframe candidate) or ``auto``: photos when the
+    frames are 0.5 s or more apart or have no capture times (:attr:`lgu_recon.io.frames.Sequence.kind`)."""
+
+    def __post_init__(self):
+        if self.kind not in INPUT_KINDS:
+            raise ValueError(f"unknown input kind {self.kind!r}; use one of {', '.join(INPUT_KINDS)}")
 
 
 @dataclass
@@ -198,6 +206,15 @@ class TrackingConfig:
     """Pairs whose induced flow (grid px) exceeds this are never proximity edges."""
     inactive_margin: int = 3
     """Inactive edges join the BA when both ends lie at most this many keyframes before the window."""
+    sparse_fallback: bool = True
+    """Place a frame by SIFT matches (:mod:`lgu_recon.slam.registration`) where dense tracking
+    fails on it; without, such a frame is marked lost at once."""
+    min_confidence: float = 0.5
+    """A new keyframe or filled frame whose edges' mean confidence is under this share of the
+    accepted keyframes' median is placed again by features, and marked lost if still under."""
+    min_agreement: float = 0.8
+    """Warm-up check: a pair of consecutive keyframes whose estimated relative pose explains under
+    this share of their verified SIFT matches restarts the warm-up from features."""
 
 
 @dataclass

@@ -37,6 +37,12 @@ from lgu_recon.io.sources import (RGB_DIR_NAME, RGB_LIST_NAME, VIDEO_SUFFIXES, R
                                   open_video, selected_indices, tum_folder_input)
 
 
+PHOTO_INTERVAL_S = 0.5
+"""Frames at least this far apart (median), or images with no capture times at all, are photos:
+interpolating a pose in time between them means nothing, so every one is a keyframe candidate.
+A video file, and frames closer in time, are a video."""
+
+
 @dataclass(eq=False)
 class Frame:
     """One preprocessed frame.
@@ -86,6 +92,14 @@ class Sequence:
         """Working resolution ``(H, W)``."""
         height, width = self.frames[0].image.shape[:2]
         return height, width
+
+    @property
+    def kind(self) -> str:
+        """``video`` or ``photos``, from the capture times (see :data:`PHOTO_INTERVAL_S`)."""
+        if self.source.is_file() or (self.timestamp_source != "frame index" and len(self) > 1
+                                     and np.median(np.diff(self.timestamps)) < PHOTO_INTERVAL_S):
+            return "video"
+        return "photos"
 
     @property
     def timestamps(self) -> np.ndarray:

@@ -234,7 +234,7 @@ def _colmap(result, seq, options: MapsOptions, out_dir: Path, cloud, depth: Tens
             kf_w2c: Tensor, intr: Tensor, names_all: list[str]) -> dict:
     """``images/`` and ``sparse/0``; the report's colmap section."""
     keyframes = np.asarray(result.keyframes, dtype=np.int64)
-    frames = keyframes if options.colmap_images == "keyframes" else np.arange(len(seq))
+    frames = keyframes if options.colmap_images == "keyframes" else np.flatnonzero(result.placed)
     names = [names_all[int(i)] for i in frames]
     colmap.write_images(out_dir / IMAGES_DIR, names, [seq[int(i)].image for i in frames])
     poses_c2w = np.asarray(result.poses_c2w, dtype=np.float64)[frames]

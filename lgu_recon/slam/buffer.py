@@ -74,6 +74,14 @@ class KeyframeBuffer:
         del self.features[n:]
         self.n = n
 
+    def snapshot(self) -> tuple[Tensor, Tensor]:
+        """Copies of the poses and inverse depths of the slots in use, for :meth:`restore`."""
+        return self.poses[:self.n].clone(), self.disps[:self.n].clone()
+
+    def restore(self, state: tuple[Tensor, Tensor]) -> None:
+        poses, disps = state
+        self.poses[:len(poses)], self.disps[:len(disps)] = poses, disps
+
     def reproject(self, ii: Tensor, jj: Tensor) -> projective.Reprojection:
         return projective.projective_transform(self.poses, self.disps, self.intrinsics, ii, jj)
 

@@ -3,6 +3,9 @@
 Each such frame starts from the se(3) interpolation between its two bracketing keyframes (by
 timestamp) and is refined by motion-only BA against those keyframes, whose poses and depths
 stay fixed.  Frames are processed in chunks appended temporarily to the keyframe buffer.
+Interpolation in time is only valid for a video at a steady rate, so each filled frame is
+checked by its edges' confidence; photos and frames that fail it are placed by sparse features
+against their keyframes, or marked lost.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ from ..geometry import se3
 from ..matchers.base import Matcher
 from .buffer import KeyframeBuffer
 from .graph import FactorGraph
+from .quality import FrameQuality
+from .registration import SparseRegistrar
 
 Tensor = torch.Tensor
 
@@ -34,40 +39,71 @@ def bracket(kf_times: Tensor, t: float) -> tuple[int, int]:
 
 
 def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[tuple[int, float, Tensor]],
-                    *, iters: int, ba: BAOptions, chunk: int,
-                    progress: Callable[[int, int], None] | None = None) -> Tensor:
-    """World-to-camera poses ``(len(frames), 7)`` for ``frames`` = (frame_id, timestamp, image).
+                    *, iters: int, ba: BAOptions, chunk: int, skip: set[int] = frozenset(),
+                    trusted: Callable[[float | None], bool] = lambda c: True,
+                    registrar: SparseRegistrar | None = None, min_agreement: float = 0.8,
+                    progress: Callable[[int, int], None] | None = None) -> tuple[Tensor, dict[int, FrameQuality]]:
+    """World-to-camera poses ``(len(frames), 7)`` for ``frames`` = (frame_id, timestamp, image),
+    and the quality of each frame by its index in ``frames``.
 
-    Keyframes among them take their optimised pose directly.
+    Keyframes take their optimised pose directly; frames in ``skip`` (already lost) get NaN.  A
+    filled frame whose edge confidence is not ``trusted`` is placed again by the ``registrar``'s
+    sparse features against its two keyframes and refined again; unless the refined pose then
+    explains ``min_agreement`` of its verified SIFT matches, it is marked lost and its pose is NaN.
     """
     n = buffer.n
     kf_times = buffer.tstamps[:n].clone()
     by_id = {int(f): k for k, f in enumerate(buffer.frame_ids[:n].tolist())}
     out = torch.zeros(len(frames), 7, dtype=buffer.dtype, device=buffer.device)
+    quality: dict[int, FrameQuality] = {}
     todo = []
     for idx, (fid, t, _) in enumerate(frames):
         if fid in by_id:
             out[idx] = buffer.poses[by_id[fid]]
+        elif fid in skip:
+            out[idx] = float("nan")
         else:
             todo.append(idx)
     for s in range(0, len(todo), chunk):
         part = todo[s:s + chunk]
-        ii, jj = [], []
+        ii, jj, refs = [], [], []
         for m, idx in enumerate(part):
             fid, t, image = frames[idx]
             k0, k1 = bracket(kf_times, t)
             slot = buffer.append(fid, t, image, matcher.features(image))
             buffer.poses[slot] = interpolate_pose(buffer.poses[k0], buffer.poses[k1],
                                                   float(kf_times[k0]), float(kf_times[k1]), t)
-            for k in {k0, k1}:
+            refs.append(sorted({k0, k1}))
+            for k in refs[-1]:
                 ii.append(k)
                 jj.append(slot)
         graph = FactorGraph(buffer, matcher, ba=ba)
         graph.add_factors(ii, jj)
         for _ in range(iters):
             graph.update(n, n + len(part), motion_only=True)
-        out[part] = buffer.poses[n:n + len(part)]
+        conf = [graph.confidence(n + m) for m in range(len(part))]
+        failed = [m for m, c in enumerate(conf) if not trusted(c)]
+        placed = {}
+        if failed and registrar is not None:
+            for m in failed:
+                found = registrar.register(buffer, n + m, refs[m])
+                if found is not None:
+                    placed[m] = found
+            if placed:
+                for _ in range(iters):
+                    graph.update(n, n + len(part), motion_only=True)
+                conf = [graph.confidence(n + m) for m in range(len(part))]
+        for m, idx in enumerate(part):
+            found = placed.get(m)
+            inliers = found.inliers if found else 0
+            if m in failed and (found is None or registrar.agreement(buffer, found.reference, n + m)[0]
+                                < min_agreement):
+                quality[idx] = FrameQuality("lost", conf[m], inliers)
+                out[idx] = float("nan")
+            else:
+                quality[idx] = FrameQuality("registered" if found else "filled", conf[m], inliers)
+                out[idx] = buffer.poses[n + m]
         buffer.truncate(n)
         if progress:
             progress(min(s + chunk, len(todo)), len(todo))
-    return out
+    return out, quality

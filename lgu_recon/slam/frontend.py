@@ -1,6 +1,9 @@
-"""The frontend: warm-up initialisation and local BA over a sliding window of keyframes."""
+"""The frontend: warm-up initialisation and local BA over a sliding window of keyframes, with
+every keyframe checked and, where dense tracking fails, placed by sparse features or marked lost."""
 
 from __future__ import annotations
+
+import logging
 
 import torch
 
@@ -8,6 +11,9 @@ from ..config.options import TrackingConfig
 from ..geometry import se3
 from .buffer import KeyframeBuffer
 from .graph import FactorGraph
+from .registration import SparseRegistrar
+
+LOG = logging.getLogger("lgu_recon")
 
 
 def predict_pose(buffer: KeyframeBuffer, k: int, model: str) -> torch.Tensor:
@@ -28,11 +34,25 @@ def predict_pose(buffer: KeyframeBuffer, k: int, model: str) -> torch.Tensor:
 
 
 class Frontend:
-    """DROID-SLAM's frontend policy over a :class:`FactorGraph`."""
+    """DROID-SLAM's frontend policy over a :class:`FactorGraph`, with a check on every keyframe.
 
-    def __init__(self, graph: FactorGraph, cfg: TrackingConfig):
+    A keyframe whose edges' confidence falls under ``min_confidence`` of the accepted keyframes'
+    median had no usable prediction: the state is rolled back, the keyframe is placed by sparse
+    features (``registrar``) and tracked again, and it is kept if the tracked pose explains at least
+    ``min_agreement`` of its verified SIFT matches with the keyframe that placed it (dense
+    confidence alone is no test there: a wider baseline overlaps less); otherwise it is removed and
+    its frame marked lost (``lost``).  The warm-up is checked against the SIFT matches of consecutive
+    keyframes and, where they disagree, placed by features and optimised again.
+    """
+
+    def __init__(self, graph: FactorGraph, cfg: TrackingConfig, registrar: SparseRegistrar | None = None):
         self.graph, self.buffer, self.cfg = graph, graph.buffer, cfg
+        self.registrar = registrar
         self.initialized = False
+        self.confidences: list[float] = []  # edge confidence of each accepted keyframe, in order
+        self.frame_confidence: dict[int, float] = {}  # the same by input index
+        self.lost: list[int] = []  # input indices of the frames marked lost
+        self.registered: dict[int, int] = {}  # input index -> verified matches, placed by features
 
     def init_new_keyframe(self, k: int) -> None:
         """Pose and depth guess for a just-appended slot ``k``."""
@@ -44,16 +64,51 @@ class Frontend:
         sens = buf.disps_sens[k]
         buf.disps[k] = torch.where(sens > 0, sens, buf.disps[k])
 
-    def __call__(self) -> bool:
-        """Process the newest keyframe; returns False if it was removed as redundant."""
+    def __call__(self) -> str:
+        """Process the newest keyframe: ``"pending"`` (warm-up not done), ``"kept"``,
+        ``"redundant"`` (removed: too close to its neighbour) or ``"lost"`` (removed: it could
+        not be placed)."""
         if not self.initialized:
             if self.buffer.n >= self.cfg.warmup:
                 self.initialize()
-            return True
+            return "pending"
         return self._update()
 
+    def _frame(self, k: int) -> int:
+        return int(self.buffer.frame_ids[k])
+
+    def _reference(self) -> float | None:
+        """The median edge confidence of the last 20 accepted keyframes (None before 3)."""
+        if len(self.confidences) < 3:
+            return None
+        return float(torch.tensor(self.confidences[-20:]).median())
+
+    def trusted(self, confidence: float | None) -> bool:
+        """Whether an edge confidence is good enough compared with the accepted keyframes'."""
+        ref = self._reference()
+        return confidence is None or ref is None or confidence >= self.cfg.min_confidence * ref
+
     def initialize(self) -> None:
-        """Warm-up over every frame so far: neighbourhood edges, BA, proximity edges, BA."""
+        """Warm-up over every frame so far: neighbourhood edges, BA, proximity edges, BA; then the
+        check against sparse features (see the class docstring)."""
+        g, buf = self.graph, self.buffer
+        state = buf.snapshot(), g.snapshot()
+        self._warm_up()
+        if self.registrar is not None and not self._warm_up_agrees():
+            LOG.info("warm-up: the dense estimate disagrees with the SIFT matches of its keyframes; "
+                     "placing them by features")
+            buf.restore(state[0])
+            g.restore(state[1])
+            self._place_warm_up()
+            self._warm_up()
+            if not self._warm_up_agrees():
+                LOG.warning("the first %d keyframes disagree with their SIFT matches even after "
+                            "placing them by features; their poses may be wrong", buf.n)
+        for k in range(buf.n):
+            self._accept(k, g.confidence(k))
+        self.initialized = True
+
+    def _warm_up(self) -> None:
         g, cfg, buf = self.graph, self.cfg, self.buffer
         n = buf.n
         sens = buf.disps_sens[:n]
@@ -67,9 +122,47 @@ class Frontend:
         for _ in range(cfg.init_iters):
             g.update(1, inactive_margin=cfg.inactive_margin)
         g.remove_factors(g.ii < n - cfg.init_keep, store=True)
-        self.initialized = True
 
-    def _update(self) -> bool:
+    def _warm_up_agrees(self) -> bool:
+        reg, buf = self.registrar, self.buffer
+        for k in range(1, buf.n):
+            share, inliers = reg.agreement(buf, k - 1, k)
+            if inliers >= reg.options.min_inliers and share < self.cfg.min_agreement:
+                LOG.info("warm-up: keyframes %d-%d: the estimate explains %.0f %% of %d verified "
+                         "SIFT matches", self._frame(k - 1), self._frame(k), 100 * share, inliers)
+                return False
+        return True
+
+    def _place_warm_up(self) -> None:
+        """Pose and depth of every warm-up slot from features, in order; slots that cannot be
+        placed are removed and marked lost."""
+        buf, reg = self.buffer, self.registrar
+        has_depth = bool((buf.disps_sens[0] > 0).any())
+        k = 1
+        while k < buf.n:
+            if k == 1 and not has_depth:
+                placed = reg.bootstrap(buf, 0, 1)
+            else:
+                placed = reg.register(buf, k, list(range(k - 1, max(k - 4, -1), -1)))
+            if placed is None:
+                self._lose(k, "too few verified SIFT matches with the keyframes before it")
+                continue
+            self.registered[self._frame(k)] = placed.inliers
+            k += 1
+
+    def _accept(self, k: int, confidence: float | None) -> None:
+        if confidence is not None:
+            self.confidences.append(confidence)
+            self.frame_confidence[self._frame(k)] = confidence
+
+    def _lose(self, k: int, why: str) -> None:
+        """Remove slot ``k`` (which no edge touches) and mark its frame lost."""
+        LOG.info("frame %d lost: %s", self._frame(k), why)
+        self.lost.append(self._frame(k))
+        self.buffer.remove(k)
+
+    def _track(self) -> float | None:
+        """The frontend's first pass for the newest slot; returns its edge confidence."""
         g, cfg, buf = self.graph, self.cfg, self.buffer
         t1 = buf.n
         g.remove_factors(g.age > cfg.max_age, store=True)
@@ -79,14 +172,46 @@ class Frontend:
                                 remove=True)
         for _ in range(cfg.iters1):
             g.update(None, None, inactive_margin=cfg.inactive_margin)
+        return g.confidence(t1 - 1)
+
+    def _update(self) -> str:
+        g, cfg, buf = self.graph, self.cfg, self.buffer
+        k = buf.n - 1
+        state = buf.snapshot(), g.snapshot()
+        confidence = self._track()
+        if not self.trusted(confidence):
+            LOG.info("frame %d: edge confidence %.3f against the keyframes' %.3f", self._frame(k),
+                     confidence, self._reference())
+            buf.restore(state[0])
+            g.restore(state[1])
+            placed = None
+            if self.registrar is not None:
+                placed = self.registrar.register(buf, k, list(range(k - 1, max(k - 4, -1), -1)))
+            if placed is None:
+                self._lose(k, "dense tracking failed and too few SIFT matches verify a pose")
+                return "lost"
+            confidence = self._track()
+            share, inliers = self.registrar.agreement(buf, placed.reference, k)
+            if share < self.cfg.min_agreement:
+                buf.restore(state[0])
+                g.restore(state[1])
+                self._lose(k, f"placed by {placed.inliers} SIFT matches, but after dense tracking "
+                              f"its pose explains {100 * share:.0f} % of {inliers} verified matches")
+                return "lost"
+            LOG.info("frame %d placed by %d SIFT matches; after dense tracking (edge confidence "
+                     "%.3f) its pose explains %.0f %% of them", self._frame(k), placed.inliers,
+                     confidence, 100 * share)
+            self.registered[self._frame(k)] = placed.inliers
+        self._accept(k, confidence)
+        t1 = buf.n
         if t1 < 3:
-            return True
+            return "kept"
         ii = torch.tensor([t1 - 3], device=buf.device)
         d = buf.distance(ii, ii + 1, cfg.beta)
         if float(d) < cfg.keyframe_thresh:
             g.remove_keyframe(t1 - 2)
             buf.remove(t1 - 2)
-            return False
+            return "redundant"
         for _ in range(cfg.iters2):
             g.update(None, None, inactive_margin=cfg.inactive_margin)
-        return True
+        return "kept"

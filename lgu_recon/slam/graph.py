@@ -18,6 +18,9 @@ from .buffer import KeyframeBuffer
 
 Tensor = torch.Tensor
 
+_STATE = ("ii", "jj", "age", "target", "weight", "ii_inac", "jj_inac", "target_inac", "weight_inac",
+          "damping")
+
 
 def _long(x, device) -> Tensor:
     return torch.as_tensor(x, dtype=torch.long, device=device).reshape(-1)
@@ -43,6 +46,22 @@ class FactorGraph:
 
     def __len__(self) -> int:
         return len(self.ii)
+
+    def snapshot(self) -> dict[str, Tensor]:
+        """A copy of the edges and their measurements, for :meth:`restore`."""
+        return {name: getattr(self, name).clone() for name in _STATE}
+
+    def restore(self, state: dict[str, Tensor]) -> None:
+        for name in _STATE:
+            setattr(self, name, state[name].clone())
+
+    def confidence(self, k: int) -> float | None:
+        """Mean weight of the active edges touching slot ``k`` (their latest measurement); None
+        when it has none."""
+        touching = (self.ii == k) | (self.jj == k)
+        if not bool(touching.any()):
+            return None
+        return float(self.weight[touching].mean())
 
     def _existing(self) -> set[tuple[int, int]]:
         pairs = zip(torch.cat([self.ii, self.ii_inac]).tolist(), torch.cat([self.jj, self.jj_inac]).tolist())

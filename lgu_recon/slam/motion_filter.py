@@ -17,6 +17,11 @@ class MotionFilter:
         self.matcher, self.thresh = matcher, thresh
         self._last: dict[str, Tensor] | None = None
 
+    def reset(self, features: dict[str, Tensor]) -> None:
+        """Measure the next frames' motion from ``features`` (after the last accepted frame was
+        dropped)."""
+        self._last = features
+
     def __call__(self, features: dict[str, Tensor]) -> bool:
         if self._last is None or self.matcher.motion(self._last, features) > self.thresh:
             self._last = features

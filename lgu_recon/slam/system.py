@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,6 +21,10 @@ from .filler import fill_trajectory
 from .frontend import Frontend
 from .graph import FactorGraph
 from .motion_filter import MotionFilter
+from .quality import FrameQuality
+from .registration import SparseRegistrar
+
+LOG = logging.getLogger("lgu_recon")
 
 Tensor = torch.Tensor
 Progress = Callable[[str, int, int], None]
@@ -37,8 +42,14 @@ class SlamResult:
     keyframe_disps: Tensor  # (K, h, w) inverse depth on the 1/8 grid
     grid: Grid  # the matcher's grid, on which keyframe_disps live
     metric: bool  # True when sensor depth fixed the scale
+    quality: list[FrameQuality] = field(default_factory=list)  # (N,) how each frame was placed
     timings: dict[str, float] = field(default_factory=dict)
     backend_edges: int = 0
+
+    @property
+    def placed(self) -> np.ndarray:
+        """``(N,) bool``: the frames that have a pose (not lost)."""
+        return np.array([q.status != "lost" for q in self.quality], dtype=bool)
 
 
 def sensor_disparity(depth: np.ndarray | None, grid: Grid, device, dtype) -> Tensor | None:
@@ -74,8 +85,14 @@ class Slam:
         buffer = KeyframeBuffer(n_frames + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
                                 self.matcher.grid, device=self.device, dtype=dtype)
         graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
-        frontend = Frontend(graph, tr)
-        motion = MotionFilter(self.matcher, tr.filter_thresh)
+        registrar = (SparseRegistrar(seq.intrinsics, buffer.grid) if tr.sparse_fallback else None)
+        frontend = Frontend(graph, tr, registrar)
+        kind = seq.kind if self.cfg.input.kind == "auto" else self.cfg.input.kind
+        if kind == "photos":
+            LOG.info("the %d images are photos (%s): every one is a keyframe candidate", n_frames,
+                     "no capture times" if seq.timestamp_source == "frame index"
+                     else "frames 0.5 s or more apart")
+        motion = MotionFilter(self.matcher, -1.0 if kind == "photos" else tr.filter_thresh)
         timings: dict[str, float] = {}
         images = []
 
@@ -88,7 +105,8 @@ class Slam:
                 sens = sensor_disparity(frame.depth, buffer.grid, self.device, dtype)
                 slot = buffer.append(k, float(frame.timestamp), image, feats, sens)
                 frontend.init_new_keyframe(slot)
-                frontend()
+                if frontend() == "lost":  # the next frames move from the last placed keyframe
+                    motion.reset(buffer.features_of(buffer.n - 1))
             if progress:
                 progress("tracking", k + 1, n_frames)
         if buffer.n < 2:
@@ -112,12 +130,24 @@ class Slam:
 
         t = time.perf_counter()
         frames = [(k, float(ts), images[k]) for k, ts in enumerate(seq.timestamps)]
-        w2c = fill_trajectory(buffer, self.matcher, frames, iters=self.cfg.filler.iters, ba=self.ba,
-                              chunk=FILL_CHUNK,
-                              progress=(lambda d, n: progress("filling", d, n)) if progress else None)
+        w2c, filled = fill_trajectory(
+            buffer, self.matcher, frames, iters=self.cfg.filler.iters, ba=self.ba, chunk=FILL_CHUNK,
+            skip=set(frontend.lost), trusted=frontend.trusted, registrar=registrar,
+            min_agreement=tr.min_agreement,
+            progress=(lambda d, n: progress("filling", d, n)) if progress else None)
         timings["filling"] = time.perf_counter() - t
 
         n = buffer.n
+        keyframe_ids = set(buffer.frame_ids[:n].tolist())
+        quality = []
+        for k in range(n_frames):
+            if k in filled:
+                quality.append(filled[k])
+            elif k in keyframe_ids:
+                quality.append(FrameQuality("keyframe", frontend.frame_confidence.get(k),
+                                            frontend.registered.get(k, 0)))
+            else:
+                quality.append(FrameQuality("lost", None, 0))
         c2w = se3.inv(w2c.double())
         return SlamResult(
             poses_c2w=c2w.cpu().numpy(),
@@ -126,6 +156,7 @@ class Slam:
             keyframe_disps=buffer.disps[:n].clone(),
             grid=buffer.grid,
             metric=metric,
+            quality=quality,
             timings=timings,
             backend_edges=edges,
         )

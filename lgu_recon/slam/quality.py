@@ -1,0 +1,23 @@
+"""How each frame was placed, and how well: the per-frame record of a run (``report.json``).
+
+Statuses: ``keyframe`` (optimised in the BA), ``filled`` (interpolated between its keyframes and
+refined by motion-only BA), ``registered`` (placed by sparse features, then refined) and ``lost``
+(it could not be placed; it has no pose in any output).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+STATUSES = ("keyframe", "filled", "registered", "lost")
+
+
+@dataclass(frozen=True)
+class FrameQuality:
+    status: str
+    confidence: float | None  # mean confidence of its edges at its last update (None: no edge)
+    inliers: int = 0  # verified SIFT matches that placed it (0: dense tracking alone)
+
+    def to_dict(self) -> dict:
+        c = None if self.confidence is None else round(self.confidence, 4)
+        return {"status": self.status, "confidence": c, "inliers": self.inliers}
