@@ -42,7 +42,7 @@ class SlamResult:
     keyframe_disps: Tensor  # (K, h, w) inverse depth on the 1/8 grid
     grid: Grid  # the matcher's grid, on which keyframe_disps live
     metric: bool  # True when sensor depth fixed the scale
-    quality: list[FrameQuality] = field(default_factory=list)  # (N,) how each frame was placed
+    quality: list[FrameQuality]  # (N,) how each frame was placed
     timings: dict[str, float] = field(default_factory=dict)
     backend_edges: int = 0
 

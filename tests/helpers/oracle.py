@@ -18,6 +18,7 @@ from lgu_recon.geometry import se3
 from lgu_recon.geometry.grid import BLOCKS, Grid
 from lgu_recon.io.calib import Calibration
 from lgu_recon.io.frames import Frame, Sequence
+from lgu_recon.slam.quality import FrameQuality
 from lgu_recon.slam.system import SlamResult, sensor_disparity
 
 
@@ -58,8 +59,10 @@ def ground_truth_inputs(syn, keyframes: np.ndarray, metric: bool,
     disps = torch.stack([sensor_disparity(syn.depths[k], grid, "cpu", torch.float32)
                          for k in keyframes]) / scale
     intrinsics = np.asarray(syn.intrinsics, dtype=np.float64)
+    quality = [FrameQuality("keyframe" if i in set(keyframes.tolist()) else "filled", 1.0)
+               for i in range(n)]
     result = SlamResult(poses_c2w=poses, keyframes=keyframes, keyframe_poses_c2w=poses[keyframes],
-                        keyframe_disps=disps, grid=grid, metric=metric)
+                        keyframe_disps=disps, grid=grid, metric=metric, quality=quality)
     frames = [Frame(i, float(syn.timestamps[i]), syn.images[i], syn.depths[i] if metric else None)
               for i in range(n)]
     seq = Sequence(name=name, source=Path(name), frames=frames, intrinsics=intrinsics,

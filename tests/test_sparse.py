@@ -1,0 +1,102 @@
+"""Sparse features where dense flow cannot reach: SIFT matches give the relative pose of a wide
+baseline, PnP against the map's depth gives the absolute pose with the map's scale, a new slot's
+depth is initialised from the triangulated matches, and the agreement test tells a right pose
+from a slightly wrong one.  Truth: the synthetic room's poses and depth."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from lgu_recon import synthetic
+from lgu_recon.geometry import se3
+from lgu_recon.geometry.grid import BLOCKS
+from lgu_recon.matchers import sparse
+from lgu_recon.slam.buffer import KeyframeBuffer
+from lgu_recon.slam.registration import SparseRegistrar
+from lgu_recon.slam.system import sensor_disparity
+
+SIZE = (240, 320)
+J = 30  # frame 30 of the walk: 2.35 m and 6.8 degrees from frame 0
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return synthetic.render_sequence(J + 1, size=SIZE, seed=0)
+
+
+def _K(seq):
+    fx, fy, cx, cy = seq.intrinsics
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
+
+
+def _relative(seq):
+    """``x_J = R x_0 + t`` from the true poses."""
+    T = seq.c2w_matrices()
+    rel = np.linalg.inv(T[J]) @ T[0]
+    return rel[:3, :3], rel[:3, 3]
+
+
+def _angle(R):
+    return np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def matched(seq):
+    gray = [cv2.cvtColor(seq.images[k], cv2.COLOR_RGB2GRAY) for k in (0, J)]
+    a, b = (sparse.detect(g, 2000) for g in gray)
+    pairs = sparse.match(a, b, 0.8)
+    return a.xy[pairs[:, 0]], b.xy[pairs[:, 1]]
+
+
+def test_relative_pose_of_a_wide_baseline(seq, matched):
+    R_true, t_true = _relative(seq)
+    R, t, inliers = sparse.relative_pose(*matched, _K(seq), ransac_px=1.0)
+    assert inliers.sum() >= 170  # measured 258 of 276 matches
+    assert _angle(R.T @ R_true) < 0.9  # measured 0.60 degrees
+    cos = t @ t_true / np.linalg.norm(t_true)
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 2.7  # measured 1.79 degrees
+
+
+def test_agreement_tells_a_right_pose_from_one_two_degrees_off(seq, matched):
+    R_true, t_true = _relative(seq)
+    _, _, inliers = sparse.relative_pose(*matched, _K(seq), ransac_px=1.0)
+    xa, xb = matched[0][inliers], matched[1][inliers]
+    right = sparse.sampson_agreement(R_true, t_true, xa, xb, _K(seq), px=2.0).mean()
+    off = cv2.Rodrigues(np.array([0.0, np.radians(2.0), 0.0]))[0] @ R_true
+    wrong = sparse.sampson_agreement(off, t_true, xa, xb, _K(seq), px=2.0).mean()
+    assert right > 0.95  # measured 1.000
+    assert wrong < 0.5  # measured 0.329
+    # the scale of t does not matter, only its direction
+    assert sparse.sampson_agreement(R_true, 1e-3 * t_true, xa, xb, _K(seq), px=2.0).mean() == right
+
+
+def test_registration_by_pnp_against_the_map_depth(seq):
+    """Slot 1 starts at the identity; PnP on slot 0's keypoints lifted with its (true) depth
+    places it at the true position, in the map's scale, and initialises its depth."""
+    buf = KeyframeBuffer(2, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32), BLOCKS)
+    for k in (0, J):
+        image = torch.from_numpy(seq.images[k]).permute(2, 0, 1).contiguous()
+        buf.append(k, float(k), image, {})
+    buf.poses[0] = se3.inv(torch.as_tensor(seq.poses_c2w[0], dtype=torch.float32))
+    buf.disps[0] = sensor_disparity(seq.depths[0], BLOCKS, "cpu", torch.float32)
+    placed = SparseRegistrar(seq.intrinsics, BLOCKS).register(buf, 1, [0])
+    assert placed is not None and placed.reference == 0
+    assert placed.inliers >= 165  # measured 249
+    position = se3.inv(buf.poses[1].double())[:3].numpy()
+    assert np.linalg.norm(position - seq.poses_c2w[J][:3]) < 0.0068  # measured 4.5 mm of 2.35 m
+    true_disp = sensor_disparity(seq.depths[J], BLOCKS, "cpu", torch.float32)
+    assert float(((buf.disps[1] - true_disp).abs() / true_disp).median()) < 0.083  # measured 0.055
+
+
+def test_no_registration_without_matches(seq):
+    """A blank frame has no keypoints: no pose is made up for it."""
+    buf = KeyframeBuffer(2, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32), BLOCKS)
+    buf.append(0, 0.0, torch.from_numpy(seq.images[0]).permute(2, 0, 1).contiguous(), {})
+    buf.append(1, 1.0, torch.full((3, *SIZE), 128, dtype=torch.uint8), {})
+    buf.disps[0] = sensor_disparity(seq.depths[0], BLOCKS, "cpu", torch.float32)
+    before = buf.poses[1].clone()
+    registrar = SparseRegistrar(seq.intrinsics, BLOCKS)
+    assert registrar.register(buf, 1, [0]) is None
+    assert registrar.bootstrap(buf, 0, 1) is None
+    assert torch.equal(buf.poses[1], before)

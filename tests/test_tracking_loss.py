@@ -1,0 +1,103 @@
+"""Never silently wrong: a frame is placed correctly or marked lost, and the user is told.
+
+Each test edits a copy of the shipped synthetic room (30 frames, monocular) the way real input
+goes wrong, runs the CLI, and checks the statuses in report.json, the trajectory, the exit code
+and, against the room's ground truth, that every frame reported as placed is where it should be.
+"""
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from lgu_recon.cli import main
+from lgu_recon.eval.metrics import associate, path_length, umeyama
+from lgu_recon.io.trajectory import read_tum
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "room"
+
+
+def _copy(tmp_path: Path) -> Path:
+    room = tmp_path / "room"
+    shutil.copytree(EXAMPLE, room, ignore=shutil.ignore_patterns("depth", "depth.txt"))
+    return room
+
+
+def _frames(room: Path) -> list[Path]:
+    return sorted((room / "rgb").glob("*.png"))
+
+
+def _run(room: Path, out: Path):
+    return CliRunner().invoke(main, [str(room), "--out", str(out), "--quiet", "--no-maps"],
+                              catch_exceptions=False)
+
+
+def _worst_error_over_path(out: Path, gt: Path) -> float:
+    """Largest position error of a placed frame after sim(3) alignment, over the true path."""
+    est, ref = read_tum(out / "trajectory.txt"), read_tum(gt)
+    ie, ir = associate(est.timestamps, ref.timestamps, 0.02)
+    p_est, p_ref = est.positions()[ie], ref.positions()[ir]
+    s, R, t = umeyama(p_est, p_ref, with_scale=True)
+    err = np.linalg.norm(s * p_est @ R.T + t - p_ref, axis=1)
+    return float(err.max() / path_length(ref.positions()))
+
+
+def test_black_frames_are_lost_and_left_out(tmp_path):
+    room = _copy(tmp_path)
+    files = _frames(room)
+    for f in files[12:15]:
+        cv2.imwrite(str(f), np.zeros((240, 320, 3), np.uint8))
+    r = _run(room, tmp_path / "out")
+    assert r.exit_code == 0, r.output
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    status = [f["status"] for f in report["per_frame"]]
+    assert [i for i, s in enumerate(status) if s == "lost"] == [12, 13, 14]
+    assert report["frames_placed"] == 27 and report["frame_status"]["lost"] == 3
+    assert len(read_tum(tmp_path / "out" / "trajectory.txt").timestamps) == 27
+    assert "placed 27 of 30 frames" in (tmp_path / "out" / "log.txt").read_text()
+    assert "3 lost (frames 12, 13, 14)" in (tmp_path / "out" / "log.txt").read_text()
+    # the rule is 5 % of the path; measured 0.68 % (the worst frame, next to the black ones)
+    assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.010
+
+
+def test_mostly_blank_input_fails_with_exit_3_and_writes_nothing(tmp_path):
+    room = _copy(tmp_path)
+    for f in _frames(room)[8:]:
+        cv2.imwrite(str(f), np.zeros((240, 320, 3), np.uint8))
+    r = CliRunner().invoke(main, [str(room), "--out", str(tmp_path / "out"), "--no-maps"],
+                           catch_exceptions=False)
+    assert r.exit_code == 3
+    lines = [line for line in r.output.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and lines[0].startswith("error: tracking failed: ")
+    assert "of 30 frames" in lines[0] and "lost" in lines[0]
+    assert not (tmp_path / "out").exists()
+    assert not list(tmp_path.glob(".out*"))
+
+
+def test_shuffled_frames_do_not_claim_wrong_poses(tmp_path):
+    """The room's frames in a random order under their original timestamps: dense tracking has
+    no prediction for the jumps, so the frames it cannot follow are placed by features; every
+    frame the run reports as placed must be within 5 % of the path of where it belongs."""
+    room = _copy(tmp_path)
+    files = _frames(room)
+    images = [f.read_bytes() for f in files]
+    order = np.random.default_rng(0).permutation(len(files))
+    gt_lines = [line for line in (room / "groundtruth.txt").read_text().splitlines()
+                if not line.startswith("#")]
+    for f, k in zip(files, order):
+        f.write_bytes(images[k])
+    # the ground truth follows the images: frame i now shows what frame order[i] showed
+    stamps = [line.split()[0] for line in gt_lines]
+    poses = [line.split()[1:] for line in gt_lines]
+    (room / "groundtruth.txt").write_text(
+        "".join(f"{stamps[i]} {' '.join(poses[k])}\n" for i, k in enumerate(order)))
+    r = _run(room, tmp_path / "out")
+    assert r.exit_code == 0, r.output
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["frames_placed"] == 30  # measured: 7 keyframes, 11 filled, 12 registered
+    assert report["frame_status"]["registered"] >= 8
+    assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.00046  # measured 0.031 %
