@@ -87,6 +87,7 @@ class Run:
     total: int | None = None
     ate_rmse: float = math.nan
     ate_over_path: float = math.nan
+    worst_over_path: float = math.nan  # the largest per-frame error over the path
     matched: int | None = None
     error: str | None = None
     notes: list[str] = field(default_factory=list)
@@ -247,6 +248,7 @@ def score(run: Run, dataset: Path) -> None:
         run.error = f"eval: {_short(exc)}"
         return
     run.ate_rmse, run.ate_over_path, run.matched = res.ate_rmse, res.ate_over_path, res.matched
+    run.worst_over_path = res.ate_max / res.path_length if res.path_length > 0 else math.nan
     if res.matched != run.registered:
         run.notes.append(f"{res.matched} matched to GT")
 
@@ -327,7 +329,7 @@ def table(dataset: Path, runs: list[Run]) -> str:
     ref_time = ref.wall_s if ref else math.nan
     ref_ate = ref.ate_rmse if ref else math.nan
     cols = ["method", "wall s", "peak RSS MB", "registered", "ATE RMSE m", "ATE/path",
-            f"time x {REFERENCE}", f"ATE x {REFERENCE}", "notes"]
+            "worst/path", f"time x {REFERENCE}", f"ATE x {REFERENCE}", "notes"]
     rows = []
     for r in runs:
         reg = f"{r.registered}/{r.total}" if r.registered is not None else "n/a"
@@ -335,6 +337,7 @@ def table(dataset: Path, runs: list[Run]) -> str:
         rows.append([
             r.method, _fmt(r.wall_s, ".1f"), _fmt(r.peak_rss_mb, ".0f"), reg,
             _fmt(r.ate_rmse, ".4f"), _fmt(100.0 * r.ate_over_path, ".2f", " %"),
+            _fmt(100.0 * r.worst_over_path, ".2f", " %"),
             _ratio(r.wall_s, ref_time), _ratio(r.ate_rmse, ref_ate),
             notes.replace("|", "/"),
         ])

@@ -88,22 +88,39 @@ class _Progress:
             bar.close()
 
 
+class EventCounter(logging.Handler):
+    """Counts the log records that carry an ``event`` (``extra={"event": ...}``): what the SLAM
+    and the matchers decided, for report.json."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.counts: dict[str, int] = {}
+
+    def emit(self, record: logging.LogRecord) -> None:
+        event = getattr(record, "event", None)
+        if event:
+            self.counts[event] = self.counts.get(event, 0) + 1
+
+
 @contextmanager
 def _file_log(path: Path, quiet: bool):
-    """Log to ``path`` (everything) and stderr (warnings, unless ``quiet``) for the run."""
+    """Log to ``path`` (info and up) and stderr (warnings, unless ``quiet``) for the run; yields
+    the :class:`EventCounter` of the run."""
     handler = logging.FileHandler(path)
+    handler.setLevel(logging.INFO)
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     console = logging.StreamHandler(sys.stderr)
     console.setLevel(logging.CRITICAL if quiet else logging.WARNING)
     console.setFormatter(logging.Formatter("warning: %(message)s"))
-    LOG.addHandler(handler)
-    LOG.addHandler(console)
-    LOG.setLevel(logging.INFO)
+    counter = EventCounter()
+    for h in (handler, console, counter):
+        LOG.addHandler(h)
+    LOG.setLevel(logging.DEBUG)
     try:
-        yield
+        yield counter
     finally:
-        LOG.removeHandler(handler)
-        LOG.removeHandler(console)
+        for h in (handler, console, counter):
+            LOG.removeHandler(h)
         handler.close()
 
 
@@ -172,7 +189,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
     progress = _Progress(quiet)
     t_start = time.perf_counter()
     try:
-        with _file_log(tmp / "log.txt", quiet):
+        with _file_log(tmp / "log.txt", quiet) as events:
             LOG.info("lgu-recon %s on %s -> %s", __version__, paths.input, out)
             LOG.info("config: %s", json.dumps(cfg.to_dict()))
             matcher = make_matcher(cfg)
@@ -238,6 +255,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
             report["wall_time_s"]["writing"] = round(time.perf_counter() - t, 3)
             report["wall_time_s"]["total"] = round(time.perf_counter() - t_start, 3)
             report["peak_memory_mb"] = round(_peak_rss_mb(), 1)
+            report["events"] = dict(sorted(events.counts.items()))
             write_text_atomic(tmp / "report.json", json.dumps(report, indent=2) + "\n")
             LOG.info("done in %.1f s", report["wall_time_s"]["total"])
         progress.close()

@@ -100,6 +100,7 @@ def test_table_ratios_and_failed_reference():
         r = bench.Run(method, [], Path("x"), "colmap" if method.startswith("colmap") else "lgu")
         r.wall_s, r.peak_rss_mb, r.registered, r.total = wall, 100.0, 5, 6
         r.ate_rmse, r.ate_over_path, r.error = ate, ate / 10.0, error
+        r.worst_over_path = ate / 5.0
         return r
 
     runs = [make("lgu-recon classical mono", 30.0, 0.5), make("colmap incremental", 10.0, 0.25),
@@ -108,6 +109,7 @@ def test_table_ratios_and_failed_reference():
     lgu = rows["lgu-recon classical mono"]
     assert lgu["time x colmap incremental"] == "3.00" and lgu["ATE x colmap incremental"] == "2.00"
     assert lgu["registered"] == "5/6" and lgu["ATE/path"] == "5.00 %"
+    assert lgu["worst/path"] == "10.00 %"
     failed = rows["colmap global"]
     assert failed["ATE RMSE m"] == "n/a" and failed["ATE x colmap incremental"] == "n/a"
     assert "FAILED: exit 1: boom / bang" in failed["notes"]

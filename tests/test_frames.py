@@ -6,11 +6,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from PIL import Image
+from PIL import Image, ImageOps
 
 from lgu_recon.errors import InputError
 from lgu_recon.io.calib import EXIF_IFD_TAG, FOCAL_35MM_TAG, read_calib
-from lgu_recon.io.decode import WorkingResolution, scale_intrinsics, to_rgb8, working_resolution
+from lgu_recon.io.decode import (WorkingResolution, decode_image, scale_intrinsics, to_rgb8,
+                                 working_resolution)
 from lgu_recon.io.frames import open_sequence
 from lgu_recon.io.sources import associate_nearest, natural_sort_key, sort_frame_files
 
@@ -456,3 +457,60 @@ def test_real_kitti_sequence():
     assert seq.timestamp_source == "rgb.txt"
     np.testing.assert_allclose(seq.timestamps, rgb_times)
     assert seq.warnings == [] and not seq.has_depth
+
+
+# --- suspicious input ------------------------------------------------------------------------
+
+
+def test_non_increasing_rgb_txt_names_the_line(tmp_path):
+    message = input_error(path=write_tum(tmp_path / "tum", [0.0, 0.2, 0.1]))
+    assert "rgb.txt line 4" in message and "0.100000 does not come after 0.200000" in message
+
+
+def test_repeated_times_txt_timestamp_names_the_line(tmp_path):
+    write_images(tmp_path, ["a.png", "b.png", "c.png"])
+    (tmp_path / "times.txt").write_text("0.0\n0.1\n0.1\n")
+    message = input_error(path=tmp_path)
+    assert "times.txt line 3" in message
+
+
+@pytest.mark.parametrize("times, kind", [([0.0, 0.033, 0.067], "video"), ([0.0, 1.0, 2.0], "photos"),
+                                         ([0.0, 0.4, 0.8], "video"), ([0.0, 0.5, 1.0], "photos")])
+def test_kind_from_the_capture_times(tmp_path, times, kind):
+    assert open_sequence(write_tum(tmp_path / "tum", times)).kind == kind
+
+
+def test_images_without_capture_times_are_photos(tmp_path):
+    write_images(tmp_path, ["a.png", "b.png"])
+    seq = open_sequence(tmp_path)
+    assert seq.timestamp_source == "frame index" and seq.kind == "photos"
+
+
+@pytest.mark.parametrize("scale, ok", [(5000.0, True), (1000.0, True), (1.0, False), (1e6, False)])
+def test_depth_scale_that_gives_no_camera_depth_names_the_flag(tmp_path, scale, ok):
+    """2 m of depth written with 5000 units per metre: read with 1000 it is 10 m (plausible),
+    with 1 it is 10 km and with 1e6 1 cm (neither is)."""
+    root = write_tum(tmp_path / "tum", [1.0, 2.0])
+    for i in range(2):
+        write_depth(root / "depth" / f"{i}.png", np.full((48, 64), 2.0))
+    (root / "depth.txt").write_text("1.0 depth/0.png\n2.0 depth/1.png\n")
+    if ok:
+        assert open_sequence(root, depth_scale=scale).has_depth
+    else:
+        assert "--depth-scale" in input_error(path=root, depth_scale=scale)
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_exif_orientation_is_applied(tmp_path, orientation):
+    """A phone stores a portrait photo sideways with an EXIF orientation; decoded, it is upright
+    exactly as PIL's reference transpose shows it."""
+    rng = np.random.default_rng(orientation)
+    upright = (rng.random((24, 40, 3)) * 255).astype(np.uint8)
+    path = tmp_path / "photo.png"
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    Image.fromarray(upright).save(path, exif=exif)
+    expected = np.asarray(ImageOps.exif_transpose(Image.open(path)).convert("RGB"))
+    assert np.array_equal(decode_image(path), expected)
+    if orientation in (5, 6, 7, 8):
+        assert decode_image(path).shape[:2] == (40, 24)

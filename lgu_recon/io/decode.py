@@ -9,6 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image
 
 from lgu_recon.errors import InputError
 from lgu_recon.io.calib import Calibration
@@ -63,17 +64,47 @@ def to_rgb8(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"unsupported image layout {image.shape}")
 
 
+EXIF_ORIENTATION_TAG = 0x0112
+
+
+def exif_orientation(path: Path) -> int:
+    """The EXIF orientation of an image file (1-8; 1, upright, when it has none)."""
+    try:
+        with Image.open(path) as image:
+            value = image.getexif().get(EXIF_ORIENTATION_TAG, 1)
+    except (OSError, ValueError):
+        return 1
+    return value if isinstance(value, int) and 1 <= value <= 8 else 1
+
+
+def apply_orientation(image: np.ndarray, orientation: int) -> np.ndarray:
+    """``(H, W, ...)`` as stored -> as a viewer shows it under EXIF ``orientation``."""
+    ops = {
+        1: lambda x: x,
+        2: lambda x: x[:, ::-1],
+        3: lambda x: x[::-1, ::-1],
+        4: lambda x: x[::-1],
+        5: lambda x: np.swapaxes(x, 0, 1),
+        6: lambda x: np.rot90(x, -1),
+        7: lambda x: np.swapaxes(x, 0, 1)[::-1, ::-1],
+        8: lambda x: np.rot90(x, 1),
+    }
+    return np.ascontiguousarray(ops[orientation](image))
+
+
 def decode_image(path: Path) -> np.ndarray:
-    """Decode an image file to ``(H, W, 3) uint8`` RGB; InputError naming it when that fails."""
+    """Decode an image file to ``(H, W, 3) uint8`` RGB, upright as its EXIF orientation says
+    (phones store portrait photos sideways); InputError naming it when that fails."""
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise InputError(
             f"cannot decode image {path}: corrupt or not an image; remove or replace it"
         )
     try:
-        return to_rgb8(raw)
+        rgb = to_rgb8(raw)
     except ValueError as exc:
         raise InputError(f"cannot use image {path}: {exc}; convert it to 8-bit RGB") from None
+    return apply_orientation(rgb, exif_orientation(path))
 
 
 def decode_depth(path: Path, depth_scale: float) -> np.ndarray:

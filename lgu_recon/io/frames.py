@@ -216,7 +216,7 @@ def open_sequence(
     if not indices:
         raise empty_selection_error(path, selection, len(folder.images))
     check_depth_associated(folder, indices)
-    return build_sequence(
+    seq = build_sequence(
         iter_folder_frames(folder, indices, depth_scale),
         len(indices),
         source=path,
@@ -228,6 +228,31 @@ def open_sequence(
         target_area=target_area,
         progress=progress,
     )
+    check_depth_scale(seq, depth_scale)
+    return seq
+
+
+DEPTH_RANGE_M = (0.1, 100.0)
+"""Depth cameras see from about 10 cm (structured light) to tens of metres (time of flight,
+stereo); a median outside this range means the depth PNG units are not what ``--depth-scale``
+says."""
+
+
+def check_depth_scale(seq: Sequence, depth_scale: float) -> None:
+    """InputError naming ``--depth-scale`` when the median valid sensor depth is outside
+    :data:`DEPTH_RANGE_M`."""
+    valid = [frame.depth[frame.depth > 0] for frame in seq.frames if frame.depth is not None]
+    values = np.concatenate(valid) if valid else np.zeros(0)
+    if len(values) == 0:
+        return
+    median = float(np.median(values))
+    low, high = DEPTH_RANGE_M
+    if not low <= median <= high:
+        raise InputError(
+            f"{seq.source}: the sensor depth's median is {median:.3g} m with --depth-scale "
+            f"{depth_scale:g} (PNG units per metre), outside the {low:g}-{high:g} m a depth camera "
+            "sees; pass the sensor's --depth-scale (TUM and Kinect: 5000, RealSense: 1000)"
+        )
 
 
 def open_video_sequence(

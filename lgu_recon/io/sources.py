@@ -140,22 +140,39 @@ def parse_timestamp(token: str, path: Path, line_number: int) -> float:
     return value
 
 
+def check_increasing(times: list[tuple[int, float]], path: Path) -> None:
+    """InputError naming the file and line of the first ``(line number, timestamp)`` that does
+    not come after the one before it: frames are tracked in the order of their timestamps."""
+    for (_, before), (line_number, t) in zip(times, times[1:]):
+        if t <= before:
+            raise InputError(
+                f"{path} line {line_number}: timestamp {t:.6f} does not come after {before:.6f}; "
+                "list the frames in capture order, each with its own timestamp"
+            )
+
+
 def read_timestamped_list(path: Path) -> list[tuple[float, str]]:
-    """Entries ``(timestamp, relative file)`` of a TUM list file (``rgb.txt``, ``depth.txt``)."""
-    entries = []
+    """Entries ``(timestamp, relative file)`` of a TUM list file (``rgb.txt``, ``depth.txt``),
+    in strictly increasing time."""
+    entries, numbered = [], []
     for line_number, tokens in content_lines(path):
         if len(tokens) < 2:
             raise InputError(
                 f"{path} line {line_number}: expected 'timestamp file', found {' '.join(tokens)!r}"
             )
         entries.append((parse_timestamp(tokens[0], path, line_number), tokens[1]))
+        numbered.append((line_number, entries[-1][0]))
+    check_increasing(numbered, path)
     return entries
 
 
 def read_times_txt(path: Path) -> np.ndarray:
-    """Timestamps of a KITTI-style ``times.txt`` (one per line), ``(n,) float64`` seconds."""
-    times = [parse_timestamp(tokens[0], path, number) for number, tokens in content_lines(path)]
-    return np.array(times, dtype=np.float64)
+    """Timestamps of a KITTI-style ``times.txt`` (one per line), ``(n,) float64`` seconds, in
+    strictly increasing time."""
+    numbered = [(number, parse_timestamp(tokens[0], path, number))
+                for number, tokens in content_lines(path)]
+    check_increasing(numbered, path)
+    return np.array([t for _, t in numbered], dtype=np.float64)
 
 
 def associate_nearest(

@@ -13,6 +13,7 @@ estimate has moved by more than ``remeasure`` grid pixels since.
 
 from __future__ import annotations
 
+import logging
 from functools import lru_cache
 
 import cv2
@@ -22,6 +23,8 @@ import torch
 from ..config.options import ClassicalOptions
 from ..geometry.grid import BLOCKS
 from .base import Correspondences, Matcher
+
+LOG = logging.getLogger("lgu_recon.matcher")
 
 Tensor = torch.Tensor
 
@@ -227,6 +230,7 @@ class ClassicalMatcher(Matcher):
         given = {e: coords[k].cpu() for k, e in enumerate(edges)}
         pairs = {tuple(sorted(e)) for e, key in zip(edges, keys) if self._stale(key, given[e])}
         for i, j in sorted(pairs):
+            LOG.debug("measuring frames %d and %d", ids[i], ids[j], extra={"event": "edge_measured"})
             c = {}
             for e in ((i, j), (j, i)):
                 if e not in given:

@@ -24,6 +24,7 @@ the edges left in their order.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, replace
 
@@ -32,6 +33,8 @@ import torch
 from ..config.options import BAOptions
 from ..geometry import projective, se3
 from . import ba_ext, build
+
+LOG = logging.getLogger("lgu_recon.ba")
 
 Tensor = torch.Tensor
 
@@ -51,6 +54,8 @@ def _solve(S: Tensor, rhs: Tensor, lm: float, ep: float) -> Tensor:
     diag.add_(ep + lm * diag)
     L, info = torch.linalg.cholesky_ex(S)
     if int(info) != 0 or not _all_finite(L):
+        LOG.info("BA: the damped pose system of %d unknowns is not positive definite (Cholesky "
+                 "failed); the step is skipped", len(rhs), extra={"event": "ba_solve_failed"})
         return torch.zeros_like(rhs)
     x = torch.cholesky_solve(rhs.double()[:, None], L)[:, 0]
     return torch.where(torch.isfinite(x), x, torch.zeros_like(x)).to(rhs.dtype)

@@ -10,6 +10,7 @@ against their keyframes, or marked lost.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Sequence
 
 import torch
@@ -21,6 +22,8 @@ from .buffer import KeyframeBuffer
 from .graph import FactorGraph
 from .quality import FrameQuality
 from .registration import SparseRegistrar
+
+LOG = logging.getLogger("lgu_recon")
 
 Tensor = torch.Tensor
 
@@ -98,9 +101,15 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[t
             inliers = found.inliers if found else 0
             if m in failed and (found is None or registrar.agreement(buffer, found.reference, n + m)[0]
                                 < min_agreement):
+                LOG.info("frame %d lost: its filled pose fails its check (edge confidence %s) and "
+                         "features do not place it", frames[idx][0],
+                         "none" if conf[m] is None else f"{conf[m]:.3f}", extra={"event": "filled_lost"})
                 quality[idx] = FrameQuality("lost", conf[m], inliers)
                 out[idx] = float("nan")
             else:
+                if found:
+                    LOG.info("frame %d placed by %d SIFT matches (its filled pose failed its check)",
+                             frames[idx][0], inliers, extra={"event": "filled_placed_by_features"})
                 quality[idx] = FrameQuality("registered" if found else "filled", conf[m], inliers)
                 out[idx] = buffer.poses[n + m]
         buffer.truncate(n)

@@ -96,7 +96,7 @@ class Frontend:
         self._warm_up()
         if self.registrar is not None and not self._warm_up_agrees():
             LOG.info("warm-up: the dense estimate disagrees with the SIFT matches of its keyframes; "
-                     "placing them by features")
+                     "placing them by features", extra={"event": "warmup_placed_by_features"})
             buf.restore(state[0])
             g.restore(state[1])
             self._place_warm_up()
@@ -157,7 +157,7 @@ class Frontend:
 
     def _lose(self, k: int, why: str) -> None:
         """Remove slot ``k`` (which no edge touches) and mark its frame lost."""
-        LOG.info("frame %d lost: %s", self._frame(k), why)
+        LOG.info("frame %d lost: %s", self._frame(k), why, extra={"event": "keyframe_lost"})
         self.lost.append(self._frame(k))
         self.buffer.remove(k)
 
@@ -200,7 +200,7 @@ class Frontend:
                 return "lost"
             LOG.info("frame %d placed by %d SIFT matches; after dense tracking (edge confidence "
                      "%.3f) its pose explains %.0f %% of them", self._frame(k), placed.inliers,
-                     confidence, 100 * share)
+                     confidence, 100 * share, extra={"event": "keyframe_placed_by_features"})
             self.registered[self._frame(k)] = placed.inliers
         self._accept(k, confidence)
         t1 = buf.n
@@ -209,6 +209,8 @@ class Frontend:
         ii = torch.tensor([t1 - 3], device=buf.device)
         d = buf.distance(ii, ii + 1, cfg.beta)
         if float(d) < cfg.keyframe_thresh:
+            LOG.debug("keyframe %d removed: %.2f grid px from its neighbour", self._frame(t1 - 2),
+                      float(d), extra={"event": "keyframe_redundant"})
             g.remove_keyframe(t1 - 2)
             buf.remove(t1 - 2)
             return "redundant"
