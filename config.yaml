@@ -58,7 +58,9 @@ tracking:                 # motion filter and frontend (local BA over a sliding 
   inactive_margin: 3      # inactive edges join the BA when both ends lie at most N keyframes before the window
   sparse_fallback: true   # place a frame by SIFT matches where dense tracking fails on it (false: mark it lost)
   min_confidence: 0.5     # keyframe / filled frame under this share of the keyframes' median edge confidence: re-place by features, else lost
-  min_agreement: 0.8      # warm-up restarts from features if a keyframe pair's pose explains under this share of its SIFT matches
+  min_agreement: 0.8      # a pose must explain this share of its verified SIFT matches: else the warm-up is re-placed by features, a feature-placed frame lost
+  relocalise_keyframes: 30 # a keyframe the last 3 cannot place by features is tried against this many before them
+  cut_after: 3            # this many keyframe candidates in a row that cannot be placed start a new segment (a cut)
 
 backend:                  # global BA over all keyframes at the end
   enabled: true

@@ -33,8 +33,8 @@ from .io.atomic import write_text_atomic
 from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
-from .recon.maps import build_maps
-from .slam.quality import STATUSES
+from .recon.maps import build_maps, write_segment_model
+from .slam.quality import STATUSES, FrameQuality
 from .slam.system import Slam, SlamResult
 
 LOG = logging.getLogger("lgu_recon")
@@ -153,28 +153,51 @@ def _upsample_masks(matcher: Matcher, res: SlamResult) -> torch.Tensor | None:
     return None if any(m is None for m in masks) else torch.stack(masks)
 
 
-def placement_summary(res: SlamResult) -> str:
-    """One line: how many frames were placed, how, and which were lost."""
-    count = {s: sum(q.status == s for q in res.quality) for s in STATUSES}
-    lost = [i for i, q in enumerate(res.quality) if q.status == "lost"]
-    line = (f"placed {len(res.quality) - len(lost)} of {len(res.quality)} frames "
+def placement_summary(quality: list[FrameQuality]) -> str:
+    """One line: how many frames were placed, how, in how many segments, and which were lost."""
+    count = {s: sum(q.status == s for q in quality) for s in STATUSES}
+    lost = [i for i, q in enumerate(quality) if q.status == "lost"]
+    n_segments = len({q.segment for q in quality if q.segment >= 0})
+    line = (f"placed {len(quality) - len(lost)} of {len(quality)} frames "
             f"({count['keyframe']} keyframes, {count['filled']} filled, "
             f"{count['registered']} registered by features)")
+    if n_segments > 1:
+        line += (f" in {n_segments} unconnected segments (trajectory.txt and sparse/0 hold "
+                 "segment 0, trajectory_1.txt and sparse/1 the next, ...)")
     if lost:
         shown = ", ".join(map(str, lost[:10])) + (", ..." if len(lost) > 10 else "")
         line += f"; {len(lost)} lost (frames {shown}), left out of every output"
     return line
 
 
-def write_outputs(tmp: Path, seq: Sequence, res: SlamResult, cfg: Config) -> None:
-    """trajectory.txt, keyframes.txt and trajectory.png into ``tmp``."""
-    placed = res.placed
-    traj = Trajectory(seq.timestamps[placed], res.poses_c2w[placed])
-    kf = Trajectory(seq.timestamps[res.keyframes], res.keyframe_poses_c2w)
-    write_tum(tmp / "trajectory.txt", traj)
-    write_tum(tmp / "keyframes.txt", kf)
-    if cfg.output.plots:
-        plot_trajectory(tmp / "trajectory.png", traj, keyframes=kf, title=seq.name)
+def segment_entry(res: SlamResult) -> dict:
+    """report.json's entry of one segment."""
+    frames = np.flatnonzero(res.placed)
+    return {"segment": res.segment, "frames": len(frames), "first": int(frames[0]),
+            "last": int(frames[-1]), "keyframes": len(res.keyframes),
+            "trajectory": trajectory_name(res.segment)}
+
+
+def trajectory_name(segment: int, stem: str = "trajectory") -> str:
+    """``trajectory.txt`` for segment 0, ``trajectory_N.txt`` for segment N."""
+    return f"{stem}.txt" if segment == 0 else f"{stem}_{segment}.txt"
+
+
+def write_outputs(tmp: Path, seq: Sequence, segments: list[SlamResult], cfg: Config) -> None:
+    """trajectory.txt, keyframes.txt and trajectory.png (segment 0) and trajectory_N.txt,
+    keyframes_N.txt for the further segments, into ``tmp``."""
+    for res in segments:
+        placed = res.placed
+        traj = Trajectory(seq.timestamps[placed], res.poses_c2w[placed])
+        kf = Trajectory(seq.timestamps[res.keyframes], res.keyframe_poses_c2w)
+        header = None
+        if len(segments) > 1:
+            header = (f"segment {res.segment} of {len(segments)} unconnected segments (each in its "
+                      f"own world frame): {placed.sum()} of {len(seq)} frames; see report.json")
+        write_tum(tmp / trajectory_name(res.segment), traj, header)
+        write_tum(tmp / trajectory_name(res.segment, "keyframes"), kf, header)
+        if cfg.output.plots and res.segment == 0:
+            plot_trajectory(tmp / "trajectory.png", traj, keyframes=kf, title=seq.name)
 
 
 def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = False) -> dict:
@@ -206,22 +229,25 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 LOG.warning(w)
             LOG.info("%d frames at %dx%d, intrinsics %s (%s)", len(seq), seq.size[1], seq.size[0],
                      np.round(seq.intrinsics, 3).tolist(), seq.calibration.source)
-            res = Slam(cfg, matcher, device=cfg.device).run(seq, progress)
+            segments = Slam(cfg, matcher, device=cfg.device).run(seq, progress)
+            res = segments[0]
             timings.update(res.timings)
             LOG.info("%d keyframes, %d global-BA edges", len(res.keyframes), res.backend_edges)
-            summary = placement_summary(res)
-            if res.placed.sum() * 2 < len(seq):
+            summary = placement_summary(res.quality)
+            n_placed = sum(q.status != "lost" for q in res.quality)
+            if n_placed * 2 < len(seq):
                 raise TrackingError(f"{paths.input}: {summary}; check that consecutive frames "
                                     "overlap (a video, or photos taken in order) and are not blank "
                                     "or blurred, or pass --calib if the focal length is unknown")
-            (LOG.warning if res.placed.sum() < len(seq) else LOG.info)(summary)
+            (LOG.warning if n_placed < len(seq) or len(segments) > 1 else LOG.info)(summary)
             report = {
                 "version": __version__,
                 "input": str(paths.input),
                 "frames": len(seq),
                 "keyframes": len(res.keyframes),
-                "frames_placed": int(res.placed.sum()),
+                "frames_placed": n_placed,
                 "frame_status": {s: sum(q.status == s for q in res.quality) for s in STATUSES},
+                "segments": [segment_entry(r) for r in segments],
                 "backend_edges": res.backend_edges,
                 "matcher": matcher.name,
                 "device": str(cfg.device),
@@ -244,6 +270,9 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 t = time.perf_counter()
                 report["maps"] = build_maps(res, seq, cfg.maps, tmp, LOG,
                                             upsample_masks=_upsample_masks(matcher, res))
+                if cfg.maps.colmap:
+                    report["maps"]["segments"] = [write_segment_model(r, seq, cfg.maps, tmp)
+                                                  for r in segments[1:]]
                 if report["maps"]["message"]:
                     LOG.warning(report["maps"]["message"])
                 timings["maps"] = time.perf_counter() - t
@@ -251,7 +280,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
             if matcher.stats():
                 report["matcher_memory"] = matcher.stats()
             t = time.perf_counter()
-            write_outputs(tmp, seq, res, cfg)
+            write_outputs(tmp, seq, segments, cfg)
             report["wall_time_s"]["writing"] = round(time.perf_counter() - t, 3)
             report["wall_time_s"]["total"] = round(time.perf_counter() - t_start, 3)
             report["peak_memory_mb"] = round(_peak_rss_mb(), 1)

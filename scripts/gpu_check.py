@@ -248,14 +248,14 @@ seq = Sequence("synthetic", Path("synthetic"), frames, syn.intrinsics, None, (38
                "synthetic", [], False)
 over = {"device": "cuda", "backend": {"enabled": False}}
 if not weights:  # random features: make every frame a keyframe (the frontend's worst case)
-    over["tracking"] = {"filter_thresh": -1.0}
+    over["tracking"] = {"filter_thresh": -1.0, "min_confidence": 0.0}  # and none is checked
 cfg = load_config(None, None, over)
 if weights:
     matcher = load_network_matcher("lgu", weights, device="cuda")
 else:
     matcher = NetworkMatcher(build_network(NetworkOptions(variant="lgu")), device="cuda")
 torch.cuda.reset_peak_memory_stats()
-res = Slam(cfg, matcher, device="cuda").run(seq)
+res = Slam(cfg, matcher, device="cuda").run(seq)[0]
 t = res.timings["tracking"]
 print(json.dumps({"frames": n, "tracking_s": t, "fps": n / t,
                   "keyframes": int(len(res.keyframes)),

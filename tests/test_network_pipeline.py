@@ -28,7 +28,8 @@ def _weights(tmp_path: Path, variant: str) -> Path:
 def test_random_network_runs_end_to_end(tmp_path, variant):
     weights = _weights(tmp_path, variant)
     cfg = tmp_path / "every-frame.yaml"  # an untrained network sees no motion: keep every frame
-    cfg.write_text("tracking:\n  filter_thresh: -1.0\n  keyframe_thresh: -1.0\n")
+    # nor can its confidence be judged: no frame is checked
+    cfg.write_text("tracking:\n  filter_thresh: -1.0\n  keyframe_thresh: -1.0\n  min_confidence: 0.0\n")
     out = tmp_path / "out"
     r = CliRunner().invoke(main, [str(EXAMPLE), "--out", str(out), "--quiet", "--matcher", variant,
                                   "--weights", str(weights), "--end", "10", "--image-size", "128x96",

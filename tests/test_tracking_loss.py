@@ -36,9 +36,9 @@ def _run(room: Path, out: Path):
                               catch_exceptions=False)
 
 
-def _worst_error_over_path(out: Path, gt: Path) -> float:
+def _worst_error_over_path(out: Path, gt: Path, name: str = "trajectory.txt") -> float:
     """Largest position error of a placed frame after sim(3) alignment, over the true path."""
-    est, ref = read_tum(out / "trajectory.txt"), read_tum(gt)
+    est, ref = read_tum(out / name), read_tum(gt)
     ie, ir = associate(est.timestamps, ref.timestamps, 0.02)
     p_est, p_ref = est.positions()[ie], ref.positions()[ir]
     s, R, t = umeyama(p_est, p_ref, with_scale=True)
@@ -101,3 +101,41 @@ def test_shuffled_frames_do_not_claim_wrong_poses(tmp_path):
     assert report["frames_placed"] == 30  # measured: 7 keyframes, 11 filled, 12 registered
     assert report["frame_status"]["registered"] >= 8
     assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.00046  # measured 0.031 %
+
+
+def test_a_cut_starts_a_new_segment(tmp_path):
+    """The room's first 15 frames, then 15 of another room (a cut in an edited video): two
+    segments, each in its own world frame and its own files, each right against its own truth,
+    and the COLMAP export as sparse/0 and sparse/1."""
+    from lgu_recon.synthetic import render_sequence, write_tum_folder
+
+    room = _copy(tmp_path)
+    other = render_sequence(15, size=(240, 320), seed=3)
+    write_tum_folder(other, tmp_path / "other", depth=False)
+    files = _frames(room)
+    for f, g in zip(files[15:], _frames(tmp_path / "other")):
+        f.write_bytes(g.read_bytes())
+    gt = [line for line in (room / "groundtruth.txt").read_text().splitlines() if not line.startswith("#")]
+    gt_other = [line for line in (tmp_path / "other" / "groundtruth.txt").read_text().splitlines()
+                if not line.startswith("#")]
+    (tmp_path / "gt0.txt").write_text("\n".join(gt[:15]) + "\n")
+    (tmp_path / "gt1.txt").write_text("".join(f"{a.split()[0]} {' '.join(b.split()[1:])}\n"
+                                              for a, b in zip(gt[15:], gt_other)))
+    out = tmp_path / "out"
+    r = CliRunner().invoke(main, [str(room), "--out", str(out), "--quiet", "--no-mesh"],
+                           catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    report = json.loads((out / "report.json").read_text())
+    segments = report["segments"]
+    assert len(segments) == 2
+    assert sorted((s["first"], s["last"]) for s in segments) == [(0, 14), (15, 29)]
+    assert [f["segment"] for f in report["per_frame"]].count(-1) == 0
+    first = {s["first"]: s["trajectory"] for s in segments}
+    assert set(first.values()) == {"trajectory.txt", "trajectory_1.txt"}
+    assert (out / "trajectory.txt").read_text().startswith("# segment 0 of 2")
+    for start, gt_file in ((0, "gt0.txt"), (15, "gt1.txt")):
+        assert len(read_tum(out / first[start]).timestamps) == 15
+        assert _worst_error_over_path(out, tmp_path / gt_file, first[start]) < 0.05
+    assert (out / "sparse" / "0" / "images.bin").is_file()
+    assert (out / "sparse" / "1" / "images.bin").is_file()
+    assert "2 unconnected segments" in (out / "log.txt").read_text()

@@ -213,8 +213,15 @@ class TrackingConfig:
     """A new keyframe or filled frame whose edges' mean confidence is under this share of the
     accepted keyframes' median is placed again by features, and marked lost if still under."""
     min_agreement: float = 0.8
-    """Warm-up check: a pair of consecutive keyframes whose estimated relative pose explains under
-    this share of their verified SIFT matches restarts the warm-up from features."""
+    relocalise_keyframes: int = 30
+    """A keyframe the last three keyframes cannot place by features is tried against this many
+    before them (newest first) before it is lost."""
+    cut_after: int = 3
+    """This many keyframe candidates in a row that cannot be placed end the segment: a new one,
+    with a fresh map, starts at the first of them."""
+    """The share of its verified SIFT matches a pose must explain: a warm-up pair of keyframes
+    under it restarts the warm-up from features, and a frame placed by features and tracked again
+    under it is lost."""
 
 
 @dataclass

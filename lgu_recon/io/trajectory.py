@@ -129,10 +129,12 @@ def read_tum(path: Path) -> Trajectory:
     return Trajectory(data[:, 0], poses)
 
 
-def write_tum(path: Path, traj: Trajectory) -> None:
-    """Write ``traj`` as a TUM file (one line per pose, no header), atomically."""
-    lines = (
+def write_tum(path: Path, traj: Trajectory, header: str | None = None) -> None:
+    """Write ``traj`` as a TUM file (one line per pose, after ``header`` as ``#`` comment
+    lines if given), atomically."""
+    comments = [f"# {line}" for line in header.splitlines()] if header else []
+    lines = comments + [
         f"{t:.6f} " + " ".join(f"{v:.9g}" for v in pose)
         for t, pose in zip(traj.timestamps, traj.poses)
-    )
+    ]
     write_text_atomic(path, "".join(line + "\n" for line in lines))

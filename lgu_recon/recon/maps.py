@@ -257,3 +257,22 @@ def _colmap(result, seq, options: MapsOptions, out_dir: Path, cloud, depth: Tens
                                       rgb=rgb, obs=obs, fmt=options.colmap_format)
     return {"model": MODEL_DIR, "images_dir": IMAGES_DIR, "format": options.colmap_format,
             "images": options.colmap_images, **stats}
+
+
+def write_segment_model(result, seq, options: MapsOptions, out_dir: Path) -> dict:
+    """The COLMAP model of a further segment (``result.segment`` > 0) into
+    ``sparse/<segment>``: its frames' images (in the shared ``images/``) and poses, in its own
+    world frame, without points (``colmap point_triangulator`` adds them); the report entry."""
+    keyframes = np.asarray(result.keyframes, dtype=np.int64)
+    frames = keyframes if options.colmap_images == "keyframes" else np.flatnonzero(result.placed)
+    names_all = colmap.workspace_image_names(list(seq.image_paths))
+    names = [names_all[int(i)] for i in frames]
+    colmap.write_images(Path(out_dir) / IMAGES_DIR, names, [seq[int(i)].image for i in frames])
+    model = f"sparse/{result.segment}"
+    obs = colmap.Observations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+    stats = colmap.write_colmap_model(Path(out_dir) / model, intrinsics=np.asarray(seq.intrinsics),
+                                      size=seq.size, names=names,
+                                      poses_c2w=np.asarray(result.poses_c2w, np.float64)[frames],
+                                      xyz=np.zeros((0, 3)), rgb=np.zeros((0, 3), np.uint8), obs=obs,
+                                      fmt=options.colmap_format)
+    return {"model": model, **stats}

@@ -187,6 +187,12 @@ class Frontend:
             placed = None
             if self.registrar is not None:
                 placed = self.registrar.register(buf, k, list(range(k - 1, max(k - 4, -1), -1)))
+                if placed is None and k > 4:  # relocalise: the camera may be back somewhere seen
+                    placed = self.registrar.register(
+                        buf, k, list(range(k - 4, max(k - 4 - self.cfg.relocalise_keyframes, -1), -1)))
+                    if placed is not None:
+                        LOG.info("frame %d relocalised against keyframe %d", self._frame(k),
+                                 self._frame(placed.reference), extra={"event": "relocalised"})
             if placed is None:
                 self._lose(k, "dense tracking failed and too few SIFT matches verify a pose")
                 return "lost"

@@ -2,7 +2,9 @@
 
 Statuses: ``keyframe`` (optimised in the BA), ``filled`` (interpolated between its keyframes and
 refined by motion-only BA), ``registered`` (placed by sparse features, then refined) and ``lost``
-(it could not be placed; it has no pose in any output).
+(it could not be placed; it has no pose in any output).  Each placed frame belongs to one
+segment: frames tracked together in one world frame (a cut that cannot be relocalised starts a
+new one; segment 0 has the most frames).
 """
 
 from __future__ import annotations
@@ -17,7 +19,9 @@ class FrameQuality:
     status: str
     confidence: float | None  # mean confidence of its edges at its last update (None: no edge)
     inliers: int = 0  # verified SIFT matches that placed it (0: dense tracking alone)
+    segment: int = -1  # the segment it was placed in (-1: lost)
 
     def to_dict(self) -> dict:
         c = None if self.confidence is None else round(self.confidence, 4)
-        return {"status": self.status, "confidence": c, "inliers": self.inliers}
+        return {"status": self.status, "segment": self.segment, "confidence": c,
+                "inliers": self.inliers}

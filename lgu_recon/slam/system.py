@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -36,20 +36,21 @@ FILL_CHUNK = 16
 class SlamResult:
     """What tracking produced, for every input frame and for the keyframes."""
 
-    poses_c2w: np.ndarray  # (N, 7) camera-to-world [t, qxyzw] of every input frame
+    poses_c2w: np.ndarray  # (N, 7) camera-to-world [t, qxyzw] of every input frame (NaN: not placed here)
     keyframes: np.ndarray  # (K,) indices of the keyframes in the input sequence
     keyframe_poses_c2w: np.ndarray  # (K, 7)
     keyframe_disps: Tensor  # (K, h, w) inverse depth on the 1/8 grid
     grid: Grid  # the matcher's grid, on which keyframe_disps live
     metric: bool  # True when sensor depth fixed the scale
-    quality: list[FrameQuality]  # (N,) how each frame was placed
+    quality: list[FrameQuality]  # (N,) how each input frame was placed, in every segment
+    segment: int = 0  # which segment this is (0: the one with the most frames)
     timings: dict[str, float] = field(default_factory=dict)
     backend_edges: int = 0
 
     @property
     def placed(self) -> np.ndarray:
-        """``(N,) bool``: the frames that have a pose (not lost)."""
-        return np.array([q.status != "lost" for q in self.quality], dtype=bool)
+        """``(N,) bool``: the frames placed in this segment (the others have NaN poses)."""
+        return np.array([q.segment == self.segment for q in self.quality], dtype=bool)
 
 
 def sensor_disparity(depth: np.ndarray | None, grid: Grid, device, dtype) -> Tensor | None:
@@ -72,50 +73,103 @@ class Slam:
         tr = cfg.tracking
         self.ba = BAOptions(huber=tr.huber)
 
-    def run(self, seq, progress: Progress | None = None) -> SlamResult:
-        """Track ``seq`` (an :class:`lgu_recon.io.frames.Sequence`)."""
+    def run(self, seq, progress: Progress | None = None) -> list[SlamResult]:
+        """Track ``seq`` (an :class:`lgu_recon.io.frames.Sequence`): one result per segment, the
+        segment with the most placed frames first.
+
+        A segment ends where ``tracking.cut_after`` keyframe candidates in a row can neither be
+        tracked nor relocalised (a cut, or the camera moved where the map does not reach), or
+        where its last ``cut_after`` or more frames could not be placed in it; the next segment
+        starts, with a fresh map, at the first of them.
+        """
         tr = self.cfg.tracking
         n_frames = len(seq)
         if n_frames < tr.warmup:
             raise InputError(f"{seq.source}: {n_frames} frames selected but the warm-up needs "
                              f"{tr.warmup}; select more frames (--start/--end/--stride) or lower "
                              "tracking.warmup")
-        metric = bool(seq.has_depth)
-        dtype = torch.float32
-        buffer = KeyframeBuffer(n_frames + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
-                                self.matcher.grid, device=self.device, dtype=dtype)
-        graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
-        registrar = (SparseRegistrar(seq.intrinsics, buffer.grid) if tr.sparse_fallback else None)
-        frontend = Frontend(graph, tr, registrar)
         kind = seq.kind if self.cfg.input.kind == "auto" else self.cfg.input.kind
         if kind == "photos":
             LOG.info("the %d images are photos (%s): every one is a keyframe candidate", n_frames,
                      "no capture times" if seq.timestamp_source == "frame index"
                      else "frames 0.5 s or more apart")
-        motion = MotionFilter(self.matcher, -1.0 if kind == "photos" else tr.filter_thresh)
-        timings: dict[str, float] = {}
-        images = []
+        registrar = SparseRegistrar(seq.intrinsics, self.matcher.grid) if tr.sparse_fallback else None
+        images: list[Tensor] = []
 
-        t = time.perf_counter()
-        for k, frame in enumerate(seq):
-            image = torch.from_numpy(np.ascontiguousarray(frame.image)).permute(2, 0, 1)
-            images.append(image)
-            feats = self.matcher.features(image)
-            if motion(feats):
-                sens = sensor_disparity(frame.depth, buffer.grid, self.device, dtype)
-                slot = buffer.append(k, float(frame.timestamp), image, feats, sens)
-                frontend.init_new_keyframe(slot)
-                if frontend() == "lost":  # the next frames move from the last placed keyframe
-                    motion.reset(buffer.features_of(buffer.n - 1))
-            if progress:
-                progress("tracking", k + 1, n_frames)
-        if buffer.n < 2:
+        def image(k: int) -> Tensor:
+            while len(images) <= k:
+                images.append(torch.from_numpy(np.ascontiguousarray(seq[len(images)].image)).permute(2, 0, 1))
+            return images[k]
+
+        quality: list[FrameQuality] = [FrameQuality("lost", None)] * n_frames
+        timings = {"tracking": 0.0, "global_ba": 0.0, "filling": 0.0}
+        results: list[SlamResult] = []
+        start = 0
+        while start < n_frames:
+            res, start = self._segment(seq, image, start, len(results), kind, registrar, quality,
+                                       timings, progress)
+            if res is not None:
+                results.append(res)
+        if not results:
             raise InputError(f"{seq.source}: the camera never moves: no frame moved more than "
                              f"{tr.filter_thresh} grid px from the first; check the input or lower "
                              "tracking.filter_thresh")
+        order = sorted(range(len(results)), key=lambda i: -int(results[i].placed.sum()))
+        renumber = {old: new for new, old in enumerate(order)}
+        for k, q in enumerate(quality):
+            if q.segment >= 0:
+                quality[k] = replace(q, segment=renumber[q.segment])
+        results = [replace(results[i], segment=renumber[i]) for i in order]
+        for r in results:
+            r.timings = timings
+        return results
+
+    def _segment(self, seq, image: Callable[[int], Tensor], start: int, segment: int, kind: str,
+                 registrar: SparseRegistrar | None, quality: list[FrameQuality],
+                 timings: dict[str, float], progress: Progress | None) -> tuple[SlamResult | None, int]:
+        """Track from frame ``start`` until the end or a cut; fills ``quality`` for the frames it
+        covers and returns its result (None when it holds under two keyframes: its frames stay
+        lost) and the first frame after it."""
+        tr = self.cfg.tracking
+        n_frames = len(seq)
+        metric = bool(seq.has_depth)
+        dtype = torch.float32
+        buffer = KeyframeBuffer(n_frames - start + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
+                                self.matcher.grid, device=self.device, dtype=dtype)
+        graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
+        frontend = Frontend(graph, tr, registrar)
+        motion = MotionFilter(self.matcher, -1.0 if kind == "photos" else tr.filter_thresh)
+
+        t = time.perf_counter()
+        end, lost_run = n_frames, []
+        for k in range(start, n_frames):
+            frame = seq[k]
+            feats = self.matcher.features(image(k))
+            if motion(feats):
+                sens = sensor_disparity(frame.depth, buffer.grid, self.device, dtype)
+                slot = buffer.append(k, float(frame.timestamp), image(k), feats, sens)
+                frontend.init_new_keyframe(slot)
+                if frontend() == "lost":  # the next frames move from the last placed keyframe
+                    motion.reset(buffer.features_of(buffer.n - 1))
+                    lost_run.append(k)
+                else:
+                    lost_run = []
+                if len(lost_run) >= tr.cut_after:
+                    end = lost_run[0]
+                    frontend.lost = [f for f in frontend.lost if f < end]
+                    LOG.warning("frames %d-%d: %d keyframe candidates in a row cannot be placed "
+                                "(a cut?); a new segment starts at frame %d", lost_run[0], k,
+                                len(lost_run), end, extra={"event": "segment_started"})
+                    break
+            if progress:
+                progress("tracking", k + 1, n_frames)
+        if buffer.n < 2:
+            LOG.info("frames %d-%d: under two keyframes, no segment; they are lost", start, end - 1)
+            timings["tracking"] += time.perf_counter() - t
+            return None, max(end, start + 1)
         if not frontend.initialized:
             frontend.initialize()
-        timings["tracking"] = time.perf_counter() - t
+        timings["tracking"] += time.perf_counter() - t
 
         t = time.perf_counter()
         edges = 0
@@ -126,37 +180,45 @@ class Slam:
                               progress=(lambda d, n: progress("global BA", d, n)) if progress else None)
         elif not metric:
             buffer.normalize()
-        timings["global_ba"] = time.perf_counter() - t
+        timings["global_ba"] += time.perf_counter() - t
 
         t = time.perf_counter()
-        frames = [(k, float(ts), images[k]) for k, ts in enumerate(seq.timestamps)]
+        frames = [(k, float(seq[k].timestamp), image(k)) for k in range(start, end)]
         w2c, filled = fill_trajectory(
             buffer, self.matcher, frames, iters=self.cfg.filler.iters, ba=self.ba, chunk=FILL_CHUNK,
             skip=set(frontend.lost), trusted=frontend.trusted, registrar=registrar,
             min_agreement=tr.min_agreement,
             progress=(lambda d, n: progress("filling", d, n)) if progress else None)
-        timings["filling"] = time.perf_counter() - t
+        timings["filling"] += time.perf_counter() - t
 
         n = buffer.n
         keyframe_ids = set(buffer.frame_ids[:n].tolist())
-        quality = []
-        for k in range(n_frames):
-            if k in filled:
-                quality.append(filled[k])
+        for idx, k in enumerate(range(start, end)):
+            if idx in filled:
+                q = filled[idx]
             elif k in keyframe_ids:
-                quality.append(FrameQuality("keyframe", frontend.frame_confidence.get(k),
-                                            frontend.registered.get(k, 0)))
+                q = FrameQuality("keyframe", frontend.frame_confidence.get(k), frontend.registered.get(k, 0))
             else:
-                quality.append(FrameQuality("lost", None, 0))
-        c2w = se3.inv(w2c.double())
+                q = FrameQuality("lost", None, 0)
+            quality[k] = q if q.status == "lost" else replace(q, segment=segment)
+        tail = end
+        while tail > start and quality[tail - 1].status == "lost":
+            tail -= 1
+        if end - tail >= tr.cut_after and tail > start:  # the frames after a cut were never
+            LOG.warning("frames %d-%d cannot be placed in the map of frames %d-%d (a cut?); a new "
+                        "segment starts at frame %d", tail, end - 1, start, tail - 1, tail,
+                        extra={"event": "segment_started"})
+            end = tail  # keyframe candidates (the motion filter saw little motion): track them anew
+        c2w = np.full((n_frames, 7), np.nan)
+        c2w[start:end] = se3.inv(w2c[:end - start].double()).cpu().numpy()
         return SlamResult(
-            poses_c2w=c2w.cpu().numpy(),
+            poses_c2w=c2w,
             keyframes=buffer.frame_ids[:n].cpu().numpy(),
             keyframe_poses_c2w=se3.inv(buffer.poses[:n].double()).cpu().numpy(),
             keyframe_disps=buffer.disps[:n].clone(),
             grid=buffer.grid,
             metric=metric,
             quality=quality,
-            timings=timings,
+            segment=segment,
             backend_edges=edges,
-        )
+        ), end

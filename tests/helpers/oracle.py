@@ -59,7 +59,7 @@ def ground_truth_inputs(syn, keyframes: np.ndarray, metric: bool,
     disps = torch.stack([sensor_disparity(syn.depths[k], grid, "cpu", torch.float32)
                          for k in keyframes]) / scale
     intrinsics = np.asarray(syn.intrinsics, dtype=np.float64)
-    quality = [FrameQuality("keyframe" if i in set(keyframes.tolist()) else "filled", 1.0)
+    quality = [FrameQuality("keyframe" if i in set(keyframes.tolist()) else "filled", 1.0, segment=0)
                for i in range(n)]
     result = SlamResult(poses_c2w=poses, keyframes=keyframes, keyframe_poses_c2w=poses[keyframes],
                         keyframe_disps=disps, grid=grid, metric=metric, quality=quality)
