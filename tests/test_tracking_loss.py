@@ -133,9 +133,10 @@ def test_a_cut_starts_a_new_segment(tmp_path):
     first = {s["first"]: s["trajectory"] for s in segments}
     assert set(first.values()) == {"trajectory.txt", "trajectory_1.txt"}
     assert (out / "trajectory.txt").read_text().startswith("# segment 0 of 2")
-    for start, gt_file in ((0, "gt0.txt"), (15, "gt1.txt")):
+    # the rule is 5 % of the path; measured 0.25 % (segment of frames 0-14), 0.33 % (15-29)
+    for start, gt_file, bound in ((0, "gt0.txt", 0.0038), (15, "gt1.txt", 0.0049)):
         assert len(read_tum(out / first[start]).timestamps) == 15
-        assert _worst_error_over_path(out, tmp_path / gt_file, first[start]) < 0.05
+        assert _worst_error_over_path(out, tmp_path / gt_file, first[start]) < bound
     assert (out / "sparse" / "0" / "images.bin").is_file()
     assert (out / "sparse" / "1" / "images.bin").is_file()
     assert "2 unconnected segments" in (out / "log.txt").read_text()
