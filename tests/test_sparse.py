@@ -100,3 +100,22 @@ def test_no_registration_without_matches(seq):
     assert registrar.register(buf, 1, [0]) is None
     assert registrar.bootstrap(buf, 0, 1) is None
     assert torch.equal(buf.poses[1], before)
+
+
+def test_rotation_agreement_checks_a_pose_without_baseline(seq):
+    """A camera that only turns (5 degrees, no translation) has no epipolar geometry; the
+    rotation's homography tells its true rotation from one 2 degrees off."""
+    c2w = seq.c2w_matrices()[0]
+    turn = np.eye(4)
+    turn[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(5.0), 0.0]))[0]
+    turned, _ = synthetic.render(seq.scene, c2w @ turn, seq.intrinsics, SIZE, 2)
+    gray = [cv2.cvtColor(im, cv2.COLOR_RGB2GRAY) for im in (seq.images[0], turned)]
+    a, b = (sparse.detect(g, 2000) for g in gray)
+    pairs = sparse.match(a, b, 0.8)
+    xa, xb = a.xy[pairs[:, 0]], b.xy[pairs[:, 1]]
+    R_true = turn[:3, :3].T  # x_1 = R x_0
+    off = cv2.Rodrigues(np.array([0.0, np.radians(2.0), 0.0]))[0] @ R_true
+    right = sparse.rotation_agreement(R_true, xa, xb, _K(seq), px=2.0).mean()
+    wrong = sparse.rotation_agreement(off, xa, xb, _K(seq), px=2.0).mean()
+    assert right > 0.95  # measured 0.997 of 1046 matches
+    assert wrong < 0.05  # measured 0.000

@@ -114,3 +114,13 @@ def sampson_agreement(R: np.ndarray, t: np.ndarray, xa: np.ndarray, xb: np.ndarr
     num = np.sum(b * Fa, axis=1) ** 2
     den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2
     return num / np.maximum(den, 1e-12) < px * px
+
+
+def rotation_agreement(R: np.ndarray, xa: np.ndarray, xb: np.ndarray, K: np.ndarray,
+                       px: float) -> np.ndarray:
+    """Which matches ``xa <-> xb (M, 2)`` the rotation ``R`` alone maps onto each other within
+    ``px`` pixels (the homography ``K R K^-1``): the test of a pose whose baseline is too short
+    for epipolar geometry (``(M,) bool``)."""
+    H = K @ R @ np.linalg.inv(K)
+    a = np.hstack([xa, np.ones((len(xa), 1))]) @ H.T
+    return np.linalg.norm(a[:, :2] / a[:, 2:] - xb, axis=1) < px

@@ -177,9 +177,10 @@ class SparseRegistrar:
 
     def agreement(self, buffer: KeyframeBuffer, i: int, k: int) -> tuple[float, int]:
         """How well the estimated relative pose of slots ``i`` and ``k`` explains their matches:
-        the share of the essential-matrix RANSAC inliers within ``ransac_px`` (Sampson) of the
-        estimate's epipolar geometry, and the inlier count (0 when the pair has no verified
-        matches: nothing to check against)."""
+        the share of the essential-matrix RANSAC inliers within ``2 ransac_px`` of the estimate's
+        epipolar geometry (Sampson) or of its rotation alone (a baseline too short for epipolar
+        geometry; where the rotation explains a match the translation cannot move it much), and
+        the inlier count (0 when the pair has no verified matches: nothing to check against)."""
         xi, xk = self._matches(buffer, i, k)
         rel = sparse.relative_pose(xi, xk, self.K, self.options.ransac_px)
         if rel is None or rel[2].sum() < self.options.min_inliers:
@@ -189,7 +190,8 @@ class SparseRegistrar:
         Ri, ti = pose_matrix(buffer.poses[i])
         R = Rk @ Ri.T
         t = tk - R @ ti
-        if np.linalg.norm(t) < 1e-9:
-            return 0.0, int(inl.sum())
-        agree = sparse.sampson_agreement(R, t, xi[inl], xk[inl], self.K, 2 * self.options.ransac_px)
+        px = 2 * self.options.ransac_px
+        agree = sparse.rotation_agreement(R, xi[inl], xk[inl], self.K, px)
+        if np.linalg.norm(t) > 1e-9:
+            agree |= sparse.sampson_agreement(R, t, xi[inl], xk[inl], self.K, px)
         return float(agree.mean()), int(inl.sum())
