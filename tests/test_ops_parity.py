@@ -542,3 +542,11 @@ def test_ba_schur_depth_only(ext, dtype):
         p, d = ba.dense_ba(**pb)
     assert torch.equal(p, pb["poses"]) and torch.equal(p_ref, pb["poses"])
     assert rel_err(d, d_ref) < TOL[dtype] and not torch.equal(d, pb["disps"])
+
+
+def test_a_killed_build_does_not_lock_the_cache_forever(tmp_path):
+    """torch's build lock is a plain file: a build killed mid-way leaves it, and every later
+    build would wait for it forever.  Under the OS lock no build is running, so it goes."""
+    (tmp_path / "lock").touch()
+    with build._build_lock(tmp_path):
+        assert not (tmp_path / "lock").exists()

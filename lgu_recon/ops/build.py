@@ -40,8 +40,8 @@ next to it:
 
 from __future__ import annotations
 
-
 import contextlib
+import fcntl
 import hashlib
 import logging
 import os
@@ -184,6 +184,24 @@ def _cuda_wanted() -> str | None:
     return None
 
 
+@contextlib.contextmanager
+def _build_lock(build_dir: Path):
+    """Hold an OS lock on ``build_dir`` (released by the kernel if this process dies) while torch
+    builds there.  torch's own lock is a file that a killed build leaves behind, after which every
+    later build waits for it forever; under our lock no other build can be running, so such a
+    file is stale and is removed."""
+    with open(build_dir / ".build.flock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        stale = build_dir / "lock"
+        if stale.exists():
+            _log.warning("removing %s, left by a build that was killed", stale)
+            stale.unlink(missing_ok=True)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def _build(kind: str):
     if not enabled():
         raise ExtensionUnavailable("disabled by LGU_RECON_EXT=0")
@@ -214,11 +232,12 @@ def _build(kind: str):
     _log.info("building the lgu_recon %s ops into %s (once per source version)", kind, build_dir)
     t0 = time.perf_counter()
     try:
-        mod = cpp_extension.load(
-            name=f"lgu_recon_{kind}_{digest}", sources=[str(p) for p in srcs],
-            extra_include_paths=[str(root / "include")], extra_cflags=_CFLAGS,
-            extra_ldflags=_LDFLAGS, extra_cuda_cflags=_CUDA_CFLAGS,
-            build_directory=str(build_dir), verbose=verbose, with_cuda=(kind == "cuda"))
+        with _build_lock(build_dir):
+            mod = cpp_extension.load(
+                name=f"lgu_recon_{kind}_{digest}", sources=[str(p) for p in srcs],
+                extra_include_paths=[str(root / "include")], extra_cflags=_CFLAGS,
+                extra_ldflags=_LDFLAGS, extra_cuda_cflags=_CUDA_CFLAGS,
+                build_directory=str(build_dir), verbose=verbose, with_cuda=(kind == "cuda"))
     except Exception as e:  # compiler errors come as RuntimeError / CalledProcessError
         log = build_dir / "build-error.log"
         text = f"{type(e).__name__}: {e}\n{getattr(e, 'output', '') or ''}"

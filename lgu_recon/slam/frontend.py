@@ -37,7 +37,8 @@ class Frontend:
     """DROID-SLAM's frontend policy over a :class:`FactorGraph`, with a check on every keyframe.
 
     A keyframe whose edges' confidence falls under ``min_confidence`` of the accepted keyframes'
-    median had no usable prediction: the state is rolled back, the keyframe is placed by sparse
+    median is checked against its SIFT matches with the keyframe before it; if its pose does not
+    explain them, it had no usable prediction: the state is rolled back, the keyframe is placed by sparse
     features (``registrar``) and tracked again, and it is kept if the tracked pose explains at least
     ``min_agreement`` of its verified SIFT matches with the keyframe that placed it (dense
     confidence alone is no test there: a wider baseline overlaps less); otherwise it is removed and
@@ -150,6 +151,20 @@ class Frontend:
             self.registered[self._frame(k)] = placed.inliers
             k += 1
 
+    def _confirmed(self, k: int, confidence: float) -> bool:
+        """Whether slot ``k``'s tracked pose, though its confidence is low, explains the SIFT
+        matches with the keyframe before it (low overlap, not a wrong pose)."""
+        msg = f"frame {self._frame(k)}: edge confidence {confidence:.3f} against the keyframes' {self._reference():.3f}"
+        if self.registrar is None:
+            LOG.info("%s", msg)
+            return False
+        share, inliers = self.registrar.agreement(self.buffer, k - 1, k)
+        ok = inliers >= self.registrar.options.min_inliers and share >= self.cfg.min_agreement
+        LOG.info("%s; the pose explains %.0f %% of %d verified SIFT matches%s", msg, 100 * share,
+                 inliers, "" if ok else ": placing it by features",
+                 extra={"event": "low_confidence_confirmed" if ok else "low_confidence"})
+        return ok
+
     def _accept(self, k: int, confidence: float | None) -> None:
         if confidence is not None:
             self.confidences.append(confidence)
@@ -179,9 +194,7 @@ class Frontend:
         k = buf.n - 1
         state = buf.snapshot(), g.snapshot()
         confidence = self._track()
-        if not self.trusted(confidence):
-            LOG.info("frame %d: edge confidence %.3f against the keyframes' %.3f", self._frame(k),
-                     confidence, self._reference())
+        if not self.trusted(confidence) and not self._confirmed(k, confidence):
             buf.restore(state[0])
             g.restore(state[1])
             placed = None
