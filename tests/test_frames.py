@@ -506,7 +506,7 @@ def test_exif_orientation_is_applied(tmp_path, orientation):
     exactly as PIL's reference transpose shows it."""
     rng = np.random.default_rng(orientation)
     upright = (rng.random((24, 40, 3)) * 255).astype(np.uint8)
-    path = tmp_path / "photo.png"
+    path = tmp_path / "photo.tif"
     exif = Image.Exif()
     exif[0x0112] = orientation
     Image.fromarray(upright).save(path, exif=exif)
