@@ -505,12 +505,15 @@ def test_exif_orientation_is_applied(tmp_path, orientation):
     """A phone stores a portrait photo sideways with an EXIF orientation; decoded, it is upright
     exactly as PIL's reference transpose shows it."""
     rng = np.random.default_rng(orientation)
-    upright = (rng.random((24, 40, 3)) * 255).astype(np.uint8)
-    path = tmp_path / "photo.tif"
+    blocks = (rng.random((3, 5, 3)) * 255).astype(np.uint8)  # 8x8 blocks survive JPEG
+    upright = np.repeat(np.repeat(blocks, 8, axis=0), 8, axis=1)
+    path = tmp_path / "photo.jpg"
     exif = Image.Exif()
     exif[0x0112] = orientation
-    Image.fromarray(upright).save(path, exif=exif)
-    expected = np.asarray(ImageOps.exif_transpose(Image.open(path)).convert("RGB"))
-    assert np.array_equal(decode_image(path), expected)
+    Image.fromarray(upright).save(path, exif=exif, quality=100)
+    expected = np.asarray(ImageOps.exif_transpose(Image.open(path)).convert("RGB")).astype(int)
+    decoded = decode_image(path)
+    assert decoded.shape == expected.shape
+    assert np.abs(decoded.astype(int) - expected).max() <= 4  # two JPEG decoders
     if orientation in (5, 6, 7, 8):
         assert decode_image(path).shape[:2] == (40, 24)

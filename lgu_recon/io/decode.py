@@ -67,13 +67,14 @@ def to_rgb8(image: np.ndarray) -> np.ndarray:
 EXIF_ORIENTATION_TAG = 0x0112
 
 
-EXIF_SUFFIXES = (".jpg", ".jpeg", ".tif", ".tiff")
-"""The formats cameras write EXIF into (reading it costs about 6 ms a file)."""
+EXIF_SUFFIXES = (".jpg", ".jpeg")
+"""The format cameras write EXIF orientations into (reading it costs about 6 ms a file; OpenCV
+turns TIFFs upright itself)."""
 
 
 def exif_orientation(path: Path) -> int:
     """The EXIF orientation of an image file (1-8; 1, upright, when it has none or is not a
-    camera format, :data:`EXIF_SUFFIXES`)."""
+    JPEG, :data:`EXIF_SUFFIXES`)."""
     if path.suffix.lower() not in EXIF_SUFFIXES:
         return 1
     try:
