@@ -34,7 +34,7 @@ from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
 from .recon.maps import build_maps, write_segment_model
-from .slam.quality import STATUSES, FrameQuality
+from .slam.quality import FrameQuality, status_counts
 from .slam.system import Slam, SlamResult
 
 LOG = logging.getLogger("lgu_recon")
@@ -155,7 +155,7 @@ def _upsample_masks(matcher: Matcher, res: SlamResult) -> torch.Tensor | None:
 
 def placement_summary(quality: list[FrameQuality]) -> str:
     """One line: how many frames were placed, how, in how many segments, and which were lost."""
-    count = {s: sum(q.status == s for q in quality) for s in STATUSES}
+    count = status_counts(quality)
     lost = [i for i, q in enumerate(quality) if q.status == "lost"]
     n_segments = len({q.segment for q in quality if q.segment >= 0})
     line = (f"placed {len(quality) - len(lost)} of {len(quality)} frames "
@@ -246,7 +246,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "frames": len(seq),
                 "keyframes": len(res.keyframes),
                 "frames_placed": n_placed,
-                "frame_status": {s: sum(q.status == s for q in res.quality) for s in STATUSES},
+                "frame_status": status_counts(res.quality),
                 "segments": [segment_entry(r) for r in segments],
                 "backend_edges": res.backend_edges,
                 "matcher": matcher.name,

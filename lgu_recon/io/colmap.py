@@ -54,6 +54,10 @@ class Observations:
     image: np.ndarray
     uv: np.ndarray
 
+    @classmethod
+    def empty(cls) -> "Observations":
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+
     def __len__(self) -> int:
         return len(self.point)
 

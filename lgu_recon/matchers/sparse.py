@@ -28,7 +28,7 @@ class Keypoints:
 
 @dataclass(frozen=True)
 class SparseOptions:
-    """Detection and verification settings (fixed in code; see :func:`verified_matches`)."""
+    """Detection and verification settings (fixed in code)."""
 
     max_keypoints: int = 2000
     ratio: float = 0.8  # Lowe's ratio test

@@ -234,7 +234,7 @@ def _colmap(result, seq, options: MapsOptions, out_dir: Path, cloud, depth: Tens
             kf_w2c: Tensor, intr: Tensor, names_all: list[str]) -> dict:
     """``images/`` and ``sparse/0``; the report's colmap section."""
     keyframes = np.asarray(result.keyframes, dtype=np.int64)
-    frames = keyframes if options.colmap_images == "keyframes" else np.flatnonzero(result.placed)
+    frames = registered_frames(result, options)
     names = [names_all[int(i)] for i in frames]
     colmap.write_images(out_dir / IMAGES_DIR, names, [seq[int(i)].image for i in frames])
     poses_c2w = np.asarray(result.poses_c2w, dtype=np.float64)[frames]
@@ -251,7 +251,7 @@ def _colmap(result, seq, options: MapsOptions, out_dir: Path, cloud, depth: Tens
         xyz, rgb = xyz[kept], rgb[kept]
     else:
         xyz, rgb = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-        obs = colmap.Observations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+        obs = colmap.Observations.empty()
     stats = colmap.write_colmap_model(out_dir / MODEL_DIR, intrinsics=np.asarray(seq.intrinsics),
                                       size=seq.size, names=names, poses_c2w=poses_c2w, xyz=xyz,
                                       rgb=rgb, obs=obs, fmt=options.colmap_format)
@@ -259,20 +259,26 @@ def _colmap(result, seq, options: MapsOptions, out_dir: Path, cloud, depth: Tens
             "images": options.colmap_images, **stats}
 
 
+def registered_frames(result, options: MapsOptions) -> np.ndarray:
+    """The frames a segment's COLMAP model registers: its keyframes or all its placed frames."""
+    if options.colmap_images == "keyframes":
+        return np.asarray(result.keyframes, dtype=np.int64)
+    return np.flatnonzero(result.placed)
+
+
 def write_segment_model(result, seq, options: MapsOptions, out_dir: Path) -> dict:
     """The COLMAP model of a further segment (``result.segment`` > 0) into
     ``sparse/<segment>``: its frames' images (in the shared ``images/``) and poses, in its own
     world frame, without points (``colmap point_triangulator`` adds them); the report entry."""
-    keyframes = np.asarray(result.keyframes, dtype=np.int64)
-    frames = keyframes if options.colmap_images == "keyframes" else np.flatnonzero(result.placed)
+    frames = registered_frames(result, options)
     names_all = colmap.workspace_image_names(list(seq.image_paths))
     names = [names_all[int(i)] for i in frames]
     colmap.write_images(Path(out_dir) / IMAGES_DIR, names, [seq[int(i)].image for i in frames])
     model = f"sparse/{result.segment}"
-    obs = colmap.Observations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
     stats = colmap.write_colmap_model(Path(out_dir) / model, intrinsics=np.asarray(seq.intrinsics),
                                       size=seq.size, names=names,
                                       poses_c2w=np.asarray(result.poses_c2w, np.float64)[frames],
-                                      xyz=np.zeros((0, 3)), rgb=np.zeros((0, 3), np.uint8), obs=obs,
+                                      xyz=np.zeros((0, 3)), rgb=np.zeros((0, 3), np.uint8),
+                                      obs=colmap.Observations.empty(),
                                       fmt=options.colmap_format)
     return {"model": model, **stats}

@@ -33,6 +33,11 @@ def predict_pose(buffer: KeyframeBuffer, k: int, model: str) -> torch.Tensor:
     return se3.retr(vel * (dt / dt_prev), prev)
 
 
+def preceding(k: int, skip: int, count: int) -> list[int]:
+    """Up to ``count`` slots before slot ``k``, newest first, after skipping the ``skip`` newest."""
+    return list(range(k - 1 - skip, max(k - 1 - skip - count, -1), -1))
+
+
 class Frontend:
     """DROID-SLAM's frontend policy over a :class:`FactorGraph`, with a check on every keyframe.
 
@@ -144,7 +149,7 @@ class Frontend:
             if k == 1 and not has_depth:
                 placed = reg.bootstrap(buf, 0, 1)
             else:
-                placed = reg.register(buf, k, list(range(k - 1, max(k - 4, -1), -1)))
+                placed = reg.register(buf, k, preceding(k, 0, 3))
             if placed is None:
                 self._lose(k, "too few verified SIFT matches with the keyframes before it")
                 continue
@@ -199,10 +204,10 @@ class Frontend:
             g.restore(state[1])
             placed = None
             if self.registrar is not None:
-                placed = self.registrar.register(buf, k, list(range(k - 1, max(k - 4, -1), -1)))
+                placed = self.registrar.register(buf, k, preceding(k, 0, 3))
                 if placed is None and k > 4:  # relocalise: the camera may be back somewhere seen
                     placed = self.registrar.register(
-                        buf, k, list(range(k - 4, max(k - 4 - self.cfg.relocalise_keyframes, -1), -1)))
+                        buf, k, preceding(k, 3, self.cfg.relocalise_keyframes))
                     if placed is not None:
                         LOG.info("frame %d relocalised against keyframe %d", self._frame(k),
                                  self._frame(placed.reference), extra={"event": "relocalised"})

@@ -14,6 +14,11 @@ from dataclasses import dataclass
 STATUSES = ("keyframe", "filled", "registered", "lost")
 
 
+def status_counts(quality: list["FrameQuality"]) -> dict[str, int]:
+    """How many frames have each of :data:`STATUSES`."""
+    return {s: sum(q.status == s for q in quality) for s in STATUSES}
+
+
 @dataclass(frozen=True)
 class FrameQuality:
     status: str

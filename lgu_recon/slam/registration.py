@@ -17,7 +17,6 @@ checks an estimated relative pose against the matches, independently of the dens
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 
 import cv2
@@ -29,16 +28,13 @@ from ..geometry.grid import Grid
 from ..matchers import sparse
 from .buffer import KeyframeBuffer
 
-LOG = logging.getLogger("lgu_recon")
-
 Tensor = torch.Tensor
 
 
 @dataclass(frozen=True)
 class Registration:
-    """Where a slot was placed: world-to-camera ``pose (7,)`` and the verified match count."""
+    """How a slot was placed (its pose is in the buffer): the verified match count."""
 
-    pose: Tensor
     inliers: int
     reference: int  # the slot whose matches placed it
 
@@ -83,6 +79,7 @@ class SparseRegistrar:
         self.K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
         self.grid, self.options = grid, options
         self._keypoints: dict[int, sparse.Keypoints] = {}
+        self._pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
 
     def keypoints(self, buffer: KeyframeBuffer, k: int) -> sparse.Keypoints:
         fid = int(buffer.frame_ids[k])
@@ -93,10 +90,14 @@ class SparseRegistrar:
         return self._keypoints[fid]
 
     def _matches(self, buffer: KeyframeBuffer, i: int, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Matched pixels ``(M, 2)`` in slot ``i`` and slot ``k``."""
-        a, b = self.keypoints(buffer, i), self.keypoints(buffer, k)
-        pairs = sparse.match(a, b, self.options.ratio)
-        return a.xy[pairs[:, 0]], b.xy[pairs[:, 1]]
+        """Matched pixels ``(M, 2)`` in slot ``i`` and slot ``k`` (cached by frame index: a
+        placement and its check match the same pair)."""
+        key = int(buffer.frame_ids[i]), int(buffer.frame_ids[k])
+        if key not in self._pairs:
+            a, b = self.keypoints(buffer, i), self.keypoints(buffer, k)
+            pairs = sparse.match(a, b, self.options.ratio)
+            self._pairs[key] = a.xy[pairs[:, 0]], b.xy[pairs[:, 1]]
+        return self._pairs[key]
 
     def _grid_uv(self, xy: np.ndarray) -> np.ndarray:
         return self.grid.to_grid(torch.from_numpy(xy.astype(np.float64))).numpy()
@@ -159,7 +160,7 @@ class SparseRegistrar:
         n_inl, i, R, t, xi, xk = best
         buffer.poses[k] = matrix_pose(R, t, buffer.poses[k])
         self._set_depth(buffer, k, i, xk, xi)
-        return Registration(buffer.poses[k].clone(), n_inl, i)
+        return Registration(n_inl, i)
 
     def bootstrap(self, buffer: KeyframeBuffer, i: int, k: int) -> Registration | None:
         """Place slot ``k`` relative to slot ``i`` by the essential matrix (unit baseline), and
@@ -173,7 +174,7 @@ class SparseRegistrar:
         buffer.poses[k] = matrix_pose(R @ Ri, R @ ti + t, buffer.poses[k])
         self._set_depth(buffer, i, k, xi[inl], xk[inl])
         self._set_depth(buffer, k, i, xk[inl], xi[inl])
-        return Registration(buffer.poses[k].clone(), int(inl.sum()), i)
+        return Registration(int(inl.sum()), i)
 
     def agreement(self, buffer: KeyframeBuffer, i: int, k: int) -> tuple[float, int]:
         """How well the estimated relative pose of slots ``i`` and ``k`` explains their matches:
