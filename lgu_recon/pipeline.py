@@ -27,7 +27,7 @@ from tqdm import tqdm
 from . import __version__
 from .config import Config
 from .errors import InputError, TrackingError
-from .eval.plots import plot_trajectory
+from .eval.plots import plot_tracking, plot_trajectory
 from .io.frames import Sequence, open_sequence
 from .io.atomic import write_text_atomic
 from .io.trajectory import Trajectory, write_tum
@@ -184,8 +184,8 @@ def trajectory_name(segment: int, stem: str = "trajectory") -> str:
 
 
 def write_outputs(tmp: Path, seq: Sequence, segments: list[SlamResult], cfg: Config) -> None:
-    """trajectory.txt, keyframes.txt and trajectory.png (segment 0) and trajectory_N.txt,
-    keyframes_N.txt for the further segments, into ``tmp``."""
+    """trajectory.txt, keyframes.txt and trajectory.png (segment 0), trajectory_N.txt and
+    keyframes_N.txt for the further segments, and tracking.png (every frame), into ``tmp``."""
     for res in segments:
         placed = res.placed
         traj = Trajectory(seq.timestamps[placed], res.poses_c2w[placed])
@@ -198,6 +198,10 @@ def write_outputs(tmp: Path, seq: Sequence, segments: list[SlamResult], cfg: Con
         write_tum(tmp / trajectory_name(res.segment, "keyframes"), kf, header)
         if cfg.output.plots and res.segment == 0:
             plot_trajectory(tmp / "trajectory.png", traj, keyframes=kf, title=seq.name)
+    if cfg.output.plots:
+        quality = segments[0].quality
+        plot_tracking(tmp / "tracking.png", [q.status for q in quality], [q.confidence for q in quality],
+                      [q.residual for q in quality], title=f"{seq.name}: tracking per frame")
 
 
 def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = False) -> dict:

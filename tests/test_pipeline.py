@@ -38,7 +38,7 @@ def example_runs(tmp_path_factory):
 
 def test_outputs_written(example_runs):
     out = example_runs["mono"]
-    for name in ("trajectory.txt", "keyframes.txt", "report.json", "trajectory.png", "log.txt",
+    for name in ("trajectory.txt", "keyframes.txt", "report.json", "trajectory.png", "tracking.png", "log.txt",
                  "points.ply", "mesh.ply", "sparse/0/cameras.bin", "sparse/0/images.bin",
                  "sparse/0/points3D.bin"):
         assert (out / name).is_file(), name
@@ -56,6 +56,8 @@ def test_outputs_written(example_runs):
     assert report["peak_memory_mb"] > 0
     assert report["maps"]["message"] is None
     assert report["maps"]["colmap"]["registered_images"] == 30
+    residual = [f["residual_px"] for f in report["per_frame"]]
+    assert all(r is not None and 0 <= r < 2.0 for r in residual), residual  # measured: at most 1.34 px
     assert not list(out.parent.glob(".*partial*"))
 
 

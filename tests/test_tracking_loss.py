@@ -64,6 +64,31 @@ def test_black_frames_are_lost_and_left_out(tmp_path):
     assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.010
 
 
+def test_repeated_frames_are_placed_where_they_were_taken(tmp_path):
+    """A frozen stretch (frames 10-14 all repeat frame 10, as a stalled capture or a duplicated
+    file gives): no motion to track there, so the repeats are filled at frame 10's pose, which
+    is where the ground truth (following the images) puts them, and the rest is unaffected."""
+    room = _copy(tmp_path)
+    files = _frames(room)
+    for f in files[11:15]:
+        f.write_bytes(files[10].read_bytes())
+    gt = [line for line in (room / "groundtruth.txt").read_text().splitlines() if not line.startswith("#")]
+    (room / "groundtruth.txt").write_text("".join(
+        f"{line.split()[0]} {' '.join(gt[10 if 10 <= i < 15 else i].split()[1:])}\n"
+        for i, line in enumerate(gt)))
+    r = _run(room, tmp_path / "out")
+    assert r.exit_code == 0, r.output
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["frames_placed"] == 30
+    status = [f["status"] for f in report["per_frame"]]
+    assert sum(s == "keyframe" for s in status[11:15]) <= 1  # no motion, no new keyframes
+    est = read_tum(tmp_path / "out" / "trajectory.txt").positions()
+    spread = np.linalg.norm(est[10:15] - est[10:15].mean(0), axis=1).max()
+    assert spread / np.linalg.norm(est[9] - est[15]) < 0.0043  # measured 0.29 % of frames 9-15's step
+    # the rule is 5 % of the path; measured 0.69 %
+    assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.010
+
+
 def test_mostly_blank_input_fails_with_exit_3_and_writes_nothing(tmp_path):
     room = _copy(tmp_path)
     for f in _frames(room)[8:]:
@@ -100,6 +125,8 @@ def test_shuffled_frames_do_not_claim_wrong_poses(tmp_path):
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["frames_placed"] == 30  # measured: 7 keyframes, 11 filled, 12 registered
     assert report["frame_status"]["registered"] >= 8
+    assert report["events"]["unordered"] == 1  # and the log says so:
+    assert "look out of order: 12 of the 30 placed" in (tmp_path / "out" / "log.txt").read_text()
     assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.00046  # measured 0.031 %
 
 

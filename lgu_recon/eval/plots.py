@@ -72,6 +72,41 @@ def plot_trajectory(
     _save_png(fig, path_png)
 
 
+STATUS_COLOURS = {"keyframe": "tab:orange", "filled": "tab:blue", "registered": "tab:purple",
+                  "lost": "tab:red"}
+
+
+def plot_tracking(path_png: Path, status: list[str], confidence: list[float | None],
+                  residual: list[float | None], title: str = "") -> None:
+    """Per-frame tracking quality: edge confidence (top) and BA residual in working pixels
+    (bottom) against the frame index, each frame coloured by its status; lost frames are red
+    marks on the axis (they have neither figure).  ``status``, ``confidence`` and ``residual``
+    hold one entry per input frame (None: no figure)."""
+    fig = Figure(figsize=(11, 5), layout="constrained")
+    top, bottom = fig.subplots(2, 1, sharex=True)
+    idx = np.arange(len(status))
+    for ax, values, label in ((top, confidence, "edge confidence"), (bottom, residual, "BA residual [px]")):
+        v = np.array([np.nan if x is None else x for x in values], dtype=float)
+        ax.plot(idx, v, "-", color="0.7", lw=0.8)
+        for name, colour in STATUS_COLOURS.items():
+            sel = np.array([s == name for s in status], dtype=bool)
+            if not sel.any():
+                continue
+            if name == "lost":
+                ax.plot(idx[sel], np.zeros(sel.sum()), "x", color=colour, ms=6,
+                        label=f"lost ({sel.sum()})", clip_on=False)
+            else:
+                ax.plot(idx[sel], v[sel], "o", color=colour, ms=3, label=f"{name} ({sel.sum()})")
+        ax.set_ylabel(label)
+        ax.set_ylim(bottom=0)
+        ax.grid(True, alpha=0.3)
+    top.legend(loc="best", fontsize=8, ncols=4)
+    bottom.set_xlabel("frame")
+    if title:
+        fig.suptitle(title)
+    _save_png(fig, path_png)
+
+
 def plot_eval(path_png: Path, result: EvalResult, ref: Trajectory) -> None:
     """Write the aligned estimate over the reference (top view) and the ATE along the path.
 

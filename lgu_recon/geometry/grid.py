@@ -98,6 +98,16 @@ class Grid:
         ok = (den >= min_share * box_sum(torch.ones_like(mask))) & (den > 0)
         return torch.where(ok, num / den.clamp(min=1e-12), torch.zeros_like(num))
 
+    def cells_inside(self, valid: Tensor, margin: int) -> Tensor:
+        """``(h, w) bool``: the grid pixels whose whole box lies at least ``margin`` working
+        pixels inside the valid pixels ``valid (H, W) bool`` (a margin keeps the contrast edge of
+        an invalid region out of what is matched there)."""
+        invalid = (~valid).to(torch.float32)[None, None]
+        if margin > 0:
+            invalid = F.max_pool2d(invalid, 2 * margin + 1, stride=1, padding=margin)
+        inside = invalid[0, 0] == 0
+        return self.pool(torch.ones(inside.shape), inside, min_share=1.0) > 0
+
     def cell_layout(self) -> tuple[int, Tensor]:
         """How working pixels fall into the cells between neighbouring grid pixels: the padding
         before the first pixel that makes cell ``c`` (between grid pixels ``c - 1`` and ``c``) the

@@ -202,6 +202,22 @@ def undistortion_maps(
     return cv2.initUndistortRectifyMap(camera, dist, None, camera, (width, height), cv2.CV_32FC1)
 
 
+def valid_region(
+    maps: tuple[np.ndarray, np.ndarray] | None,
+    size: tuple[int, int],
+    resolution: WorkingResolution,
+) -> np.ndarray | None:
+    """``(H, W) bool`` at the working resolution: the pixels undistortion fills entirely from
+    inside the original image of size ``(H, W)`` (the rest is the black border it leaves, which
+    must not be matched or mapped); None when every pixel is valid."""
+    if maps is None:
+        return None
+    ones = np.ones(size, np.float32)
+    inside = cv2.remap(ones, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    valid = resize_and_crop(inside, resolution, cv2.INTER_AREA) > 0.999
+    return None if valid.all() else valid
+
+
 def preprocess_image(
     image: np.ndarray,
     maps: tuple[np.ndarray, np.ndarray] | None,

@@ -29,7 +29,7 @@ import numpy as np
 from lgu_recon.errors import InputError
 from lgu_recon.io.calib import Calibration, calibration_warnings, find_calibration
 from lgu_recon.io.decode import (DEFAULT_TARGET_AREA, image_size_text, preprocess_depth,
-                                 preprocess_image, scale_intrinsics, undistortion_maps,
+                                 preprocess_image, scale_intrinsics, undistortion_maps, valid_region,
                                  working_resolution)
 from lgu_recon.io.sources import (RGB_DIR_NAME, RGB_LIST_NAME, VIDEO_SUFFIXES, RawFrame,
                                   check_depth_associated, empty_selection_error, frame_selection,
@@ -77,6 +77,7 @@ class Sequence:
     timestamp_source: str
     warnings: list[str]
     has_depth: bool
+    valid: np.ndarray | None = None  # (H, W) bool: outside undistortion's black border (None: all)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -160,6 +161,7 @@ def build_sequence(
         timestamp_source=timestamp_source,
         warnings=calibration_warnings(calibration, original_size, calib_dirs),
         has_depth=any(frame.depth is not None for frame in frames),
+        valid=valid_region(maps, original_size, resolution),
     )
 
 

@@ -68,6 +68,9 @@ def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
     if options.edge_ratio is not None:
         up = torch.where(dense.smooth_mask(disps, options.edge_ratio, result.grid), up, torch.zeros_like(up))
         how += f", discontinuities > {options.edge_ratio:g} dropped"
+    if seq.valid is not None:
+        up = up * torch.from_numpy(seq.valid).to(up)
+        how += ", undistortion border dropped"
     sensor = [seq[int(k)].depth for k in result.keyframes]
     if options.depth_source == "auto" and result.metric and any(d is not None for d in sensor):
         blank = np.zeros(up.shape[1:], np.float32)

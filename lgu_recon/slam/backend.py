@@ -12,14 +12,15 @@ from .graph import FactorGraph
 
 def global_ba(buffer: KeyframeBuffer, matcher: Matcher, cfg: BackendConfig, beta: float,
               max_flow: float, ba: BAOptions, *, normalize: bool,
-              progress: Callable[[int, int], None] | None = None) -> int:
-    """Optimise every keyframe pose (the first stays fixed) and depth; returns the edge count.
+              progress: Callable[[int, int], None] | None = None) -> tuple[int, list[float | None]]:
+    """Optimise every keyframe pose (the first stays fixed) and depth; returns the edge count and
+    each keyframe's residual after the last step (:meth:`FactorGraph.residual`).
 
     With ``normalize`` (monocular input) the map is first rescaled to mean inverse depth 1.
     """
     n = buffer.n
     if n < 2:
-        return 0
+        return 0, [None] * n
     if normalize:
         buffer.normalize()
     graph = FactorGraph(buffer, matcher, max_factors=cfg.factors_per_frame * n, ba=ba)
@@ -29,4 +30,4 @@ def global_ba(buffer: KeyframeBuffer, matcher: Matcher, cfg: BackendConfig, beta
         graph.update(1, n, lm=cfg.lm, ep=cfg.ep)
         if progress:
             progress(step + 1, cfg.steps)
-    return len(graph)
+    return len(graph), [graph.residual(k) for k in range(n)]

@@ -9,6 +9,7 @@ removed frame's timestamp in the slot, which skews the trajectory filler).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ..geometry import projective, se3
@@ -22,7 +23,8 @@ class KeyframeBuffer:
     """Fixed-capacity store of keyframes and their state; see the module docstring."""
 
     def __init__(self, capacity: int, image_size: tuple[int, int], intrinsics: Tensor, grid: Grid, *,
-                 device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
+                 device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
+                 valid: np.ndarray | None = None):
         self.capacity = capacity
         self.image_size = tuple(image_size)
         self.grid = grid
@@ -39,6 +41,9 @@ class KeyframeBuffer:
         self.disps_sens = torch.zeros(capacity, h, w, **kw)
         self.images: list[Tensor] = []
         self.features: list[dict[str, Tensor]] = []
+        # (h, w) bool: grid pixels clear of undistortion's black border (``valid``, working
+        # resolution), the only ones whose correspondences count; None: all
+        self.valid = None if valid is None else grid.cells_inside(torch.from_numpy(valid), grid.stride).to(device)
 
     def append(self, frame_id: int, tstamp: float, image: Tensor, features: dict[str, Tensor],
                disp_sens: Tensor | None = None) -> int:

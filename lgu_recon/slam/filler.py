@@ -4,8 +4,9 @@ Each such frame starts from the se(3) interpolation between its two bracketing k
 timestamp) and is refined by motion-only BA against those keyframes, whose poses and depths
 stay fixed.  Frames are processed in chunks appended temporarily to the keyframe buffer.
 Interpolation in time is only valid for a video at a steady rate, so each filled frame is
-checked by its edges' confidence; photos and frames that fail it are placed by sparse features
-against their keyframes, or marked lost.
+checked by its edges' confidence and, where that is low, by its SIFT matches with the keyframe
+before it; photos and frames that fail both are placed by sparse features against their
+keyframes, or marked lost.
 """
 
 from __future__ import annotations
@@ -41,6 +42,18 @@ def bracket(kf_times: Tensor, t: float) -> tuple[int, int]:
     return k0, min(k1, len(kf_times) - 1)
 
 
+def _confirmed(registrar: SparseRegistrar, buffer: KeyframeBuffer, i: int, k: int,
+               confidence: float | None, fid: int, min_agreement: float) -> bool:
+    """Whether filled slot ``k``, whose edge confidence failed its check, explains the SIFT
+    matches with keyframe slot ``i`` all the same."""
+    ok, share, inliers = registrar.confirms(buffer, i, k, min_agreement)
+    LOG.info("frame %d: filled with edge confidence %s; the pose explains %.0f %% of %d verified "
+             "SIFT matches%s", fid, "none" if confidence is None else f"{confidence:.3f}",
+             100 * share, inliers, "" if ok else ": placing it by features",
+             extra={"event": "filled_low_confidence_confirmed" if ok else "filled_low_confidence"})
+    return ok
+
+
 def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[tuple[int, float, Tensor]],
                     *, iters: int, ba: BAOptions, chunk: int, skip: set[int] = frozenset(),
                     trusted: Callable[[float | None], bool] = lambda c: True,
@@ -50,7 +63,9 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[t
     and the quality of each frame by its index in ``frames``.
 
     Keyframes take their optimised pose directly; frames in ``skip`` (already lost) get NaN.  A
-    filled frame whose edge confidence is not ``trusted`` is placed again by the ``registrar``'s
+    filled frame whose edge confidence is not ``trusted`` is kept if its pose explains
+    ``min_agreement`` of its verified SIFT matches with the keyframe before it (low overlap, not a
+    wrong pose); otherwise it is placed again by the ``registrar``'s
     sparse features against its two keyframes and refined again; unless the refined pose then
     explains ``min_agreement`` of its verified SIFT matches, it is marked lost and its pose is NaN.
     """
@@ -86,6 +101,9 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[t
             graph.update(n, n + len(part), motion_only=True)
         conf = [graph.confidence(n + m) for m in range(len(part))]
         failed = [m for m, c in enumerate(conf) if not trusted(c)]
+        if registrar is not None:  # low overlap rather than a wrong pose: it explains its matches
+            failed = [m for m in failed if not _confirmed(registrar, buffer, refs[m][0], n + m,
+                                                           conf[m], frames[part[m]][0], min_agreement)]
         placed = {}
         if failed and registrar is not None:
             for m in failed:
@@ -110,7 +128,8 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[t
                 if found:
                     LOG.info("frame %d placed by %d SIFT matches (its filled pose failed its check)",
                              frames[idx][0], inliers, extra={"event": "filled_placed_by_features"})
-                quality[idx] = FrameQuality("registered" if found else "filled", conf[m], inliers)
+                quality[idx] = FrameQuality("registered" if found else "filled", conf[m], inliers,
+                                            residual=graph.residual(n + m))
                 out[idx] = buffer.poses[n + m]
         buffer.truncate(n)
         if progress:

@@ -59,6 +59,7 @@ class Frontend:
         self.frame_confidence: dict[int, float] = {}  # the same by input index
         self.lost: list[int] = []  # input indices of the frames marked lost
         self.registered: dict[int, int] = {}  # input index -> verified matches, placed by features
+        self.jumped: list[int] = []  # input indices placed against a keyframe other than the one before
 
     def init_new_keyframe(self, k: int) -> None:
         """Pose and depth guess for a just-appended slot ``k``."""
@@ -163,8 +164,7 @@ class Frontend:
         if self.registrar is None:
             LOG.info("%s", msg)
             return False
-        share, inliers = self.registrar.agreement(self.buffer, k - 1, k)
-        ok = inliers >= self.registrar.options.min_inliers and share >= self.cfg.min_agreement
+        ok, share, inliers = self.registrar.confirms(self.buffer, k - 1, k, self.cfg.min_agreement)
         LOG.info("%s; the pose explains %.0f %% of %d verified SIFT matches%s", msg, 100 * share,
                  inliers, "" if ok else ": placing it by features",
                  extra={"event": "low_confidence_confirmed" if ok else "low_confidence"})
@@ -226,6 +226,8 @@ class Frontend:
                      "%.3f) its pose explains %.0f %% of them", self._frame(k), placed.inliers,
                      confidence, 100 * share, extra={"event": "keyframe_placed_by_features"})
             self.registered[self._frame(k)] = placed.inliers
+            if placed.reference != k - 1:
+                self.jumped.append(self._frame(k))
         self._accept(k, confidence)
         t1 = buf.n
         if t1 < 3:

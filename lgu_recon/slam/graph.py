@@ -26,6 +26,16 @@ def _long(x, device) -> Tensor:
     return torch.as_tensor(x, dtype=torch.long, device=device).reshape(-1)
 
 
+def clear_of_border(valid: Tensor, targets: Tensor) -> Tensor:
+    """``(E, h, w) bool``: the correspondences whose source grid pixel and, where it lands
+    inside the image, target lie in ``valid (h, w)`` (outside undistortion's black border)."""
+    h, w = valid.shape
+    u, v = targets[..., 0].round().long(), targets[..., 1].round().long()
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    landed = valid[v.clamp(0, h - 1), u.clamp(0, w - 1)]
+    return valid[None] & (~inside | landed)
+
+
 class FactorGraph:
     """Edges over the slots of a :class:`KeyframeBuffer`, and the update that uses them."""
 
@@ -62,6 +72,18 @@ class FactorGraph:
         if not bool(touching.any()):
             return None
         return float(self.weight[touching].mean())
+
+    def residual(self, k: int) -> float | None:
+        """Confidence-weighted mean distance, in working pixels, between the flow targets of the
+        active edges touching slot ``k`` and where the current poses and depths reproject their
+        pixels (the BA's own residual); None when it has no edge."""
+        touching = (self.ii == k) | (self.jj == k)
+        if not bool(touching.any()):
+            return None
+        coords = self.buffer.reproject(self.ii[touching], self.jj[touching]).coords
+        w = self.weight[touching].mean(-1)
+        r = (self.target[touching] - coords).norm(dim=-1)
+        return float((w * r).sum() / w.sum().clamp(min=1e-12)) * self.buffer.grid.stride
 
     def _existing(self) -> set[tuple[int, int]]:
         pairs = zip(torch.cat([self.ii, self.ii_inac]).tolist(), torch.cat([self.jj, self.jj_inac]).tolist())
@@ -189,6 +211,8 @@ class FactorGraph:
         coords = buf.reproject(self.ii, self.jj).coords
         corr = self.matcher.match(buf, self.ii, self.jj, coords)
         self.target, self.weight = corr.targets, corr.weights
+        if buf.valid is not None:
+            self.weight = self.weight * clear_of_border(buf.valid, corr.targets)[..., None]
         kx, kidx = torch.unique(self.ii, return_inverse=True)
         sums = torch.zeros(len(kx), *corr.damping.shape[1:], dtype=buf.dtype, device=buf.device)
         sums.index_add_(0, kidx, corr.damping)

@@ -25,8 +25,10 @@ class FrameQuality:
     confidence: float | None  # mean confidence of its edges at its last update (None: no edge)
     inliers: int = 0  # verified SIFT matches that placed it (0: dense tracking alone)
     segment: int = -1  # the segment it was placed in (-1: lost)
+    residual: float | None = None  # its edges' weighted BA residual, working px (None: no edge)
 
     def to_dict(self) -> dict:
-        c = None if self.confidence is None else round(self.confidence, 4)
-        return {"status": self.status, "segment": self.segment, "confidence": c,
-                "inliers": self.inliers}
+        def rounded(v):
+            return None if v is None else round(v, 4)
+        return {"status": self.status, "segment": self.segment, "confidence": rounded(self.confidence),
+                "residual_px": rounded(self.residual), "inliers": self.inliers}

@@ -30,6 +30,8 @@ from .buffer import KeyframeBuffer
 
 Tensor = torch.Tensor
 
+BORDER_MARGIN_PX = 8
+
 
 @dataclass(frozen=True)
 class Registration:
@@ -74,8 +76,15 @@ def densify(uv: np.ndarray, disp: np.ndarray, size: tuple[int, int], sigma: floa
 class SparseRegistrar:
     """SIFT keypoints of buffer slots (cached by frame index) and the placements they give."""
 
-    def __init__(self, intrinsics: np.ndarray, grid: Grid, options: sparse.SparseOptions = sparse.SparseOptions()):
+    def __init__(self, intrinsics: np.ndarray, grid: Grid, options: sparse.SparseOptions = sparse.SparseOptions(),
+                 valid: np.ndarray | None = None):
+        """``valid (H, W) bool``: where keypoints may be (outside undistortion's black border,
+        by a margin of ``BORDER_MARGIN_PX`` for the descriptor's support); None: anywhere."""
         fx, fy, cx, cy = (float(v) for v in intrinsics)
+        self.mask = None
+        if valid is not None:
+            size = 2 * BORDER_MARGIN_PX + 1
+            self.mask = cv2.erode(valid.astype(np.uint8), np.ones((size, size), np.uint8))
         self.K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
         self.grid, self.options = grid, options
         self._keypoints: dict[int, sparse.Keypoints] = {}
@@ -86,7 +95,7 @@ class SparseRegistrar:
         if fid not in self._keypoints:
             rgb = buffer.images[k].permute(1, 2, 0).contiguous().cpu().numpy()
             gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-            self._keypoints[fid] = sparse.detect(gray, self.options.max_keypoints)
+            self._keypoints[fid] = sparse.detect(gray, self.options.max_keypoints, self.mask)
         return self._keypoints[fid]
 
     def _matches(self, buffer: KeyframeBuffer, i: int, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -196,3 +205,10 @@ class SparseRegistrar:
         if np.linalg.norm(t) > 1e-9:
             agree |= sparse.sampson_agreement(R, t, xi[inl], xk[inl], self.K, px)
         return float(agree.mean()), int(inl.sum())
+
+    def confirms(self, buffer: KeyframeBuffer, i: int, k: int, min_agreement: float) -> tuple[bool, float, int]:
+        """Whether the estimated relative pose of slots ``i`` and ``k`` explains at least
+        ``min_agreement`` of ``min_inliers`` or more verified matches (see :meth:`agreement`),
+        with the share and the inlier count."""
+        share, inliers = self.agreement(buffer, i, k)
+        return inliers >= self.options.min_inliers and share >= min_agreement, share, inliers

@@ -30,6 +30,11 @@ Tensor = torch.Tensor
 Progress = Callable[[str, int, int], None]
 
 FILL_CHUNK = 16
+UNORDERED_SHARE = 0.2
+"""Where this share of a segment's placed frames (and at least 3) are keyframes whose features
+match an earlier keyframe better than the one just before them, or in-between frames far from
+where interpolation in time puts them, the input is reported as out of order: in-order photos
+are placed against their neighbours, and an in-order video moves smoothly between keyframes."""
 
 
 @dataclass
@@ -65,6 +70,19 @@ def sensor_disparity(depth: np.ndarray | None, grid: Grid, device, dtype) -> Ten
     return grid.pool(inv, valid)
 
 
+def _warn_if_unordered(start: int, end: int, keyframes: int, jumped: list[int],
+                       filled: dict[int, FrameQuality]) -> None:
+    """Warn when frames ``start..end-1`` look out of order (see :data:`UNORDERED_SHARE`)."""
+    jumped = sorted(jumped + [start + i for i, q in filled.items() if q.status == "registered"])
+    placed = keyframes + sum(q.status != "lost" for q in filled.values())
+    if len(jumped) >= max(3, UNORDERED_SHARE * placed):
+        LOG.warning("frames %d-%d look out of order: %d of the %d placed were not where the frames "
+                    "around them predict (frames %s); if they are photos, name them in the order "
+                    "they were taken; if a video, it may be edited", start, end - 1, len(jumped),
+                    placed, ", ".join(map(str, jumped[:10])) + (", ..." if len(jumped) > 10 else ""),
+                    extra={"event": "unordered"})
+
+
 class Slam:
     """Runs LGU-SLAM's tracking structure with any :class:`Matcher` on a frame sequence."""
 
@@ -93,7 +111,8 @@ class Slam:
             LOG.info("the %d images are photos (%s): every one is a keyframe candidate", n_frames,
                      "no capture times" if seq.timestamp_source == "frame index"
                      else "frames 0.5 s or more apart")
-        registrar = SparseRegistrar(seq.intrinsics, self.matcher.grid) if tr.sparse_fallback else None
+        registrar = (SparseRegistrar(seq.intrinsics, self.matcher.grid, valid=seq.valid)
+                     if tr.sparse_fallback else None)
         images: list[Tensor] = []
 
         def image(k: int) -> Tensor:
@@ -135,7 +154,7 @@ class Slam:
         metric = bool(seq.has_depth)
         dtype = torch.float32
         buffer = KeyframeBuffer(n_frames - start + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
-                                self.matcher.grid, device=self.device, dtype=dtype)
+                                self.matcher.grid, device=self.device, dtype=dtype, valid=seq.valid)
         graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
         frontend = Frontend(graph, tr, registrar)
         motion = MotionFilter(self.matcher, -1.0 if kind == "photos" else tr.filter_thresh)
@@ -172,12 +191,12 @@ class Slam:
         timings["tracking"] += time.perf_counter() - t
 
         t = time.perf_counter()
-        edges = 0
+        edges, residuals = 0, [None] * buffer.n
         if self.cfg.backend.enabled:
-            edges = global_ba(buffer, self.matcher, self.cfg.backend, tr.beta, tr.proximity_max_flow,
-                              self.ba,
-                              normalize=not metric,
-                              progress=(lambda d, n: progress("global BA", d, n)) if progress else None)
+            edges, residuals = global_ba(
+                buffer, self.matcher, self.cfg.backend, tr.beta, tr.proximity_max_flow, self.ba,
+                normalize=not metric,
+                progress=(lambda d, n: progress("global BA", d, n)) if progress else None)
         elif not metric:
             buffer.normalize()
         timings["global_ba"] += time.perf_counter() - t
@@ -192,12 +211,14 @@ class Slam:
         timings["filling"] += time.perf_counter() - t
 
         n = buffer.n
-        keyframe_ids = set(buffer.frame_ids[:n].tolist())
+        _warn_if_unordered(start, end, n, frontend.jumped, filled)
+        keyframe_slot = {f: slot for slot, f in enumerate(buffer.frame_ids[:n].tolist())}
         for idx, k in enumerate(range(start, end)):
             if idx in filled:
                 q = filled[idx]
-            elif k in keyframe_ids:
-                q = FrameQuality("keyframe", frontend.frame_confidence.get(k), frontend.registered.get(k, 0))
+            elif k in keyframe_slot:
+                q = FrameQuality("keyframe", frontend.frame_confidence.get(k), frontend.registered.get(k, 0),
+                                 residual=residuals[keyframe_slot[k]])
             else:
                 q = FrameQuality("lost", None, 0)
             quality[k] = q if q.status == "lost" else replace(q, segment=segment)

@@ -1,0 +1,35 @@
+"""FactorGraph's per-slot figures: the residual reported for each frame is the BA's own, in
+working pixels, weighted by the edges' confidence."""
+
+import torch
+
+from lgu_recon.geometry import se3
+from lgu_recon.geometry.grid import BLOCKS
+from lgu_recon.slam.buffer import KeyframeBuffer
+from lgu_recon.slam.graph import FactorGraph
+
+H, W = 64, 96
+
+
+def _graph():
+    buf = KeyframeBuffer(4, (H, W), torch.tensor([80.0, 80.0, 47.5, 31.5]), BLOCKS)
+    for k in range(3):
+        slot = buf.append(k, float(k), torch.zeros(3, H, W, dtype=torch.uint8), {})
+        buf.poses[slot] = se3.exp(torch.tensor([-0.05 * k, 0.01 * k, 0, 0, 0.02 * k, 0.0]))
+    buf.disps[:3] = 0.5
+    graph = FactorGraph(buf, matcher=None)
+    graph.ii, graph.jj = torch.tensor([0, 1]), torch.tensor([1, 2])
+    graph.target = buf.reproject(graph.ii, graph.jj).coords.clone()
+    graph.weight = torch.ones_like(graph.target)
+    return graph
+
+
+def test_residual_is_zero_at_the_reprojection_and_measures_a_shift_in_working_pixels():
+    graph = _graph()
+    assert graph.residual(0) < 1e-4 and graph.residual(1) < 1e-4
+    graph.target[1] += torch.tensor([0.3, 0.4])  # 0.5 grid px on edge 1-2 only
+    assert abs(graph.residual(2) - 0.5 * BLOCKS.stride) < 1e-4
+    assert abs(graph.residual(1) - 0.25 * BLOCKS.stride) < 1e-4  # one edge of two moved
+    graph.weight[0] = 3.0  # the exact edge counts three times as much
+    assert abs(graph.residual(1) - 0.125 * BLOCKS.stride) < 1e-4
+    assert graph.residual(3) is None
