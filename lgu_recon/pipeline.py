@@ -33,7 +33,7 @@ from .io.atomic import write_text_atomic
 from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
-from .recon.maps import build_maps, write_segment_model
+from .recon.maps import build_maps
 from .slam.quality import FrameQuality, status_counts
 from .slam.system import Slam, SlamResult
 
@@ -274,9 +274,10 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 t = time.perf_counter()
                 report["maps"] = build_maps(res, seq, cfg.maps, tmp, LOG,
                                             upsample_masks=_upsample_masks(matcher, res))
-                if cfg.maps.colmap:
-                    report["maps"]["segments"] = [write_segment_model(r, seq, cfg.maps, tmp)
-                                                  for r in segments[1:]]
+                if len(segments) > 1:  # each further segment's own points, mesh and model
+                    report["maps"]["segments"] = [
+                        build_maps(r, seq, cfg.maps, tmp, LOG, upsample_masks=_upsample_masks(matcher, r))
+                        for r in segments[1:]]
                 if report["maps"]["message"]:
                     LOG.warning(report["maps"]["message"])
                 timings["maps"] = time.perf_counter() - t

@@ -133,7 +133,7 @@ def test_shuffled_frames_do_not_claim_wrong_poses(tmp_path):
 def test_a_cut_starts_a_new_segment(tmp_path):
     """The room's first 15 frames, then 15 of another room (a cut in an edited video): two
     segments, each in its own world frame and its own files, each right against its own truth,
-    and the COLMAP export as sparse/0 and sparse/1."""
+    each with its points and its COLMAP model (sparse/0 and sparse/1)."""
     from lgu_recon.synthetic import render_sequence, write_tum_folder
 
     room = _copy(tmp_path)
@@ -164,6 +164,12 @@ def test_a_cut_starts_a_new_segment(tmp_path):
     for start, gt_file, bound in ((0, "gt0.txt", 0.0038), (15, "gt1.txt", 0.0049)):
         assert len(read_tum(out / first[start]).timestamps) == 15
         assert _worst_error_over_path(out, tmp_path / gt_file, first[start]) < bound
-    assert (out / "sparse" / "0" / "images.bin").is_file()
-    assert (out / "sparse" / "1" / "images.bin").is_file()
+    import pycolmap
+
+    for k, name in enumerate(("points.ply", "points_1.ply")):
+        model = pycolmap.Reconstruction(str(out / "sparse" / str(k)))
+        # measured 50000 points in each (the export's cap)
+        assert model.num_reg_images() == 15 and model.num_points3D() > 33000, model.summary()
+        assert (out / name).is_file()
+    assert report["maps"]["segments"][0]["colmap"]["model"] == "sparse/1"
     assert "2 unconnected segments" in (out / "log.txt").read_text()

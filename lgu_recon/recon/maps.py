@@ -45,11 +45,23 @@ from lgu_recon.recon.tsdf import (
 
 Tensor = torch.Tensor
 
-POINTS_FILE = "points.ply"
-MESH_FILE = "mesh.ply"
 IMAGES_DIR = "images"
-MODEL_DIR = "sparse/0"
 DEPTH_DIR = "depth"
+
+
+def points_file(segment: int) -> str:
+    """``points.ply`` for segment 0, ``points_N.ply`` for segment N."""
+    return "points.ply" if segment == 0 else f"points_{segment}.ply"
+
+
+def mesh_file(segment: int) -> str:
+    """``mesh.ply`` for segment 0, ``mesh_N.ply`` for segment N."""
+    return "mesh.ply" if segment == 0 else f"mesh_{segment}.ply"
+
+
+def model_dir(segment: int) -> str:
+    """``sparse/N``: segment N's COLMAP model (all share ``images/``, as COLMAP's own do)."""
+    return f"sparse/{segment}"
 
 def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
                     upsample_masks: Tensor | None = None) -> tuple[Tensor, str]:
@@ -86,7 +98,8 @@ def _voxel_from_px(px: float, depth_values: np.ndarray, fx: float) -> float:
 
 def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Logger,
                upsample_masks: Tensor | None = None) -> dict:
-    """Write the maps of a tracked sequence into ``out_dir``; returns the report section.
+    """Write the maps of one tracked segment into ``out_dir`` (named by ``result.segment``:
+    :func:`points_file`, :func:`mesh_file`, :func:`model_dir`); returns the report section.
 
     Args:
         result: a ``SlamResult`` (``poses_c2w (N, 7)``, ``keyframes (K,)``,
@@ -149,7 +162,7 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
     if not valid_values.size:
         reason = _no_depth_reason(result, disps, counts, options)
         report["message"] = (f"no depth survived the multi-view filter ({reason}); "
-                             f"{POINTS_FILE} and {MESH_FILE} were not written"
+                             f"{points_file(result.segment)} and {mesh_file(result.segment)} were not written"
                              + ("; the COLMAP model holds the camera poses without points"
                                 if options.colmap else ""))
         log.warning("maps: %s", report["message"])
@@ -163,9 +176,9 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
                  else _voxel_from_px(options.points_voxel_px, valid_values, fx))
         cloud = voxel_downsample(pts, voxel, device)
         if options.points:
-            write_point_cloud(out_dir / POINTS_FILE, cloud.xyz.astype(np.float32), cloud.rgb,
+            write_point_cloud(out_dir / points_file(result.segment), cloud.xyz.astype(np.float32), cloud.rgb,
                               cloud.normals)
-        report["points"] = {"file": POINTS_FILE if options.points else None,
+        report["points"] = {"file": points_file(result.segment) if options.points else None,
                             "count": len(cloud), "from_pixels": len(pts), "voxel": voxel}
         timings["points"] = time.perf_counter() - t
         if options.mesh:
@@ -228,8 +241,8 @@ def _mesh(filtered: np.ndarray, images: np.ndarray, kf_w2c: Tensor, seq, result,
     if len(mesh.faces) == 0:
         return {**section, "skipped": f"the TSDF holds no surface with weight >= "
                 f"{options.tsdf_min_weight:g} (maps.tsdf_min_weight)"}
-    write_mesh(out_dir / MESH_FILE, mesh.vertices, mesh.faces, mesh.rgb, mesh.normals)
-    return {**section, "file": MESH_FILE, "vertices": len(mesh.vertices),
+    write_mesh(out_dir / mesh_file(result.segment), mesh.vertices, mesh.faces, mesh.rgb, mesh.normals)
+    return {**section, "file": mesh_file(result.segment), "vertices": len(mesh.vertices),
             "triangles": len(mesh.faces)}
 
 
@@ -255,10 +268,10 @@ def _colmap(result, seq, options: MapsOptions, out_dir: Path, cloud, depth: Tens
     else:
         xyz, rgb = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
         obs = colmap.Observations.empty()
-    stats = colmap.write_colmap_model(out_dir / MODEL_DIR, intrinsics=np.asarray(seq.intrinsics),
+    stats = colmap.write_colmap_model(out_dir / model_dir(result.segment), intrinsics=np.asarray(seq.intrinsics),
                                       size=seq.size, names=names, poses_c2w=poses_c2w, xyz=xyz,
                                       rgb=rgb, obs=obs, fmt=options.colmap_format)
-    return {"model": MODEL_DIR, "images_dir": IMAGES_DIR, "format": options.colmap_format,
+    return {"model": model_dir(result.segment), "images_dir": IMAGES_DIR, "format": options.colmap_format,
             "images": options.colmap_images, **stats}
 
 
@@ -267,21 +280,3 @@ def registered_frames(result, options: MapsOptions) -> np.ndarray:
     if options.colmap_images == "keyframes":
         return np.asarray(result.keyframes, dtype=np.int64)
     return np.flatnonzero(result.placed)
-
-
-def write_segment_model(result, seq, options: MapsOptions, out_dir: Path) -> dict:
-    """The COLMAP model of a further segment (``result.segment`` > 0) into
-    ``sparse/<segment>``: its frames' images (in the shared ``images/``) and poses, in its own
-    world frame, without points (``colmap point_triangulator`` adds them); the report entry."""
-    frames = registered_frames(result, options)
-    names_all = colmap.workspace_image_names(list(seq.image_paths))
-    names = [names_all[int(i)] for i in frames]
-    colmap.write_images(Path(out_dir) / IMAGES_DIR, names, [seq[int(i)].image for i in frames])
-    model = f"sparse/{result.segment}"
-    stats = colmap.write_colmap_model(Path(out_dir) / model, intrinsics=np.asarray(seq.intrinsics),
-                                      size=seq.size, names=names,
-                                      poses_c2w=np.asarray(result.poses_c2w, np.float64)[frames],
-                                      xyz=np.zeros((0, 3)), rgb=np.zeros((0, 3), np.uint8),
-                                      obs=colmap.Observations.empty(),
-                                      fmt=options.colmap_format)
-    return {"model": model, **stats}
