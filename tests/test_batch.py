@@ -52,6 +52,17 @@ def batch_args(manifest, out, data, *extra):
             "--no-maps", "--quiet", *map(str, extra)]
 
 
+def test_children_run_the_checkout_under_test(tmp_path):
+    """A child started away from the repository imports this checkout's lgu_recon (see
+    conftest.py), not another one installed in the environment."""
+    import lgu_recon
+
+    child = subprocess.run([sys.executable, "-c", "import lgu_recon; print(lgu_recon.__file__)"],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=HANG_TIMEOUT_S)
+    assert child.returncode == 0, child.stderr
+    assert os.path.samefile(child.stdout.strip(), lgu_recon.__file__)
+
+
 def run_batch(*args, cwd):
     """``python -m lgu_recon.cli batch ...`` in a subprocess, as a user would run it."""
     return subprocess.run([sys.executable, "-m", "lgu_recon.cli", *args], cwd=cwd,
