@@ -26,6 +26,15 @@ import torch.nn.functional as F
 Tensor = torch.Tensor
 
 
+def inset(valid: Tensor, margin: int) -> Tensor:
+    """``(H, W) bool``: the pixels of ``valid (H, W) bool`` at least ``margin`` pixels (in the
+    max norm) from every invalid one; the contrast edge of an invalid region stays out."""
+    if margin <= 0:
+        return valid.clone()
+    invalid = (~valid).to(torch.float32)[None, None]
+    return F.max_pool2d(invalid, 2 * margin + 1, stride=1, padding=margin)[0, 0] == 0
+
+
 @dataclass(frozen=True)
 class Grid:
     """``stride`` working pixels per grid pixel; grid pixel ``u`` at working ``stride u + offset``."""
@@ -99,13 +108,9 @@ class Grid:
         return torch.where(ok, num / den.clamp(min=1e-12), torch.zeros_like(num))
 
     def cells_inside(self, valid: Tensor, margin: int) -> Tensor:
-        """``(h, w) bool``: the grid pixels whose whole box lies at least ``margin`` working
-        pixels inside the valid pixels ``valid (H, W) bool`` (a margin keeps the contrast edge of
-        an invalid region out of what is matched there)."""
-        invalid = (~valid).to(torch.float32)[None, None]
-        if margin > 0:
-            invalid = F.max_pool2d(invalid, 2 * margin + 1, stride=1, padding=margin)
-        inside = invalid[0, 0] == 0
+        """``(h, w) bool``: the grid pixels whose whole box lies in :func:`inset` ``(valid,
+        margin)``, ``valid (H, W) bool`` at the working resolution."""
+        inside = inset(valid, margin)
         return self.pool(torch.ones(inside.shape), inside, min_share=1.0) > 0
 
     def cell_layout(self) -> tuple[int, Tensor]:

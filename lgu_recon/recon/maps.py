@@ -248,7 +248,7 @@ def _mesh(filtered: np.ndarray, images: np.ndarray, kf_w2c: Tensor, seq, result,
 
 def _colmap(result, seq, options: MapsOptions, out_dir: Path, cloud, depth: Tensor,
             kf_w2c: Tensor, intr: Tensor, names_all: list[str]) -> dict:
-    """``images/`` and ``sparse/0``; the report's colmap section."""
+    """``images/`` and the segment's :func:`model_dir`; the report's colmap section."""
     keyframes = np.asarray(result.keyframes, dtype=np.int64)
     frames = registered_frames(result, options)
     names = [names_all[int(i)] for i in frames]

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..geometry import se3
-from ..geometry.grid import Grid
+from ..geometry.grid import Grid, inset
 from ..matchers import sparse
 from .buffer import KeyframeBuffer
 
@@ -83,8 +83,7 @@ class SparseRegistrar:
         fx, fy, cx, cy = (float(v) for v in intrinsics)
         self.mask = None
         if valid is not None:
-            size = 2 * BORDER_MARGIN_PX + 1
-            self.mask = cv2.erode(valid.astype(np.uint8), np.ones((size, size), np.uint8))
+            self.mask = inset(torch.from_numpy(valid), BORDER_MARGIN_PX).numpy().astype(np.uint8)
         self.K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
         self.grid, self.options = grid, options
         self._keypoints: dict[int, sparse.Keypoints] = {}
