@@ -49,6 +49,21 @@ def matched(seq):
     return a.xy[pairs[:, 0]], b.xy[pairs[:, 1]]
 
 
+def test_match_is_mutual_nearest_neighbours_passing_the_ratio_test(seq):
+    """The matrix-product matcher gives exactly the pairs of OpenCV's brute-force kNN matcher,
+    run both ways: mutual nearest neighbours whose nearest is under 0.8 of the second nearest."""
+    gray = [cv2.cvtColor(seq.images[k], cv2.COLOR_RGB2GRAY) for k in (0, 10)]
+    a, b = (sparse.detect(g, 2000) for g in gray)
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    forward = bf.knnMatch(a.desc, b.desc, k=2)
+    backward = {m.queryIdx: m.trainIdx for m, in bf.knnMatch(b.desc, a.desc, k=1)}
+    want = {(m.queryIdx, m.trainIdx) for m, n in forward
+            if m.distance < 0.8 * n.distance and backward[m.trainIdx] == m.queryIdx}
+    got = {tuple(p) for p in sparse.match(a, b, 0.8).tolist()}
+    assert len(want) > 300  # measured 363 on this pair
+    assert got == want
+
+
 def test_relative_pose_of_a_wide_baseline(seq, matched):
     R_true, t_true = _relative(seq)
     R, t, inliers = sparse.relative_pose(*matched, _K(seq), ransac_px=1.0)

@@ -120,15 +120,17 @@ def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarr
     H, W = a.shape
     xs, ys = pixel_grid(H, W)
     mx, my = xs + fwd[..., 0], ys + fwd[..., 1]
-    back = cv2.remap(bwd, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    fb = np.linalg.norm(fwd + back, axis=-1)
+    loop = fwd + cv2.remap(bwd, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     warped = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    photo = np.abs(warped.astype(np.float32) - a.astype(np.float32)) / 255.0
+    photo = cv2.absdiff(warped, a).astype(np.float32)  # grey levels
+    # the exponent in float32 throughout: (|fb| / fb_sigma)^2 + (photo / photo_sigma)^2
+    arg = (loop[..., 0] ** 2 + loop[..., 1] ** 2) * np.float32(1 / (opt.fb_sigma * opt.scale) ** 2)
+    arg += photo * photo * np.float32(1 / (255 * opt.photo_sigma) ** 2)
+    conf = np.exp(-arg) * texture
     inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
-    conf = np.exp(-(fb / (opt.fb_sigma * opt.scale)) ** 2 - (photo / opt.photo_sigma) ** 2) * texture
     # confidences under 1e-4 carry nothing; cutting them keeps denormal floats (100x slower
     # arithmetic on x86) out of the BA
-    return np.where(inside & (conf > 1e-4), conf, 0.0).astype(np.float32)
+    return np.where(inside & (conf > 1e-4), conf, np.float32(0))
 
 
 def pool_to_grid(flow: np.ndarray, conf: np.ndarray,
