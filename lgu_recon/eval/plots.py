@@ -27,6 +27,16 @@ def _save_png(fig: Figure, path_png: Path) -> None:
         fig.savefig(tmp, format="png", dpi=120)
 
 
+def _figure(rows: int, cols: int, **kw) -> tuple[Figure, np.ndarray]:
+    """An 11 x 5 inch figure of ``rows`` x ``cols`` axes with fixed margins that fit the titles,
+    labels and legends drawn here (a layout engine, constrained or tight, costs 0.13 s of the
+    0.34 s that a plot takes; a run draws two)."""
+    fig = Figure(figsize=(11, 5))
+    axes = fig.subplots(rows, cols, **kw)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.1, top=0.86, wspace=0.25, hspace=0.12)
+    return fig, axes
+
+
 def _top_view(ax: Axes) -> None:
     """Label ``ax`` as a top view (x right, z forward) with equal axis scales."""
     ax.set_xlabel("x [m]")
@@ -47,8 +57,7 @@ def plot_trajectory(
         keyframes: optional poses drawn as dots.
         title: figure title.
     """
-    fig = Figure(figsize=(11, 5), layout="constrained")
-    top, side = fig.subplots(1, 2)
+    fig, (top, side) = _figure(1, 2)
     p = traj.positions()
     top.plot(p[:, 0], p[:, 2], "-", color="tab:blue", lw=1.2, label="trajectory")
     side.plot(p[:, 2], p[:, 1], "-", color="tab:blue", lw=1.2)
@@ -82,8 +91,7 @@ def plot_tracking(path_png: Path, status: list[str], confidence: list[float | No
     (bottom) against the frame index, each frame coloured by its status; lost frames are red
     marks on the axis (they have neither figure).  ``status``, ``confidence`` and ``residual``
     hold one entry per input frame (None: no figure)."""
-    fig = Figure(figsize=(11, 5), layout="constrained")
-    top, bottom = fig.subplots(2, 1, sharex=True)
+    fig, (top, bottom) = _figure(2, 1, sharex=True)
     idx = np.arange(len(status))
     for ax, values, label in ((top, confidence, "edge confidence"), (bottom, residual, "BA residual [px]")):
         v = np.array([np.nan if x is None else x for x in values], dtype=float)
