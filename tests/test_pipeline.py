@@ -57,7 +57,7 @@ def test_outputs_written(example_runs):
     assert report["maps"]["message"] is None
     assert report["maps"]["colmap"]["registered_images"] == 30
     residual = [f["residual_px"] for f in report["per_frame"]]
-    assert all(r is not None and 0 <= r < 2.0 for r in residual), residual  # measured: at most 1.34 px
+    assert all(r is not None and 0 <= r < 2.0 for r in residual), residual  # measured: at most 1.37 px
     assert not list(out.parent.glob(".*partial*"))
 
 
@@ -71,9 +71,13 @@ def test_rgbd_is_metric_without_scale_alignment(example_runs):
     out = example_runs["rgbd"]
     assert json.loads((out / "report.json").read_text())["scale"] == "metric"
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")
-    assert r.ate_over_path < 0.0045  # measured 0.30 %
+    assert r.ate_over_path < 0.0012  # measured 0.078 % (0.30 % before filled frames got depth)
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
-    assert abs(r.scale - 1.0) < 0.009  # measured 0.0060
+    assert abs(r.scale - 1.0) < 0.0027  # measured 0.0018
+    # filled frames start from their sensor depth, so their edges measured both ways agree
+    frames = json.loads((out / "report.json").read_text())["per_frame"]
+    filled = [f["confidence"] for f in frames if f["status"] == "filled"]
+    assert min(filled) > 0.33  # measured 0.49 (0.018 when they started from depth 1 m)
 
 
 def test_eval_command(example_runs, tmp_path):
@@ -186,4 +190,4 @@ def test_kitti_end_to_end(tmp_path):
     est = read_tum(out / "trajectory.txt")
     assert len(est) == 160
     res = evaluate(est, read_tum(KITTI / "groundtruth.txt"), "sim3")
-    assert res.ate_rmse < 0.45, res.ate_rmse  # m; measured 0.304 (COLMAP: 0.50 m)
+    assert res.ate_rmse < 0.45, res.ate_rmse  # m; measured 0.315 (COLMAP: 0.50 m)

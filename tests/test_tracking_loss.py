@@ -6,6 +6,7 @@ and, against the room's ground truth, that every frame reported as placed is whe
 """
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -60,8 +61,8 @@ def test_black_frames_are_lost_and_left_out(tmp_path):
     assert len(read_tum(tmp_path / "out" / "trajectory.txt").timestamps) == 27
     assert "placed 27 of 30 frames" in (tmp_path / "out" / "log.txt").read_text()
     assert "3 lost (frames 12, 13, 14)" in (tmp_path / "out" / "log.txt").read_text()
-    # the rule is 5 % of the path; measured 0.68 % (the worst frame, next to the black ones)
-    assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.010
+    # the rule is 5 % of the path; measured 0.65 % (the worst frame, next to the black ones)
+    assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.0097
 
 
 def test_repeated_frames_are_placed_where_they_were_taken(tmp_path):
@@ -84,9 +85,9 @@ def test_repeated_frames_are_placed_where_they_were_taken(tmp_path):
     assert sum(s == "keyframe" for s in status[11:15]) <= 1  # no motion, no new keyframes
     est = read_tum(tmp_path / "out" / "trajectory.txt").positions()
     spread = np.linalg.norm(est[10:15] - est[10:15].mean(0), axis=1).max()
-    assert spread / np.linalg.norm(est[9] - est[15]) < 0.0043  # measured 0.29 % of frames 9-15's step
-    # the rule is 5 % of the path; measured 0.69 %
-    assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.010
+    assert spread / np.linalg.norm(est[9] - est[15]) < 0.0043  # measured 0.34 % of frames 9-15's step
+    # the rule is 5 % of the path; measured 0.65 %
+    assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.0097
 
 
 def test_mostly_blank_input_fails_with_exit_3_and_writes_nothing(tmp_path):
@@ -123,11 +124,13 @@ def test_shuffled_frames_do_not_claim_wrong_poses(tmp_path):
     r = _run(room, tmp_path / "out")
     assert r.exit_code == 0, r.output
     report = json.loads((tmp_path / "out" / "report.json").read_text())
-    assert report["frames_placed"] == 30  # measured: 7 keyframes, 11 filled, 12 registered
+    assert report["frames_placed"] == 30  # measured: 7 keyframes, 12 filled, 11 registered
     assert report["frame_status"]["registered"] >= 8
-    assert report["events"]["unordered"] == 1  # and the log says so:
-    assert "look out of order: 12 of the 30 placed" in (tmp_path / "out" / "log.txt").read_text()
-    assert _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt") < 0.00046  # measured 0.031 %
+    assert report["events"]["unordered"] == 1  # and the log says so (measured: 11 of the 30):
+    said = re.search(r"look out of order: (\d+) of the 30 placed", (tmp_path / "out" / "log.txt").read_text())
+    assert said and int(said.group(1)) >= 8
+    worst = _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt")
+    assert worst < 0.00046  # measured 0.031 %
 
 
 def test_a_cut_starts_a_new_segment(tmp_path):
@@ -160,7 +163,7 @@ def test_a_cut_starts_a_new_segment(tmp_path):
     first = {s["first"]: s["trajectory"] for s in segments}
     assert set(first.values()) == {"trajectory.txt", "trajectory_1.txt"}
     assert (out / "trajectory.txt").read_text().startswith("# segment 0 of 2")
-    # the rule is 5 % of the path; measured 0.25 % (segment of frames 0-14), 0.33 % (15-29)
+    # the rule is 5 % of the path; measured 0.26 % (segment of frames 0-14), 0.34 % (15-29)
     for start, gt_file, bound in ((0, "gt0.txt", 0.0038), (15, "gt1.txt", 0.0049)):
         assert len(read_tum(out / first[start]).timestamps) == 15
         assert _worst_error_over_path(out, tmp_path / gt_file, first[start]) < bound

@@ -42,6 +42,18 @@ def bracket(kf_times: Tensor, t: float) -> tuple[int, int]:
     return k0, min(k1, len(kf_times) - 1)
 
 
+def initial_disparity(buffer: KeyframeBuffer, k0: int, k1: int, t: float, sens: Tensor | None) -> Tensor:
+    """Inverse depth ``(h, w)`` of a frame filled at time ``t`` between keyframe slots ``k0`` and
+    ``k1``: its sensor's where it has one (``sens``, 0 = none), elsewhere the map of the keyframe
+    nearer in time.  The motion-only BA never changes it, but a matcher that measures an edge
+    both ways (the classical one) seeds the flow from the filled frame back to its keyframe with
+    it: the buffer's default of 1 is several times off in metric scenes, and the backward flow
+    then fails the forward-backward check of the forward one."""
+    near = k0 if abs(t - float(buffer.tstamps[k0])) <= abs(float(buffer.tstamps[k1]) - t) else k1
+    disp = buffer.disps[near].clone()
+    return disp if sens is None else torch.where(sens > 0, sens, disp)
+
+
 def _confirmed(registrar: SparseRegistrar, buffer: KeyframeBuffer, i: int, k: int,
                confidence: float | None, fid: int, min_agreement: float) -> bool:
     """Whether filled slot ``k``, whose edge confidence failed its check, explains the SIFT
@@ -54,12 +66,14 @@ def _confirmed(registrar: SparseRegistrar, buffer: KeyframeBuffer, i: int, k: in
     return ok
 
 
-def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[tuple[int, float, Tensor]],
+def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher,
+                    frames: Sequence[tuple[int, float, Tensor, Tensor | None]],
                     *, iters: int, ba: BAOptions, chunk: int, skip: set[int] = frozenset(),
                     trusted: Callable[[float | None], bool] = lambda c: True,
                     registrar: SparseRegistrar | None = None, min_agreement: float = 0.8,
                     progress: Callable[[int, int], None] | None = None) -> tuple[Tensor, dict[int, FrameQuality]]:
-    """World-to-camera poses ``(len(frames), 7)`` for ``frames`` = (frame_id, timestamp, image),
+    """World-to-camera poses ``(len(frames), 7)`` for ``frames`` = (frame_id, timestamp, image,
+    sensor inverse depth on the grid or None),
     and the quality of each frame by its index in ``frames``.
 
     Keyframes take their optimised pose directly; frames in ``skip`` (already lost) get NaN.  A
@@ -75,7 +89,7 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[t
     out = torch.zeros(len(frames), 7, dtype=buffer.dtype, device=buffer.device)
     quality: dict[int, FrameQuality] = {}
     todo = []
-    for idx, (fid, t, _) in enumerate(frames):
+    for idx, (fid, t, *_) in enumerate(frames):
         if fid in by_id:
             out[idx] = buffer.poses[by_id[fid]]
         elif fid in skip:
@@ -86,11 +100,12 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher, frames: Sequence[t
         part = todo[s:s + chunk]
         ii, jj, refs = [], [], []
         for m, idx in enumerate(part):
-            fid, t, image = frames[idx]
+            fid, t, image, sens = frames[idx]
             k0, k1 = bracket(kf_times, t)
-            slot = buffer.append(fid, t, image, matcher.features(image))
+            slot = buffer.append(fid, t, image, matcher.features(image), sens)
             buffer.poses[slot] = interpolate_pose(buffer.poses[k0], buffer.poses[k1],
                                                   float(kf_times[k0]), float(kf_times[k1]), t)
+            buffer.disps[slot] = initial_disparity(buffer, k0, k1, t, sens)
             refs.append(sorted({k0, k1}))
             for k in refs[-1]:
                 ii.append(k)

@@ -202,7 +202,8 @@ class Slam:
         timings["global_ba"] += time.perf_counter() - t
 
         t = time.perf_counter()
-        frames = [(k, float(seq[k].timestamp), image(k)) for k in range(start, end)]
+        frames = [(k, float(seq[k].timestamp), image(k),
+                   sensor_disparity(seq[k].depth, buffer.grid, self.device, dtype)) for k in range(start, end)]
         w2c, filled = fill_trajectory(
             buffer, self.matcher, frames, iters=self.cfg.filler.iters, ba=self.ba, chunk=FILL_CHUNK,
             skip=set(frontend.lost), trusted=frontend.trusted, registrar=registrar,
