@@ -229,12 +229,16 @@ def _build(kind: str):
     build_dir = cache_dir() / f"ext-{kind}-{digest}"
     build_dir.mkdir(parents=True, exist_ok=True)
     verbose = bool(_flag("LGU_RECON_EXT_VERBOSE"))
-    _log.info("building the lgu_recon %s ops into %s (once per source version)", kind, build_dir)
+    name = f"lgu_recon_{kind}_{digest}"
+    if (build_dir / f"{name}.so").is_file():
+        _log.debug("loading the lgu_recon %s ops from %s", kind, build_dir)
+    else:
+        _log.info("building the lgu_recon %s ops into %s (once per source version)", kind, build_dir)
     t0 = time.perf_counter()
     try:
         with _build_lock(build_dir):
             mod = cpp_extension.load(
-                name=f"lgu_recon_{kind}_{digest}", sources=[str(p) for p in srcs],
+                name=name, sources=[str(p) for p in srcs],
                 extra_include_paths=[str(root / "include")], extra_cflags=_CFLAGS,
                 extra_ldflags=_LDFLAGS, extra_cuda_cflags=_CUDA_CFLAGS,
                 build_directory=str(build_dir), verbose=verbose, with_cuda=(kind == "cuda"))
