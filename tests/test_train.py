@@ -105,10 +105,12 @@ def test_bad_training_input(tmp_path):
 
 @pytest.fixture
 def deterministic_torch():
-    """Two intra-op threads and torch's deterministic algorithms for the test, restored after:
-    the proof's figures then depend on the seed alone, not on the machine's cores or its load."""
+    """One intra-op thread and torch's deterministic algorithms for the test, restored after: the
+    proof's figures then depend on the seed alone, not on the machine's cores or its load.  One
+    thread, because two spin-wait for each other when another process holds a core: on a loaded
+    2-core VM the proof took 1378-2288 s on two threads, against 160 s quiet."""
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
     yield
     torch.set_num_threads(threads)
@@ -120,11 +122,10 @@ def test_short_run_improves_held_out_clips(tmp_path, deterministic_torch):
     the flow loss and the flow end-point error on 8 held-out clips (scenes and camera paths
     never trained on), and raise the share of flow under 1 px.
 
-    Measured on 2 threads with deterministic algorithms (two runs under different load gave the
-    same checkpoint bit for bit), for the test's seed 0 and for seed 1: flow loss -12.5 % and
-    -13.5 %, EPE -11.2 % and -13.6 %, share under 1 px 0.153 -> 0.180 and 0.153 -> 0.187.  The
-    bounds keep 2/3 of seed 0's figures.  The total loss is not a proof at this length: its pose
-    and self-supervised terms fell for seed 0 (-6.6 % in all) and rose for seed 1 (+2.2 %).
+    Measured on 1 thread with deterministic algorithms, for the test's seed 0 and for seed 1:
+    flow loss -14.5 % and -17.6 %, EPE -14.4 % and -16.6 %, share under 1 px 0.139 -> 0.164 and
+    0.138 -> 0.159.  The bounds keep 2/3 of seed 0's figures.  The total loss is not a proof at
+    this length: it rose for seed 0 (+2.3 %) and fell for seed 1 (-17.1 %).
     """
     cfg = load_train_config(CPU_CONFIG)
     held = SyntheticSource(tuple(cfg.stream.augment.size), [100, 101, 102, 103])
@@ -137,6 +138,6 @@ def test_short_run_improves_held_out_clips(tmp_path, deterministic_torch):
     r = _train(out, "--steps", "120")
     assert r.exit_code == 0, r.output
     after = evaluate(load_network(out / "lgu_000120.pth", NetworkOptions(variant="lgu")), clips, cfg)
-    assert after["flow"] < 0.917 * before["flow"], (before, after)
-    assert after["epe"] < 0.925 * before["epe"], (before, after)
-    assert after["1px"] > 1.117 * before["1px"], (before, after)
+    assert after["flow"] < 0.903 * before["flow"], (before, after)
+    assert after["epe"] < 0.904 * before["epe"], (before, after)
+    assert after["1px"] > 1.123 * before["1px"], (before, after)
