@@ -96,15 +96,30 @@ maps:                     # dense depth, multi-view filter, point cloud, TSDF me
   tsdf_min_weight: 2.0    # voxels observed fewer times are not meshed
   tsdf_max_memory_mb: 4096.0   # cap on the voxel-block hash map
   mesh_min_component_frac: 0.002   # remove connected components with fewer triangles than this fraction
-  colmap: true            # write the COLMAP model OUT/sparse/0 and the undistorted working images OUT/images
+  colmap: true            # write the COLMAP model OUT/sparse/0 and its undistorted images OUT/images (see sparse:)
   colmap_format: binary   # binary | text (--colmap-format)
   colmap_images: all      # all input frames | keyframes (--colmap-images)
-  colmap_max_points: 50000     # Points3D drawn from the filtered dense point cloud
-  colmap_min_track: 2     # observations a point needs to be kept
-  colmap_visibility_thresh: 0.03   # relative depth tolerance for a point to count as observed in an image
   save_depth: null        # also write keyframe depth maps: png (16-bit, scale in the report) | npy (--save-depth)
   device: cpu             # torch device of the depth work and open3d device of the TSDF
-  seed: 0                 # subsampling seed of the COLMAP points
+
+sparse:                   # the COLMAP model OUT/sparse/N: tracks measured in the images, refined with pycolmap
+  refine: true            # bundle-adjust poses and points (else points only); the refined poses replace the SLAM's everywhere
+  prior_steps: 0.1        # the SLAM's camera centres as priors of the adjustment, std in median frame-to-frame distances
+  export_size: full       # full (the input's resolution) | working | a long side in pixels (--export-size)
+  max_error: 2.0          # px: observations beyond are outliers (RANSAC triangulation, filter after each adjustment)
+  min_angle: 1.5          # degrees of triangulation angle a point needs
+  loss_scale: 1.0         # px, of the Cauchy loss
+  max_iterations: 50      # Ceres iterations per adjustment (two adjustments)
+  function_tolerance: 1.0e-6   # Ceres stops when an iteration lowers the cost by less than this fraction
+  seed: 0                 # RANSAC's
+  tracks:
+    max_features: 2000    # keypoints kept alive per frame
+    spacing: 0.01         # least distance between keypoints, fraction of the long side
+    gate: 0.03            # largest distance of a measurement from its prediction by the SLAM, fraction of the long side
+    quality: 0.005        # Shi-Tomasi quality, relative to the strongest corner
+    window: 21            # Lucas-Kanade window, px
+    levels: 3             # Lucas-Kanade pyramid levels
+    fb_thresh: 0.5        # px of forward-backward disagreement allowed
 
 output:
   plots: true             # write trajectory.png

@@ -7,6 +7,7 @@ an existing ``out`` is only replaced with ``overwrite``).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -29,11 +30,15 @@ from .config import Config
 from .errors import InputError, TrackingError
 from .eval.plots import plot_tracking, plot_trajectory
 from .io.frames import Sequence, open_sequence
+from .io import colmap
 from .io.atomic import write_text_atomic
+from .io.export import check_export_size
 from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
+from .recon.dense_workspace import DenseTarget
 from .recon.maps import build_maps
+from .recon.sparse_model import IMAGES_DIR, build_sparse, model_dir, model_report, registered_frames
 from .slam.quality import FrameQuality, status_counts
 from .slam.system import Slam, SlamResult
 
@@ -75,7 +80,8 @@ class _Progress:
             return
         bar = self.bars.get(stage)
         if bar is None:
-            unit = {"tracking": "frame", "loading": "frame", "filling": "frame"}.get(stage, "step")
+            unit = {"tracking": "frame", "loading": "frame", "filling": "frame",
+                    "sparse": "frame"}.get(stage, "step")
             bar = self.bars[stage] = tqdm(total=total, desc=f"{stage:>10}", unit=unit,
                                           file=sys.stderr, leave=True, dynamic_ncols=True)
         bar.total = total
@@ -204,10 +210,55 @@ def write_outputs(tmp: Path, seq: Sequence, segments: list[SlamResult], cfg: Con
                       [q.residual for q in quality], title=f"{seq.name}: tracking per frame")
 
 
+def with_poses(res: SlamResult, frames: np.ndarray, poses_c2w: np.ndarray) -> SlamResult:
+    """``res`` with the poses of ``frames (N,)`` (and of the keyframes among them) replaced by
+    ``poses_c2w (N, 7)``."""
+    poses = np.array(res.poses_c2w, dtype=np.float64)
+    poses[frames] = poses_c2w
+    position = {int(f): m for m, f in enumerate(frames)}
+    keyframe_poses = np.array(res.keyframe_poses_c2w, dtype=np.float64)
+    for k, f in enumerate(res.keyframes):
+        if int(f) in position:
+            keyframe_poses[k] = poses_c2w[position[int(f)]]
+    return dataclasses.replace(res, poses_c2w=poses, keyframe_poses_c2w=keyframe_poses)
+
+
+def sparse_stage(res: SlamResult, seq: Sequence, cfg: Config, tmp: Path,
+                 progress) -> tuple[SlamResult, dict, DenseTarget]:
+    """Measure, triangulate and refine one segment's sparse model, write it (``sparse/N``, images
+    in ``images/``); returns the segment with the refined poses (unless ``sparse.refine`` is off),
+    the report's section, and the dense workspace the model can seed."""
+    frames = registered_frames(res, cfg.maps.colmap_images)
+    names_all = colmap.workspace_image_names(list(seq.image_paths))
+    names = [names_all[int(i)] for i in frames]
+    model = build_sparse(res, seq, frames, names, cfg.sparse, tmp / IMAGES_DIR,
+                         lambda done, total: progress("sparse", done, total))
+    colmap.write_model(model.reconstruction, tmp / model_dir(res.segment), cfg.maps.colmap_format)
+    section, warnings = model_report(model)
+    for w in warnings:
+        LOG.warning(w)
+    LOG.info("sparse: %d images, %d points, %d measured observations, mean reprojection error "
+             "%s px, mean track length %.2f", section["images"], section["points3D"],
+             section["observations"], section["mean_reprojection_error_px"],
+             section["mean_track_length"])
+    section = {"model": model_dir(res.segment), "images_dir": IMAGES_DIR,
+               "format": cfg.maps.colmap_format, "registered": cfg.maps.colmap_images,
+               "refined": cfg.sparse.refine, **section}
+    if cfg.sparse.refine:
+        res = with_poses(res, frames, model.poses_c2w)
+    dense = DenseTarget(tmp, model_dir(res.segment), IMAGES_DIR,
+                        {int(f): n for f, n in zip(frames, names)}, model.view)
+    return res, section, dense
+
+
 def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = False) -> dict:
     """Reconstruct ``paths.input`` into ``paths.out``; returns the report (also report.json)."""
     out = paths.out.resolve()
     _check_out(out, overwrite)
+    try:
+        check_export_size(cfg.sparse.export_size)
+    except ValueError as exc:
+        raise InputError(f"{exc} (--export-size or sparse.export_size)") from None
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     umask = os.umask(0)
@@ -270,11 +321,24 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "per_frame": [{"frame": i, "timestamp": float(seq.timestamps[i]), **q.to_dict()}
                               for i, q in enumerate(res.quality)],
             }
+            dense = None
+            if cfg.maps.enabled and cfg.maps.colmap:
+                t = time.perf_counter()
+                sections = []
+                for n, segment in enumerate(segments):
+                    segments[n], section, target = sparse_stage(segment, seq, cfg, tmp, progress)
+                    sections.append(section)
+                    dense = dense or target  # segment 0's: COLMAP's workspace holds one model
+                res = segments[0]
+                report["sparse"] = {**sections[0], "segments": sections[1:]}
+                timings["sparse"] = time.perf_counter() - t
+                report["wall_time_s"]["sparse"] = round(timings["sparse"], 3)
             if cfg.maps.enabled:
                 t = time.perf_counter()
                 report["maps"] = build_maps(res, seq, cfg.maps, tmp, LOG,
-                                            upsample_masks=_upsample_masks(matcher, res))
-                if len(segments) > 1:  # each further segment's own points, mesh and model
+                                            upsample_masks=_upsample_masks(matcher, res),
+                                            dense=dense)
+                if len(segments) > 1:  # each further segment's own points and mesh
                     report["maps"]["segments"] = [
                         build_maps(r, seq, cfg.maps, tmp, LOG, upsample_masks=_upsample_masks(matcher, r))
                         for r in segments[1:]]

@@ -1,7 +1,8 @@
-"""The COLMAP export: what pycolmap and COLMAP's own CLI read back from ``OUT/``."""
+"""The COLMAP export: a model of tracks measured in the images, checked against the synthetic
+room's true poses and surfaces and read back by pycolmap and COLMAP's own CLI."""
 
+import dataclasses
 import filecmp
-import logging
 import re
 import shutil
 import subprocess
@@ -9,13 +10,11 @@ import subprocess
 import numpy as np
 import pycolmap
 import pytest
-import torch
 
 from lgu_recon import synthetic as syn
-from lgu_recon.geometry import se3
+from lgu_recon.config.options import SparseOptions
 from lgu_recon.io import colmap
-from lgu_recon.config.options import MapsOptions
-from lgu_recon.recon.maps import build_maps
+from lgu_recon.recon.sparse_model import build_sparse, model_report
 from helpers.oracle import ground_truth_inputs
 from helpers.limits import HANG_TIMEOUT_S  # COLMAP's tools take under 10 s here
 
@@ -27,31 +26,46 @@ needs_colmap = pytest.mark.skipif(
     "that COLMAP's own tools read the model")
 
 
+def _export(scene, out, refine):
+    """The sparse model of the room tracked perfectly (true poses and depth), written to ``out``."""
+    result, seq = ground_truth_inputs(scene, KEYFRAMES, metric=True)
+    frames = np.arange(N_FRAMES)
+    names = [f"{i:06d}.png" for i in frames]
+    options = dataclasses.replace(SparseOptions(), export_size="working", refine=refine)
+    model = build_sparse(result, seq, frames, names, options, out / "images")
+    colmap.write_model(model.reconstruction, out / "sparse" / "0")
+    return model_report(model)
+
+
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
+    """Triangulated with the true poses, not adjusted: what is measured is the tracks alone."""
     scene = syn.render_sequence(n_frames=N_FRAMES, size=SIZE, seed=1)
-    result, seq = ground_truth_inputs(scene, KEYFRAMES, metric=True)
     out = tmp_path_factory.mktemp("workspace")
-    report = build_maps(result, seq, MapsOptions(mesh=False), out, logging.getLogger("test"))
-    return out, report, scene, seq
+    report, warnings = _export(scene, out, refine=False)
+    return out, report, scene, warnings
 
 
 def _model(out):
     return pycolmap.Reconstruction(str(out / "sparse" / "0"))
 
 
+def _frame(image) -> int:
+    return int(image.name.split(".")[0])
+
+
 def test_model_holds_every_frame_with_its_pose(workspace):
-    out, report, scene, _ = workspace
+    out, report, scene, warnings = workspace
     rec = _model(out)
-    assert rec.num_reg_images() == N_FRAMES == report["colmap"]["registered_images"]
+    assert rec.num_reg_images() == N_FRAMES == report["images"]
     cam = rec.cameras[1]
     assert cam.model_name == "PINHOLE" and (cam.height, cam.width) == SIZE
     for image_id in rec.reg_image_ids():
         image = rec.images[image_id]
-        k = int(image.name.split(".")[0])
         assert (out / "images" / image.name).is_file()
         world_from_cam = image.cam_from_world().inverse().matrix()
-        np.testing.assert_allclose(world_from_cam, scene.c2w_matrices()[k][:3], atol=1e-9)
+        np.testing.assert_allclose(world_from_cam, scene.c2w_matrices()[_frame(image)][:3], atol=1e-9)
+    assert warnings == []
 
 
 def test_camera_projects_the_rendered_pixel_centres(workspace):
@@ -64,68 +78,69 @@ def test_camera_projects_the_rendered_pixel_centres(workspace):
     rows, cols = np.meshgrid(np.arange(0, SIZE[0], 7), np.arange(0, SIZE[1], 9), indexing="ij")
     for image_id in rec.reg_image_ids()[::3]:
         image = rec.images[image_id]
-        k = int(image.name.split(".")[0])
+        k = _frame(image)
         hit = syn.backproject(scene.depths[k], scene.c2w_matrices()[k], scene.intrinsics)[rows, cols]
         uv = np.stack([image.project_point(p) for p in hit.reshape(-1, 3)])
         want = np.stack([cols, rows], -1).reshape(-1, 2) + 0.5
         np.testing.assert_allclose(uv, want, atol=1e-12)  # px; measured 5.7e-14 (float64 rounding)
 
 
-def test_every_image_observes_points_with_long_tracks(workspace):
+def test_every_image_has_measured_observations_in_long_tracks(workspace):
     out, report, _, _ = workspace
     rec = _model(out)
     per_image = [rec.images[i].num_points3D for i in rec.reg_image_ids()]
-    assert min(per_image) >= 8800  # measured 13165
-    assert rec.compute_mean_track_length() >= 7.4  # measured 11.04
-    assert report["colmap"]["points3D"] == rec.num_points3D()
+    assert min(per_image) == report["min_observations_per_image"] >= 332  # measured 498
+    assert rec.compute_mean_track_length() == pytest.approx(report["mean_track_length"], rel=1e-3)
+    assert report["mean_track_length"] >= 5.6  # measured 8.42
+    assert report["points3D"] == rec.num_points3D()
 
 
-def test_points_lie_on_the_true_surface_and_are_observed_where_the_renderer_sees_them(workspace):
-    """Measured against the synthetic room itself: every Point3D is on a true surface, and every
-    observation of it is the renderer's pixel position of that point (plus COLMAP's half pixel)."""
+def test_observations_are_where_the_renderer_sees_the_points(workspace):
+    """Against the synthetic room itself: each observation is compared with the renderer's pixel
+    of the same surface point, found from the track's first observation and the true depth
+    there; and every Point3D lies on a true surface."""
     out, report, scene, _ = workspace
     rec = _model(out)
-    ids = list(rec.points3D.keys())
-    xyz = np.stack([rec.points3D[i].xyz for i in ids])
-    off_surface = syn.surface_distance(scene.scene, xyz)
-    # exact depth in float32: measured median 7.7e-8 m, 99th percentile 6.1e-7 m (the last
-    # percent are points on silhouettes, up to 1.2 cm)
-    assert np.median(off_surface) < 1.1e-7 and np.percentile(off_surface, 99) < 9e-7, \
-        (np.median(off_surface), np.percentile(off_surface, 99))
     T = scene.c2w_matrices()
     errors = []
-    for image_id in rec.reg_image_ids():
-        image = rec.images[image_id]
-        k = int(image.name.split(".")[0])
-        obs = [(p.xy, rec.points3D[p.point3D_id].xyz) for p in image.points2D if p.has_point3D()]
-        uv = np.stack([o[0] for o in obs])
-        true_uv, z = syn.project(np.stack([o[1] for o in obs]), T[k], scene.intrinsics)
-        assert (z > 0).all()
-        errors.append(np.linalg.norm(uv - 0.5 - true_uv, axis=1))
-    errors = np.concatenate(errors)
-    assert len(errors) == report["colmap"]["observations"]
-    assert errors.max() < 7.5e-6, errors.max()  # px; measured 5.1e-6 (float32 projection)
+    for point in rec.points3D.values():
+        elements = sorted(point.track.elements, key=lambda e: e.image_id)
+        first = rec.images[elements[0].image_id]
+        uv0 = first.points2D[elements[0].point2D_idx].xy - 0.5
+        col, row = np.clip(np.rint(uv0), 0, [SIZE[1] - 1, SIZE[0] - 1]).astype(int)
+        z = scene.depths[_frame(first)][row, col]
+        fx, fy, cx, cy = scene.intrinsics
+        ray = np.array([(uv0[0] - cx) / fx, (uv0[1] - cy) / fy, 1.0]) * z
+        xyz = T[_frame(first)][:3, :3] @ ray + T[_frame(first)][:3, 3]
+        for e in elements[1:]:
+            image = rec.images[e.image_id]
+            true_uv, _ = syn.project(xyz[None], T[_frame(image)], scene.intrinsics)
+            errors.append(np.linalg.norm(image.points2D[e.point2D_idx].xy - 0.5 - true_uv[0]))
+    errors = np.asarray(errors)
+    # measured median 0.484 px, 90th percentile 2.60 px (Lucas-Kanade's drift along a chained
+    # track at 160x120; the first observation's depth is read at its nearest pixel)
+    assert np.median(errors) < 0.73 and np.percentile(errors, 90) < 3.9, \
+        (np.median(errors), np.percentile(errors, 90))
+    xyz = np.stack([p.xyz for p in rec.points3D.values()])
+    off_surface = syn.surface_distance(scene.scene, xyz)
+    # measured median 0.0985 m: 12 frames of a slow walk at 160x120 see points under a few
+    # degrees, so a tenth of a pixel is centimetres of depth
+    assert np.median(off_surface) < 0.148, np.median(off_surface)
+    assert report["mean_reprojection_error_px"] < 0.181  # px; measured 0.1207
 
 
-def test_observations_follow_visibility(workspace):
-    out, _, scene, _ = workspace
-    rec = _model(out)
+def test_refinement_keeps_true_poses(tmp_path):
+    """Adjusting poses that are already exact must not move them: the tracks' noise alone moves
+    each camera by a small fraction of the distance between frames."""
+    scene = syn.render_sequence(n_frames=N_FRAMES, size=SIZE, seed=1)
+    report, _ = _export(scene, tmp_path, refine=True)
+    rec = _model(tmp_path)
     T = scene.c2w_matrices()
-    image_id = rec.reg_image_ids()[4]
-    k = int(rec.images[image_id].name.split(".")[0])
-    observed = {e.point3D_id for e in rec.images[image_id].points2D if e.has_point3D()}
-    ids = np.array(list(rec.points3D.keys()))
-    xyz = np.stack([rec.points3D[i].xyz for i in ids])
-    uv, z = syn.project(xyz, T[k], scene.intrinsics)
-    inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < SIZE[1] - 0.5) & \
-        (uv[:, 1] >= -0.5) & (uv[:, 1] < SIZE[0] - 0.5)
-    col, row = np.clip(np.rint(uv), 0, [SIZE[1] - 1, SIZE[0] - 1]).T.astype(int)
-    visible = inside & (np.abs(scene.depths[k][row, col] - z) < 0.03 * z)
-    seen = np.isin(ids, list(observed))
-    assert seen.sum() > 11300  # measured 16937
-    assert not (seen & ~inside).any()  # never observed outside the image or behind the camera
-    assert (seen & ~visible).mean() < 0.0057  # nor behind a true surface; measured 0.0038
-    assert (visible & ~seen).sum() < 0.0012 * visible.sum()  # measured 0.00077
+    moved = [np.linalg.norm(rec.images[i].projection_center() - T[_frame(rec.images[i])][:3, 3])
+             for i in rec.reg_image_ids()]
+    step = np.median(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1))
+    assert max(moved) < 0.062 * step, (max(moved), step)  # measured 0.0414 steps
+    assert report["mean_reprojection_error_px"] < 0.177  # px; measured 0.1179
 
 
 def test_binary_and_text_round_trip_identical(workspace, tmp_path):
@@ -155,22 +170,6 @@ def test_write_model_replaces_an_old_model(workspace, tmp_path):
         colmap.write_model(_model(out), target, "json")
 
 
-def test_observe_on_a_known_configuration():
-    # a wall at z = 2 seen by a keyframe at the origin and a frame 0.5 m to the right;
-    # point A on the wall, point B behind it (occluded), point C outside the frame
-    intr = torch.tensor([50.0, 50.0, 29.5, 19.5], dtype=torch.float64)
-    kf_w2c = se3.identity((1,), dtype=torch.float64)
-    c2w = se3.identity((2,), dtype=torch.float64)
-    c2w[1, 0] = 0.5
-    depth = torch.full((1, 40, 60), 2.0, dtype=torch.float64)
-    points = torch.tensor([[0.1, 0.0, 2.0], [0.1, 0.0, 3.0], [-1.3, 0.0, 2.0]], dtype=torch.float64)
-    obs = colmap.observe(points, se3.inv(c2w), intr, (40, 60), kf_w2c, depth, np.array([0, 0]))
-    assert sorted(zip(obs.point.tolist(), obs.image.tolist())) == [(0, 0), (0, 1)]
-    np.testing.assert_allclose(obs.uv[obs.image == 1][0], [50 * (0.1 - 0.5) / 2 + 29.5, 19.5])
-    kept, renumbered = colmap.keep_tracks(obs, 3, min_track=2)
-    assert kept.tolist() == [0] and renumbered.point.tolist() == [0, 0]
-
-
 def test_nearest_keyframe():
     ref = colmap.nearest_keyframe(8, np.array([0, 3, 7]))
     assert ref.tolist() == [0, 0, 1, 1, 1, 1, 2, 2]
@@ -194,12 +193,13 @@ def test_colmap_model_analyzer_reads_the_model(workspace):
     lines = re.findall(r"^([A-Za-z ]+):\s*([0-9.]+)", text, re.M)
     stats = {key: float(value) for key, value in lines}
     assert stats["Registered images"] == N_FRAMES
-    assert stats["Points"] == report["colmap"]["points3D"]
-    assert stats["Observations"] == report["colmap"]["observations"]
-    track = report["colmap"]["mean_track_length"]
-    assert stats["Mean track length"] == pytest.approx(track, rel=1e-5)
+    assert stats["Points"] == report["points3D"]
+    assert stats["Observations"] == report["observations"]
+    assert stats["Mean track length"] == pytest.approx(report["mean_track_length"], rel=1e-3)
     error = float(re.search(r"Mean reprojection error:\s*([0-9.e+-]+)px", text).group(1))
-    assert error < 3e-6  # px; measured 2e-6 (the float32 rounding of the observations)
+    # COLMAP averages the points' mean errors; the report averages observations
+    per_point = np.mean([p.error for p in _model(out).points3D.values()])
+    assert error == pytest.approx(per_point, abs=2e-6) and error < 0.181  # px; measured 0.1097
 
 
 @needs_colmap
@@ -216,3 +216,57 @@ def test_colmap_image_undistorter_prepares_a_dense_workspace(workspace, tmp_path
     undistorted = pycolmap.Reconstruction(str(dense / "sparse"))
     assert undistorted.num_reg_images() == N_FRAMES
     assert undistorted.cameras[1].model_name == "PINHOLE"
+
+
+def test_keyframes_only_text_model_and_refined_trajectory(tmp_path):
+    """The pipeline's stage: ``--colmap-images keyframes --colmap-format text`` registers the
+    keyframes alone, and the refined poses replace the segment's, keyframes included."""
+    from lgu_recon.config import load_config
+    from lgu_recon.pipeline import sparse_stage
+
+    scene = syn.render_sequence(n_frames=N_FRAMES, size=SIZE, seed=1)
+    result, seq = ground_truth_inputs(scene, KEYFRAMES, metric=True)
+    cfg = load_config(overrides={"maps": {"colmap_images": "keyframes", "colmap_format": "text"},
+                                 "sparse": {"export_size": "working"}})
+    refined, section, _ = sparse_stage(result, seq, cfg, tmp_path, lambda *a: None)
+    assert sorted(p.name for p in (tmp_path / "images").iterdir()) == [f"{k:06d}.png" for k in KEYFRAMES]
+    assert sorted(p.name for p in (tmp_path / "sparse" / "0").iterdir()) == [
+        "cameras.txt", "frames.txt", "images.txt", "points3D.txt", "rigs.txt"]
+    assert section["images"] == len(KEYFRAMES) and section["model"] == "sparse/0"
+    rec = pycolmap.Reconstruction(str(tmp_path / "sparse" / "0"))
+    for image_id in rec.reg_image_ids():
+        k = _frame(rec.images[image_id])
+        centre = rec.images[image_id].projection_center()
+        np.testing.assert_allclose(refined.poses_c2w[k, :3], centre, atol=1e-9)
+        np.testing.assert_allclose(refined.keyframe_poses_c2w[list(KEYFRAMES).index(k), :3], centre, atol=1e-9)
+    others = np.setdiff1d(np.arange(N_FRAMES), KEYFRAMES)
+    np.testing.assert_array_equal(refined.poses_c2w[others], result.poses_c2w[others])
+
+
+def test_dense_maps_in_colmaps_layout(tmp_path):
+    """``W&H&C&`` then float32 planes, each row-major (COLMAP's read_write_dense.py writes
+    ``np.transpose(a, (1, 0, 2)).reshape(-1, order="F")``, the same bytes)."""
+    depth = np.arange(6, dtype=np.float32).reshape(2, 3)
+    colmap.write_array(tmp_path / "d.bin", depth)
+    assert (tmp_path / "d.bin").read_bytes() == b"3&2&1&" + np.transpose(depth, (1, 0)).reshape(
+        -1, order="F").astype("<f4").tobytes()
+    normals = np.random.default_rng(0).normal(size=(4, 5, 3)).astype(np.float32)
+    colmap.write_array(tmp_path / "n.bin", normals)
+    assert (tmp_path / "n.bin").read_bytes()[:6] == b"5&4&3&"
+    assert (tmp_path / "n.bin").read_bytes()[6:] == np.transpose(normals, (1, 0, 2)).reshape(
+        -1, order="F").astype("<f4").tobytes()
+    np.testing.assert_array_equal(colmap.read_array(tmp_path / "n.bin"), normals)
+    np.testing.assert_array_equal(colmap.read_array(tmp_path / "d.bin"), depth)
+
+
+def test_export_depth_follows_the_rays():
+    """Working depth resampled to export images twice the size: each export pixel takes the
+    working pixel its ray falls in."""
+    from lgu_recon.io.export import ExportView
+    from lgu_recon.recon.dense_workspace import export_depth
+
+    working = np.array([10.0, 10.0, 1.5, 1.5])  # 4x4 working images
+    view = ExportView((8, 8), np.array([20.0, 20.0, 3.5, 3.5]), 1.0, None)
+    depth = np.arange(16, dtype=np.float32).reshape(4, 4) + 1
+    full = export_depth(depth, working, view)
+    np.testing.assert_array_equal(full, np.repeat(np.repeat(depth, 2, 0), 2, 1))

@@ -42,7 +42,7 @@ def test_outputs_written(example_runs):
                  "points.ply", "mesh.ply", "sparse/0/cameras.bin", "sparse/0/images.bin",
                  "sparse/0/points3D.bin"):
         assert (out / name).is_file(), name
-    assert len(list((out / "images").iterdir())) == 30  # the dense workspace COLMAP continues from
+    assert len(list((out / "images").iterdir())) == 30  # the images the COLMAP model describes
     traj = read_tum(out / "trajectory.txt")
     gt = read_tum(EXAMPLE / "groundtruth.txt")
     assert np.array_equal(traj.timestamps, gt.timestamps)  # every input frame, input timestamps
@@ -55,23 +55,54 @@ def test_outputs_written(example_runs):
     assert set(report["wall_time_s"]) >= {"loading", "tracking", "global_ba", "filling", "total"}
     assert report["peak_memory_mb"] > 0
     assert report["maps"]["message"] is None
-    assert report["maps"]["colmap"]["registered_images"] == 30
+    assert report["sparse"]["images"] == 30 and report["sparse"]["min_observations_per_image"] >= 50
     residual = [f["residual_px"] for f in report["per_frame"]]
     assert all(r is not None and 0 <= r < 2.0 for r in residual), residual  # measured: at most 1.37 px
     assert not list(out.parent.glob(".*partial*"))
 
 
+@pytest.mark.skipif(shutil.which("colmap") is None, reason="COLMAP CLI not installed "
+                    "(apt-get install colmap); skipping stereo_fusion on OUT/dense")
+def test_colmap_stereo_fusion_continues_from_the_dense_workspace(example_runs, tmp_path):
+    """COLMAP's own fusion reads OUT/dense (our keyframe depth and normals as its geometric
+    maps) and its cloud lies on the room's true surfaces, placed by the run's metric poses."""
+    import subprocess
+
+    import trimesh
+
+    from lgu_recon.eval.metrics import associate, umeyama
+    from lgu_recon.synthetic import make_scene, surface_distance
+    from helpers.limits import HANG_TIMEOUT_S  # stereo_fusion takes about a second here
+
+    out = example_runs["rgbd"]
+    dense = out / "dense"
+    assert (dense / "stereo" / "patch-match.cfg").is_file() and (dense / "sparse" / "images.bin").is_file()
+    fused = tmp_path / "fused.ply"
+    run = subprocess.run(["colmap", "stereo_fusion", "--workspace_path", str(dense), "--input_type",
+                          "geometric", "--output_path", str(fused)], capture_output=True, text=True,
+                         timeout=HANG_TIMEOUT_S)
+    assert run.returncode == 0, run.stderr[-2000:]
+    xyz = np.asarray(trimesh.load(fused).vertices, dtype=np.float64)
+    est, gt = read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt")
+    ie, ig = associate(est.timestamps, gt.timestamps, 0.02)
+    s, R, t = umeyama(est.matrices()[ie][:, :3, 3], gt.matrices()[ig][:, :3, 3], with_scale=False)
+    distance = surface_distance(make_scene(0), xyz @ R.T + t)  # examples/room is seed 0
+    assert len(xyz) > 15600, len(xyz)  # measured 23405 points
+    # m; measured median 5.0 mm (90th percentile 2.0 cm), the issue's bar is 1 cm
+    assert np.median(distance) < 0.0075, np.median(distance)
+
+
 def test_mono_ate_on_synthetic(example_runs):
     est = read_tum(example_runs["mono"] / "trajectory.txt")
     r = evaluate(est, read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
-    assert r.ate_over_path < 0.0039  # measured 0.26 % of the 2.8 m path
+    assert r.ate_over_path < 0.0012  # measured 0.082 % of the 2.8 m path (0.26 % unrefined)
 
 
 def test_rgbd_is_metric_without_scale_alignment(example_runs):
     out = example_runs["rgbd"]
     assert json.loads((out / "report.json").read_text())["scale"] == "metric"
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")
-    assert r.ate_over_path < 0.0012  # measured 0.078 % (0.30 % before filled frames got depth)
+    assert r.ate_over_path < 0.0012  # measured 0.095 % (unrefined 0.078 %; 0.30 % before filled frames got depth)
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
     assert abs(r.scale - 1.0) < 0.0027  # measured 0.0018
     # filled frames start from their sensor depth, so their edges measured both ways agree
@@ -190,4 +221,4 @@ def test_kitti_end_to_end(tmp_path):
     est = read_tum(out / "trajectory.txt")
     assert len(est) == 160
     res = evaluate(est, read_tum(KITTI / "groundtruth.txt"), "sim3")
-    assert res.ate_rmse < 0.45, res.ate_rmse  # m; measured 0.315 (COLMAP: 0.50 m)
+    assert res.ate_rmse < 0.45, res.ate_rmse  # m; measured 0.307, unrefined 0.315 (COLMAP: 0.50 m)

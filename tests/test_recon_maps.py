@@ -19,7 +19,6 @@ import logging
 
 import numpy as np
 import open3d as o3d
-import pycolmap
 import pytest
 import torch
 import trimesh
@@ -139,10 +138,8 @@ def test_points_face_the_cameras(scene, rgbd):
 
 def test_report_has_stage_timings_and_counts(rgbd):
     _, report = rgbd
-    assert set(report["timings_s"]) >= {"depth", "filter", "points", "mesh", "colmap"}
-    colmap = report["colmap"]
-    assert colmap["registered_images"] == N_FRAMES and colmap["images_without_points"] == 0
-    assert colmap["mean_track_length"] > 5
+    assert set(report["timings_s"]) >= {"depth", "filter", "points", "mesh"}
+    assert report["points"]["count"] > 0 and report["mesh"]["triangles"] > 0
     assert report["mesh"]["components_removed"] >= 0
 
 
@@ -153,11 +150,6 @@ def test_no_valid_depth_is_reported_not_raised(scene, tmp_path):
     assert "no depth survived" in report["message"]
     assert "no valid inverse depth" in report["message"]
     assert not (tmp_path / "mesh.ply").exists() and not (tmp_path / "points.ply").exists()
-    assert report["colmap"]["registered_images"] == 8
-    assert report["colmap"]["points3D"] == 0
-    rec = pycolmap.Reconstruction(str(tmp_path / "sparse" / "0"))
-    assert rec.num_reg_images() == 8 and rec.num_points3D() == 0
-    assert len(list((tmp_path / "images").iterdir())) == 8
 
 
 def test_single_keyframe_is_reported(scene, tmp_path):
@@ -166,19 +158,13 @@ def test_single_keyframe_is_reported(scene, tmp_path):
     assert "single keyframe" in report["message"]
 
 
-def test_keyframes_only_text_model_and_depth_export(scene, tmp_path):
+def test_depth_export(scene, tmp_path):
     """A monocular run saves the depth it estimated (the 1/8-grid state, upsampled and filtered)
     in its own scale: compared with the true depth times the run's scale."""
     keyframes = KEYFRAMES[:4]
     report = _run(_first(scene, 12), tmp_path, metric=False, keyframes=keyframes, mesh=False,
-                  colmap_images="keyframes", colmap_format="text", save_depth="npy",
-                  colmap_max_points=3000)
-    names = sorted(p.name for p in (tmp_path / "images").iterdir())
-    assert names == [f"{k:06d}.png" for k in keyframes]
-    assert sorted(p.name for p in (tmp_path / "sparse" / "0").iterdir()) == [
-        "cameras.txt", "frames.txt", "images.txt", "points3D.txt", "rigs.txt"]
-    assert report["colmap"]["registered_images"] == len(keyframes)
-    assert 1000 < report["colmap"]["points3D"] <= 3000
+                  save_depth="npy")
+    assert sorted(p.name for p in (tmp_path / "depth").iterdir()) == [f"{k:06d}.npy" for k in keyframes]
     depth = np.load(tmp_path / "depth" / "000003.npy")
     assert depth.shape == SIZE and depth.dtype == np.float32
     k = 1  # keyframe 1 is frame 3

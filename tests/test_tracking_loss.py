@@ -163,16 +163,17 @@ def test_a_cut_starts_a_new_segment(tmp_path):
     first = {s["first"]: s["trajectory"] for s in segments}
     assert set(first.values()) == {"trajectory.txt", "trajectory_1.txt"}
     assert (out / "trajectory.txt").read_text().startswith("# segment 0 of 2")
-    # the rule is 5 % of the path; measured 0.26 % (segment of frames 0-14), 0.34 % (15-29)
-    for start, gt_file, bound in ((0, "gt0.txt", 0.0038), (15, "gt1.txt", 0.0049)):
+    # the rule is 5 % of the path; measured 0.16 % (segment of frames 0-14), 0.11 % (15-29)
+    for start, gt_file, bound in ((0, "gt0.txt", 0.0024), (15, "gt1.txt", 0.0016)):
         assert len(read_tum(out / first[start]).timestamps) == 15
         assert _worst_error_over_path(out, tmp_path / gt_file, first[start]) < bound
     import pycolmap
 
+    sparse = [report["sparse"], *report["sparse"]["segments"]]
     for k, name in enumerate(("points.ply", "points_1.ply")):
         model = pycolmap.Reconstruction(str(out / "sparse" / str(k)))
-        # measured 50000 points in each (the export's cap)
-        assert model.num_reg_images() == 15 and model.num_points3D() > 33000, model.summary()
+        # measured 2553 and 2586 points
+        assert model.num_reg_images() == 15 and model.num_points3D() == sparse[k]["points3D"] > 1700, model.summary()
         assert (out / name).is_file()
-    assert report["maps"]["segments"][0]["colmap"]["model"] == "sparse/1"
+    assert sparse[1]["model"] == "sparse/1"
     assert "2 unconnected segments" in (out / "log.txt").read_text()

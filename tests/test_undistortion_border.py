@@ -90,9 +90,9 @@ def test_distorted_video_tracks_as_the_pinhole_one(tmp_path):
                            catch_exceptions=False)
     assert r.exit_code == 0, r.output
     e = evaluate(read_tum(out / "trajectory.txt"), read_tum(room / "groundtruth.txt"), "sim3")
-    # measured 0.23 % of the path (the pinhole room: 0.26 %; on 31e8673, with the border
-    # matched: 0.73 %, and masked: 0.29 %)
-    assert e.ate_over_path < 0.0035
+    # measured 0.078 % of the path (the pinhole room: 0.082 %; before the refinement of
+    # measured tracks 0.23 %; on 31e8673, with the border matched: 0.73 %, and masked: 0.29 %)
+    assert e.ate_over_path < 0.0012
     depth = json.loads((out / "report.json").read_text())["maps"]["depth"]
     assert "undistortion border dropped" in depth["source"]
     # without the mask the estimate covers every pixel (1.0); the border is 13.8 % of them

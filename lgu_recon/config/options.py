@@ -94,9 +94,7 @@ class MapsOptions:
     ``points_voxel``: voxel of ``points.ply`` (default ``points_voxel_px`` pixel footprints at the
     median depth).  ``tsdf_*`` / ``mesh_*``: the TSDF fusion (:mod:`lgu_recon.recon.tsdf`).
     ``colmap_format``: ``binary`` | ``text``; ``colmap_images``: ``all`` input frames or
-    ``keyframes``; ``colmap_max_points``: Points3D drawn from the point cloud;
-    ``colmap_min_track``: observations a point needs; ``colmap_visibility_thresh``: relative depth
-    tolerance of an observation.  ``save_depth``: None, ``png`` or ``npy``.  ``device``: torch
+    ``keyframes`` (the model itself: :class:`SparseOptions`).  ``save_depth``: None, ``png`` or ``npy``.  ``device``: torch
     device of the depth work and open3d device of the TSDF (``cpu``, ``cuda``, ``cuda:1``).
     """
 
@@ -123,12 +121,8 @@ class MapsOptions:
     colmap: bool = True
     colmap_format: str = "binary"
     colmap_images: str = "all"
-    colmap_max_points: int = 50000
-    colmap_min_track: int = 2
-    colmap_visibility_thresh: float = 0.03
     save_depth: str | None = None
     device: str = "cpu"
-    seed: int = 0
 
     def check(self) -> None:
         """ValueError naming the first invalid setting."""
@@ -141,9 +135,55 @@ class MapsOptions:
                                  f"{', '.join(allowed)}")
         if self.save_depth is not None and self.save_depth not in DEPTH_FORMATS:
             raise ValueError(f"maps.save_depth = {self.save_depth!r}; use png or npy")
-        if self.filter_count < 0 or self.filter_thresh <= 0 or self.colmap_min_track < 1:
-            raise ValueError("maps.filter_count >= 0, maps.filter_thresh > 0 and "
-                             "maps.colmap_min_track >= 1 are required")
+        if self.filter_count < 0 or self.filter_thresh <= 0:
+            raise ValueError("maps.filter_count >= 0 and maps.filter_thresh > 0 are required")
+
+
+@dataclass
+class TrackOptions:
+    """Feature tracks measured in the images (:mod:`lgu_recon.recon.tracks`).
+
+    ``max_features``: keypoints kept alive per frame; ``spacing``: least distance between
+    keypoints and ``gate``: distance allowed between a measurement and its prediction by the SLAM,
+    both as fractions of the image's long side; ``quality``: Shi-Tomasi's, relative to the frame's
+    strongest corner; ``window`` / ``levels``: Lucas-Kanade's window side (px) and pyramid levels;
+    ``fb_thresh``: forward-backward disagreement allowed (px).
+    """
+
+    max_features: int = 2000
+    spacing: float = 0.01
+    gate: float = 0.03
+    quality: float = 0.005
+    window: int = 21
+    levels: int = 3
+    fb_thresh: float = 0.5
+
+
+@dataclass
+class SparseOptions:
+    """The sparse model (:mod:`lgu_recon.recon.sparse_model`): triangulation and bundle adjustment of
+    the measured tracks with pycolmap, in pixels of the export images.
+
+    ``refine``: bundle-adjust the poses too (else only the points, poses kept as tracked);
+    ``max_error``: reprojection error above which an observation is an outlier (RANSAC and the
+    filter after each adjustment); ``min_angle``: degrees of triangulation angle a point needs;
+    ``loss_scale``: of the Cauchy loss, px; ``max_iterations`` / ``function_tolerance``: Ceres's, per adjustment (it stops when an
+    iteration lowers the cost by less than that fraction);
+    ``prior_steps``: standard deviation of the SLAM's camera centres as priors, in median
+    distances between consecutive frames; ``export_size``: ``full`` (the input's), ``working``
+    or a long side in pixels (:mod:`lgu_recon.io.export`); ``tracks``: :class:`TrackOptions`.
+    """
+
+    refine: bool = True
+    prior_steps: float = 0.1
+    export_size: str = "full"
+    max_error: float = 2.0
+    min_angle: float = 1.5
+    loss_scale: float = 1.0
+    max_iterations: int = 50
+    function_tolerance: float = 1e-6
+    seed: int = 0
+    tracks: TrackOptions = field(default_factory=TrackOptions)
 
 
 # -- the run --------------------------------------------------------------------------------
@@ -256,6 +296,7 @@ class Config:
     backend: BackendConfig = field(default_factory=BackendConfig)
     filler: FillerConfig = field(default_factory=FillerConfig)
     maps: MapsOptions = field(default_factory=MapsOptions)
+    sparse: SparseOptions = field(default_factory=SparseOptions)
     output: OutputConfig = field(default_factory=OutputConfig)
     device: str = "cpu"
 

@@ -4,7 +4,8 @@
 ``pycolmap.Reconstruction``) and turns each registered image's ``cam_from_world`` into a
 camera-to-world TUM pose; :func:`image_timestamps` gives each image of a dataset folder its
 timestamp, the same one lgu-recon writes in ``trajectory.txt``, so the two can be evaluated
-against the same ground truth.
+against the same ground truth.  :func:`observation_errors` measures a model's reprojection error
+per observation, the same way for lgu-recon's model and COLMAP's.
 """
 
 from __future__ import annotations
@@ -178,3 +179,27 @@ def read_colmap_trajectory(model_dir: Path, timestamps_by_name: dict[str, float]
         )
     order = np.argsort(np.array(times), kind="stable")
     return Trajectory.from_matrices(np.array(times)[order], np.stack(matrices)[order])
+
+
+def observation_errors(rec) -> dict[int, np.ndarray]:
+    """Reprojection error (px) of every observation, per registered image id of a
+    ``pycolmap.Reconstruction``: the distance from the keypoint to its 3D point projected by the
+    image's camera and pose.  (COLMAP's own mean averages the points' mean errors instead.)"""
+    errors = {}
+    for image_id in rec.reg_image_ids():
+        image = rec.images[image_id]
+        camera = rec.cameras[image.camera_id]
+        pose = image.cam_from_world()
+        R, t = np.asarray(pose.rotation.matrix()), np.asarray(pose.translation)
+        uv, xyz = [], []
+        for p in image.points2D:
+            if p.has_point3D():
+                uv.append(p.xy)
+                xyz.append(rec.points3D[p.point3D_id].xyz)
+        if not uv:
+            errors[image_id] = np.zeros(0)
+            continue
+        cam = np.asarray(xyz) @ R.T + t
+        proj = np.asarray(camera.img_from_cam(np.ascontiguousarray(cam), False))
+        errors[image_id] = np.linalg.norm(proj - np.asarray(uv), axis=1)
+    return errors

@@ -1,4 +1,4 @@
-"""The maps stage: dense keyframe depth, multi-view filter, point cloud, TSDF mesh, COLMAP model.
+"""The maps stage: dense keyframe depth, multi-view filter, point cloud and TSDF mesh.
 
 :func:`build_maps` takes what tracking produced (:class:`lgu_recon.slam.system.SlamResult`) and the
 frames (:class:`lgu_recon.io.frames.Sequence`) and writes, into ``out_dir``:
@@ -6,14 +6,14 @@ frames (:class:`lgu_recon.io.frames.Sequence`) and writes, into ``out_dir``:
 - ``points.ply``: filtered keyframe depth as world points (xyz, normals, rgb), voxel-downsampled;
 - ``mesh.ply``: the TSDF mesh of the filtered depth with vertex colours, small floating
   components removed;
-- ``images/`` + ``sparse/0/``: a COLMAP dense workspace (see :mod:`lgu_recon.io.colmap`);
+- ``dense/`` when asked: COLMAP's dense workspace with the filtered depth (:mod:`lgu_recon.recon.dense_workspace`);
 - ``depth/`` with ``save_depth``: the filtered keyframe depth (0 = rejected) as 16-bit PNG or .npy.
 
 Depth: the 1/8-grid inverse depth is upsampled to the working resolution (joint bilateral with the
 image as guide, or the network's convex mask when one is passed); for metric (RGB-D) input with
 ``depth_source="auto"`` the valid sensor depth pixels replace the estimate.  When no depth survives
-the filter the report says why, points and mesh are skipped and the COLMAP model still holds every
-registered pose: the stage never raises for lack of depth.
+the filter the report says why and points and mesh are skipped: the stage never raises for lack of
+depth.  (The COLMAP model is :mod:`lgu_recon.recon.sparse_model`'s.)
 """
 
 from __future__ import annotations
@@ -29,9 +29,10 @@ from lgu_recon.config.options import MapsOptions
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
 from lgu_recon.io.ply import write_mesh, write_point_cloud
-from lgu_recon.recon import depth as dense
+from lgu_recon.recon import depth as dense_depth
 from lgu_recon.ops import depth_filter_ext
 from lgu_recon.ops.depth_filter import NEIGHBOURS, consistency_mask
+from lgu_recon.recon.dense_workspace import DenseTarget, write_dense_workspace
 from lgu_recon.recon.pointcloud import keyframe_points, voxel_downsample
 from lgu_recon.recon.tsdf import (
     BLOCK_RESOLUTION,
@@ -45,7 +46,6 @@ from lgu_recon.recon.tsdf import (
 
 Tensor = torch.Tensor
 
-IMAGES_DIR = "images"
 DEPTH_DIR = "depth"
 
 
@@ -59,9 +59,6 @@ def mesh_file(segment: int) -> str:
     return "mesh.ply" if segment == 0 else f"mesh_{segment}.ply"
 
 
-def model_dir(segment: int) -> str:
-    """``sparse/N``: segment N's COLMAP model (all share ``images/``, as COLMAP's own do)."""
-    return f"sparse/{segment}"
 
 def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
                     upsample_masks: Tensor | None = None) -> tuple[Tensor, str]:
@@ -70,15 +67,15 @@ def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
     disps = result.keyframe_disps.to(device=device, dtype=torch.float32)
     if upsample_masks is not None:
         masks = upsample_masks.to(device, torch.float32)
-        up, how = dense.convex_upsample(disps, masks), "convex mask"
+        up, how = dense_depth.convex_upsample(disps, masks), "convex mask"
     elif options.upsample == "bilateral":
         images = torch.from_numpy(np.stack([seq[int(k)].image for k in result.keyframes]))
         guide = images.to(device).permute(0, 3, 1, 2).float() / 255.0
-        up, how = dense.joint_bilateral_upsample(disps, guide, result.grid), "joint bilateral"
+        up, how = dense_depth.joint_bilateral_upsample(disps, guide, result.grid), "joint bilateral"
     else:
-        up, how = dense.bilinear_upsample(disps, result.grid), "bilinear"
+        up, how = dense_depth.bilinear_upsample(disps, result.grid), "bilinear"
     if options.edge_ratio is not None:
-        up = torch.where(dense.smooth_mask(disps, options.edge_ratio, result.grid), up, torch.zeros_like(up))
+        up = torch.where(dense_depth.smooth_mask(disps, options.edge_ratio, result.grid), up, torch.zeros_like(up))
         how += f", discontinuities > {options.edge_ratio:g} dropped"
     if seq.valid is not None:
         up = up * torch.from_numpy(seq.valid).to(up)
@@ -87,7 +84,7 @@ def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
     if options.depth_source == "auto" and result.metric and any(d is not None for d in sensor):
         blank = np.zeros(up.shape[1:], np.float32)
         depth = np.stack([blank if d is None else d.astype(np.float32) for d in sensor])
-        merged = dense.merge_sensor_depth(up, torch.from_numpy(depth).to(device))
+        merged = dense_depth.merge_sensor_depth(up, torch.from_numpy(depth).to(device))
         return merged, f"sensor depth, estimate ({how}) in its holes"
     return up, f"estimate ({how})"
 
@@ -97,7 +94,7 @@ def _voxel_from_px(px: float, depth_values: np.ndarray, fx: float) -> float:
 
 
 def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Logger,
-               upsample_masks: Tensor | None = None) -> dict:
+               upsample_masks: Tensor | None = None, dense: DenseTarget | None = None) -> dict:
     """Write the maps of one tracked segment into ``out_dir`` (named by ``result.segment``:
     :func:`points_file`, :func:`mesh_file`, :func:`model_dir`); returns the report section.
 
@@ -110,6 +107,8 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
         out_dir: the output folder (exists).
         log: logger for progress and warnings.
         upsample_masks: ``(K, 576, h, w)`` convex-upsampling logits of a learned matcher, or None.
+        dense: where to build COLMAP's dense workspace with the filtered depth
+            (:mod:`lgu_recon.recon.dense_workspace`), or None.
     """
     options.check()
     out_dir = Path(out_dir)
@@ -130,7 +129,7 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
     offsets = NEIGHBOURS[options.filter_neighbours]
     counts = depth_filter_ext.depth_filter(kf_w2c, disps, intr, offsets, options.filter_thresh)
     keep = consistency_mask(disps, counts, options.filter_count, options.filter_frac)
-    depth = dense.disp_to_depth(disps)
+    depth = dense_depth.disp_to_depth(disps)
     filtered = torch.where(keep, depth, torch.zeros_like(depth))
     _sync(device)
     timings["filter"] = time.perf_counter() - t
@@ -153,18 +152,22 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
     if options.save_depth:
         t = time.perf_counter()
         stems = [Path(n).stem for n in kf_names]
-        report["depth_maps"] = {"folder": DEPTH_DIR, **dense.save_depth_maps(
+        report["depth_maps"] = {"folder": DEPTH_DIR, **dense_depth.save_depth_maps(
             out_dir / DEPTH_DIR, stems, filtered.cpu().numpy(), options.save_depth,
             bool(result.metric))}
         timings["depth_export"] = time.perf_counter() - t
+
+    if dense is not None:
+        t = time.perf_counter()
+        report["dense"] = write_dense_workspace(dense, np.asarray(result.keyframes),
+                                                filtered.cpu().numpy(), np.asarray(seq.intrinsics))
+        timings["dense"] = time.perf_counter() - t
 
     cloud = None
     if not valid_values.size:
         reason = _no_depth_reason(result, disps, counts, options)
         report["message"] = (f"no depth survived the multi-view filter ({reason}); "
-                             f"{points_file(result.segment)} and {mesh_file(result.segment)} were not written"
-                             + ("; the COLMAP model holds the camera poses without points"
-                                if options.colmap else ""))
+                             f"{points_file(result.segment)} and {mesh_file(result.segment)} were not written")
         log.warning("maps: %s", report["message"])
         report["points"] = {"skipped": reason}
         report["mesh"] = {"skipped": reason}
@@ -189,17 +192,10 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
             if "skipped" in report["mesh"]:
                 log.warning("maps: mesh skipped: %s", report["mesh"]["skipped"])
 
-    if options.colmap:
-        t = time.perf_counter()
-        report["colmap"] = _colmap(result, seq, options, out_dir, cloud, depth, kf_w2c, intr,
-                                   names_all)
-        timings["colmap"] = time.perf_counter() - t
     for key in timings:
         timings[key] = round(timings[key], 3)
-    log.info("maps: %s points, %s mesh triangles, COLMAP model with %s images and %s points (%s)",
+    log.info("maps: %s points, %s mesh triangles (%s)",
              report.get("points", {}).get("count", 0), report.get("mesh", {}).get("triangles", 0),
-             report.get("colmap", {}).get("registered_images", 0),
-             report.get("colmap", {}).get("points3D", 0),
              ", ".join(f"{k} {v:.1f} s" for k, v in timings.items()))
     return report
 
@@ -244,39 +240,3 @@ def _mesh(filtered: np.ndarray, images: np.ndarray, kf_w2c: Tensor, seq, result,
     write_mesh(out_dir / mesh_file(result.segment), mesh.vertices, mesh.faces, mesh.rgb, mesh.normals)
     return {**section, "file": mesh_file(result.segment), "vertices": len(mesh.vertices),
             "triangles": len(mesh.faces)}
-
-
-def _colmap(result, seq, options: MapsOptions, out_dir: Path, cloud, depth: Tensor,
-            kf_w2c: Tensor, intr: Tensor, names_all: list[str]) -> dict:
-    """``images/`` and the segment's :func:`model_dir`; the report's colmap section."""
-    keyframes = np.asarray(result.keyframes, dtype=np.int64)
-    frames = registered_frames(result, options)
-    names = [names_all[int(i)] for i in frames]
-    colmap.write_images(out_dir / IMAGES_DIR, names, [seq[int(i)].image for i in frames])
-    poses_c2w = np.asarray(result.poses_c2w, dtype=np.float64)[frames]
-    reference = colmap.nearest_keyframe(len(seq), keyframes)[frames]
-    if cloud is not None and len(cloud):
-        rng = np.random.default_rng(options.seed)
-        pick = np.sort(rng.permutation(len(cloud))[:options.colmap_max_points])
-        xyz, rgb = cloud.xyz[pick], cloud.rgb[pick]
-        w2c = se3.inv(torch.as_tensor(poses_c2w, device=depth.device))
-        obs = colmap.observe(torch.as_tensor(xyz, dtype=torch.float64, device=depth.device),
-                             w2c, intr.double(), seq.size, kf_w2c, depth.double(), reference,
-                             options.colmap_visibility_thresh)
-        kept, obs = colmap.keep_tracks(obs, len(xyz), options.colmap_min_track)
-        xyz, rgb = xyz[kept], rgb[kept]
-    else:
-        xyz, rgb = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-        obs = colmap.Observations.empty()
-    stats = colmap.write_colmap_model(out_dir / model_dir(result.segment), intrinsics=np.asarray(seq.intrinsics),
-                                      size=seq.size, names=names, poses_c2w=poses_c2w, xyz=xyz,
-                                      rgb=rgb, obs=obs, fmt=options.colmap_format)
-    return {"model": model_dir(result.segment), "images_dir": IMAGES_DIR, "format": options.colmap_format,
-            "images": options.colmap_images, **stats}
-
-
-def registered_frames(result, options: MapsOptions) -> np.ndarray:
-    """The frames a segment's COLMAP model registers: its keyframes or all its placed frames."""
-    if options.colmap_images == "keyframes":
-        return np.asarray(result.keyframes, dtype=np.int64)
-    return np.flatnonzero(result.placed)
