@@ -62,8 +62,11 @@ MAX_ERROR_CHARS = 140
 sys.path.insert(0, str(HERE))
 import colmap_sfm  # noqa: E402  (benchmarks/ is not a package)
 
+import numpy as np  # noqa: E402
+
 from lgu_recon.errors import InputError  # noqa: E402
-from lgu_recon.eval.colmap import image_timestamps, read_colmap_trajectory  # noqa: E402
+from lgu_recon.eval.colmap import (image_timestamps, observation_errors,  # noqa: E402
+                                   read_colmap_trajectory)
 from lgu_recon.eval.metrics import evaluate  # noqa: E402
 from lgu_recon.io.atomic import write_text_atomic  # noqa: E402
 from lgu_recon.io.trajectory import read_tum  # noqa: E402
@@ -89,6 +92,9 @@ class Run:
     ate_over_path: float = math.nan
     worst_over_path: float = math.nan  # the largest per-frame error over the path
     matched: int | None = None
+    reprojection_px: float = math.nan  # the sparse model's mean over its observations
+    track_length: float = math.nan
+    min_observations: int | None = None  # the fewest observations of a registered image
     error: str | None = None
     notes: list[str] = field(default_factory=list)
 
@@ -216,6 +222,21 @@ def _short(exc: BaseException) -> str:
     return text if len(text) <= MAX_ERROR_CHARS else text[: MAX_ERROR_CHARS - 3] + "..."
 
 
+def model_figures(run: Run, model_dir: Path) -> None:
+    """The sparse model's figures, measured the same way for every method: the mean reprojection
+    error of all observations, the mean track length, the fewest observations of an image."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(model_dir))
+    errors = observation_errors(rec)
+    values = [e for e in errors.values() if len(e)]
+    run.reprojection_px = float(np.concatenate(values).mean()) if values else math.nan
+    run.track_length = float(rec.compute_mean_track_length()) if rec.num_points3D() else math.nan
+    run.min_observations = min((len(e) for e in errors.values()), default=0)
+    width = max(c.width for c in rec.cameras.values())
+    run.notes.append(f"model images {width} px wide")
+
+
 def score(run: Run, dataset: Path) -> None:
     """Read the run's poses and counts and, with ground truth, its ATE."""
     try:
@@ -225,11 +246,14 @@ def score(run: Run, dataset: Path) -> None:
             run.registered, run.total = len(est), int(report["frames"])
             run.notes.append(f"{report.get('keyframes', '?')} keyframes")
             run.notes.append(f"internal {report['wall_time_s']['total']:.1f} s")
+            if (run.out / "sparse" / "0").is_dir():
+                model_figures(run, run.out / "sparse" / "0")
         else:
             info = json.loads((run.out / "sfm.json").read_text())
             run.registered, run.total = int(info["registered"]), int(info["total"])
             if not info.get("model"):
                 raise InputError("no model was built")
+            model_figures(run, Path(info["model"]))
             est = read_colmap_trajectory(Path(info["model"]), image_timestamps(dataset))
             run.notes.append(f"{info['num_points3D']} points")
             if info.get("num_models", 1) > 1:
@@ -329,7 +353,8 @@ def table(dataset: Path, runs: list[Run]) -> str:
     ref_time = ref.wall_s if ref else math.nan
     ref_ate = ref.ate_rmse if ref else math.nan
     cols = ["method", "wall s", "peak RSS MB", "registered", "ATE RMSE m", "ATE/path",
-            "worst/path", f"time x {REFERENCE}", f"ATE x {REFERENCE}", "notes"]
+            "worst/path", f"time x {REFERENCE}", f"ATE x {REFERENCE}", "reproj px", "track len",
+            "min obs", "notes"]
     rows = []
     for r in runs:
         reg = f"{r.registered}/{r.total}" if r.registered is not None else "n/a"
@@ -339,6 +364,8 @@ def table(dataset: Path, runs: list[Run]) -> str:
             _fmt(r.ate_rmse, ".4f"), _fmt(100.0 * r.ate_over_path, ".2f", " %"),
             _fmt(100.0 * r.worst_over_path, ".2f", " %"),
             _ratio(r.wall_s, ref_time), _ratio(r.ate_rmse, ref_ate),
+            _fmt(r.reprojection_px, ".3f"), _fmt(r.track_length, ".2f"),
+            str(r.min_observations) if r.min_observations is not None else "n/a",
             notes.replace("|", "/"),
         ])
     widths = [max(len(c), *(len(row[i]) for row in rows)) if rows else len(c)
