@@ -2,8 +2,8 @@
 
 COLMAP does this part well, so pycolmap does it: each track is triangulated robustly
 (``estimate_triangulation``, LO-RANSAC on the reprojection error), the observations RANSAC rejects
-are dropped, and Ceres bundle adjustment (``create_default_bundle_adjuster``, Cauchy loss) refines
-the points and the poses, the intrinsics held fixed unless asked.  Observations whose error stays
+are dropped, and Ceres bundle adjustment (``create_pose_prior_bundle_adjuster``, Cauchy loss)
+refines the points and the poses, the intrinsics held fixed unless asked.  Observations whose error stays
 above ``max_error`` and points seen under less than ``min_angle`` are filtered as COLMAP's mapper
 does, and the adjustment runs again on what is left.
 
@@ -12,9 +12,10 @@ adjuster), with a standard deviation of ``prior_steps`` times the median distanc
 consecutive frames.  They fix the gauge in the SLAM's world frame and scale (metric for RGB-D),
 where the keyframes' depth maps live, and they keep the scale from drifting: without them the
 adjustment of measured tracks alone shrank KITTI 07's first 160 frames by 11 % from end to end
-(forward motion constrains the scale weakly) and raised the ATE from 0.31 m to 0.42 m, while with
-priors of 0.03 to 0.3 steps the ATE fell to 0.307-0.315 m (0.1 steps: 0.307 m) and on Strecha's
-fountain from 4.6 mm to 3.2 mm (tracks at the input resolution).
+(forward motion constrains the scale weakly) and raised the ATE from 0.315 m to 0.42 m, while with
+priors of 0.03 to 0.3 steps it stayed at or under the SLAM's (0.307-0.315 m; 0.1 steps: 0.307 m)
+and fell on Strecha's fountain from 4.6 mm to 3.2 mm (tracks at the input resolution).  The
+priors hold the positions only; the orientations are free.
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ from lgu_recon.io import colmap
 from lgu_recon.io.atomic import write_bytes_atomic
 from lgu_recon.io.export import ExportView, export_images, export_view, to_working
 from lgu_recon.recon.tracks import depth_priors, measure_tracks, sample_depth
-
 
 IMAGES_DIR = "images"
 """The export images, shared by every segment's model as COLMAP's own models share theirs."""
