@@ -194,7 +194,9 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
     rec = colmap.build_reconstruction(intrinsics, size, names, poses_c2w, xyz, colours, kept)
     stats: dict = {"tracks": int(ok.size), "triangulated": int(len(xyz)),
                    "rejected_by_ransac": int((~inlier).sum())}
-    if options.refine:
+    if options.refine and rec.num_points3D() == 0:
+        stats["bundle_adjustment"] = {"skipped": "no track could be triangulated"}
+    elif options.refine:
         sigma = prior_sigma(poses_c2w, options.prior_steps)
         priors = position_priors(rec, poses_c2w, sigma)
         passes = []
