@@ -192,6 +192,7 @@ BAD = {
     "depth mismatch": (lambda d: _depth_mismatch(d / "seq"), ["--depth", "DEPTH"], "depth_only"),
     "too few frames": (lambda d: _copy_example(d / "seq"), ["--end", "4"], "warm-up"),
     "static camera": (lambda d: _static_sequence(d / "static"), [], "never moves"),
+    "export size": (lambda d: _copy_example(d / "seq"), ["--export-size", "huge"], "--export-size"),
 }
 
 
