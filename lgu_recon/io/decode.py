@@ -202,6 +202,15 @@ def undistortion_maps(
     return cv2.initUndistortRectifyMap(camera, dist, None, camera, (width, height), cv2.CV_32FC1)
 
 
+def undistort(image: np.ndarray, maps: tuple[np.ndarray, np.ndarray] | None,
+              interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+    """``image`` remapped by :func:`undistortion_maps` ``maps`` (unchanged when None); pixels from
+    outside the image become 0."""
+    if maps is None:
+        return image
+    return cv2.remap(image, maps[0], maps[1], interpolation, borderMode=cv2.BORDER_CONSTANT)
+
+
 def valid_region(
     maps: tuple[np.ndarray, np.ndarray] | None,
     size: tuple[int, int],
@@ -212,8 +221,7 @@ def valid_region(
     must not be matched or mapped); None when every pixel is valid."""
     if maps is None:
         return None
-    ones = np.ones(size, np.float32)
-    inside = cv2.remap(ones, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    inside = undistort(np.ones(size, np.float32), maps)
     valid = resize_and_crop(inside, resolution, cv2.INTER_AREA) > 0.999
     return None if valid.all() else valid
 
@@ -224,9 +232,7 @@ def preprocess_image(
     resolution: WorkingResolution,
 ) -> np.ndarray:
     """Undistort (bilinear), resize (area) and crop an ``(H, W, 3) uint8`` image to working size."""
-    if maps is not None:
-        image = cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    return resize_and_crop(image, resolution, cv2.INTER_AREA)
+    return resize_and_crop(undistort(image, maps), resolution, cv2.INTER_AREA)
 
 
 def preprocess_depth(
@@ -236,11 +242,8 @@ def preprocess_depth(
 ) -> np.ndarray:
     """Undistort, resize and crop an ``(H, W) float32`` depth map with nearest-neighbour sampling
     (depths are never blended); pixels that come from outside the image become 0 (invalid)."""
-    if maps is not None:
-        depth = cv2.remap(
-            depth, maps[0], maps[1], cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
-        )
-    return resize_and_crop(depth, resolution, cv2.INTER_NEAREST_EXACT)
+    return resize_and_crop(undistort(depth, maps, cv2.INTER_NEAREST), resolution,
+                           cv2.INTER_NEAREST_EXACT)
 
 
 def resize_and_crop(

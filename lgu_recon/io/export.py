@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from lgu_recon.io.decode import decode_image, undistortion_maps
+from lgu_recon.io.decode import decode_image, undistort, undistortion_maps
 
 EXPORT_SIZES = ("full", "working")
 """``export_size`` is one of these or a long side in pixels (``"1600"``)."""
@@ -62,9 +62,7 @@ def export_view(seq, export_size: str) -> ExportView:
     maps = undistortion_maps(c, (H, W))
     valid = None
     if maps is not None:
-        inside = cv2.remap(np.ones((H, W), np.float32), maps[0], maps[1], cv2.INTER_LINEAR,
-                           borderMode=cv2.BORDER_CONSTANT)
-        valid = _resize(inside, size, cv2.INTER_AREA) > 0.999
+        valid = _resize(undistort(np.ones((H, W), np.float32), maps), size, cv2.INTER_AREA) > 0.999
         valid = None if valid.all() else valid
     return ExportView(size, intrinsics, scale, valid)
 
@@ -92,7 +90,4 @@ def export_images(seq, frames: np.ndarray, view: ExportView) -> Iterator[np.ndar
         return
     maps = undistortion_maps(seq.calibration, seq.original_size)
     for i in frames:
-        image = decode_image(seq.image_paths[int(i)])
-        if maps is not None:
-            image = cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        yield _resize(image, view.size, cv2.INTER_AREA)
+        yield _resize(undistort(decode_image(seq.image_paths[int(i)]), maps), view.size, cv2.INTER_AREA)

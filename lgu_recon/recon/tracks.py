@@ -86,10 +86,11 @@ def predict(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, c2w_from:
     fx, fy, cx, cy = intrinsics
     rays = np.stack([(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy, np.ones(len(uv))], axis=1)
     G = se3.compose(torch.as_tensor(w2c_to), torch.as_tensor(c2w_from))
-    cam = se3.act(G[None], torch.as_tensor(rays * depth[:, None])).numpy()
+    cam = se3.act(G[None], torch.as_tensor(rays * depth[:, None]))
     z = cam[:, 2]
-    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
-    return np.stack([fx * cam[:, 0] / zs + cx, fy * cam[:, 1] / zs + cy], axis=1), z > 0
+    uv = projective.pinhole(cam, torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z),
+                            torch.as_tensor(np.asarray(intrinsics, np.float64)))
+    return uv.numpy(), (z > 0).numpy()
 
 
 def inside(uv: np.ndarray, size: tuple[int, int], margin: float = 0.0) -> np.ndarray:
