@@ -152,6 +152,14 @@ def test_no_valid_depth_is_reported_not_raised(scene, tmp_path):
     assert not (tmp_path / "mesh.ply").exists() and not (tmp_path / "points.ply").exists()
 
 
+def test_a_keyframe_without_depth_is_left_out_of_the_mesh(scene, tmp_path):
+    """open3d aborts on a depth map that touches no voxel; such a keyframe is skipped."""
+    result, seq = ground_truth_inputs(_first(scene, 12), KEYFRAMES[:4], metric=False)
+    result.keyframe_disps[1] = 0
+    report = build_maps(result, seq, MapsOptions(), tmp_path, LOG)
+    assert report["mesh"]["triangles"] > 0 and (tmp_path / "mesh.ply").is_file()
+
+
 def test_single_keyframe_is_reported(scene, tmp_path):
     result, seq = ground_truth_inputs(_first(scene, 4), KEYFRAMES[:1], metric=False)
     report = build_maps(result, seq, MapsOptions(mesh=False), tmp_path, LOG)

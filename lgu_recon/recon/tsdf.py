@@ -100,6 +100,15 @@ def _grid(voxel: float, block_resolution: int, block_count: int, device):
         device=device)
 
 
+def _fusable(depths: np.ndarray, *per_map, depth_max: float):
+    """``zip(depths, *per_map)`` without the depth maps that have no pixel in ``(0, depth_max]``:
+    open3d aborts on a map that touches no voxel block (a keyframe whose depth the filter
+    rejected everywhere)."""
+    for depth, *rest in zip(depths, *per_map):
+        if np.any((depth > 0) & (depth <= depth_max)):
+            yield depth, *rest
+
+
 def count_blocks(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
                  params: TsdfParameters, block_resolution: int, device) -> int:
     """Number of distinct voxel blocks the depth maps ``(K, H, W)`` touch."""
@@ -108,7 +117,7 @@ def count_blocks(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
 
     grid = _grid(params.voxel, block_resolution, 1, device)
     coords = []
-    for depth, pose in zip(depths, w2c):
+    for depth, pose in _fusable(depths, w2c, depth_max=params.depth_max):
         K, ext = _camera_tensors(intrinsics, pose)
         image = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32))).to(device)
         coords.append(grid.compute_unique_block_coordinates(
@@ -139,13 +148,14 @@ def fit_memory(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
 def integrate(depths: np.ndarray, images: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
               params: TsdfParameters, block_resolution: int, block_count: int, device):
     """Fuse depth maps ``(K, H, W)`` float32 (0 = invalid) with ``images (K, H, W, 3) uint8`` seen
-    from world-to-camera ``w2c (K, 4, 4)`` into a new ``VoxelBlockGrid`` on ``device``."""
+    from world-to-camera ``w2c (K, 4, 4)`` into a new ``VoxelBlockGrid`` on ``device`` (maps with no
+    valid pixel are skipped)."""
     import open3d as o3d
     import open3d.core as o3c
 
     grid = _grid(params.voxel, block_resolution, max(block_count, 1), device)
     mult = params.trunc / params.voxel
-    for depth, image, pose in zip(depths, images, w2c):
+    for depth, image, pose in _fusable(depths, images, w2c, depth_max=params.depth_max):
         K, ext = _camera_tensors(intrinsics, pose)
         d = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32))).to(device)
         colour = np.ascontiguousarray(image, np.float32) / 255.0
