@@ -160,6 +160,25 @@ def test_a_keyframe_without_depth_is_left_out_of_the_mesh(scene, tmp_path):
     assert report["mesh"]["triangles"] > 0 and (tmp_path / "mesh.ply").is_file()
 
 
+def test_fusion_skips_maps_that_touch_no_block():
+    """An empty map, and one whose only pixel is off the lattice open3d samples blocks from, are
+    left out instead of aborting the fusion."""
+    import open3d.core as o3c
+
+    from lgu_recon.recon.tsdf import TsdfParameters, count_blocks, integrate
+
+    depths = np.zeros((3, 16, 16), np.float32)
+    depths[0] = 1.0
+    depths[2, 1, 1] = 1.0
+    images = np.zeros((3, 16, 16, 3), np.uint8)
+    params = TsdfParameters(voxel=0.05, trunc=0.2, depth_max=2.0, rule="given")
+    w2c, K = np.repeat(np.eye(4)[None], 3, 0), np.array([16.0, 16.0, 7.5, 7.5])
+    blocks = count_blocks(depths, K, w2c, params, 8, o3c.Device("CPU:0"))
+    assert blocks == count_blocks(depths[:1], K, w2c[:1], params, 8, o3c.Device("CPU:0")) > 0
+    grid = integrate(depths, images, K, w2c, params, 8, blocks + 16, o3c.Device("CPU:0"))
+    assert grid.hashmap().size() == blocks
+
+
 def test_single_keyframe_is_reported(scene, tmp_path):
     result, seq = ground_truth_inputs(_first(scene, 4), KEYFRAMES[:1], metric=False)
     report = build_maps(result, seq, MapsOptions(mesh=False), tmp_path, LOG)

@@ -31,6 +31,10 @@ BLOCK_RESOLUTION = 8
 MAX_GROWTHS = 6
 """How often :func:`fit_memory` may grow the voxel."""
 
+TOUCH_STRIDE = 4
+"""open3d's ``compute_unique_block_coordinates`` reads every 4th pixel of a depth map (its
+``down_factor`` in ``VoxelBlockGrid::GetUniqueBlockCoordinates``)."""
+
 
 @dataclass
 class TsdfParameters:
@@ -101,11 +105,12 @@ def _grid(voxel: float, block_resolution: int, block_count: int, device):
 
 
 def _fusable(depths: np.ndarray, *per_map, depth_max: float):
-    """``zip(depths, *per_map)`` without the depth maps that have no pixel in ``(0, depth_max]``:
-    open3d aborts on a map that touches no voxel block (a keyframe whose depth the filter
-    rejected everywhere)."""
+    """``zip(depths, *per_map)`` without the depth maps that touch no voxel block, where open3d
+    would abort (a keyframe whose depth the filter rejected everywhere, or nearly: open3d finds
+    the blocks from every :data:`TOUCH_STRIDE`-th pixel of each row and column only)."""
     for depth, *rest in zip(depths, *per_map):
-        if np.any((depth > 0) & (depth <= depth_max)):
+        sampled = depth[::TOUCH_STRIDE, ::TOUCH_STRIDE]
+        if np.any((sampled > 0) & (sampled <= depth_max)):
             yield depth, *rest
 
 
