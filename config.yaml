@@ -118,8 +118,10 @@ sparse:                   # the COLMAP model OUT/sparse/N: tracks measured in th
     gate: 0.03            # largest distance of a measurement from its prediction by the SLAM, fraction of the long side
     quality: 0.005        # Shi-Tomasi quality, relative to the strongest corner
     window: 21            # Lucas-Kanade window, px
-    levels: 3             # Lucas-Kanade pyramid levels
-    fb_thresh: 0.5        # px of forward-backward disagreement allowed
+    levels: 2             # Lucas-Kanade pyramid levels
+    fb_thresh: 0.5        # px of forward-backward disagreement allowed (in the anchor's pixels)
+    back: 20              # frames before its first that a new track is searched in
+    min_length: 3         # frames a track must be seen in (two-view tracks dropped, as COLMAP's triangulator does)
 
 output:
   plots: true             # write trajectory.png

@@ -60,10 +60,10 @@ def test_room_table_has_finite_ate(tmp_path):
     rows = table_rows(text)
     row = rows["lgu-recon classical mono"]
     ate = float(row["ATE RMSE m"])
-    assert math.isfinite(ate) and 0 <= ate < 0.0012, row  # m; measured 0.0008 (0.0015 unrefined)
-    # the sparse model's figures, measured on the model file: 0.172 px, 9.45 views, 1591
-    assert float(row["reproj px"]) < 0.26 and float(row["track len"]) > 6.3, row
-    assert int(row["min obs"]) > 1060, row
+    assert math.isfinite(ate) and 0 <= ate < 0.0006, row  # m; measured 0.0004 (0.0015 unrefined)
+    # the sparse model's figures, measured on the model file: 0.091 px, 7.88 views, 1680
+    assert float(row["reproj px"]) < 0.136 and float(row["track len"]) > 5.3, row
+    assert int(row["min obs"]) > 1120, row
     assert row["registered"] == "12/12"
     assert float(row["wall s"]) > 0 and float(row["peak RSS MB"]) > 0
     assert row["ATE/path"].endswith("%")

@@ -89,9 +89,9 @@ def test_every_image_has_measured_observations_in_long_tracks(workspace):
     out, report, _, _ = workspace
     rec = _model(out)
     per_image = [rec.images[i].num_points3D for i in rec.reg_image_ids()]
-    assert min(per_image) == report["min_observations_per_image"] >= 332  # measured 498
+    assert min(per_image) == report["min_observations_per_image"] >= 451  # measured 677
     assert rec.compute_mean_track_length() == pytest.approx(report["mean_track_length"], rel=1e-3)
-    assert report["mean_track_length"] >= 5.6  # measured 8.42
+    assert report["mean_track_length"] >= 4.8  # measured 7.19
     assert report["points3D"] == rec.num_points3D()
 
 
@@ -117,16 +117,16 @@ def test_observations_are_where_the_renderer_sees_the_points(workspace):
             true_uv, _ = syn.project(xyz[None], T[_frame(image)], scene.intrinsics)
             errors.append(np.linalg.norm(image.points2D[e.point2D_idx].xy - 0.5 - true_uv[0]))
     errors = np.asarray(errors)
-    # measured median 0.484 px, 90th percentile 2.60 px (Lucas-Kanade's drift along a chained
-    # track at 160x120; the first observation's depth is read at its nearest pixel)
-    assert np.median(errors) < 0.73 and np.percentile(errors, 90) < 3.9, \
+    # measured median 0.225 px, 90th percentile 1.42 px (Lucas-Kanade at 160x120; the first
+    # observation's depth is read at its nearest pixel, which moves its truth at depth edges)
+    assert np.median(errors) < 0.34 and np.percentile(errors, 90) < 2.1, \
         (np.median(errors), np.percentile(errors, 90))
     xyz = np.stack([p.xyz for p in rec.points3D.values()])
     off_surface = syn.surface_distance(scene.scene, xyz)
-    # measured median 0.0985 m: 12 frames of a slow walk at 160x120 see points under a few
+    # measured median 0.0572 m: 12 frames of a slow walk at 160x120 see points under a few
     # degrees, so a tenth of a pixel is centimetres of depth
-    assert np.median(off_surface) < 0.148, np.median(off_surface)
-    assert report["mean_reprojection_error_px"] < 0.181  # px; measured 0.1207
+    assert np.median(off_surface) < 0.086, np.median(off_surface)
+    assert report["mean_reprojection_error_px"] < 0.094  # px; measured 0.0627
 
 
 def test_refinement_keeps_true_poses(tmp_path):
@@ -139,8 +139,8 @@ def test_refinement_keeps_true_poses(tmp_path):
     moved = [np.linalg.norm(rec.images[i].projection_center() - T[_frame(rec.images[i])][:3, 3])
              for i in rec.reg_image_ids()]
     step = np.median(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1))
-    assert max(moved) < 0.062 * step, (max(moved), step)  # measured 0.0414 steps
-    assert report["mean_reprojection_error_px"] < 0.177  # px; measured 0.1179
+    assert max(moved) < 0.029 * step, (max(moved), step)  # measured 0.0191 steps
+    assert report["mean_reprojection_error_px"] < 0.092  # px; measured 0.0610
 
 
 def test_binary_and_text_round_trip_identical(workspace, tmp_path):
@@ -199,7 +199,7 @@ def test_colmap_model_analyzer_reads_the_model(workspace):
     error = float(re.search(r"Mean reprojection error:\s*([0-9.e+-]+)px", text).group(1))
     # COLMAP averages the points' mean errors; the report averages observations
     per_point = np.mean([p.error for p in _model(out).points3D.values()])
-    assert error == pytest.approx(per_point, abs=2e-6) and error < 0.181  # px; measured 0.1097
+    assert error == pytest.approx(per_point, abs=2e-6) and error < 0.086  # px; measured 0.0570
 
 
 @needs_colmap

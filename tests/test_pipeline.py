@@ -87,22 +87,22 @@ def test_colmap_stereo_fusion_continues_from_the_dense_workspace(example_runs, t
     ie, ig = associate(est.timestamps, gt.timestamps, 0.02)
     s, R, t = umeyama(est.matrices()[ie][:, :3, 3], gt.matrices()[ig][:, :3, 3], with_scale=False)
     distance = surface_distance(make_scene(0), xyz @ R.T + t)  # examples/room is seed 0
-    assert len(xyz) > 15600, len(xyz)  # measured 23405 points
-    # m; measured median 5.0 mm (90th percentile 2.0 cm), the bar is 1 cm
-    assert np.median(distance) < 0.0075, np.median(distance)
+    assert len(xyz) > 15600, len(xyz)  # measured 23308 points
+    # m; measured median 3.6 mm (90th percentile 8.6 mm), the bar is 1 cm
+    assert np.median(distance) < 0.0054, np.median(distance)
 
 
 def test_mono_ate_on_synthetic(example_runs):
     est = read_tum(example_runs["mono"] / "trajectory.txt")
     r = evaluate(est, read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
-    assert r.ate_over_path < 0.0012  # measured 0.082 % of the 2.8 m path (0.26 % unrefined)
+    assert r.ate_over_path < 0.00089  # measured 0.060 % of the 2.8 m path (0.26 % unrefined)
 
 
 def test_rgbd_is_metric_without_scale_alignment(example_runs):
     out = example_runs["rgbd"]
     assert json.loads((out / "report.json").read_text())["scale"] == "metric"
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")
-    assert r.ate_over_path < 0.0012  # measured 0.095 % (unrefined 0.078 %; 0.30 % before filled frames got depth)
+    assert r.ate_over_path < 0.0012  # measured 0.084 % (unrefined 0.078 %; 0.30 % before filled frames got depth)
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
     assert abs(r.scale - 1.0) < 0.0027  # measured 0.0018
     # filled frames start from their sensor depth, so their edges measured both ways agree

@@ -53,8 +53,7 @@ def test_prediction_is_the_true_correspondence(scene):
     uv = np.array([[20.0, 30.0], [80.5, 60.25], [140.0, 100.0]])
     col, row = uv.round().astype(int).T
     depth = scene.depths[1][row, col]
-    got, ahead = tracks.predict(uv, depth, np.asarray(scene.intrinsics), scene.poses_c2w[1],
-                                _w2c(scene.poses_c2w[3]))
+    got, ahead = tracks.predict(uv, depth, np.asarray(scene.intrinsics), _relative(scene, 3, 1))
     xyz = syn.backproject(scene.depths[1], scene.c2w_matrices()[1], scene.intrinsics)[row, col]
     fx, fy, cx, cy = scene.intrinsics
     # the ray through uv, not through the pixel centre: shift xyz along the image plane
@@ -65,46 +64,119 @@ def test_prediction_is_the_true_correspondence(scene):
     assert xyz.shape == (3, 3)
 
 
-def _w2c(c2w):
-    from lgu_recon.geometry import se3
-
-    return se3.inv(torch.as_tensor(c2w)).numpy()
-
-
 def _ray_point(uv, depth, intrinsics, T):
     fx, fy, cx, cy = intrinsics
     cam = np.stack([(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy, np.ones(len(uv))], 1) * depth[:, None]
     return cam @ T[:3, :3].T + T[:3, 3]
 
 
-def test_measured_tracks_follow_the_true_flow(scene):
-    """Tracks over the room with the true poses and depth as the prior: each observation after a
-    track's first is within a pixel of the true correspondence of the first."""
+def _true_prior(scene, step: int = 1) -> tracks.DepthPrior:
+    """The true depth on a lattice of every ``step``-th pixel."""
+    return tracks.DepthPrior(np.asarray(scene.depths)[:, ::step, ::step], np.zeros(2), np.full(2, float(step)))
+
+
+def _relative(scene, t, a):
     T = scene.c2w_matrices()
+    return np.linalg.inv(T[t]) @ T[a]
 
-    def depth_of(n, uv):
-        col, row = np.clip(np.rint(uv), 0, [SIZE[1] - 1, SIZE[0] - 1]).astype(int).T
-        return scene.depths[n][row, col]
 
-    obs, rgb = tracks.measure_tracks(iter(scene.images), scene.poses_c2w, np.asarray(scene.intrinsics),
-                                     depth_of, TrackOptions(), None)
-    assert len(obs) == len(rgb) and (obs.lengths() >= 2).all()
+def test_warp_map_is_the_true_correspondence(scene):
+    """With the true depth on every pixel, the warp of frame 1's pixels into frame 5 is the
+    renderer's projection of the surface point each one sees."""
+    prior = _true_prior(scene)
+    field = tracks.warp_map(prior, 1, np.asarray(scene.intrinsics), _relative(scene, 5, 1),
+                            tracks.pixel_grid(prior, SIZE))
+    rows, cols = np.mgrid[0:SIZE[0]:7, 0:SIZE[1]:7]
+    uv = np.stack([cols.ravel(), rows.ravel()], 1).astype(np.float64)
+    xyz = _ray_point(uv, scene.depths[1][rows.ravel(), cols.ravel()], scene.intrinsics,
+                     scene.c2w_matrices()[1])
+    want, _ = syn.project(xyz, scene.c2w_matrices()[5], scene.intrinsics)
+    np.testing.assert_allclose(field[:, rows.ravel(), cols.ravel()].T, want, atol=2e-3)
+
+
+def test_warp_map_extrapolates_beyond_the_lattice():
+    """A wall facing the camera, the camera sliding along it: the warp is a shift of the same
+    amount everywhere, also at the pixels beyond the outermost lattice points (a lattice of
+    every 8th pixel ends 7 px before the image's right and bottom edges)."""
+    H, W, depth, fx = 40, 64, 2.0, 50.0
+    prior = tracks.DepthPrior(np.full((1, 5, 8), depth), np.zeros(2), np.full(2, 8.0))
+    moved = np.eye(4)
+    moved[0, 3] = -0.1  # the camera moved 0.1 to the right
+    field = tracks.warp_map(prior, 0, np.array([fx, fx, 31.5, 19.5]), moved, tracks.pixel_grid(prior, (H, W)))
+    rows, cols = np.mgrid[0:H, 0:W]
+    np.testing.assert_allclose(field[0], cols - fx * 0.1 / depth, atol=1e-4)
+    np.testing.assert_allclose(field[1], rows, atol=1e-4)
+
+
+def test_invert_map_finds_the_preimage():
+    rows, cols = np.mgrid[0:50, 0:60].astype(np.float32)
+    A = np.array([[1.1, 0.2], [-0.1, 0.9]])
+    field = np.stack([A[0, 0] * cols + A[0, 1] * rows + 3, A[1, 0] * cols + A[1, 1] * rows - 2])
+    x = np.array([[20.3, 10.7], [41.0, 33.2]])
+    target = x @ A.T + [3, -2]
+    got = tracks.invert_map(field.astype(np.float32), target, x + 2.5)
+    np.testing.assert_allclose(got, x, atol=1e-3)
+
+
+def _track_errors(scene, obs):
+    """Each observation's distance from the true correspondence of its track's first one."""
+    T = scene.c2w_matrices()
     first = np.unique(obs.point, return_index=True)[1]
     errors = []
-    for p, i in zip(obs.point[first], first):
-        rows = np.flatnonzero(obs.point == p)
+    for i in first:
+        rows = np.flatnonzero(obs.point == obs.point[i])
         uv0, n0 = obs.uv[i], obs.image[i]
-        xyz = _ray_point(uv0[None], depth_of(n0, uv0[None]), scene.intrinsics, T[n0])
+        col, row = np.clip(np.rint(uv0), 0, [SIZE[1] - 1, SIZE[0] - 1]).astype(int)
+        xyz = _ray_point(uv0[None], np.array([scene.depths[n0][row, col]]), scene.intrinsics, T[n0])
         for r in rows[1:]:
             want, _ = syn.project(xyz, T[obs.image[r]], scene.intrinsics)
             errors.append(np.linalg.norm(obs.uv[r] - want[0]))
-    errors = np.asarray(errors)
-    # measured median 0.33 px, 75th percentile 0.74 px (160x120: texture aliasing, drift)
-    assert np.median(errors) < 0.47 and np.percentile(errors, 75) < 1.1, \
+    return np.asarray(errors)
+
+
+# measured (median, 75th percentile) px: 0.056, 0.125 with the true depth at every pixel; 0.136,
+# 0.347 with it on every 8th (as coarse as the SLAM's grid, which blurs the room's depth edges and
+# so the warp).  The chained frame-to-frame tracker this replaced measured 0.33, 0.74 on the latter.
+@pytest.mark.parametrize("step,bounds", [(1, (0.085, 0.19)), (8, (0.2, 0.5))])
+def test_measured_tracks_follow_the_true_flow(scene, step, bounds):
+    """Tracks over the room with the true poses and depth as the prior: each observation is
+    within a fraction of a pixel of the true correspondence of its track's first."""
+    obs, rgb = tracks.measure_tracks(iter(scene.images), scene.poses_c2w, np.asarray(scene.intrinsics),
+                                     _true_prior(scene, step), TrackOptions(), None)
+    assert len(obs) == len(rgb) and (obs.lengths()[np.unique(obs.point)] >= 3).all()
+    assert (np.diff(obs.image) >= 0).all()
+    errors = _track_errors(scene, obs)
+    assert np.median(errors) < bounds[0] and np.percentile(errors, 75) < bounds[1], \
         (np.median(errors), np.percentile(errors, 75))
-    first_colour = rgb[first[0]]
-    col, row = np.rint(obs.uv[first[0]]).astype(int)
-    np.testing.assert_array_equal(first_colour, scene.images[obs.image[first[0]]][row, col])
+    i = np.flatnonzero(obs.point == obs.point[0])
+    assert len(np.unique(obs.image[i])) == len(i)  # one observation per frame
+    # a track has its anchor's colour: the image's at one of its observations
+    assert (rgb[i] == rgb[i[0]]).all()
+    seen = [scene.images[n][r, c] for n, (c, r) in zip(obs.image[i], np.rint(obs.uv[i]).astype(int))]
+    assert any((colour == rgb[i[0]]).all() for colour in seen)
+
+
+def test_new_tracks_are_searched_back(scene):
+    """A corner found in frame 4 is also measured in the frames before it: with the search back
+    off, no track starts before the frame where its corner was found."""
+    prior = _true_prior(scene, 8)
+    intr = np.asarray(scene.intrinsics)
+    on, _ = tracks.measure_tracks(iter(scene.images), scene.poses_c2w, intr, prior, TrackOptions(), None)
+    off, _ = tracks.measure_tracks(iter(scene.images), scene.poses_c2w, intr, prior,
+                                   TrackOptions(back=0), None)
+    assert len(on) > len(off)
+    starts_on = np.array([on.image[on.point == p].min() for p in np.unique(on.point)])
+    # measured: mean first frame 0.53 with the search, 1.38 without (3.4x the observations)
+    mean_off = np.mean([off.image[off.point == p].min() for p in np.unique(off.point)])
+    assert starts_on.mean() < mean_off, (starts_on.mean(), mean_off)
+
+
+@pytest.mark.parametrize("frames,kept", [(2, True), (8, False)])
+def test_two_view_tracks_are_dropped_unless_two_views_is_all(scene, frames, kept):
+    obs, _ = tracks.measure_tracks(iter(scene.images[:frames]), scene.poses_c2w[:frames],
+                                   np.asarray(scene.intrinsics), _true_prior(scene, 8), TrackOptions(), None)
+    lengths = obs.lengths()[np.unique(obs.point)]
+    assert len(obs) and ((lengths == 2).any() == kept) and (lengths >= 2).all()
 
 
 def test_export_view_scales_with_the_pixel_centre_convention(scene):

@@ -147,7 +147,9 @@ class TrackOptions:
     keypoints and ``gate``: distance allowed between a measurement and its prediction by the SLAM,
     both as fractions of the image's long side; ``quality``: Shi-Tomasi's, relative to the frame's
     strongest corner; ``window`` / ``levels``: Lucas-Kanade's window side (px) and pyramid levels;
-    ``fb_thresh``: forward-backward disagreement allowed (px).
+    ``fb_thresh``: forward-backward disagreement allowed (px); ``back``: frames before its
+    first a new track is searched in; ``min_length``: frames a track must be seen in (3: two-view
+    tracks are dropped, as COLMAP's triangulator does by default).
     """
 
     max_features: int = 2000
@@ -155,8 +157,10 @@ class TrackOptions:
     gate: float = 0.03
     quality: float = 0.005
     window: int = 21
-    levels: int = 3
+    levels: int = 2
     fb_thresh: float = 0.5
+    back: int = 20
+    min_length: int = 3
 
 
 @dataclass

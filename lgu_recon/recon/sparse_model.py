@@ -32,8 +32,8 @@ from lgu_recon.eval.colmap import observation_errors
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
 from lgu_recon.io.atomic import write_bytes_atomic
-from lgu_recon.io.export import ExportView, export_images, export_view, to_working
-from lgu_recon.recon.tracks import depth_priors, measure_tracks, sample_depth
+from lgu_recon.io.export import ExportView, export_images, export_view
+from lgu_recon.recon.tracks import DepthPrior, depth_priors, measure_tracks
 
 IMAGES_DIR = "images"
 """The export images, shared by every segment's model as COLMAP's own models share theirs."""
@@ -244,9 +244,10 @@ def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: Spa
                          torch.as_tensor(np.asarray(seq.intrinsics), dtype=torch.float64),
                          torch.as_tensor(poses), torch.as_tensor(reference)).numpy()
     working = np.asarray(seq.intrinsics, np.float64)
-
-    def depth_of(n: int, uv: np.ndarray) -> np.ndarray:
-        return sample_depth(prior[n], to_working(view, working, uv), result.grid)
+    scale = np.asarray(view.intrinsics[:2]) / working[:2]
+    # grid pixel u is working pixel stride u + offset, and export pixels are an affine map of those
+    origin = (result.grid.offset - working[2:]) * scale + np.asarray(view.intrinsics[2:])
+    lattice = DepthPrior(prior, origin, result.grid.stride * scale)
 
     def images():
         for name, image in zip(names, export_images(seq, frames, view)):
@@ -256,7 +257,7 @@ def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: Spa
 
     if images_dir is not None:
         images_dir.mkdir(parents=True, exist_ok=True)
-    obs, rgb = measure_tracks(images(), poses, view.intrinsics, depth_of, options.tracks,
+    obs, rgb = measure_tracks(images(), poses, view.intrinsics, lattice, options.tracks,
                               view.valid, progress)
     model = refine(obs, rgb, poses, view.intrinsics, view.size, names, options)
     model.view = view

@@ -1,26 +1,42 @@
 """Feature tracks measured in the images, with the SLAM's poses and depth as the prior.
 
-Each registered frame, in order, continues the tracks of the frame before it: every live keypoint
-is predicted into the frame by the dense depth (its depth in the previous frame, back-projected
-with that frame's pose and projected with this one's), then refined there by pyramidal
-Lucas-Kanade starting from the prediction.  A measurement is kept when the flow tracked back lands
-within ``fb_thresh`` px of where it started and it lies within ``gate`` (a fraction of the image's
-long side) of the prediction.  Shi-Tomasi corners then top the frame up to ``max_features``,
-``spacing`` apart and away from the live tracks.  Tracks end where they are lost: a point seen
-again after a gap starts a new track.
+Every track has an anchor: the frame and pixel where its corner was found.  Each measurement of
+the track is a correspondence with the anchor, not with the frame before it, so the error of one
+measurement does not carry into the next (frame-to-frame tracking drifts along a track).
 
-The prediction is what makes wide baselines work: between photos the true motion is tens to
-hundreds of pixels, far outside Lucas-Kanade's basin from zero flow, but within a few pixels of
-what the SLAM's poses and depth predict.  The tracks' verification by geometry (triangulation with
-RANSAC, bundle adjustment with a robust loss) is :mod:`lgu_recon.recon.sparse_model`'s.
+To measure a track in frame ``t``, the image of ``t`` is warped into the anchor's view: pixel
+``x`` of the anchor is lifted at the anchor's depth prior and projected with the two poses to
+``m(x)`` in ``t``, and the warped image takes ``t``'s colour at ``m(x)``.  Pyramidal
+Lucas-Kanade then finds the anchor's own patch in the warped image, at ``q``; the measurement is
+``m(q)``.  The warp undoes most of the viewpoint change (scale, rotation, the foreshortening of a
+slanted surface), so the patches compared look alike even between photos tens of degrees apart;
+an error of the depth prior moves where the search starts and shears the patch a little, but the
+correspondence itself is measured in the image.  Comparing in the anchor's view keeps the template
+the anchor's real pixels, never a resampled copy.  A measurement is kept when the flow tracked
+back lands within ``fb_thresh`` px of the anchor's pixel and it lies within ``gate`` (a fraction
+of the image's long side) of the track's prediction (its observation in the frame before, moved
+by that frame's depth prior and the poses).
+
+Frames are taken in order.  In frame ``n`` the live tracks are measured, then Shi-Tomasi corners
+top the frame up to ``max_features``, ``spacing`` apart and away from the live tracks; each new
+corner is anchored at ``n`` and searched back through the ``back`` frames before it until it is
+lost, so a point is observed from the first frame that sees it, not only from the frame where its
+corner stood out.  A track ends where it is lost.  Tracks seen in fewer than ``min_length`` frames
+are dropped, as COLMAP's triangulator ignores two-view tracks by default: a point seen twice
+always fits, and its error checks nothing.
+
+The tracks' verification by geometry (triangulation with RANSAC, bundle adjustment with a robust
+loss) is :mod:`lgu_recon.recon.sparse_model`'s.
 
 Depth prior: each frame's depth is the depth map of its nearest keyframe on the 1/8 grid, splatted
-into the frame (z-buffered at the grid's resolution); holes take the frame's median depth.
+into the frame (z-buffered at the grid's resolution); holes take the frame's median depth.  Between
+grid points it is interpolated bilinearly (:class:`DepthPrior`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -70,23 +86,114 @@ def depth_priors(kf_c2w: Tensor, kf_disps: Tensor, grid: Grid, intrinsics: Tenso
     return torch.where(hit, depth, fill[:, None]).reshape(N, h, w)
 
 
-def sample_depth(depth: np.ndarray, uv: np.ndarray, grid: Grid) -> np.ndarray:
-    """Depth ``(P,)`` at working-image pixels ``uv (P, 2)`` from a grid depth map ``(h, w)``
-    (nearest grid pixel, clamped to the map)."""
+@dataclass
+class DepthPrior:
+    """The frames' depth on a lattice of image pixels: lattice point ``(i, j)`` is image pixel
+    ``origin + step * (j, i)``, its depth ``depth[n, i, j]`` in frame ``n``; bilinear between.
+
+    ``depth (N, h, w)``; ``origin (2,)`` and ``step (2,)`` in image pixels (x, y).
+    """
+
+    depth: np.ndarray
+    origin: np.ndarray
+    step: np.ndarray
+
+    def coords(self, uv: np.ndarray) -> np.ndarray:
+        """Image pixels ``(..., 2)`` -> lattice coordinates ``(..., 2)`` (x, y)."""
+        return (uv - self.origin) / self.step
+
+    def at(self, n: int, uv: np.ndarray) -> np.ndarray:
+        """Depth ``(P,)`` of frame ``n`` at image pixels ``uv (P, 2)`` (clamped to the lattice)."""
+        return bilinear(self.depth[n][None], self.coords(np.asarray(uv, np.float64)))[:, 0]
+
+
+def bilinear(values: np.ndarray, coords: np.ndarray) -> np.ndarray:
+    """``values (C, h, w)`` at lattice coordinates ``coords (P, 2)`` (x, y), bilinear in float64,
+    clamped to the lattice -> ``(P, C)``."""
+    h, w = values.shape[1:]
+    x = np.clip(coords[:, 0], 0, w - 1)
+    y = np.clip(coords[:, 1], 0, h - 1)
+    x0 = np.minimum(np.floor(x).astype(np.int64), max(w - 2, 0))
+    y0 = np.minimum(np.floor(y).astype(np.int64), max(h - 2, 0))
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    fx, fy = x - x0, y - y0
+    flat = values.reshape(len(values), -1)
+
+    def at(r, c):
+        return flat[:, r * w + c].astype(np.float64)
+
+    return (((at(y0, x0) * (1 - fx) + at(y0, x1) * fx) * (1 - fy)
+             + (at(y1, x0) * (1 - fx) + at(y1, x1) * fx) * fy)).T
+
+
+def warp_map(prior: DepthPrior, n: int, intrinsics: np.ndarray, t_from_n: np.ndarray,
+             pixels: Tensor) -> np.ndarray:
+    """``(2, H, W) float32`` (x, y): for each pixel of frame ``n``, its pixel in frame ``t`` through the
+    depth prior of ``n``; ``t_from_n (4, 4)`` the relative pose, ``pixels`` the image's pixels on
+    the lattice extended by one point on each side (its edge depth), so that pixels beyond the
+    outermost lattice points are extrapolated, not clamped (:func:`pixel_grid`).
+
+    The map is interpolated bilinearly between lattice points in floating point (torch's
+    ``grid_sample``): OpenCV's ``remap`` rounds coordinates to 1/32 of a cell, 0.7 px on the 23-px
+    cells of Strecha's fountain at its input resolution, which raised the tracks' mean error
+    there from 0.20 to 0.23 px.
+    """
+    fx, fy, cx, cy = intrinsics
+    depth = np.pad(prior.depth[n], 1, mode="edge")
     h, w = depth.shape
-    g = np.rint((uv - grid.offset) / grid.stride).astype(np.int64)
-    return depth[np.clip(g[:, 1], 0, h - 1), np.clip(g[:, 0], 0, w - 1)]
+    j, i = np.meshgrid(np.arange(w) - 1.0, np.arange(h) - 1.0)
+    uv = prior.origin + prior.step * np.stack([j, i], axis=-1)
+    rays = np.stack([(uv[..., 0] - cx) / fx, (uv[..., 1] - cy) / fy, np.ones((h, w))], -1)
+    cam = torch.from_numpy((rays * depth[..., None]) @ t_from_n[:3, :3].T + t_from_n[:3, 3])
+    z = cam[..., 2]
+    lattice = projective.pinhole(cam, torch.where(z > 1e-9, z, torch.full_like(z, 1e-9)),
+                                 torch.as_tensor(np.asarray(intrinsics, np.float64)))
+    lattice = lattice.permute(2, 0, 1).to(torch.float32)
+    field = torch.nn.functional.grid_sample(lattice[None], pixels.contiguous(), mode="bilinear",
+                                            padding_mode="border", align_corners=True)
+    return field[0].numpy()
 
 
-def predict(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, c2w_from: np.ndarray,
-            w2c_to: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def pixel_grid(prior: DepthPrior, size: tuple[int, int]) -> Tensor:
+    """``(1, H, W, 2) float32``: the pixels of an image ``(H, W)`` on :func:`warp_map`'s extended
+    lattice, in ``grid_sample``'s coordinates (-1 and 1 the outermost lattice points)."""
+    H, W = size
+    h, w = prior.depth.shape[1:]
+    rows, cols = np.mgrid[0:H, 0:W]
+    coords = prior.coords(np.stack([cols, rows], -1).astype(np.float64)) + 1
+    scale = np.array([max(w + 1, 1), max(h + 1, 1)], np.float64)
+    return torch.from_numpy((2 * coords / scale - 1).astype(np.float32))[None]
+
+
+def sample_map(field: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """``field (2, H, W)`` at pixels ``uv (P, 2)``, bilinear -> ``(P, 2)``."""
+    return bilinear(field, np.asarray(uv, np.float64))
+
+
+def invert_map(field: np.ndarray, target: np.ndarray, start: np.ndarray,
+               iterations: int = 2) -> np.ndarray:
+    """Pixels ``x (P, 2)`` near ``start`` with ``field(x) = target (P, 2)`` (``field (2, H, W)``):
+    Newton steps on the map's finite-difference Jacobian; where it is singular the point stays."""
+    x = np.asarray(start, np.float64).copy()
+    offsets = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+    for _ in range(iterations):
+        at, right, left, down, up = sample_map(field, (x[None] + offsets[:, None]).reshape(-1, 2)).reshape(5, -1, 2)
+        J = np.stack([(right - left) / 2, (down - up) / 2], axis=-1)
+        good = np.abs(np.linalg.det(J)) > 1e-6
+        step = np.zeros_like(x)
+        step[good] = np.linalg.solve(J[good], (target - at)[good][..., None])[..., 0]
+        x += step
+    return x
+
+
+def predict(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
+            to_from: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels ``uv (P, 2)`` at ``depth (P,)`` in one view -> pixels ``(P, 2)`` in another and
-    whether they are in front of it ``(P,) bool``; ``intrinsics (4,)`` of the images, poses
-    ``(7,)``."""
+    whether they are in front of it ``(P,) bool``; ``intrinsics (4,)`` of the images,
+    ``to_from (4, 4)`` the pose of the first view in the second's camera frame."""
     fx, fy, cx, cy = intrinsics
     rays = np.stack([(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy, np.ones(len(uv))], axis=1)
-    G = se3.compose(torch.as_tensor(w2c_to), torch.as_tensor(c2w_from))
-    cam = se3.act(G[None], torch.as_tensor(rays * depth[:, None]))
+    cam = torch.from_numpy((rays * depth[:, None]) @ to_from[:3, :3].T + to_from[:3, 3])
     z = cam[:, 2]
     uv = projective.pinhole(cam, torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z),
                             torch.as_tensor(np.asarray(intrinsics, np.float64)))
@@ -131,58 +238,111 @@ def corners(gray: np.ndarray, mask: np.ndarray, count: int, spacing: int,
     return np.zeros((0, 2)) if found is None else found.reshape(-1, 2).astype(np.float64)
 
 
+def measure_in(anchor: np.ndarray, field: np.ndarray, target: np.ndarray, pa: np.ndarray,
+               pred: np.ndarray, options: TrackOptions) -> tuple[np.ndarray, np.ndarray]:
+    """Anchored points ``pa (P, 2)`` of gray image ``anchor`` measured in gray image ``target``
+    (see the module docstring): ``field (2, H, W)`` the anchor's pixels in the target
+    (:func:`warp_map`), ``pred (P, 2)`` the predictions in the target.  Returns the measurements
+    ``(P, 2)`` in the target and ``(P,) bool`` where Lucas-Kanade converged both ways and agreed
+    within ``options.fb_thresh`` px (in the anchor's pixels)."""
+    warped = cv2.remap(target, field[0], field[1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    start = invert_map(field, pred, pa)
+    q, ok = lucas_kanade(anchor, warped, pa, start, options)
+    return sample_map(field, q), ok
+
+
 def measure_tracks(images: Iterable[np.ndarray], poses_c2w: np.ndarray, intrinsics: np.ndarray,
-                   depth_of: Callable[[int, np.ndarray], np.ndarray], options: TrackOptions,
-                   valid: np.ndarray | None = None,
+                   prior: DepthPrior, options: TrackOptions, valid: np.ndarray | None = None,
                    progress: Callable[[int, int], None] | None = None) -> tuple[Observations, np.ndarray]:
     """Tracks through ``images`` in their order (see the module docstring).
 
     Args:
         images: the ``N`` registered frames' RGB ``(H, W, 3) uint8`` images, in order (an
-            iterator: only two are held at a time).
+            iterator: only the anchors of live tracks and the last ``options.back`` frames are held).
         poses_c2w: ``(N, 7)`` float64 their poses; intrinsics: ``(4,)`` of the images.
-        depth_of: ``depth_of(n, uv (P, 2)) -> (P,)`` depth prior of frame ``n`` at pixels ``uv``.
+        prior: the frames' depth prior (:class:`DepthPrior`, in the images' pixels).
         options: :class:`TrackOptions`; valid: ``(H, W) bool`` where the images hold scene
             (undistortion leaves a border), None for everywhere.
         progress: ``progress(done, N)`` after each frame, or None.
     Returns:
         the observations (``point``: track, ``image``: position in ``images``, ``uv``) of the
-        tracks seen in two frames or more, sorted by image, and their colours ``(M, 3) uint8``.
+        tracks seen in ``min(options.min_length, N)`` frames or more, sorted by image, and each
+        observation's colour ``(M, 3) uint8`` (its anchor's).
     """
     poses = np.asarray(poses_c2w, np.float64)
-    w2c = se3.inv(torch.as_tensor(poses)).numpy()
-    tracks, frames, uvs, colours = [], [], [], []
+    c2w = se3.to_matrix(torch.as_tensor(poses)).numpy()
+    w2c = np.linalg.inv(c2w)
+    gray: dict[int, np.ndarray] = {}
+    found_point, found_image, found_uv, found_rgb = [], [], [], []
     live_uv, live_id = np.zeros((0, 2)), np.zeros(0, np.int64)
-    next_id, prev, area = 0, None, None
+    anchor, anchor_uv = np.zeros(0, np.int64), np.zeros((0, 2))
+    colours: list[np.ndarray] = []
+    next_id, area, pixels = 0, None, None
+
+    def observe(n: int, ids: np.ndarray, uv: np.ndarray) -> None:
+        found_point.append(ids)
+        found_image.append(np.full(len(ids), n, np.int64))
+        found_uv.append(uv)
+
+    def measure(a: int, t: int, pa: np.ndarray, s: int, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points ``pa`` anchored in frame ``a``, last seen at ``us`` in frame ``s``, in frame ``t``:
+        the warp and Lucas-Kanade run on the box around them that the pyramid's windows reach."""
+        H, W = gray[t].shape
+        pred, ahead = predict(us, prior.at(s, us), intrinsics, w2c[t] @ c2w[s])
+        reach = (options.window // 2 + 1) * 2 ** options.levels
+        (x0, y0), (x1, y1) = np.maximum(np.floor(pa.min(0)).astype(int) - reach, 0), \
+            np.minimum(np.ceil(pa.max(0)).astype(int) + reach + 1, [W, H])
+        field = warp_map(prior, a, intrinsics, w2c[t] @ c2w[a], pixels[:, y0:y1, x0:x1])
+        corner = np.array([x0, y0], np.float64)
+        uv, ok = measure_in(gray[a][y0:y1, x0:x1], field, gray[t], pa - corner, pred, options)
+        ok &= ahead & inside(uv, (H, W)) & (np.linalg.norm(uv - pred, axis=1) <= options.gate * max(H, W))
+        ok[ok] &= area[np.rint(uv[ok, 1]).astype(int), np.rint(uv[ok, 0]).astype(int)] > 0
+        return uv, ok
+
     for n, image in enumerate(images):
         H, W = image.shape[:2]
-        spacing, gate = max(round(options.spacing * max(H, W)), 2), options.gate * max(H, W)
+        spacing = max(round(options.spacing * max(H, W)), 2)
         if area is None:
             area = np.full((H, W), 255, np.uint8) if valid is None else (valid * 255).astype(np.uint8)
             area = cv2.erode(area, np.ones((3, 3), np.uint8), iterations=max(options.window // 2, 1))
-        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        if prev is not None and len(live_uv):
-            guess, ahead = predict(live_uv, depth_of(n - 1, live_uv), intrinsics, poses[n - 1], w2c[n])
-            guess = np.where(ahead[:, None], guess, live_uv)
-            uv, ok = lucas_kanade(prev, gray, live_uv, guess, options)
-            ok &= ahead & inside(uv, (H, W)) & (np.linalg.norm(uv - guess, axis=1) <= gate)
-            ok[ok] &= area[np.rint(uv[ok, 1]).astype(int), np.rint(uv[ok, 0]).astype(int)] > 0
-            live_uv, live_id = uv[ok], live_id[ok]
+            pixels = pixel_grid(prior, (H, W))
+        gray[n] = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if len(live_uv):
+            kept, uv = np.zeros(len(live_uv), bool), live_uv.copy()
+            for a in np.unique(anchor):
+                sel = np.flatnonzero(anchor == a)
+                uv[sel], kept[sel] = measure(int(a), n, anchor_uv[sel], n - 1, live_uv[sel])
+            live_uv, live_id, anchor, anchor_uv = uv[kept], live_id[kept], anchor[kept], anchor_uv[kept]
+            observe(n, live_id, live_uv)
         mask = area.copy()
         for x, y in np.rint(live_uv).astype(int):
             cv2.circle(mask, (int(x), int(y)), spacing, 0, -1)
-        new = corners(gray, mask, options.max_features - len(live_uv), spacing, options)
-        live_uv = np.concatenate([live_uv, new])
-        live_id = np.concatenate([live_id, np.arange(next_id, next_id + len(new))])
+        new = corners(gray[n], mask, options.max_features - len(live_uv), spacing, options)
+        ids = np.arange(next_id, next_id + len(new))
         next_id += len(new)
-        px = np.rint(live_uv).astype(int)
-        tracks.append(live_id)
-        frames.append(np.full(len(live_id), n, np.int64))
-        uvs.append(live_uv)
-        colours.append(image[np.clip(px[:, 1], 0, H - 1), np.clip(px[:, 0], 0, W - 1)])
-        prev = gray
+        px = np.rint(new).astype(int)
+        colours.append(image[px[:, 1], px[:, 0]] if len(new) else np.zeros((0, 3), np.uint8))
+        observe(n, ids, new)
+        last, back_ids = new, ids
+        for k in range(n - 1, max(n - 1 - options.back, -1), -1):
+            if not len(back_ids):
+                break
+            sel = np.isin(ids, back_ids)
+            uv, ok = measure(n, k, new[sel], k + 1, last)
+            observe(k, back_ids[ok], uv[ok])
+            last, back_ids = uv[ok], back_ids[ok]
+        live_uv, live_id = np.concatenate([live_uv, new]), np.concatenate([live_id, ids])
+        anchor, anchor_uv = np.concatenate([anchor, np.full(len(new), n)]), np.concatenate([anchor_uv, new])
+        anchors = set(anchor.tolist())
+        for old in [f for f in gray if f <= n - options.back and f not in anchors]:
+            del gray[old]
         if progress is not None:
             progress(n + 1, len(poses))
-    found = Observations(np.concatenate(tracks), np.concatenate(frames), np.concatenate(uvs))
-    seen_twice = found.lengths()[found.point] >= 2
-    return found.select(seen_twice), np.concatenate(colours)[seen_twice]
+    point = np.concatenate(found_point)
+    image_of = np.concatenate(found_image)
+    order = np.argsort(image_of, kind="stable")
+    found = Observations(point[order], image_of[order], np.concatenate(found_uv)[order])
+    rgb = np.concatenate(colours)[found.point] if len(found) else np.zeros((0, 3), np.uint8)
+    long_enough = found.lengths()[found.point] >= min(options.min_length, len(poses))
+    return found.select(long_enough), rgb[long_enough]
