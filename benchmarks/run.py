@@ -9,7 +9,8 @@ is absent) plus ``examples/room``.  For each dataset, one after the other, every
 child process (``OUT/<dataset>/<method>/``, its output in ``<method>.log``):
 
 * ``lgu-recon run`` with each matcher of :data:`lgu_recon.pipeline.MATCHERS`, with the preset
-  ``kitti`` for datasets named ``kitti*``; a dataset with depth is run twice, RGB-D and
+  ``kitti`` for datasets named ``kitti*`` (and the full run once more with the defaults, no
+  preset, as a user who does not know the presets runs it); a dataset with depth is run twice, RGB-D and
   ``--mono`` (the monocular run is the like-for-like comparison with SfM; ``--lgu-modes``);
   with ``--reference-ops`` each trajectory-only run is repeated with the plain-torch reference
   ops (``LGU_RECON_EXT=0``), which measures what the compiled ops in ``csrc/`` buy;
@@ -306,12 +307,15 @@ def plan(
             continue
         for mode in modes:
             # the full run (maps and exports), and the trajectory only, which is what SfM
-            # delivers; that one also with the reference ops where asked
-            variants = [("", [], {}), (", trajectory only", ["--no-maps"], {})]
+            # delivers; that one also with the reference ops where asked; where the dataset has
+            # a preset, the full run also without it, as a user who knows no presets runs it
+            variants = [("", [], {}, preset), (", trajectory only", ["--no-maps"], {}, preset)]
+            if preset:
+                variants.append((", defaults (no preset)", [], {}, None))
             if args.reference_ops:
                 variants.append((", trajectory only, torch reference ops", ["--no-maps"],
-                                 {"LGU_RECON_EXT": "0"}))
-            for suffix, extra, env in variants:
+                                 {"LGU_RECON_EXT": "0"}, preset))
+            for suffix, extra, env, preset in variants:
                 tag = f"lgu-recon {matcher} {mode}{suffix}"
                 out = base / tag.replace(" ", "_").replace(",", "")
                 cmd = [sys.executable, "-m", "lgu_recon.cli", "run", str(dataset), "--out", str(out),
