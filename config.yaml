@@ -104,6 +104,7 @@ maps:                     # dense depth, multi-view filter, point cloud, TSDF me
 
 sparse:                   # the COLMAP model OUT/sparse/N: tracks measured in the images, refined with pycolmap
   refine: true            # bundle-adjust poses and points (else points only); the refined poses replace the SLAM's everywhere
+  intrinsics: fixed       # fixed | refine: the adjustment also refines the focal lengths, and the refined camera replaces the calibration's (--intrinsics)
   prior_steps: 0.1        # the SLAM's camera centres as priors of the adjustment, std in median frame-to-frame distances
   export_size: full       # full (the input's resolution) | working | a long side in pixels (--export-size)
   max_error: 2.0          # px: observations beyond are outliers (RANSAC triangulation, filter after each adjustment)

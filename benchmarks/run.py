@@ -311,7 +311,7 @@ def plan(
             # a preset, the full run also without it, as a user who knows no presets runs it
             variants = [("", [], {}, preset), (", trajectory only", ["--no-maps"], {}, preset)]
             if preset:
-                variants.append((", defaults (no preset)", [], {}, None))
+                variants.append((", no preset", [], {}, None))
             if args.reference_ops:
                 variants.append((", trajectory only, torch reference ops", ["--no-maps"],
                                  {"LGU_RECON_EXT": "0"}, preset))

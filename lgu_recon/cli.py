@@ -104,13 +104,16 @@ def main() -> None:
               help="Size of the exported images and of the COLMAP model's camera (default full: the input's).")
 @click.option("--no-refine", is_flag=True, default=None,
               help="Keep the SLAM's poses: no bundle adjustment of the measured tracks.")
+@click.option("--intrinsics", type=click.Choice(["fixed", "refine"]),
+              help="fixed (default): the calibration as given; refine: the bundle adjustment refines "
+                   "the focal lengths, and the refined camera replaces it in the model, depth and mesh.")
 @_MAP_SWITCHES
 @click.option("--device", help="torch device, e.g. cpu or cuda:0.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or warnings on the terminal.")
 def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scale, mono, kind,
             stride, start, end, image_size, matcher, weights, save_depth, colmap_format, colmap_images,
-            export_size, no_refine, no_maps, no_mesh, device, overwrite, quiet):
+            export_size, no_refine, intrinsics, no_maps, no_mesh, device, overwrite, quiet):
     """Track INPUT and write the trajectory, keyframes, plot and report into OUT."""
     from .config import load_config
     from .pipeline import RunPaths, run
@@ -122,7 +125,8 @@ def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scal
     maps = {"save_depth": save_depth, "colmap_format": colmap_format, "colmap_images": colmap_images,
             "enabled": None if no_maps is None else not no_maps, "mesh": None if no_mesh is None else not no_mesh}
     overrides["maps"] = {k: v for k, v in maps.items() if v is not None}
-    sparse = {"export_size": export_size, "refine": None if no_refine is None else not no_refine}
+    sparse = {"export_size": export_size, "refine": None if no_refine is None else not no_refine,
+              "intrinsics": intrinsics}
     overrides["sparse"] = {k: v for k, v in sparse.items() if v is not None}
     if device:
         overrides["device"] = device

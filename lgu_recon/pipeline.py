@@ -224,10 +224,11 @@ def with_poses(res: SlamResult, frames: np.ndarray, poses_c2w: np.ndarray) -> Sl
 
 
 def sparse_stage(res: SlamResult, seq: Sequence, cfg: Config, tmp: Path,
-                 progress) -> tuple[SlamResult, dict, DenseTarget]:
+                 progress) -> tuple[SlamResult, Sequence, dict, DenseTarget]:
     """Measure, triangulate and refine one segment's sparse model, write it (``sparse/N``, images
     in ``images/``); returns the segment with the refined poses (unless ``sparse.refine`` is off),
-    the report's section, and the dense workspace the model can seed."""
+    the sequence with the model's camera (refined with ``sparse.intrinsics: refine``), the
+    report's section, and the dense workspace the model can seed."""
     frames = registered_frames(res, cfg.maps.colmap_images)
     names_all = colmap.workspace_image_names(list(seq.image_paths))
     names = [names_all[int(i)] for i in frames]
@@ -246,9 +247,14 @@ def sparse_stage(res: SlamResult, seq: Sequence, cfg: Config, tmp: Path,
                "refined": cfg.sparse.refine, **section}
     if cfg.sparse.refine:
         res = with_poses(res, frames, model.poses_c2w)
+    if section["intrinsics"]["refined"]:
+        LOG.info("sparse: focal length refined by %+.2f %%: working intrinsics %s",
+                 100 * section["intrinsics"]["focal_change"],
+                 np.round(model.working_intrinsics, 3).tolist())
+        seq = dataclasses.replace(seq, intrinsics=model.working_intrinsics)
     dense = DenseTarget(tmp, model_dir(res.segment), IMAGES_DIR,
                         {int(f): n for f, n in zip(frames, names)}, model.view)
-    return res, section, dense
+    return res, seq, section, dense
 
 
 def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = False) -> dict:
@@ -322,11 +328,13 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                               for i, q in enumerate(res.quality)],
             }
             dense = None
+            cameras = [seq] * len(segments)  # each segment's sequence, with its model's camera
             if cfg.maps.enabled and cfg.maps.colmap:
                 t = time.perf_counter()
                 sections = []
                 for n, segment in enumerate(segments):
-                    segments[n], section, target = sparse_stage(segment, seq, cfg, tmp, progress)
+                    segments[n], cameras[n], section, target = sparse_stage(segment, seq, cfg, tmp,
+                                                                            progress)
                     sections.append(section)
                     dense = dense or target  # segment 0's: COLMAP's workspace holds one model
                 res = segments[0]
@@ -335,13 +343,13 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 report["wall_time_s"]["sparse"] = round(timings["sparse"], 3)
             if cfg.maps.enabled:
                 t = time.perf_counter()
-                report["maps"] = build_maps(res, seq, cfg.maps, tmp, LOG,
+                report["maps"] = build_maps(res, cameras[0], cfg.maps, tmp, LOG,
                                             upsample_masks=_upsample_masks(matcher, res),
                                             dense=dense)
                 if len(segments) > 1:  # each further segment's own points and mesh
                     report["maps"]["segments"] = [
-                        build_maps(r, seq, cfg.maps, tmp, LOG, upsample_masks=_upsample_masks(matcher, r))
-                        for r in segments[1:]]
+                        build_maps(r, s, cfg.maps, tmp, LOG, upsample_masks=_upsample_masks(matcher, r))
+                        for r, s in zip(segments[1:], cameras[1:])]
                 if report["maps"]["message"]:
                     LOG.warning(report["maps"]["message"])
                 timings["maps"] = time.perf_counter() - t

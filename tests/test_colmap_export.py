@@ -143,6 +143,26 @@ def test_refinement_keeps_true_poses(tmp_path):
     assert report["mean_reprojection_error_px"] < 0.092  # px; measured 0.0610
 
 
+def test_refined_intrinsics_recover_a_wrong_focal_length():
+    """``sparse.intrinsics: refine`` with the true poses and a focal length 3 % too long: the
+    adjustment finds the true one; the principal point is kept."""
+    n = 24
+    scene = syn.render_sequence(n_frames=n, size=(240, 320), seed=1)
+    result, seq = ground_truth_inputs(scene, np.arange(0, n, 3), metric=True)
+    true = np.asarray(seq.intrinsics).copy()
+    seq.intrinsics = true * np.array([1.03, 1.03, 1.0, 1.0])
+    options = dataclasses.replace(SparseOptions(), export_size="working", intrinsics="refine")
+    model = build_sparse(result, seq, np.arange(n), [f"{i:06d}.png" for i in range(n)], options, None)
+    error = model.intrinsics[:2] / true[:2] - 1
+    assert np.abs(error).max() < 0.00076, error  # measured 0.050 % (one focal length)
+    np.testing.assert_allclose(model.intrinsics[2:], true[2:], atol=1e-12)
+    np.testing.assert_array_equal(model.view.intrinsics, model.intrinsics)  # the export's camera
+    np.testing.assert_allclose(model.working_intrinsics, model.intrinsics, atol=1e-12)  # export = working
+    section = model_report(model)[0]["intrinsics"]
+    assert section["refined"] and section["fx"] == model.intrinsics[0]
+    assert section["focal_change"] == pytest.approx((1 + error[0]) / 1.03 - 1, abs=1e-12)
+
+
 def test_binary_and_text_round_trip_identical(workspace, tmp_path):
     out, _, _, _ = workspace
     rec = _model(out)
@@ -228,7 +248,7 @@ def test_keyframes_only_text_model_and_refined_trajectory(tmp_path):
     result, seq = ground_truth_inputs(scene, KEYFRAMES, metric=True)
     cfg = load_config(overrides={"maps": {"colmap_images": "keyframes", "colmap_format": "text"},
                                  "sparse": {"export_size": "working"}})
-    refined, section, _ = sparse_stage(result, seq, cfg, tmp_path, lambda *a: None)
+    refined, _, section, _ = sparse_stage(result, seq, cfg, tmp_path, lambda *a: None)
     assert sorted(p.name for p in (tmp_path / "images").iterdir()) == [f"{k:06d}.png" for k in KEYFRAMES]
     assert sorted(p.name for p in (tmp_path / "sparse" / "0").iterdir()) == [
         "cameras.txt", "frames.txt", "images.txt", "points3D.txt", "rigs.txt"]

@@ -120,6 +120,27 @@ def test_eval_command(example_runs, tmp_path):
     assert (out / "eval.json").is_file() and (out / "eval.png").is_file()
 
 
+def test_refined_intrinsics_replace_a_wrong_calibration(tmp_path):
+    """--intrinsics refine with a focal length 3 % too long: the model, the dense workspace and
+    the maps get the refined camera, and the log says by how much it moved."""
+    import pycolmap
+
+    true = np.loadtxt(EXAMPLE / "calib.txt")
+    calib = tmp_path / "calib.txt"
+    calib.write_text(" ".join(f"{v:.6f}" for v in true[:4] * [1.03, 1.03, 1.0, 1.0]))
+    out = tmp_path / "out"
+    r = run_cli(EXAMPLE, "--out", out, "--quiet", "--end", "12", "--mono", "--calib", calib,
+                "--intrinsics", "refine")
+    assert r.exit_code == 0, r.output
+    section = json.loads((out / "report.json").read_text())["sparse"]["intrinsics"]
+    assert section["refined"] and section["mode"] == "refine"
+    assert abs(section["fx"] / true[0] - 1) < 0.00074  # measured 0.049 % (started 3 % off)
+    for model in ("sparse/0", "dense/sparse"):
+        params = pycolmap.Reconstruction(str(out / model)).cameras[1].params
+        np.testing.assert_allclose(params[:2], [section["fx"], section["fy"]], rtol=1e-12)
+    assert "focal length refined by -2.86 %" in (out / "log.txt").read_text()
+
+
 def test_overwrite_replaces_and_refuses(example_runs, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(example_runs["mono"], out)

@@ -1,9 +1,10 @@
 """Tracks measured in the images: the depth prior's splat, the prediction into the next frame,
-Lucas-Kanade from it, and the export images' camera.  Truth: the synthetic room's poses, depth
+Lucas-Kanade from it, and the export images and their camera.  Truth: the synthetic room's poses, depth
 and true correspondences."""
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -11,7 +12,8 @@ import torch
 from lgu_recon import synthetic as syn
 from lgu_recon.config.options import TrackOptions
 from lgu_recon.geometry.grid import BLOCKS
-from lgu_recon.io.export import ExportView, check_export_size, export_view, to_working
+from lgu_recon.io.export import (ExportView, check_export_size, export_view, to_working,
+                                 to_working_intrinsics)
 from lgu_recon.recon import tracks
 from helpers.oracle import ground_truth_inputs
 
@@ -196,10 +198,39 @@ def test_export_view_scales_with_the_pixel_centre_convention(scene):
     uv = np.array([[0.0, 0.0], [319.0, 239.0]])
     np.testing.assert_allclose(to_working(full, seq.intrinsics, uv),
                                [[-0.25, -0.25], [159.25, 119.25]], atol=1e-9)
-    seq.image_paths = [None] * len(seq)  # video: only the working images exist
-    video = export_view(seq, "full")
-    assert video.scale is None and "video" in video.note
-    assert isinstance(video, ExportView)
+    # another camera of the export images (a refined one) and its working twin see a ray at
+    # pixels that to_working relates
+    export_camera = full.intrinsics * np.array([1.02, 1.01, 1.0, 1.0]) + np.array([0, 0, 1.5, -0.5])
+    working_camera = to_working_intrinsics(full, seq.intrinsics, export_camera)
+    ray = np.array([[0.3, -0.2], [-0.1, 0.25]])
+    in_export = ray * export_camera[:2] + export_camera[2:]
+    np.testing.assert_allclose(to_working(full, seq.intrinsics, in_export),
+                               ray * working_camera[:2] + working_camera[2:], atol=1e-9)
+
+
+def test_video_export_is_decoded_again_at_the_input_resolution(tmp_path):
+    """The export of a video holds its selected frames as the file has them, not the working
+    images."""
+    from lgu_recon.io.export import export_images
+    from lgu_recon.io.frames import open_sequence
+
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (128, 96))
+    rng = np.random.default_rng(0)
+    for _ in range(7):
+        writer.write(cv2.GaussianBlur(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8), (5, 5), 0))
+    writer.release()
+    (tmp_path / "calib.txt").write_text("100 100 63.5 47.5")
+    seq = open_sequence(path, stride=2, working_size=(48, 64))
+    view = export_view(seq, "full")
+    assert view.size == (96, 128) and view.scale == 1.0 and isinstance(view, ExportView)
+    capture, decoded = cv2.VideoCapture(str(path)), []
+    for _ in range(7):
+        decoded.append(cv2.cvtColor(capture.read()[1], cv2.COLOR_BGR2RGB))
+    exported = list(export_images(seq, np.array([1, 3]), view))  # video frames 2 and 6
+    assert len(exported) == 2
+    for image, want in zip(exported, [decoded[2], decoded[6]]):
+        np.testing.assert_array_equal(image, want)
 
 
 @pytest.mark.parametrize("value", ["fullres", "0", "-5", ""])

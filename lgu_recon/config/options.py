@@ -163,6 +163,10 @@ class TrackOptions:
     min_length: int = 3
 
 
+INTRINSICS_MODES = ("fixed", "refine")
+"""``sparse.intrinsics`` (``--intrinsics``)."""
+
+
 @dataclass
 class SparseOptions:
     """The sparse model (:mod:`lgu_recon.recon.sparse_model`): triangulation and bundle adjustment of
@@ -175,10 +179,14 @@ class SparseOptions:
     iteration lowers the cost by less than that fraction);
     ``prior_steps``: standard deviation of the SLAM's camera centres as priors, in median
     distances between consecutive frames; ``export_size``: ``full`` (the input's), ``working``
-    or a long side in pixels (:mod:`lgu_recon.io.export`); ``tracks``: :class:`TrackOptions`.
+    or a long side in pixels (:mod:`lgu_recon.io.export`); ``intrinsics``: ``fixed`` (the
+    calibration as given) or ``refine`` (the adjustment refines the focal lengths too; the refined
+    camera then replaces the tracking's in the model, the depth maps and the mesh);
+    ``tracks``: :class:`TrackOptions`.
     """
 
     refine: bool = True
+    intrinsics: str = "fixed"
     prior_steps: float = 0.1
     export_size: str = "full"
     max_error: float = 2.0
@@ -188,6 +196,12 @@ class SparseOptions:
     function_tolerance: float = 1e-6
     seed: int = 0
     tracks: TrackOptions = field(default_factory=TrackOptions)
+
+    def check(self) -> None:
+        """ValueError naming the setting that has an unknown value."""
+        if self.intrinsics not in INTRINSICS_MODES:
+            raise ValueError(f"sparse.intrinsics = {self.intrinsics!r}; use one of "
+                             f"{', '.join(INTRINSICS_MODES)}")
 
 
 # -- the run --------------------------------------------------------------------------------

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -105,6 +107,31 @@ def pinhole_camera(intrinsics: np.ndarray, size: tuple[int, int], camera_id: int
     fx, fy, cx, cy = (float(v) for v in intrinsics)
     return pycolmap.Camera(model="PINHOLE", width=W, height=H, camera_id=camera_id,
                            params=[fx, fy, cx + COLMAP_PIXEL_OFFSET, cy + COLMAP_PIXEL_OFFSET])
+
+
+def camera_intrinsics(camera) -> np.ndarray:
+    """``[fx, fy, cx, cy]`` ``(4,)`` of a PINHOLE ``pycolmap.Camera`` in lgu-recon's pixel
+    convention (the inverse of :func:`pinhole_camera`)."""
+    fx, fy, cx, cy = (float(v) for v in camera.params)
+    return np.array([fx, fy, cx - COLMAP_PIXEL_OFFSET, cy - COLMAP_PIXEL_OFFSET])
+
+
+@contextmanager
+def single_focal(camera) -> Iterator[None]:
+    """A PINHOLE ``pycolmap.Camera`` as SIMPLE_PINHOLE inside the block (one focal length for both
+    axes, the mean of the two) and PINHOLE again after it: an adjustment inside refines one focal
+    length, as square pixels have."""
+    import pycolmap
+
+    fx, fy, cx, cy = (float(v) for v in camera.params)
+    camera.model = pycolmap.CameraModelId.SIMPLE_PINHOLE
+    camera.params = [(fx + fy) / 2, cx, cy]
+    try:
+        yield
+    finally:
+        f, cx, cy = (float(v) for v in camera.params)
+        camera.model = pycolmap.CameraModelId.PINHOLE
+        camera.params = [f, f, cx, cy]
 
 
 def build_reconstruction(intrinsics: np.ndarray, size: tuple[int, int], names: list[str],

@@ -3,8 +3,8 @@
 Tracking works on small images; MVS, splatting and NeRF users want the input's resolution.  The
 export images are the input images undistorted with the calibration's own camera matrix (as the
 working images are) and then, unless ``full``, shrunk to the asked long side; ``working`` reuses
-the working images.  Video frames are only decoded once, so their export is the working images
-(:attr:`ExportView.note` says so).
+the working images.  Input images are decoded again, one at a time; a video is decoded again
+from its start, only the frames the export needs converted.
 
 Pixel-centre convention as in :mod:`lgu_recon.io.decode`: an image scaled by ``s`` maps
 ``x' = (x + 0.5) s - 0.5``.
@@ -18,7 +18,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from lgu_recon.errors import InputError
 from lgu_recon.io.decode import decode_image, undistort, undistortion_maps
+from lgu_recon.io.sources import iter_video_frames, open_video
 
 EXPORT_SIZES = ("full", "working")
 """``export_size`` is one of these or a long side in pixels (``"1600"``)."""
@@ -28,13 +30,12 @@ EXPORT_SIZES = ("full", "working")
 class ExportView:
     """``size (H, W)`` and ``intrinsics (4,)`` of the export images; ``scale``: export pixels per
     original pixel (None: the working images); ``valid (H, W) bool`` outside undistortion's border
-    (None: all valid); ``note``: why the view is not what was asked, or None."""
+    (None: all valid)."""
 
     size: tuple[int, int]
     intrinsics: np.ndarray
     scale: float | None
     valid: np.ndarray | None
-    note: str | None = None
 
 
 def check_export_size(value: str) -> None:
@@ -50,9 +51,6 @@ def export_view(seq, export_size: str) -> ExportView:
     working = ExportView(seq.size, np.asarray(seq.intrinsics, np.float64), None, seq.valid)
     if export_size == "working":
         return working
-    if any(p is None for p in seq.image_paths):
-        return ExportView(working.size, working.intrinsics, None, working.valid,
-                          note="the input is a video, so the export holds the working images")
     H, W = seq.original_size
     scale = 1.0 if export_size == "full" else min(1.0, int(export_size) / max(H, W))
     size = (round(H * scale), round(W * scale))
@@ -81,13 +79,47 @@ def to_working(view: ExportView, working_intrinsics: np.ndarray, uv: np.ndarray)
     return np.stack([(uv[:, 0] - cx) * wx / fx + wcx, (uv[:, 1] - cy) * wy / fy + wcy], axis=1)
 
 
+def to_working_intrinsics(view: ExportView, working_intrinsics: np.ndarray,
+                          intrinsics: np.ndarray) -> np.ndarray:
+    """A camera ``intrinsics (4,)`` of the export images -> the same camera for the working images
+    ``(4,)``, the pixels of both related as :func:`to_working` relates them for ``view``'s own
+    camera (``working_intrinsics``)."""
+    fx, fy = view.intrinsics[:2]
+    wx, wy = working_intrinsics[:2]
+    centre = to_working(view, working_intrinsics, np.asarray(intrinsics[2:], np.float64)[None])[0]
+    return np.array([intrinsics[0] * wx / fx, intrinsics[1] * wy / fy, *centre])
+
+
 def export_images(seq, frames: np.ndarray, view: ExportView) -> Iterator[np.ndarray]:
-    """The export image ``(H, W, 3) uint8`` RGB of each frame index in ``frames``, one at a time
-    (full-resolution images are decoded again, never all held)."""
+    """The export image ``(H, W, 3) uint8`` RGB of each frame index in ``frames`` (ascending), one
+    at a time (full-resolution images are decoded again, never all held)."""
     if view.scale is None:
         for i in frames:
             yield seq[int(i)].image
         return
     maps = undistortion_maps(seq.calibration, seq.original_size)
-    for i in frames:
-        yield _resize(undistort(decode_image(seq.image_paths[int(i)]), maps), view.size, cv2.INTER_AREA)
+    for image in _originals(seq, frames):
+        yield _resize(undistort(image, maps), view.size, cv2.INTER_AREA)
+
+
+def _originals(seq, frames: np.ndarray) -> Iterator[np.ndarray]:
+    """The input's own RGB image of each frame index in ``frames`` (ascending)."""
+    if seq.video_selection is None:
+        for i in frames:
+            yield decode_image(seq.image_paths[int(i)])
+        return
+    wanted = iter(int(i) for i in frames)
+    want = next(wanted, None)
+    capture = open_video(seq.source)
+    try:
+        for n, raw in enumerate(iter_video_frames(capture, seq.source, seq.video_selection, 0.0)):
+            if n == want:
+                yield raw.image
+                want = next(wanted, None)
+            if want is None:
+                return
+    finally:
+        capture.release()
+    if want is not None:
+        raise InputError(f"video {seq.source} ended before its frame {want} of the selection while "
+                         "it was read again for the export: it changed during the run; run again")

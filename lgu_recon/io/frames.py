@@ -17,6 +17,7 @@ Input layouts:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -64,7 +65,9 @@ class Sequence:
 
     ``intrinsics`` is ``(4,) float64`` ``[fx, fy, cx, cy]`` at the working resolution;
     ``calibration`` is for the original images of size ``original_size`` ``(H, W)``.
-    ``image_paths`` holds the input file of each selected frame (None for video frames).
+    ``image_paths`` holds the input file of each selected frame (None for video frames);
+    ``video_selection`` the frames of the video ``source`` that were selected (None: not a video),
+    so that they can be decoded again at the input's resolution.
     """
 
     name: str
@@ -78,6 +81,7 @@ class Sequence:
     warnings: list[str]
     has_depth: bool
     valid: np.ndarray | None = None  # (H, W) bool: outside undistortion's black border (None: all)
+    video_selection: slice | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -270,7 +274,7 @@ def open_video_sequence(
     try:
         fps = capture.get(cv2.CAP_PROP_FPS)
         frame_count = max(int(capture.get(cv2.CAP_PROP_FRAME_COUNT)), 0)
-        return build_sequence(
+        seq = build_sequence(
             iter_video_frames(capture, path, selection, fps),
             len(selected_indices(frame_count, selection)),
             source=path,
@@ -284,3 +288,4 @@ def open_video_sequence(
         )
     finally:
         capture.release()
+    return dataclasses.replace(seq, video_selection=selection)

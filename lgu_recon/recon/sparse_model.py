@@ -20,6 +20,8 @@ priors hold the positions only; the orientations are free.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +34,7 @@ from lgu_recon.eval.colmap import observation_errors
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
 from lgu_recon.io.atomic import write_bytes_atomic
-from lgu_recon.io.export import ExportView, export_images, export_view
+from lgu_recon.io.export import ExportView, export_images, export_view, to_working_intrinsics
 from lgu_recon.recon.tracks import DepthPrior, depth_priors, measure_tracks
 
 IMAGES_DIR = "images"
@@ -58,13 +60,18 @@ class SparseModel:
 
     ``reconstruction``: the ``pycolmap.Reconstruction`` (image ``m + 1`` is registered frame ``m``);
     ``poses_c2w``: ``(N, 7)`` refined poses of the registered frames, in the SLAM's world frame;
-    ``stats``: counts and errors for the report (:func:`model_report`).
+    ``intrinsics``: ``(4,)`` the model's camera (refined with ``sparse.intrinsics: refine``), in
+    lgu-recon's pixel convention; ``stats``: counts and errors for the report
+    (:func:`model_report`); ``view``: the export images, with the model's camera;
+    ``working_intrinsics``: the model's camera for the working images.
     """
 
     reconstruction: object
     poses_c2w: np.ndarray
+    intrinsics: np.ndarray
     stats: dict
     view: ExportView | None = None
+    working_intrinsics: np.ndarray | None = None
 
 
 def triangulate(obs: colmap.Observations, poses_w2c: np.ndarray, camera,
@@ -123,12 +130,16 @@ def position_priors(rec, poses_c2w: np.ndarray, sigma: float) -> list:
     return priors
 
 
-def bundle_adjust(rec, priors: list, options: SparseOptions, refine_intrinsics: bool) -> dict:
+def bundle_adjust(rec, priors: list, options: SparseOptions) -> dict:
     """Ceres BA (in place) over every registered image's pose and every point of ``rec``, with
     the camera centres pulled to ``priors`` (which also fix the gauge); the intrinsics held fixed
-    unless ``refine_intrinsics``.  Returns the solver's summary (costs, iterations, seconds)."""
+    unless ``options.intrinsics`` is ``refine`` (then the focal lengths are refined, one for both
+    axes where the camera is SIMPLE_PINHOLE; the principal point stays, as COLMAP's mapper keeps it
+    by default: it is barely observable from tracks).
+    Returns the solver's summary (costs, iterations, seconds)."""
     import pycolmap
 
+    refine_intrinsics = options.intrinsics == "refine"
     opts = pycolmap.BundleAdjustmentOptions()
     opts.print_summary = False
     opts.refine_focal_length = refine_intrinsics
@@ -172,11 +183,13 @@ def prior_sigma(poses_c2w: np.ndarray, fraction: float) -> float:
 
 def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
            intrinsics: np.ndarray, size: tuple[int, int], names: list[str],
-           options: SparseOptions, refine_intrinsics: bool = False) -> SparseModel:
+           options: SparseOptions) -> SparseModel:
     """Triangulate the tracks ``obs`` (colours ``rgb (M, 3) uint8``) with ``poses_c2w (N, 7)``,
     then, with ``options.refine``, bundle-adjust poses and points twice (outliers filtered after
     each), the SLAM's camera centres as priors (:func:`position_priors`, standard deviation
-    :func:`prior_sigma`); else only filter the triangulated points.
+    :func:`prior_sigma`); else only filter the triangulated points.  Where the focal lengths are
+    refined and ``intrinsics`` has square pixels (fx = fy), one focal length is refined
+    (:func:`colmap.single_focal`).
 
     ``intrinsics (4,)`` and ``size (H, W)`` are those of the images the tracks were measured in;
     ``names`` the images' file names.
@@ -200,10 +213,12 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
         sigma = prior_sigma(poses_c2w, options.prior_steps)
         priors = position_priors(rec, poses_c2w, sigma)
         passes = []
-        for _ in range(2):
-            passes.append(bundle_adjust(rec, priors, options, refine_intrinsics))
-            passes[-1]["filtered_observations"] = int(pycolmap.ObservationManager(rec).filter_all_points3D(
-                options.max_error, options.min_angle))
+        square = math.isclose(intrinsics[0], intrinsics[1], rel_tol=1e-9)
+        with colmap.single_focal(rec.cameras[1]) if square else contextlib.nullcontext():
+            for _ in range(2):
+                passes.append(bundle_adjust(rec, priors, options))
+                passes[-1]["filtered_observations"] = int(pycolmap.ObservationManager(
+                    rec).filter_all_points3D(options.max_error, options.min_angle))
         stats["bundle_adjustment"] = {"prior_sigma": sigma, "passes": passes}
     else:
         stats["filtered_observations"] = int(pycolmap.ObservationManager(rec).filter_all_points3D(
@@ -213,7 +228,11 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
     stats["pose_change"] = {
         "max_translation": float(np.linalg.norm(refined[:, :3] - poses_c2w[:, :3], axis=1).max()),
         "median_translation": float(np.median(np.linalg.norm(refined[:, :3] - poses_c2w[:, :3], axis=1)))}
-    return SparseModel(rec, refined, stats)
+    camera = colmap.camera_intrinsics(rec.cameras[1])
+    stats["intrinsics"] = {"mode": options.intrinsics, "refined": bool(options.refine and options.intrinsics == "refine"),
+                           **dict(zip(("fx", "fy", "cx", "cy"), map(float, camera))),
+                           "focal_change": float(camera[0] / intrinsics[0] - 1.0)}
+    return SparseModel(rec, refined, camera, stats)
 
 
 def point_colours(obs: colmap.Observations, rgb: np.ndarray, n_points: int) -> np.ndarray:
@@ -260,7 +279,8 @@ def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: Spa
     obs, rgb = measure_tracks(images(), poses, view.intrinsics, lattice, options.tracks,
                               view.valid, progress)
     model = refine(obs, rgb, poses, view.intrinsics, view.size, names, options)
-    model.view = view
+    model.view = dataclasses.replace(view, intrinsics=model.intrinsics)
+    model.working_intrinsics = to_working_intrinsics(view, working, model.intrinsics)
     return model
 
 
@@ -308,8 +328,6 @@ def model_report(model: SparseModel) -> tuple[dict, list[str]]:
     if bad:
         warnings.append(f"sparse model: {len(bad)} images have a mean reprojection error above "
                         f"{MAX_MEAN_ERROR_PX:g} px: {_names(bad)}")
-    if view is not None and view.note:
-        warnings.append(f"export: {view.note}")
     return section, warnings
 
 
