@@ -243,4 +243,9 @@ def test_kitti_end_to_end(tmp_path):
     est = read_tum(out / "trajectory.txt")
     assert len(est) == 160
     res = evaluate(est, read_tum(KITTI / "groundtruth.txt"), "sim3")
-    assert res.ate_rmse < 0.45, res.ate_rmse  # m; measured 0.307, unrefined 0.315 (COLMAP: 0.50 m)
+    assert res.ate_rmse < 0.43, res.ate_rmse  # m; measured 0.2916, unrefined 0.3145 (COLMAP: 0.50 m)
+    # the model's figures (COLMAP 4.2 on the same frames: 0.479 px, track 9.22)
+    sparse = json.loads((out / "report.json").read_text())["sparse"]
+    assert sparse["images"] == 160 and sparse["min_observations_per_image"] > 271  # measured 407
+    assert sparse["mean_reprojection_error_px"] < 0.417  # px; measured 0.278
+    assert sparse["mean_track_length"] > 6.2  # measured 9.37
