@@ -19,6 +19,12 @@ from ..ops import projective_ext
 Tensor = torch.Tensor
 
 
+def prefer_sensor(sens: Tensor, disp: Tensor) -> Tensor:
+    """Inverse depth ``(..., h, w)``: the sensor's ``sens`` where it has one (> 0), ``disp``
+    elsewhere."""
+    return torch.where(sens > 0, sens, disp)
+
+
 class KeyframeBuffer:
     """Fixed-capacity store of keyframes and their state; see the module docstring."""
 
@@ -60,6 +66,10 @@ class KeyframeBuffer:
         self.features.append(features)
         self.n += 1
         return k
+
+    def seed_disps(self, k: int | slice, estimate: Tensor) -> None:
+        """Set the inverse depth of slots ``k`` to ``estimate``, the sensor's where it has one."""
+        self.disps[k] = prefer_sensor(self.disps_sens[k], estimate.to(self.disps))
 
     def features_of(self, k: int) -> dict[str, Tensor]:
         return self.features[k]

@@ -19,7 +19,7 @@ import torch
 from ..config.options import BAOptions
 from ..geometry import se3
 from ..matchers.base import Matcher
-from .buffer import KeyframeBuffer
+from .buffer import KeyframeBuffer, prefer_sensor
 from .graph import FactorGraph
 from .quality import FrameQuality
 from .registration import SparseRegistrar
@@ -51,7 +51,7 @@ def initial_disparity(buffer: KeyframeBuffer, k0: int, k1: int, t: float, sens: 
     then fails the forward-backward check of the forward one."""
     near = k0 if abs(t - float(buffer.tstamps[k0])) <= abs(float(buffer.tstamps[k1]) - t) else k1
     disp = buffer.disps[near].clone()
-    return disp if sens is None else torch.where(sens > 0, sens, disp)
+    return disp if sens is None else prefer_sensor(sens, disp)
 
 
 def _confirmed(registrar: SparseRegistrar, buffer: KeyframeBuffer, i: int, k: int,

@@ -67,9 +67,7 @@ class Frontend:
         if not self.initialized or k == 0:
             return
         buf.poses[k] = predict_pose(buf, k, self.cfg.motion_model)
-        buf.disps[k] = buf.disps[max(k - self.cfg.depth_init_window, 0):k].mean()
-        sens = buf.disps_sens[k]
-        buf.disps[k] = torch.where(sens > 0, sens, buf.disps[k])
+        buf.seed_disps(k, buf.disps[max(k - self.cfg.depth_init_window, 0):k].mean().expand_as(buf.disps[k]))
 
     def __call__(self) -> str:
         """Process the newest keyframe: ``"pending"`` (warm-up not done), ``"kept"``,
@@ -118,8 +116,7 @@ class Frontend:
     def _warm_up(self) -> None:
         g, cfg, buf = self.graph, self.cfg, self.buffer
         n = buf.n
-        sens = buf.disps_sens[:n]
-        buf.disps[:n] = torch.where(sens > 0, sens, buf.disps[:n])
+        buf.seed_disps(slice(0, n), buf.disps[:n])
         g.add_neighborhood_factors(0, n, r=cfg.init_radius)
         for _ in range(cfg.init_iters):
             g.update(1, inactive_margin=cfg.inactive_margin)

@@ -138,8 +138,7 @@ class SparseRegistrar:
         if len(good) < self.options.min_inliers:
             return
         disp = densify(self._grid_uv(xk[good]), 1.0 / X[good, 2], buffer.grid_size, sigma=2.0)
-        sens = buffer.disps_sens[k]
-        buffer.disps[k] = torch.where(sens > 0, sens, torch.from_numpy(disp).to(sens))
+        buffer.seed_disps(k, torch.from_numpy(disp))
 
     def register(self, buffer: KeyframeBuffer, k: int, refs: list[int]) -> Registration | None:
         """Place slot ``k`` by PnP against the depth of slots ``refs`` (the one with the most
