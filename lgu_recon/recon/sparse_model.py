@@ -14,8 +14,10 @@ where the keyframes' depth maps live, and they keep the scale from drifting: wit
 adjustment of measured tracks alone shrank KITTI 07's first 160 frames by 11 % from end to end
 (forward motion constrains the scale weakly) and raised the ATE from 0.315 m to 0.42 m, while with
 priors of 0.03 to 0.3 steps it stayed at or under the SLAM's (0.307-0.315 m; 0.1 steps: 0.307 m)
-and fell on Strecha's fountain from 4.6 mm to 3.2 mm (tracks at the input resolution).  The
-priors hold the positions only; the orientations are free.
+and fell on Strecha's fountain from 4.6 mm to 3.2 mm (measured with the frame-to-frame tracks of
+an earlier version, at the input resolution; with the anchored tracks of
+:mod:`lgu_recon.recon.tracks` and 0.1 steps: 0.292 m and 2.4 mm).  The priors hold the positions
+only; the orientations are free.
 """
 
 from __future__ import annotations
