@@ -29,6 +29,7 @@ from . import __version__
 from .config import Config
 from .errors import InputError, TrackingError
 from .eval.plots import plot_tracking, plot_trajectory
+from .eval.profile import StageMeter
 from .io.frames import Sequence, open_sequence
 from .io import colmap
 from .io.atomic import write_text_atomic
@@ -277,22 +278,21 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
             LOG.info("lgu-recon %s on %s -> %s", __version__, paths.input, out)
             LOG.info("config: %s", json.dumps(cfg.to_dict()))
             matcher = make_matcher(cfg)
-            timings = {}
-            t = time.perf_counter()
+            meter = StageMeter()
             size = tuple(cfg.input.image_size) if cfg.input.image_size else None
-            seq = open_sequence(paths.input, calib=paths.calib, depth_dir=paths.depth,
-                                depth_scale=cfg.input.depth_scale, use_depth=not cfg.input.mono,
-                                start=cfg.input.start, end=cfg.input.end, stride=cfg.input.stride,
-                                working_size=size, target_area=cfg.input.target_area,
-                                progress=lambda d, n: progress("loading", d, n))
-            timings["loading"] = time.perf_counter() - t
+            with meter.stage("loading") as loading:
+                seq = open_sequence(paths.input, calib=paths.calib, depth_dir=paths.depth,
+                                    depth_scale=cfg.input.depth_scale, use_depth=not cfg.input.mono,
+                                    start=cfg.input.start, end=cfg.input.end, stride=cfg.input.stride,
+                                    working_size=size, target_area=cfg.input.target_area,
+                                    progress=lambda d, n: progress("loading", d, n))
+                loading.frames += len(seq)
             for w in seq.warnings:
                 LOG.warning(w)
             LOG.info("%d frames at %dx%d, intrinsics %s (%s)", len(seq), seq.size[1], seq.size[0],
                      np.round(seq.intrinsics, 3).tolist(), seq.calibration.source)
-            segments = Slam(cfg, matcher, device=cfg.device).run(seq, progress)
+            segments = Slam(cfg, matcher, device=cfg.device).run(seq, progress, meter)
             res = segments[0]
-            timings.update(res.timings)
             LOG.info("%d keyframes, %d global-BA edges", len(res.keyframes), res.backend_edges)
             summary = placement_summary(res.quality)
             n_placed = sum(q.status != "lost" for q in res.quality)
@@ -322,7 +322,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "timestamps_from": seq.timestamp_source,
                 "scale": "metric" if res.metric else "arbitrary",
                 "warnings": list(seq.warnings),
-                "wall_time_s": {k: round(v, 3) for k, v in timings.items()},
+                "wall_time_s": {},  # filled at the end, with "profile"
                 "config": cfg.to_dict(),
                 "per_frame": [{"frame": i, "timestamp": float(seq.timestamps[i]), **q.to_dict()}
                               for i, q in enumerate(res.quality)],
@@ -330,39 +330,39 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
             dense = None
             cameras = [seq] * len(segments)  # each segment's sequence, with its model's camera
             if cfg.maps.enabled and cfg.maps.colmap:
-                t = time.perf_counter()
                 sections = []
-                for n, segment in enumerate(segments):
-                    segments[n], cameras[n], section, target = sparse_stage(segment, seq, cfg, tmp,
-                                                                            progress)
-                    sections.append(section)
-                    dense = dense or target  # segment 0's: COLMAP's workspace holds one model
+                with meter.stage("sparse") as sparse:
+                    for n, segment in enumerate(segments):
+                        segments[n], cameras[n], section, target = sparse_stage(segment, seq, cfg,
+                                                                                tmp, progress)
+                        sections.append(section)
+                        sparse.frames += section["images"]
+                        dense = dense or target  # segment 0's: COLMAP's workspace holds one model
                 res = segments[0]
                 report["sparse"] = {**sections[0], "segments": sections[1:]}
-                timings["sparse"] = time.perf_counter() - t
-                report["wall_time_s"]["sparse"] = round(timings["sparse"], 3)
             if cfg.maps.enabled:
-                t = time.perf_counter()
-                report["maps"] = build_maps(res, cameras[0], cfg.maps, tmp, LOG,
-                                            upsample_masks=_upsample_masks(matcher, res),
-                                            dense=dense)
-                if len(segments) > 1:  # each further segment's own points and mesh
-                    report["maps"]["segments"] = [
-                        build_maps(r, s, cfg.maps, tmp, LOG, upsample_masks=_upsample_masks(matcher, r))
-                        for r, s in zip(segments[1:], cameras[1:])]
+                with meter.stage("maps", frames=sum(len(r.keyframes) for r in segments)):
+                    report["maps"] = build_maps(res, cameras[0], cfg.maps, tmp, LOG,
+                                                upsample_masks=_upsample_masks(matcher, res),
+                                                dense=dense)
+                    if len(segments) > 1:  # each further segment's own points and mesh
+                        report["maps"]["segments"] = [
+                            build_maps(r, s, cfg.maps, tmp, LOG,
+                                       upsample_masks=_upsample_masks(matcher, r))
+                            for r, s in zip(segments[1:], cameras[1:])]
                 if report["maps"]["message"]:
                     LOG.warning(report["maps"]["message"])
-                timings["maps"] = time.perf_counter() - t
-                report["wall_time_s"]["maps"] = round(timings["maps"], 3)
             if matcher.stats():
                 report["matcher_memory"] = matcher.stats()
-            t = time.perf_counter()
-            write_outputs(tmp, seq, segments, cfg)
-            report["wall_time_s"]["writing"] = round(time.perf_counter() - t, 3)
-            report["wall_time_s"]["total"] = round(time.perf_counter() - t_start, 3)
-            report["peak_memory_mb"] = round(_peak_rss_mb(), 1)
+            with meter.stage("writing", frames=len(seq)):
+                write_outputs(tmp, seq, segments, cfg)
+            report["wall_time_s"] = {**{k: round(v, 3) for k, v in meter.seconds().items()},
+                                     "total": round(time.perf_counter() - t_start, 3)}
+            report["profile"] = meter.to_dict()
+            report["peak_memory_mb"] = round(max(_peak_rss_mb(), meter.peak_rss_mb() or 0.0), 1)
             report["events"] = dict(sorted(events.counts.items()))
             write_text_atomic(tmp / "report.json", json.dumps(report, indent=2) + "\n")
+            LOG.info(meter.summary())
             LOG.info("done in %.1f s", report["wall_time_s"]["total"])
         progress.close()
         _publish(tmp, out)

@@ -54,6 +54,15 @@ def test_outputs_written(example_runs):
     assert report["intrinsics_source"].startswith("calib.txt")
     assert set(report["wall_time_s"]) >= {"loading", "tracking", "global_ba", "filling", "total"}
     assert report["peak_memory_mb"] > 0
+    profile = report["profile"]
+    assert list(profile) == ["loading", "tracking", "global_ba", "filling", "sparse", "maps", "writing"]
+    assert profile["loading"]["frames"] == profile["tracking"]["frames"] == 30
+    assert profile["global_ba"]["frames"] == profile["maps"]["frames"] == report["keyframes"]
+    assert profile["filling"]["frames"] == 30 - report["keyframes"]
+    assert profile["sparse"]["frames"] == 30
+    assert all(profile[k]["seconds"] == report["wall_time_s"][k] for k in profile)
+    assert all(0 < profile[k]["peak_rss_mb"] <= report["peak_memory_mb"] for k in profile)
+    assert "profile: loading" in (out / "log.txt").read_text()
     assert report["maps"]["message"] is None
     assert report["sparse"]["images"] == 30 and report["sparse"]["min_observations_per_image"] >= 50
     residual = [f["residual_px"] for f in report["per_frame"]]

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
 from ..config.options import BAOptions, Config
 from ..errors import InputError
+from ..eval.profile import StageMeter, StageRecord
 from ..geometry import se3
 from ..geometry.grid import Grid
 from ..matchers.base import Matcher
@@ -49,7 +49,6 @@ class SlamResult:
     metric: bool  # True when sensor depth fixed the scale
     quality: list[FrameQuality]  # (N,) how each input frame was placed, in every segment
     segment: int = 0  # which segment this is (0: the one with the most frames)
-    timings: dict[str, float] = field(default_factory=dict)
     backend_edges: int = 0
 
     @property
@@ -91,9 +90,11 @@ class Slam:
         tr = cfg.tracking
         self.ba = BAOptions(huber=tr.huber)
 
-    def run(self, seq, progress: Progress | None = None) -> list[SlamResult]:
+    def run(self, seq, progress: Progress | None = None,
+            meter: StageMeter | None = None) -> list[SlamResult]:
         """Track ``seq`` (an :class:`lgu_recon.io.frames.Sequence`): one result per segment, the
-        segment with the most placed frames first.
+        segment with the most placed frames first.  ``meter`` records the stages ``tracking``
+        (input frames), ``global_ba`` (keyframes) and ``filling`` (frames between keyframes).
 
         A segment ends where ``tracking.cut_after`` keyframe candidates in a row can neither be
         tracked nor relocalised (a cut, or the camera moved where the map does not reach), or
@@ -121,12 +122,12 @@ class Slam:
             return images[k]
 
         quality: list[FrameQuality] = [FrameQuality("lost", None)] * n_frames
-        timings = {"tracking": 0.0, "global_ba": 0.0, "filling": 0.0}
+        meter = StageMeter() if meter is None else meter
         results: list[SlamResult] = []
         start = 0
         while start < n_frames:
             res, start = self._segment(seq, image, start, len(results), kind, registrar, quality,
-                                       timings, progress)
+                                       meter, progress)
             if res is not None:
                 results.append(res)
         if not results:
@@ -138,34 +139,23 @@ class Slam:
         for k, q in enumerate(quality):
             if q.segment >= 0:
                 quality[k] = replace(q, segment=renumber[q.segment])
-        results = [replace(results[i], segment=renumber[i]) for i in order]
-        for r in results:
-            r.timings = timings
-        return results
+        return [replace(results[i], segment=renumber[i]) for i in order]
 
-    def _segment(self, seq, image: Callable[[int], Tensor], start: int, segment: int, kind: str,
-                 registrar: SparseRegistrar | None, quality: list[FrameQuality],
-                 timings: dict[str, float], progress: Progress | None) -> tuple[SlamResult | None, int]:
-        """Track from frame ``start`` until the end or a cut; fills ``quality`` for the frames it
-        covers and returns its result (None when it holds under two keyframes: its frames stay
-        lost) and the first frame after it."""
+    def _track(self, seq, image: Callable[[int], Tensor], start: int, buffer: KeyframeBuffer,
+               frontend: Frontend, motion: MotionFilter, record: StageRecord,
+               progress: Progress | None) -> int:
+        """The frontend over frames ``start ..`` until the end or a cut (``tracking.cut_after``
+        keyframe candidates in a row that cannot be placed); returns the first frame after the
+        segment and counts the frames it looked at in ``record.frames``."""
         tr = self.cfg.tracking
         n_frames = len(seq)
-        metric = bool(seq.has_depth)
-        dtype = torch.float32
-        buffer = KeyframeBuffer(n_frames - start + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
-                                self.matcher.grid, device=self.device, dtype=dtype, valid=seq.valid)
-        graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
-        frontend = Frontend(graph, tr, registrar)
-        motion = MotionFilter(self.matcher, -1.0 if kind == "photos" else tr.filter_thresh)
-
-        t = time.perf_counter()
-        end, lost_run = n_frames, []
+        lost_run: list[int] = []
         for k in range(start, n_frames):
+            record.frames += 1
             frame = seq[k]
             feats = self.matcher.features(image(k))
             if motion(feats):
-                sens = sensor_disparity(frame.depth, buffer.grid, self.device, dtype)
+                sens = sensor_disparity(frame.depth, buffer.grid, self.device, buffer.dtype)
                 slot = buffer.append(k, float(frame.timestamp), image(k), feats, sens)
                 frontend.init_new_keyframe(slot)
                 if frontend() == "lost":  # the next frames move from the last placed keyframe
@@ -179,37 +169,54 @@ class Slam:
                     LOG.warning("frames %d-%d: %d keyframe candidates in a row cannot be placed "
                                 "(a cut?); a new segment starts at frame %d", lost_run[0], k,
                                 len(lost_run), end, extra={"event": "segment_started"})
-                    break
+                    return end
             if progress:
                 progress("tracking", k + 1, n_frames)
+        return n_frames
+
+    def _segment(self, seq, image: Callable[[int], Tensor], start: int, segment: int, kind: str,
+                 registrar: SparseRegistrar | None, quality: list[FrameQuality],
+                 meter: StageMeter, progress: Progress | None) -> tuple[SlamResult | None, int]:
+        """Track from frame ``start`` until the end or a cut; fills ``quality`` for the frames it
+        covers and returns its result (None when it holds under two keyframes: its frames stay
+        lost) and the first frame after it."""
+        tr = self.cfg.tracking
+        n_frames = len(seq)
+        metric = bool(seq.has_depth)
+        dtype = torch.float32
+        buffer = KeyframeBuffer(n_frames - start + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
+                                self.matcher.grid, device=self.device, dtype=dtype, valid=seq.valid)
+        graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
+        frontend = Frontend(graph, tr, registrar)
+        motion = MotionFilter(self.matcher, -1.0 if kind == "photos" else tr.filter_thresh)
+
+        with meter.stage("tracking") as tracking:
+            end = self._track(seq, image, start, buffer, frontend, motion, tracking, progress)
+            if buffer.n >= 2 and not frontend.initialized:
+                frontend.initialize()
         if buffer.n < 2:
             LOG.info("frames %d-%d: under two keyframes, no segment; they are lost", start, end - 1)
-            timings["tracking"] += time.perf_counter() - t
             return None, max(end, start + 1)
-        if not frontend.initialized:
-            frontend.initialize()
-        timings["tracking"] += time.perf_counter() - t
 
-        t = time.perf_counter()
-        edges, residuals = 0, [None] * buffer.n
-        if self.cfg.backend.enabled:
-            edges, residuals = global_ba(
-                buffer, self.matcher, self.cfg.backend, tr.beta, tr.proximity_max_flow, self.ba,
-                normalize=not metric,
-                progress=(lambda d, n: progress("global BA", d, n)) if progress else None)
-        elif not metric:
-            buffer.normalize()
-        timings["global_ba"] += time.perf_counter() - t
+        with meter.stage("global_ba", frames=buffer.n):
+            edges, residuals = 0, [None] * buffer.n
+            if self.cfg.backend.enabled:
+                edges, residuals = global_ba(
+                    buffer, self.matcher, self.cfg.backend, tr.beta, tr.proximity_max_flow, self.ba,
+                    normalize=not metric,
+                    progress=(lambda d, n: progress("global BA", d, n)) if progress else None)
+            elif not metric:
+                buffer.normalize()
 
-        t = time.perf_counter()
-        frames = [(k, float(seq[k].timestamp), image(k),
-                   sensor_disparity(seq[k].depth, buffer.grid, self.device, dtype)) for k in range(start, end)]
-        w2c, filled = fill_trajectory(
-            buffer, self.matcher, frames, iters=self.cfg.filler.iters, ba=self.ba, chunk=FILL_CHUNK,
-            skip=set(frontend.lost), trusted=frontend.trusted, registrar=registrar,
-            min_agreement=tr.min_agreement,
-            progress=(lambda d, n: progress("filling", d, n)) if progress else None)
-        timings["filling"] += time.perf_counter() - t
+        with meter.stage("filling", frames=end - start - buffer.n):
+            frames = [(k, float(seq[k].timestamp), image(k),
+                       sensor_disparity(seq[k].depth, buffer.grid, self.device, dtype))
+                      for k in range(start, end)]
+            w2c, filled = fill_trajectory(
+                buffer, self.matcher, frames, iters=self.cfg.filler.iters, ba=self.ba, chunk=FILL_CHUNK,
+                skip=set(frontend.lost), trusted=frontend.trusted, registrar=registrar,
+                min_agreement=tr.min_agreement,
+                progress=(lambda d, n: progress("filling", d, n)) if progress else None)
 
         n = buffer.n
         _warn_if_unordered(start, end, n, frontend.jumped, filled)
