@@ -137,10 +137,17 @@ def test_points_face_the_cameras(scene, rgbd):
 
 
 def test_report_has_stage_timings_and_counts(rgbd):
-    _, report = rgbd
+    out, report = rgbd
     assert set(report["timings_s"]) >= {"depth", "filter", "points", "mesh"}
     assert report["points"]["count"] > 0 and report["mesh"]["triangles"] > 0
     assert report["mesh"]["components_removed"] >= 0
+    # the mesh's figures against trimesh's own on the file
+    mesh = trimesh.load(out / "mesh.ply")
+    assert report["mesh"]["area"] == pytest.approx(mesh.area, rel=1e-4)
+    np.testing.assert_allclose(report["mesh"]["extent"], mesh.extents, atol=1e-4)
+    # every keyframe fused; all the depth the filter kept lies within depth_max
+    assert report["mesh"]["keyframes_fused"] == len(KEYFRAMES)
+    assert report["mesh"]["fused_fraction"] == pytest.approx(report["depth"]["kept_fraction"], abs=1e-4)
 
 
 def test_no_valid_depth_is_reported_not_raised(scene, tmp_path):
@@ -158,6 +165,7 @@ def test_a_keyframe_without_depth_is_left_out_of_the_mesh(scene, tmp_path):
     result.keyframe_disps[1] = 0
     report = build_maps(result, seq, MapsOptions(), tmp_path, LOG)
     assert report["mesh"]["triangles"] > 0 and (tmp_path / "mesh.ply").is_file()
+    assert report["mesh"]["keyframes_fused"] == 3
 
 
 def test_fusion_skips_maps_that_touch_no_block():

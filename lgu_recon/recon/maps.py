@@ -38,6 +38,7 @@ from lgu_recon.recon.tsdf import (
     BLOCK_RESOLUTION,
     extract_mesh,
     fit_memory,
+    fusable,
     integrate,
     open3d_device,
     remove_small_components,
@@ -220,7 +221,10 @@ def _no_depth_reason(result, disps: Tensor, counts: Tensor, options: MapsOptions
 
 def _mesh(filtered: np.ndarray, images: np.ndarray, kf_w2c: Tensor, seq, result,
           valid_values: np.ndarray, options: MapsOptions, out_dir: Path, notes: list) -> dict:
-    """TSDF fusion and ``mesh.ply``; the report's mesh section."""
+    """TSDF fusion and ``mesh.ply``; the report's mesh section: the grid's parameters, the
+    keyframes fused and the fraction of all keyframe pixels whose depth went into the TSDF, and
+    the mesh's vertices, triangles, ``area`` (in the scene's units squared: m^2 when metric) and
+    ``extent`` (its bounding box's sides)."""
     o3d_device, note = open3d_device(options.device)
     if note:
         notes.append(note)
@@ -231,12 +235,19 @@ def _mesh(filtered: np.ndarray, images: np.ndarray, kf_w2c: Tensor, seq, result,
                      BLOCK_RESOLUTION, int(blocks * 1.2) + 16, o3d_device)
     mesh, removed = remove_small_components(extract_mesh(grid, options.tsdf_min_weight),
                                             options.mesh_min_component_frac)
+    used = fusable(filtered, params.depth_max)
+    fused = (filtered[used] > 0) & (filtered[used] <= params.depth_max)
     section = {"voxel": params.voxel, "trunc": params.trunc, "depth_max": params.depth_max,
                "voxel_rule": params.rule, "blocks": blocks, "device": str(o3d_device),
-               "components_removed": removed}
+               "components_removed": removed, "keyframes_fused": int(used.sum()),
+               "fused_fraction": round(float(fused.sum() / filtered.size), 4)}
     if len(mesh.faces) == 0:
         return {**section, "skipped": f"the TSDF holds no surface with weight >= "
                 f"{options.tsdf_min_weight:g} (maps.tsdf_min_weight)"}
     write_mesh(out_dir / mesh_file(result.segment), mesh.vertices, mesh.faces, mesh.rgb, mesh.normals)
+    corners = mesh.vertices[mesh.faces].astype(np.float64)  # (F, 3, 3)
+    area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    extent = mesh.vertices.max(axis=0) - mesh.vertices.min(axis=0)
     return {**section, "file": mesh_file(result.segment), "vertices": len(mesh.vertices),
-            "triangles": len(mesh.faces)}
+            "triangles": len(mesh.faces), "area": round(float(area.sum()), 4),
+            "extent": [round(float(e), 4) for e in extent]}

@@ -104,13 +104,18 @@ def _grid(voxel: float, block_resolution: int, block_count: int, device):
         device=device)
 
 
+def fusable(depths: np.ndarray, depth_max: float) -> np.ndarray:
+    """``(K,) bool``: which depth maps ``(K, H, W)`` touch a voxel block; open3d aborts on one that
+    does not (a keyframe whose depth the filter rejected everywhere, or nearly: open3d finds the
+    blocks from every :data:`TOUCH_STRIDE`-th pixel of each row and column only)."""
+    sampled = depths[:, ::TOUCH_STRIDE, ::TOUCH_STRIDE]
+    return ((sampled > 0) & (sampled <= depth_max)).reshape(len(depths), -1).any(axis=1)
+
+
 def _fusable(depths: np.ndarray, *per_map, depth_max: float):
-    """``zip(depths, *per_map)`` without the depth maps that touch no voxel block, where open3d
-    would abort (a keyframe whose depth the filter rejected everywhere, or nearly: open3d finds
-    the blocks from every :data:`TOUCH_STRIDE`-th pixel of each row and column only)."""
-    for depth, *rest in zip(depths, *per_map):
-        sampled = depth[::TOUCH_STRIDE, ::TOUCH_STRIDE]
-        if np.any((sampled > 0) & (sampled <= depth_max)):
+    """``zip(depths, *per_map)`` without the maps that are not :func:`fusable`."""
+    for ok, depth, *rest in zip(fusable(depths, depth_max), depths, *per_map):
+        if ok:
             yield depth, *rest
 
 
