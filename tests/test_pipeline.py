@@ -1,6 +1,7 @@
 """End to end through the CLI: accuracy on the shipped synthetic example and on real KITTI
 frames, the output files, and every kind of bad input (exit code 2, one line, nothing written)."""
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -118,6 +119,22 @@ def test_rgbd_is_metric_without_scale_alignment(example_runs):
     frames = json.loads((out / "report.json").read_text())["per_frame"]
     filled = [f["confidence"] for f in frames if f["status"] == "filled"]
     assert min(filled) > 0.33  # measured 0.49 (0.018 when they started from depth 1 m)
+
+
+def test_rgbd_tracks_through_flying_pixels(tmp_path):
+    """The room's depth with flying pixels at every depth edge: the robust BA tracks as from the
+    true depth (measured 0.071 % against 0.078 %; masking the edges instead gave 0.18 %)."""
+    from lgu_recon import synthetic as syn
+
+    scene = syn.render_sequence(n_frames=30, size=(240, 320), seed=0)
+    rng = np.random.default_rng(0)
+    depths = np.stack([syn.flying_pixels(d, rng) for d in scene.depths])
+    syn.write_tum_folder(dataclasses.replace(scene, depths=depths), tmp_path / "room")
+    r = run_cli(tmp_path / "room", "--out", tmp_path / "out", "--quiet", "--no-maps")
+    assert r.exit_code == 0, r.output
+    result = evaluate(read_tum(tmp_path / "out" / "trajectory.txt"),
+                      read_tum(tmp_path / "room" / "groundtruth.txt"), "se3")
+    assert result.ate_over_path < 0.00107, result.ate_over_path  # measured 0.071 % of the path
 
 
 def test_eval_command(example_runs, tmp_path):

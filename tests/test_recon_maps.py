@@ -150,6 +150,22 @@ def test_report_has_stage_timings_and_counts(rgbd):
     assert report["mesh"]["fused_fraction"] == pytest.approx(report["depth"]["kept_fraction"], abs=1e-4)
 
 
+def test_flying_pixels_are_rejected_by_the_filter(scene, tmp_path):
+    """Sensor depth with flying pixels at every depth edge (3.3 % of the pixels): the multi-view
+    filter keeps them out of the points, and the mesh is as accurate as from the true depth.
+    (Masking depth edges before, measured: points worse, 1.8 mm mean, as the masked pixels then
+    take the grid's blurred estimate, and the ATE 2.5x worse; so nothing masks them.)"""
+    rng = np.random.default_rng(0)
+    noisy = dataclasses.replace(scene, depths=np.stack([syn.flying_pixels(d, rng) for d in scene.depths]))
+    _run(noisy, tmp_path, metric=True)
+    points = np.asarray(trimesh.load(tmp_path / "points.ply").vertices, np.float64)
+    off = syn.surface_distance(scene.scene, points)
+    # m; measured mean 1.3 mm, 99th percentile 1.55 cm (0 and 0 from the true depth)
+    assert off.mean() < 0.002 and np.percentile(off, 99) < 0.023, (off.mean(), np.percentile(off, 99))
+    accuracy, _ = _chamfer(scene, tmp_path / "mesh.ply")
+    assert accuracy.mean() < 0.0102, accuracy.mean()  # m; measured 6.8 mm (6.9 mm from the true depth)
+
+
 def test_no_valid_depth_is_reported_not_raised(scene, tmp_path):
     result, seq = ground_truth_inputs(_first(scene, 8), KEYFRAMES[:3], metric=False)
     result.keyframe_disps = torch.zeros_like(result.keyframe_disps)

@@ -248,3 +248,15 @@ def test_write_tum_folder_without_depth(seq, tmp_path):
     names = sorted(p.name for p in tmp_path.iterdir())
     assert names == ["calib.txt", "groundtruth.txt", "rgb", "rgb.txt"]
     assert len(list((tmp_path / "rgb").glob("*.png"))) == len(seq.images)
+
+
+def test_flying_pixels_lie_between_the_surfaces_of_an_edge(seq):
+    depth = seq.depths[0]
+    flying = syn.flying_pixels(depth, np.random.default_rng(0))
+    changed = flying != depth
+    lo = cv2.erode(depth, np.ones((3, 3), np.uint8))
+    hi = cv2.dilate(depth, np.ones((3, 3), np.uint8))
+    edge = hi - lo > syn.sensor.EDGE_JUMP * lo
+    assert changed.any() and not (changed & ~edge).any()  # only depth edges, and all of them moved
+    assert changed.sum() == edge.sum()
+    assert ((flying >= lo) & (flying <= hi))[edge].all()
