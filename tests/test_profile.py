@@ -1,11 +1,12 @@
-"""Stage profile: times and frames add up over repeated stages, and the sampled peak memory sees
-an allocation the stage makes and frees."""
+"""Stage profile: times and frames add up over repeated stages, the sampled peak sees memory a
+stage frees before it ends, and the real reading sees an allocation."""
 
-import time
+import threading
 
 import numpy as np
 
 from lgu_recon.eval.profile import StageMeter, rss_mb
+from helpers.limits import HANG_TIMEOUT_S
 
 
 def test_repeated_stage_adds_time_and_frames():
@@ -25,13 +26,32 @@ def test_repeated_stage_adds_time_and_frames():
 
 
 def test_peak_sees_memory_freed_before_the_stage_ends():
+    """A scripted reading: 900 MB while the stage holds a block, 100 MB before and after; the
+    block is freed only once the sampling thread has read it twice."""
+    holding, seen = threading.Event(), threading.Event()
+    reads = []
+
+    def rss():
+        value = 900.0 if holding.is_set() else 100.0
+        reads.append(value)
+        if reads.count(900.0) >= 2:
+            seen.set()
+        return value
+
+    meter = StageMeter(interval=0.001, rss=rss)
+    with meter.stage("maps"):
+        holding.set()
+        assert seen.wait(HANG_TIMEOUT_S)
+        holding.clear()
+    assert reads[0] == reads[-1] == 100.0  # at the start and at the end the block is not held
+    assert meter.to_dict()["maps"]["peak_rss_mb"] == 900.0 == meter.peak_rss_mb()
+
+
+def test_real_reading_sees_an_allocation():
     before = rss_mb()
     assert before is not None  # Linux: /proc/self/statm
-    meter = StageMeter(interval=0.005)
+    meter = StageMeter()
     with meter.stage("maps"):
-        block = np.ones(200 * 2**20 // 8)  # 200 MB, touched
-        time.sleep(0.1)  # held for 20 sampling intervals
-        del block
-    assert rss_mb() < before + 100  # freed again
-    assert meter.to_dict()["maps"]["peak_rss_mb"] > before + 190
-    assert meter.peak_rss_mb() == meter.records["maps"].peak_rss_mb  # the only stage
+        block = np.ones(200 * 2**20 // 8)  # 200 MB, written, alive when the stage ends
+    assert meter.records["maps"].peak_rss_mb > before + 190
+    del block

@@ -15,7 +15,7 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -36,16 +36,17 @@ def rss_mb() -> float | None:
 
 
 class _Sampler:
-    """The largest :func:`rss_mb` seen from :meth:`start` to :meth:`stop`, sampled by a thread."""
+    """The largest ``rss()`` seen from :meth:`start` to :meth:`stop`, sampled by a thread."""
 
-    def __init__(self, interval: float):
+    def __init__(self, interval: float, rss: Callable[[], float | None]):
         self.interval = interval
-        self.peak = rss_mb()
+        self.rss = rss
+        self.peak = rss()
         self._done = threading.Event()
         self._thread = threading.Thread(target=self._run, name="rss-sampler", daemon=True)
 
     def _sample(self) -> None:
-        now = rss_mb()
+        now = self.rss()
         if now is not None:
             self.peak = now if self.peak is None else max(self.peak, now)
 
@@ -81,10 +82,12 @@ class StageRecord:
 
 
 class StageMeter:
-    """Records stages in the order they first run (see the module docstring)."""
+    """Records stages in the order they first run (see the module docstring); ``rss`` reads the
+    resident set size (MB, None: unknown)."""
 
-    def __init__(self, interval: float = SAMPLE_S):
+    def __init__(self, interval: float = SAMPLE_S, rss: Callable[[], float | None] = rss_mb):
         self.interval = interval
+        self.rss = rss
         self.records: dict[str, StageRecord] = {}
 
     @contextmanager
@@ -93,7 +96,7 @@ class StageMeter:
         to the yielded record's ``frames`` inside the block, when the count is known only there)."""
         record = self.records.setdefault(name, StageRecord())
         record.frames += frames
-        sampler = _Sampler(self.interval)
+        sampler = _Sampler(self.interval, self.rss)
         sampler.start()
         t = time.perf_counter()
         try:
