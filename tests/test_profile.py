@@ -1,6 +1,7 @@
 """Stage profile: times and frames add up over repeated stages, the sampled peak sees memory a
 stage frees before it ends, and the real reading sees an allocation."""
 
+import mmap
 import threading
 
 import numpy as np
@@ -48,10 +49,15 @@ def test_peak_sees_memory_freed_before_the_stage_ends():
 
 
 def test_real_reading_sees_an_allocation():
+    """200 MB of fresh pages (an anonymous mapping: malloc may hand back memory that is already
+    resident, as it did in the full suite), written, alive when the stage ends."""
     before = rss_mb()
     assert before is not None  # Linux: /proc/self/statm
     meter = StageMeter()
+    block = mmap.mmap(-1, 200 * 2**20)
     with meter.stage("maps"):
-        block = np.ones(200 * 2**20 // 8)  # 200 MB, written, alive when the stage ends
+        view = np.frombuffer(block, np.uint8)
+        view[:] = 1
     assert meter.records["maps"].peak_rss_mb > before + 190
-    del block
+    del view
+    block.close()
