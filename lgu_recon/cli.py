@@ -11,6 +11,7 @@ from pathlib import Path
 import click
 
 from . import __version__
+from .config.options import INTRINSICS_MODES
 from .errors import InputError, TrackingError
 
 EXIT_INPUT = 2
@@ -104,7 +105,7 @@ def main() -> None:
               help="Size of the exported images and of the COLMAP model's camera (default full: the input's).")
 @click.option("--no-refine", is_flag=True, default=None,
               help="Keep the SLAM's poses: no bundle adjustment of the measured tracks.")
-@click.option("--intrinsics", type=click.Choice(["fixed", "refine"]),
+@click.option("--intrinsics", type=click.Choice(INTRINSICS_MODES),
               help="fixed (default): the calibration as given; refine: the bundle adjustment refines "
                    "the focal lengths, and the refined camera replaces it in the model, depth and mesh.")
 @_MAP_SWITCHES

@@ -138,13 +138,11 @@ def warp_map(prior: DepthPrior, n: int, intrinsics: np.ndarray, t_from_n: np.nda
     cells of Strecha's fountain at its input resolution, which raised the tracks' mean error
     there from 0.20 to 0.23 px.
     """
-    fx, fy, cx, cy = intrinsics
     depth = np.pad(prior.depth[n], 1, mode="edge")
     h, w = depth.shape
     j, i = np.meshgrid(np.arange(w) - 1.0, np.arange(h) - 1.0)
     uv = prior.origin + prior.step * np.stack([j, i], axis=-1)
-    rays = np.stack([(uv[..., 0] - cx) / fx, (uv[..., 1] - cy) / fy, np.ones((h, w))], -1)
-    cam = torch.from_numpy((rays * depth[..., None]) @ t_from_n[:3, :3].T + t_from_n[:3, 3])
+    cam = transfer(uv, depth, intrinsics, t_from_n)
     z = cam[..., 2]
     lattice = projective.pinhole(cam, torch.where(z > 1e-9, z, torch.full_like(z, 1e-9)),
                                  torch.as_tensor(np.asarray(intrinsics, np.float64)))
@@ -186,14 +184,21 @@ def invert_map(field: np.ndarray, target: np.ndarray, start: np.ndarray,
     return x
 
 
+def transfer(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
+             to_from: np.ndarray) -> Tensor:
+    """Pixels ``uv (..., 2)`` at ``depth (...)`` in one view, lifted with ``intrinsics (4,)`` and
+    moved by ``to_from (4, 4)`` (the first view's pose in the second's camera frame) ->
+    ``(..., 3) float64`` points in the second view's camera frame."""
+    fx, fy, cx, cy = intrinsics
+    rays = np.stack([(uv[..., 0] - cx) / fx, (uv[..., 1] - cy) / fy, np.ones(uv.shape[:-1])], -1)
+    return torch.from_numpy((rays * depth[..., None]) @ to_from[:3, :3].T + to_from[:3, 3])
+
+
 def predict(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
             to_from: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixels ``uv (P, 2)`` at ``depth (P,)`` in one view -> pixels ``(P, 2)`` in another and
-    whether they are in front of it ``(P,) bool``; ``intrinsics (4,)`` of the images,
-    ``to_from (4, 4)`` the pose of the first view in the second's camera frame."""
-    fx, fy, cx, cy = intrinsics
-    rays = np.stack([(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy, np.ones(len(uv))], axis=1)
-    cam = torch.from_numpy((rays * depth[:, None]) @ to_from[:3, :3].T + to_from[:3, 3])
+    whether they are in front of it ``(P,) bool`` (:func:`transfer`, then the pinhole)."""
+    cam = transfer(uv, depth, intrinsics, to_from)
     z = cam[:, 2]
     uv = projective.pinhole(cam, torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z),
                             torch.as_tensor(np.asarray(intrinsics, np.float64)))
@@ -274,7 +279,7 @@ def measure_tracks(images: Iterable[np.ndarray], poses_c2w: np.ndarray, intrinsi
     c2w = se3.to_matrix(torch.as_tensor(poses)).numpy()
     w2c = np.linalg.inv(c2w)
     gray: dict[int, np.ndarray] = {}
-    found_point, found_image, found_uv, found_rgb = [], [], [], []
+    found_point, found_image, found_uv = [], [], []
     live_uv, live_id = np.zeros((0, 2)), np.zeros(0, np.int64)
     anchor, anchor_uv = np.zeros(0, np.int64), np.zeros((0, 2))
     colours: list[np.ndarray] = []

@@ -158,8 +158,8 @@ def fit_memory(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
 def integrate(depths: np.ndarray, images: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
               params: TsdfParameters, block_resolution: int, block_count: int, device):
     """Fuse depth maps ``(K, H, W)`` float32 (0 = invalid) with ``images (K, H, W, 3) uint8`` seen
-    from world-to-camera ``w2c (K, 4, 4)`` into a new ``VoxelBlockGrid`` on ``device`` (maps with no
-    valid pixel are skipped)."""
+    from world-to-camera ``w2c (K, 4, 4)`` into a new ``VoxelBlockGrid`` on ``device`` (maps that are not
+    :func:`fusable` are skipped)."""
     import open3d as o3d
     import open3d.core as o3c
 
