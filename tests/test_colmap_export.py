@@ -292,18 +292,33 @@ def test_export_depth_follows_the_rays():
     np.testing.assert_array_equal(full, np.repeat(np.repeat(depth, 2, 0), 2, 1))
 
 
-def test_no_tracks_gives_a_model_of_poses_alone():
-    """Nothing to triangulate (a blank wall): the model holds the poses unchanged, the report
-    says why nothing was adjusted and warns about every image."""
+def _blank_wall(options: SparseOptions):
+    """Three poses and no track (a blank wall) through :func:`refine`; returns the poses and the
+    model."""
     from lgu_recon.recon.sparse_model import refine
 
     poses = np.zeros((3, 7))
     poses[:, 6], poses[:, 0] = 1.0, [0.0, 0.1, 0.2]
-    model = refine(colmap.Observations.empty(), np.zeros((0, 3), np.uint8), poses,
-                   np.array([100.0, 100.0, 49.5, 49.5]), (100, 100), ["a.png", "b.png", "c.png"],
-                   SparseOptions())
+    return poses, refine(colmap.Observations.empty(), np.zeros((0, 3), np.uint8), poses,
+                         np.array([100.0, 100.0, 49.5, 49.5]), (100, 100),
+                         ["a.png", "b.png", "c.png"], options)
+
+
+def test_no_tracks_gives_a_model_of_poses_alone():
+    """Nothing to triangulate (a blank wall): the model holds the poses unchanged, the report
+    says why nothing was adjusted and warns about every image."""
+    poses, model = _blank_wall(SparseOptions())
     np.testing.assert_allclose(model.poses_c2w, poses, atol=1e-12)
     report, warnings = model_report(model)
     assert report["points3D"] == 0 and report["mean_reprojection_error_px"] is None
     assert "no track" in report["bundle_adjustment"]["skipped"]
     assert len(warnings) == 1 and "3 images have under 50" in warnings[0]
+
+
+def test_asked_refinement_that_could_not_run_is_said():
+    """--intrinsics refine, but nothing to adjust: the report says the focal was not refined
+    and a warning says why, instead of reporting a refinement that never ran."""
+    _, model = _blank_wall(SparseOptions(intrinsics="refine"))
+    report, warnings = model_report(model)
+    assert not report["intrinsics"]["refined"] and report["intrinsics"]["focal_change"] == 0.0
+    assert any("focal length was not refined" in w for w in warnings)

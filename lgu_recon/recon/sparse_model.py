@@ -209,6 +209,7 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
     rec = colmap.build_reconstruction(intrinsics, size, names, poses_c2w, xyz, colours, kept)
     stats: dict = {"tracks": int(ok.size), "triangulated": int(len(xyz)),
                    "rejected_by_ransac": int((~inlier).sum())}
+    intrinsics_refined = False
     if options.refine and rec.num_points3D() == 0:
         stats["bundle_adjustment"] = {"skipped": "no track could be triangulated"}
     elif options.refine:
@@ -222,6 +223,7 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
                 passes[-1]["filtered_observations"] = int(pycolmap.ObservationManager(
                     rec).filter_all_points3D(options.max_error, options.min_angle))
         stats["bundle_adjustment"] = {"prior_sigma": sigma, "passes": passes}
+        intrinsics_refined = options.intrinsics == "refine"
     else:
         stats["filtered_observations"] = int(pycolmap.ObservationManager(rec).filter_all_points3D(
             options.max_error, options.min_angle))
@@ -231,7 +233,7 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
         "max_translation": float(np.linalg.norm(refined[:, :3] - poses_c2w[:, :3], axis=1).max()),
         "median_translation": float(np.median(np.linalg.norm(refined[:, :3] - poses_c2w[:, :3], axis=1)))}
     camera = colmap.camera_intrinsics(rec.cameras[1])
-    stats["intrinsics"] = {"mode": options.intrinsics, "refined": bool(options.refine and options.intrinsics == "refine"),
+    stats["intrinsics"] = {"mode": options.intrinsics, "refined": intrinsics_refined,
                            **dict(zip(("fx", "fy", "cx", "cy"), map(float, camera))),
                            "focal_change": float(camera[0] / intrinsics[0] - 1.0)}
     return SparseModel(rec, refined, camera, stats)
@@ -330,6 +332,10 @@ def model_report(model: SparseModel) -> tuple[dict, list[str]]:
     if bad:
         warnings.append(f"sparse model: {len(bad)} images have a mean reprojection error above "
                         f"{MAX_MEAN_ERROR_PX:g} px: {_names(bad)}")
+    camera = model.stats.get("intrinsics", {})
+    if camera.get("mode") == "refine" and not camera["refined"]:
+        warnings.append("sparse model: the focal length was not refined (no bundle adjustment ran: "
+                        "--no-refine, or no track was triangulated); the calibration stays as given")
     return section, warnings
 
 
