@@ -1,10 +1,11 @@
 """Dense BA recovers ground truth from exact targets and stays finite on degenerate input."""
 
+import pytest
 import torch
 
 from lgu_recon.geometry import projective, se3
 from lgu_recon.config.options import BAOptions
-from lgu_recon.ops.ba import dense_ba
+from lgu_recon.ops.ba import calibrating_ba, dense_ba
 
 H, W = 12, 16
 INTR = torch.tensor([14.0, 14.0, 7.5, 5.5], dtype=torch.float64)
@@ -108,9 +109,12 @@ def test_huber_rejects_outliers():
     assert run(0.1) < 0.013 * run(None)  # measured 0.0021 against 0.229: ratio 0.0092
 
 
-def _reference_step(poses, disps, intr, targets, weights, eta, ii, jj, t0, t1, opts, sens=None):
+def _reference_step(poses, disps, intr, targets, weights, eta, ii, jj, t0, t1, opts, sens=None,
+                    focal=False):
     """One Gauss-Newton step with explicit dense matrices in float64 (the textbook Schur
-    complement), written independently of ``dense_ba``'s blocked implementation."""
+    complement), written independently of ``dense_ba``'s blocked implementation; with ``focal``
+    one log-focal joins the poses (its column from central differences) and the new intrinsics
+    are returned too."""
     from lgu_recon.ops.ba import DISP_MIN, WEIGHT_SCALE
 
     P, h, w = disps.shape
@@ -123,21 +127,26 @@ def _reference_step(poses, disps, intr, targets, weights, eta, ii, jj, t0, t1, o
         wts = wts * torch.where(norm > opts.huber, opts.huber / norm, torch.ones_like(norm))
     kx = torch.unique(ii)
     K = len(kx)
-    nv = 6 * F + K * npx  # variables: free poses, then the depths of the source frames
+    nf = 6 * F + int(focal)  # free poses, then the focal
+    nv = nf + K * npx  # variables: those, then the depths of the source frames
     J = torch.zeros(E, npx, 2, nv, dtype=torch.float64)
+    if focal:
+        c = [projective.projective_transform(poses, disps, projective.scale_focal(
+            intr, torch.tensor([s], dtype=torch.float64)), ii, jj).coords for s in (1e-6, -1e-6)]
+        J[..., 6 * F] = ((c[0] - c[1]) / 2e-6).reshape(E, npx, 2)
     for e in range(E):
         for side, Jp in ((int(ii[e]), rep.Ji[e]), (int(jj[e]), rep.Jj[e])):
             if t0 <= side < t1:
                 J[e, :, :, 6 * (side - t0):6 * (side - t0 + 1)] += Jp.reshape(npx, 2, 6)
         k = int(torch.nonzero(kx == ii[e])[0, 0])
-        cols = 6 * F + k * npx + torch.arange(npx)
+        cols = nf + k * npx + torch.arange(npx)
         J[e, torch.arange(npx), :, cols] = rep.Jz[e].reshape(npx, 2)
     J = J.reshape(-1, nv)
     Wd = wts.reshape(-1)
     Hf = J.T @ (Wd[:, None] * J)
     g = J.T @ (Wd * res.reshape(-1))
-    Hpp, Hpd, Hdd = Hf[:6 * F, :6 * F], Hf[:6 * F, 6 * F:], Hf[6 * F:, 6 * F:]
-    gp, gd = g[:6 * F], g[6 * F:]
+    Hpp, Hpd, Hdd = Hf[:nf, :nf], Hf[:nf, nf:], Hf[nf:, nf:]
+    gp, gd = g[:nf], g[nf:]
     Cd = torch.diagonal(Hdd) + eta[kx].reshape(-1) + 1e-7
     if sens is not None:
         has = (sens[kx] > 0).to(torch.float64).reshape(-1)
@@ -150,8 +159,10 @@ def _reference_step(poses, disps, intr, targets, weights, eta, ii, jj, t0, t1, o
     dx = torch.linalg.solve(S, rhs)
     dz = (gd - Hpd.T @ dx) / Cd
     p, d = poses.clone(), disps.clone()
-    p[t0:t1] = se3.retr(dx.view(F, 6), poses[t0:t1])
+    p[t0:t1] = se3.retr(dx[:6 * F].view(F, 6), poses[t0:t1])
     d[kx] = (disps[kx] + dz.view(K, h, w)).clamp(min=DISP_MIN)
+    if focal:
+        return p, d, projective.scale_focal(intr, dx[6 * F:])
     return p, d
 
 
@@ -220,3 +231,72 @@ def test_motion_only_matches_pose_only_reference():
     # measured 3.5e-15, float rounding
     assert (p[2:] - se3.retr(dx.view(3, 6), p0[2:])).abs().max() < 1e-10
     assert torch.equal(p[:2], p0[:2])
+
+
+def _walk(P, rotation, seed=0, noise=0.0):
+    """Poses walking sideways and forward, each turned by ``rotation`` (rad, random axes), with
+    its exact or noisy reprojections as targets."""
+    g = torch.Generator().manual_seed(seed)
+    xi = torch.zeros(P, 6, dtype=torch.float64)
+    xi[:, 0] = -0.15 * torch.arange(P)
+    xi[:, 2] = -0.05 * torch.arange(P)
+    xi[:, 3:] = rotation * torch.randn(P, 3, generator=g, dtype=torch.float64)
+    poses = se3.exp(xi)
+    disps = 1.0 / (2.0 + torch.rand(P, H, W, generator=g, dtype=torch.float64))
+    ii, jj = torch.meshgrid(torch.arange(P), torch.arange(P), indexing="ij")
+    keep = ii != jj
+    ii, jj = ii[keep], jj[keep]
+    targets = projective.projective_transform(poses, disps, INTR, ii, jj).coords
+    targets = targets + noise * torch.randn(targets.shape, generator=g, dtype=torch.float64)
+    return poses, disps, ii, jj, targets, torch.ones_like(targets), g
+
+
+@pytest.mark.parametrize("free, start", [("focal", [1.08, 1.08]), ("fxfy", [1.08, 0.95])])
+def test_calibrating_ba_recovers_focal(free, start):
+    poses, disps, ii, jj, targets, weights, g = _walk(6, 0.02)
+    k = INTR.clone()
+    k[:2] *= torch.tensor(start, dtype=torch.float64)
+    p = se3.retr(0.01 * torch.randn(6, 6, generator=g, dtype=torch.float64), poses)
+    p[:2] = poses[:2]  # the gauge, scale included
+    d = disps * (1 + 0.05 * torch.randn(disps.shape, generator=g, dtype=torch.float64))
+    for _ in range(8):
+        p, d, k, fit = calibrating_ba(p, d, k, targets, weights, 1e-4, ii, jj, 2, 6,
+                                      BAOptions(iters=2, lm=1e-4, ep=1e-4), free=free)
+    # quadratic convergence from 8 % off: measured 1.1e-16 / 7.1e-15 (focal / fxfy) after 8
+    # calls, 7.9e-11 / 2.1e-8 after 4: float rounding
+    assert (k[:2] / INTR[:2] - 1).abs().max() < 1e-12
+    assert torch.equal(k[2:], INTR[2:])  # the principal point stays
+    assert se3.log(se3.compose(p, se3.inv(poses))).abs().max() < 1e-12  # measured 1.7e-15
+    assert fit.log_std.shape == (projective.FOCAL_PARAMS[free],)
+
+
+def test_calibrating_step_matches_dense_reference():
+    """One step against the textbook Schur complement with focal columns from central differences."""
+    p0, d0, ii, jj, targets, weights, eta, g = _noisy_problem(seed=6)
+    k0 = INTR.clone()
+    k0[:2] *= 1.03
+    opts = BAOptions(iters=1, ep=1e-3, huber=0.5)
+    p, d, k, _ = calibrating_ba(p0, d0, k0, targets, weights, eta, ii, jj, 1, 5, opts)
+    pr, dr, kr = _reference_step(p0, d0, k0, targets, weights, eta, ii, jj, 1, 5, opts, focal=True)
+    # the differences' truncation error: measured 9.5e-11, 3.7e-11 rel, 2.1e-10
+    assert (p - pr).abs().max() < 1.5e-10
+    assert (d - dr).abs().max() < 5.5e-11 * dr.abs().max()
+    assert abs(float(k[0] / kr[0]) - 1) < 3.2e-10
+    assert abs(float(k[0] / k0[0]) - 1) > 0.010  # it moved: measured 0.0156
+
+
+def test_focal_deviation_flags_pure_translation():
+    """With pure translation the focal is not observed (a longer focal with a proportionally
+    shorter sideways motion explains the same flow): its marginal deviation says so."""
+    stds = {}
+    for rotation in (0.02, 0.0):
+        poses, disps, ii, jj, targets, weights, _ = _walk(6, rotation, noise=0.1)
+        k = INTR.clone()
+        k[:2] *= 1.05
+        p, d = poses.clone(), disps.clone()
+        for _ in range(6):
+            p, d, k, fit = calibrating_ba(p, d, k, targets, weights, 1e-4, ii, jj, 1, 6,
+                                          BAOptions(iters=2))
+        stds[rotation] = float(fit.log_std[0])
+    assert stds[0.0] > 0.17  # measured 0.253
+    assert stds[0.02] < 0.025  # measured 0.0165

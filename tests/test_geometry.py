@@ -122,6 +122,28 @@ def test_jacobians_finite_differences(gen):
     assert torch.allclose((c - r.coords) / eps, r.Jz, rtol=0, atol=3.4e-7)  # measured 2.3e-7
 
 
+@pytest.mark.parametrize("n", [1, 2])
+def test_focal_jacobians_finite_differences(gen, n):
+    poses, disps, intr = _scene(gen)
+    ii, jj = torch.tensor([0, 1, 2]), torch.tensor([1, 2, 0])
+    E, (h, w) = len(ii), disps.shape[1:]
+    Gij = se3.compose(poses[jj], se3.inv(poses[ii]))
+    R = se3.quat_to_matrix(Gij[:, 3:])
+    rays = projective.planar_rays(intr, h, w, dtype=torch.float64, device=None)
+    pl = projective.reproject_planar(Gij, R, disps[ii].reshape(E, -1), rays, intr)
+    Jk = torch.empty(E, n, 2, h * w, dtype=torch.float64)
+    projective.focal_jacobians_planar(pl, R, rays, Jk)
+    eps = 1e-6
+    for k in range(n):
+        step = torch.zeros(n, dtype=torch.float64)
+        step[k] = eps
+        c = [projective.projective_transform(poses, disps, projective.scale_focal(intr, s), ii,
+                                             jj).coords for s in (step, -step)]
+        num = ((c[0] - c[1]) / (2 * eps)).permute(0, 3, 1, 2).reshape(E, 2, -1)
+        assert torch.allclose(num, Jk[:, k], rtol=0, atol=1.5e-9), k  # measured 9.5e-10 (n=1), 1.0e-9 (n=2)
+    assert Jk.abs().max() > 1.0  # not trivially zero: measured 3.0 (n=1)
+
+
 def test_points_behind_camera_invalid():
     poses = se3.identity((2,), dtype=torch.float64)
     poses[1, 2] = -20.0  # camera 1 is 20 units behind: points at depth 1 are behind it

@@ -187,6 +187,40 @@ def jacobians_planar(pl: Planar, Jj: Tensor, Jz: Tensor) -> None:
     torch.addcmul(fya * t[:, 1], fyYa, t[:, 2], value=-1, out=Jz[:, 1])
 
 
+FOCAL_PARAMS = {"focal": 1, "fxfy": 2}
+"""Free intrinsics of the BA: ``focal`` scales ``fx`` and ``fy`` together (square pixels),
+``fxfy`` scales each; the principal point stays."""
+
+
+def focal_jacobians_planar(pl: Planar, R: Tensor, rays: Tensor, Jk: Tensor) -> None:
+    """Write ``d uv / d log f`` into ``Jk (E, n, 2, hw)``: ``n = 1`` one log-focal scaling
+    ``fx`` and ``fy`` together, ``n = 2`` ``(log fx, log fy)``.  The focal enters twice: the
+    source ray ``[(u - cx)/fx, (v - cy)/fy, 1]`` (``d ray / d log fx = -[x, 0, 0]``) and the
+    projection ``fx X/Z + cx`` (``d / d log fx = fx X/Z``).  ``pl`` from :func:`reproject_planar`
+    with ``R (E, 3, 3)`` and ``rays (1 or E, 3, hw)``; weights folded into ``pl.fxa``/``pl.fya``
+    carry over (every entry has one of them as a factor)."""
+    X, Y, fxa, fya, Xa, Ya = pl.X, pl.Y, pl.fxa, pl.fya, pl.Xa, pl.Ya
+    # the point's derivative along each ray coordinate: dX/dlog fx = -R[:, :, 0] x
+    Dx = R[:, :, 0, None] * rays[:, None, 0]  # (E, 3, hw)
+    Dy = R[:, :, 1, None] * rays[:, None, 1]
+    if Jk.shape[1] == 1:
+        D = Dx + Dy
+        Jk[:, 0, 0] = fxa * (X - D[:, 0] + Xa * D[:, 2])
+        Jk[:, 0, 1] = fya * (Y - D[:, 1] + Ya * D[:, 2])
+        return
+    Jk[:, 0, 0] = fxa * (X - Dx[:, 0] + Xa * Dx[:, 2])
+    Jk[:, 0, 1] = fya * (Ya * Dx[:, 2] - Dx[:, 1])
+    Jk[:, 1, 0] = fxa * (Xa * Dy[:, 2] - Dy[:, 0])
+    Jk[:, 1, 1] = fya * (Y - Dy[:, 1] + Ya * Dy[:, 2])
+
+
+def scale_focal(intrinsics: Tensor, log_scale: Tensor) -> Tensor:
+    """``[fx, fy, cx, cy] (4,)`` with ``fx, fy`` times ``exp(log_scale)`` (``(1,)``: both, ``(2,)``:
+    each); the principal point stays."""
+    s = torch.exp(log_scale.to(intrinsics)).expand(2)
+    return torch.cat([intrinsics[:2] * s, intrinsics[2:]])
+
+
 def transform_points(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor,
                      jj: Tensor) -> tuple[Tensor, Tensor]:
     """``G_ij (E, 7)`` and the homogeneous points ``(E, h, w, 4)`` of frames ``ii`` in frames

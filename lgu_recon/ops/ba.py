@@ -16,6 +16,10 @@ Schur complement ``E C^-1 E^T`` from one ``(6m, hw) @ (hw, 6m)`` product per dep
 ``m`` edges.  Per-pixel tensors are float32 (the input dtype); the pose system is assembled and
 solved in float64.
 
+:func:`calibrating_ba` adds a global intrinsics block (one log-focal, or log fx and log fy) to
+the same system: it borders the pose system, couples to every depth, and its marginal variance
+comes from the solved system.  It runs in this reference only.
+
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
 (``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
 are linearised, their depth blocks summed and the frame's Gram matrix formed in one pass, with
@@ -43,22 +47,34 @@ WEIGHT_SCALE = 1e-3
 
 DISP_MIN = 1e-3
 
+MARGINAL_DAMPING = 1e-9
+"""Relative damping of the system whose inverse gives the focal's marginal deviation."""
+
 
 def _solve(S: Tensor, rhs: Tensor, lm: float, ep: float) -> Tensor:
     """Damped Cholesky solve of ``S x = rhs`` in float64; zero where it fails.
 
     ``S`` may be overwritten (callers pass a temporary).
     """
+    L = _damped_cholesky(S, lm, ep)
+    if L is None:
+        return torch.zeros_like(rhs)
+    x = torch.cholesky_solve(rhs.double()[:, None], L)[:, 0]
+    return torch.where(torch.isfinite(x), x, torch.zeros_like(x)).to(rhs.dtype)
+
+
+def _damped_cholesky(S: Tensor, lm: float, ep: float) -> Tensor | None:
+    """Cholesky factor of ``S`` with ``ep + lm * diag`` added to its diagonal (float64, ``S``
+    may be overwritten); None, with a log line, where it is not positive definite."""
     S = S.double()
     diag = torch.diagonal(S)
     diag.add_(ep + lm * diag)
     L, info = torch.linalg.cholesky_ex(S)
     if int(info) != 0 or not _all_finite(L):
         LOG.info("BA: the damped pose system of %d unknowns is not positive definite (Cholesky "
-                 "failed); the step is skipped", len(rhs), extra={"event": "ba_solve_failed"})
-        return torch.zeros_like(rhs)
-    x = torch.cholesky_solve(rhs.double()[:, None], L)[:, 0]
-    return torch.where(torch.isfinite(x), x, torch.zeros_like(x)).to(rhs.dtype)
+                 "failed); the step is skipped", len(S), extra={"event": "ba_solve_failed"})
+        return None
+    return L
 
 
 def _all_finite(x: Tensor) -> bool:
@@ -83,21 +99,58 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
         t0, t1: poses ``t0 <= k < t1`` are optimised, the others stay fixed.
         disps_sens: ``(P, h, w)`` sensor inverse depth (0 where missing) for the depth prior.
     """
+    poses, disps, _, _ = _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0,
+                                  t1, options, disps_sens, 0)
+    return poses, disps
+
+
+@dataclass
+class FocalFit:
+    """What :func:`calibrating_ba` measured of the focal in its last step."""
+
+    log_std: Tensor  # (n,) marginal standard deviation of each free log-focal (from the
+    #                  solved system times the residual variance; pixels taken as independent,
+    #                  so a lower bound where the flow's errors are correlated)
+
+
+def calibrating_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
+                   weights: Tensor, eta: Tensor | float, ii: Tensor, jj: Tensor, t0: int,
+                   t1: int, options: BAOptions = BAOptions(), disps_sens: Tensor | None = None,
+                   free: str = "focal") -> tuple[Tensor, Tensor, Tensor, FocalFit]:
+    """:func:`dense_ba` with the focal length free as well; returns ``(poses, disps,
+    intrinsics (4,), fit)``.  ``free``: a key of :data:`~lgu_recon.geometry.projective.FOCAL_PARAMS`
+    (``focal``: fx and fy scaled together; ``fxfy``: each).  The intrinsics must be shared by all
+    edges (``(4,)``); poses outside ``[t0, t1)`` stay fixed, and with ``t0 = 0`` the monocular
+    gauge is held by the damping alone (fix a pose)."""
+    nk = projective.FOCAL_PARAMS[free]
+    if intrinsics.numel() != 4:
+        raise ValueError("calibrating_ba: the intrinsics must be one (4,) shared by all edges")
+    if options.motion_only:
+        raise ValueError("calibrating_ba: the focal needs the depths free (motion_only is off)")
+    return _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, options,
+                    disps_sens, nk)
+
+
+def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, options,
+             disps_sens, nk: int) -> tuple[Tensor, Tensor, Tensor, FocalFit | None]:
+    """The Gauss-Newton iterations of :func:`dense_ba` (``nk = 0``) and :func:`calibrating_ba`
+    (``nk`` free log-focals); inputs as they take them."""
     P, h, w = disps.shape
     poses, disps = poses.clone(), disps.clone()
+    intrinsics = intrinsics.clone()
     t0, t1 = max(int(t0), 0), min(int(t1), P)
     F = max(t1 - t0, 0)
     if len(ii) == 0:
-        return poses, disps
+        return poses, disps, intrinsics, None
     if not torch.is_tensor(eta):
         eta = torch.full_like(disps, float(eta))
     E = len(ii)
     ii = ii.to(device=disps.device, dtype=torch.long)
     jj = jj.to(device=disps.device, dtype=torch.long)
-    if build.use("ba_schur", disps, poses, targets, weights) and (
+    if nk == 0 and build.use("ba_schur", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
-        return _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
-                            options, disps_sens)
+        return (*_compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
+                              options, disps_sens), intrinsics, None)
     graph = _Graph(ii, jj, t0, F, h * w, options.chunk)
     # the observations as planar (E, 2, hw) copies, in graph order
     order = graph.perm if graph.perm is not None else torch.arange(E, device=disps.device)
@@ -107,21 +160,24 @@ def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, 
     if len(intrinsics) > 1:  # per edge
         intrinsics = intrinsics.index_select(0, order)
     ws = _Workspace(disps.dtype, disps.device)
+    fit = None
     for _ in range(options.iters):
         lin = _linearize(poses, disps, intrinsics, targets, weights, graph.ii, graph.jj,
-                         options, not options.motion_only, ws)
+                         options, not options.motion_only, ws, nk)
         if options.motion_only:
             if F > 0:
                 H, v = _pose_system(lin, graph)
                 dx = _solve(_dense(H, F), v, options.lm, options.ep).view(F, 6)
                 poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
             continue
-        dx, dz = _schur_step(lin, graph, disps, eta, disps_sens, options)
+        dx, dz, dk, fit = _schur_step(lin, graph, disps, eta, disps_sens, options)
         if dx is not None:
             poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
+        if dk is not None:
+            intrinsics = projective.scale_focal(intrinsics.reshape(4), dk)
         kx = graph.kx
         disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
-    return poses, disps
+    return poses, disps, intrinsics, fit
 
 
 def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F, options,
@@ -256,6 +312,13 @@ class _Linearization:
     Eij: Tensor | None = None  # (E, 6, hw) per pixel J_j^T W J_z (pose j - depth i coupling)
     Cz: Tensor | None = None  # (E, hw) per pixel J_z^T W J_z
     bz: Tensor | None = None  # (E, hw) per pixel J_z^T W r
+    # with n free log-focals (J_f: d uv / d log f): float64 sums over pixels, and per pixel
+    Hjf: Tensor | None = None  # (E, 6, n) J_j^T W J_f
+    Hff: Tensor | None = None  # (E, n, n) J_f^T W J_f
+    gf: Tensor | None = None  # (E, n) J_f^T W r
+    Ef: Tensor | None = None  # (E, n, hw) per pixel J_f^T W J_z
+    chi2: Tensor | None = None  # (E,) r^T W r
+    nobs: Tensor | None = None  # (E,) residual coordinates with a positive weight
 
 
 # elements of the (ec, 7, 2, hw) Jacobian block of one linearisation chunk of ec edges: small
@@ -264,17 +327,19 @@ _LIN_CHUNK_ELEMS = 1 << 20
 
 
 def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
-               depth: bool, ws: _Workspace) -> _Linearization:
+               depth: bool, ws: _Workspace, nk: int = 0) -> _Linearization:
     """Residuals, weights and Jacobians per edge, reduced to the normal-equation pieces.
 
     ``targets``/``weights`` are planar ``(E, 2, hw)``, ``intrinsics`` ``(1 or E, 4)``.  The
     residual ``r = target - coords`` and weight ``W = 1e-3 * weights * valid`` are zeroed where
     either is non-finite, and scaled by the Huber factor when ``options.huber`` is set.  Only
     ``J_j`` is formed: ``J_i = -J_j Ad(G_ij)`` is applied to the reduced blocks instead.
-    ``depth``: also the per-pixel depth pieces.  Edges are processed in chunks that fit in
-    cache, into buffers of ``ws``.  The compiled twin (csrc/) runs instead when it is built.
+    ``depth``: also the per-pixel depth pieces; ``nk``: also those of ``nk`` free log-focals
+    (rows ``6 .. 6 + nk`` of the Jacobian block, after ``J_j``).  Edges are processed in chunks
+    that fit in cache, into buffers of ``ws``.  The compiled twin (csrc/) runs instead when it is
+    built (focal fixed only).
     """
-    if build.use("ba_linearize", disps, poses, targets, weights) and (
+    if nk == 0 and build.use("ba_linearize", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
         return _Linearization(*ba_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
                                                  ii, jj, options.huber, depth))
@@ -286,11 +351,14 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
     R = se3.quat_to_matrix(Gij[:, 3:])
     rays = projective.planar_rays(intrinsics, h, w, dtype=dtype, device=dev)
     per_edge_k = len(intrinsics) > 1
-    H7 = torch.empty(E, 7, 7, dtype=dtype, device=dev)
+    nr = 7 + nk  # rows of the Jacobian block: J_j (6), J_f (nk), r
+    H7 = torch.empty(E, nr, nr, dtype=dtype, device=dev)
     if depth:
         Eij, Cz, bz = ws.get("Eij", E, 6, hw), ws.get("Cz", E, hw), ws.get("bz", E, hw)
-    ec = min(E, max(1, _LIN_CHUNK_ELEMS // (14 * hw)))
-    JR = ws.get("JR", ec, 7, 2, hw)  # rows J_j (6) and r
+        Ef = ws.get("Ef", E, nk, hw) if nk else None
+    nobs = torch.empty(E, dtype=dtype, device=dev) if nk else None
+    ec = min(E, max(1, _LIN_CHUNK_ELEMS // (2 * nr * hw)))
+    JR = ws.get("JR", ec, nr, 2, hw)  # rows J_j (6), J_f (nk) and r
     Jz, Wt = ws.get("Jz", ec, 2, hw), ws.get("Wt", ec, 2, hw)
     for s in range(0, E, ec):
         e = min(s + ec, E)
@@ -299,7 +367,7 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
         pl = projective.reproject_planar(Gij[s:e], R[s:e], disps[ii[s:e]].reshape(n, hw),
                                           rays[s:e] if per_edge_k else rays, k)
         J, jz = JR[:n], Jz[:n]
-        res = torch.sub(targets[s:e], pl.uv, out=J[:, 6])
+        res = torch.sub(targets[s:e], pl.uv, out=J[:, nr - 1])
         wts = torch.mul(weights[s:e], pl.valid.mul_(WEIGHT_SCALE)[:, None], out=Wt[:n])
         if not math.isfinite(float(res.sum() + wts.sum())):  # a sum is finite iff all are
             bad = ~(torch.isfinite(res).all(1, keepdim=True)
@@ -313,19 +381,21 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
             else:
                 wts.mul_(torch.where(norm > options.huber,
                                      options.huber / norm.clamp(min=1e-12), torch.ones_like(norm)))
-        Jf = J.view(n, 7, 2 * hw)
+        if nk:
+            nobs[s:e] = (wts > 0).sum((1, 2))
+        Jf = J.view(n, nr, 2 * hw)
         if float(wts.min()) >= 0.0:
             # fold W^1/2 into J and r (via fx/Z, fy/Z, which every entry of J_j and J_z has as
             # a factor): H = J~ J~^T, E = J~ J~z, C = J~z^2, b = J~z r~
             sw = wts.sqrt_()
             pl = replace(pl, fxa=pl.fxa * sw[:, 0], fya=pl.fya * sw[:, 1])
             res.mul_(sw)
-            projective.jacobians_planar(pl, J, jz)
+            _jacobians(pl, J, jz, nk, R[s:e], rays[s:e] if per_edge_k else rays)
             torch.bmm(Jf, Jf.transpose(1, 2), out=H7[s:e])
             wjz = jz
         else:  # negative weights: explicit W
-            projective.jacobians_planar(pl, J, jz)
-            WJ = ws.get("WJ", ec, 7, 2 * hw)[:n]
+            _jacobians(pl, J, jz, nk, R[s:e], rays[s:e] if per_edge_k else rays)
+            WJ = ws.get("WJ", ec, nr, 2 * hw)[:n]
             torch.bmm(torch.mul(Jf, wts.view(n, 1, 2 * hw), out=WJ), Jf.transpose(1, 2),
                       out=H7[s:e])
             wjz = wts.mul_(jz)  # W J_z
@@ -334,11 +404,25 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
             Eij[s:e].addcmul_(J[:, :6, 1], wjz[:, None, 1])
             torch.sum(wjz * jz, 1, out=Cz[s:e])
             torch.sum(wjz * res, 1, out=bz[s:e])
+            if nk:
+                torch.mul(J[:, 6:6 + nk, 0], wjz[:, None, 0], out=Ef[s:e])
+                Ef[s:e].addcmul_(J[:, 6:6 + nk, 1], wjz[:, None, 1])
     H7 = H7.double()
-    lin = _Linearization(se3.adjoint(Gij.double()), H7[:, :6, :6], H7[:, :6, 6])
+    lin = _Linearization(se3.adjoint(Gij.double()), H7[:, :6, :6], H7[:, :6, -1])
     if depth:
         lin.Eij, lin.Cz, lin.bz = Eij, Cz, bz
+    if nk:
+        lin.Hjf, lin.Hff, lin.gf = H7[:, :6, 6:6 + nk], H7[:, 6:6 + nk, 6:6 + nk], H7[:, 6:6 + nk, -1]
+        lin.chi2, lin.nobs = H7[:, -1, -1], nobs.double()
+        lin.Ef = Ef if depth else None
     return lin
+
+
+def _jacobians(pl, J: Tensor, jz: Tensor, nk: int, R: Tensor, rays: Tensor) -> None:
+    """The rows ``J_j`` (0..5) and ``J_f`` (6..6+nk) of ``J (n, 7 + nk, 2, hw)`` and ``J_z``."""
+    projective.jacobians_planar(pl, J, jz)
+    if nk:
+        projective.focal_jacobians_planar(pl, R, rays, J[:, 6:6 + nk])
 
 
 def _pose_system(lin: _Linearization, graph: _Graph) -> tuple[Tensor, Tensor]:
@@ -367,14 +451,15 @@ def _dense(blocks: Tensor, F: int) -> Tensor:
 
 
 def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
-                options) -> tuple[Tensor | None, Tensor]:
-    """One Schur-complement step; returns ``(dx (F, 6) or None, dz (K, h, w))``.
+                options) -> tuple[Tensor | None, Tensor, Tensor | None, FocalFit | None]:
+    """One Schur-complement step; returns ``(dx (F, 6) or None, dz (K, h, w), df (n,) or None,
+    fit or None)``, the last two with ``n`` free log-focals (``lin.Hff`` set).
 
     The pose-depth coupling of edge ``e = (k -> j)`` is ``E_e = J_j^T W J_z`` for pose ``j``
     and ``-A_e^T E_e`` for pose ``k`` (``A_e = Ad(G_kj)``).  For each depth frame ``k`` the
     Gram matrix ``G[e, f] = E_e C_k^-1 E_f^T`` of its ``m`` edges is one ``(6m, hw) @ (hw, 6m)``
     product (frames of equal ``m`` batched); the blocks of pose ``k`` follow from it by 6x6
-    products with ``A``.
+    products with ``A``.  Free focals border the pose system (:func:`_focal_border`).
     """
     P, h, w = disps.shape
     hw = h * w
@@ -390,8 +475,9 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
         C = C + options.sensor_weight * has
         bz = bz - options.sensor_weight * has * (disps[kx].reshape(K, hw) - sens)
     Q = 1.0 / C
-    if F == 0:
-        return None, (Q * bz).view(K, h, w)
+    nk = 0 if lin.Hff is None else lin.Hff.shape[1]
+    if F == 0 and nk == 0:
+        return None, (Q * bz).view(K, h, w), None, None
     S, v = _pose_system(lin, graph)  # S = H - E C^-1 E^T, accumulated in place
     Eij, A = lin.Eij, lin.Ad
     AT = A.transpose(1, 2)
@@ -405,6 +491,13 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
         Qb = sq * bz
     else:
         Qb = Q * bz
+    if nk:
+        EfK = torch.zeros(K, nk, hw, dtype=dtype, device=dev).index_add_(0, kidx, lin.Ef)
+        if scaled:  # both sides of E C^-1 Ef^T scaled by C^-1/2, as Eij
+            EfK.mul_(sq[:, None])
+            QEf = EfK
+        else:
+            QEf = EfK * Q[:, None]
 
     for m, fr, e0, e1, blk_e in graph.groups:
         n = len(fr)
@@ -431,7 +524,13 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
     u = torch.zeros(F + 1, 6, dtype=torch.float64, device=dev)
     u.index_add_(0, torch.cat([pj, graph.pi]), torch.cat([ue, -(AT @ ue[..., None])[..., 0]]))
     rhs = v - u[:-1].reshape(-1)
-    dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
+    fit = df = None
+    if nk:
+        S, rhs = _focal_border(lin, graph, S, rhs, Eij, EfK, QEf, Qb)
+        x, fit = _solve_bordered(S, rhs, lin, options, nk)
+        dx, df = x[:6 * F].view(F, 6), x[6 * F:]
+    else:
+        dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
 
     # back-substitution: dz = C^-1 (bz - E^T dx), E^T dx = sum_e E_e^T (dx_j - A_e dx_k);
     # fixed poses have a zero step
@@ -439,5 +538,52 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
     y = (dxe[pj] - (A @ dxe[graph.pi][..., None])[..., 0]).to(dtype)  # (E, 6)
     Edx = torch.bmm(y[:, None], Eij)[:, 0]  # (E, hw)
     EdxK = torch.zeros(K, hw, dtype=dtype, device=dev).index_add_(0, kidx, Edx)
+    if nk:  # + Ef^T df (Ef scaled as Eij)
+        EdxK.add_(torch.einsum("kah,a->kh", EfK, df.to(dtype)))
     dz = sq * (Qb - EdxK) if scaled else Q * (bz - EdxK)
-    return dx, dz.view(K, h, w)
+    return (dx if F else None), dz.view(K, h, w), df, fit
+
+
+def _focal_border(lin: _Linearization, graph: _Graph, S: Tensor, rhs: Tensor, Eij: Tensor,
+                  EfK: Tensor, QEf: Tensor, Qb: Tensor) -> tuple[Tensor, Tensor]:
+    """The pose system ``S (6F, 6F)``, ``rhs (6F,)`` bordered by ``n`` free log-focals, the
+    depths eliminated: ``(6F + n, 6F + n)`` and ``(6F + n,)``.
+
+    Focal-pose blocks ``H_jf`` for pose ``j`` and ``-A^T H_jf`` for pose ``i`` of each edge, minus
+    ``E_e C^-1 Ef_k^T`` (pose ``i``: ``-A^T`` of it); the focal block ``sum H_ff - Ef C^-1 Ef^T``
+    and gradient ``sum g_f - Ef C^-1 bz`` over the depth frames ``k``.  ``Eij``, ``Qb`` as
+    :func:`_schur_step` scaled them; ``EfK (K, n, hw)`` the depth frames' focal couplings
+    (scaled like ``Eij``), ``QEf`` the same times ``C^-1`` where they are not scaled.
+    """
+    F, kidx, dtype = graph.F, graph.kidx, Eij.dtype
+    n = lin.Hff.shape[1]
+    AT = lin.Ad.transpose(1, 2)
+    X = torch.bmm(Eij, QEf.index_select(0, kidx).transpose(1, 2)).double()  # (E, 6, n)
+    Bj = lin.Hjf - X
+    Spf = torch.zeros(F + 1, 6, n, dtype=torch.float64, device=S.device)
+    Spf.index_add_(0, torch.cat([graph.pj, graph.pi]), torch.cat([Bj, -(AT @ Bj)]))
+    Sff = lin.Hff.sum(0) - torch.einsum("kah,kbh->ab", QEf, EfK).double()
+    rf = lin.gf.sum(0) - torch.einsum("kah,kh->a", EfK, Qb).double()
+    Spf = Spf[:-1].reshape(6 * F, n)
+    top = torch.cat([S, Spf], 1)
+    return torch.cat([top, torch.cat([Spf.T, Sff], 1)]), torch.cat([rhs, rf])
+
+
+def _solve_bordered(S: Tensor, rhs: Tensor, lin: _Linearization, options,
+                    n: int) -> tuple[Tensor, FocalFit]:
+    """The damped step of the bordered system, and the focal's marginal standard deviation
+    ``sqrt(sigma^2 [S^-1]_ff)``, ``sigma^2`` the weighted squared residual per observation (the
+    weights' scale cancels).  The marginal is taken of ``S`` damped by :data:`MARGINAL_DAMPING`
+    of its mean diagonal only: enough to bound the gauge directions (the monocular scale, which
+    the focal does not move along), too little to hide a focal that the motion does not observe
+    (pure translation), whose deviation then comes out large."""
+    chi2, nobs = float(lin.chi2.sum()), float(lin.nobs.sum())
+    sigma2 = chi2 / max(nobs - len(rhs), 1.0)
+    x = _solve(S.clone(), rhs, options.lm, options.ep)
+    L = _damped_cholesky(S, 0.0, MARGINAL_DAMPING * float(torch.diagonal(S).mean()))
+    if L is None:
+        return x, FocalFit(torch.full((n,), float("inf"), dtype=torch.float64, device=S.device))
+    unit = torch.zeros(len(rhs), n, dtype=torch.float64, device=S.device)
+    unit[-n:] = torch.eye(n, dtype=torch.float64, device=S.device)
+    var = torch.diagonal(torch.cholesky_solve(unit, L)[-n:]).clamp(min=0)
+    return x, FocalFit((sigma2 * var).sqrt())
