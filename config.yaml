@@ -104,7 +104,6 @@ maps:                     # dense depth, multi-view filter, point cloud, TSDF me
 
 sparse:                   # the COLMAP model OUT/sparse/N: tracks measured in the images, refined with pycolmap
   refine: true            # bundle-adjust poses and points (else points only); the refined poses replace the SLAM's everywhere
-  intrinsics: fixed       # fixed | refine: the adjustment also refines the focal lengths, and the refined camera replaces the calibration's (--intrinsics)
   prior_steps: 0.1        # the SLAM's camera centres as priors of the adjustment, std in median frame-to-frame distances
   export_size: full       # full (the input's resolution) | working | a long side in pixels (--export-size)
   max_error: 2.0          # px: observations beyond are outliers (RANSAC triangulation, filter after each adjustment)
@@ -128,3 +127,12 @@ output:
   plots: true             # write trajectory.png
 
 device: cpu               # torch device (cpu, cuda, cuda:1, ...)
+
+calibration:              # the focal length as an unknown (lgu_recon/slam/calibration.py)
+  intrinsics: auto        # auto: refine when the focal was guessed (no calibration) or read from EXIF, else fixed | fixed: as given | refine (--intrinsics)
+  free: focal             # focal: one focal length (square pixels) | fxfy: fx and fy
+  fov_range: [30.0, 120.0]  # fields of view (degrees across the long side) the focal hypotheses span
+  focal_step: 0.1         # hypotheses this fraction apart (the warm-up finds its map from about -6 % to +18 % of the true focal on KITTI)
+  search_iters: 4         # updates per warm-up phase when a hypothesis is tried (video: the flow residual decides; photos: SIFT matches an essential matrix explains)
+  frontend_keyframes: 30  # after the warm-up the focal is free in the frontend's BA for this many keyframes, then fixed until global BA frees it again
+  max_log_std: 0.02       # an estimate whose marginal deviation of log f (last global BA step) exceeds this did not converge: warning, naming --calib

@@ -12,6 +12,8 @@ child process (``OUT/<dataset>/<method>/``, its output in ``<method>.log``):
   ``kitti`` for datasets named ``kitti*`` (and the full run once more with the defaults, no
   preset, as a user who does not know the presets runs it); a dataset with depth is run twice, RGB-D and
   ``--mono`` (the monocular run is the like-for-like comparison with SfM; ``--lgu-modes``);
+  a dataset with a ``calib.txt`` is run once more (full, monocular) on a copy without it
+  (:func:`withheld`: the focal length estimated, issue 16), whose notes give the estimate's error;
   with ``--reference-ops`` each trajectory-only run is repeated with the plain-torch reference
   ops (``LGU_RECON_EXT=0``), which measures what the compiled ops in ``csrc/`` buy;
 * ``benchmarks/colmap_sfm.py`` with each ``--colmap-mappers`` entry (known intrinsics, SIFT at
@@ -247,6 +249,16 @@ def score(run: Run, dataset: Path) -> None:
             run.registered, run.total = len(est), int(report["frames"])
             run.notes.append(f"{report.get('keyframes', '?')} keyframes")
             run.notes.append(f"internal {report['wall_time_s']['total']:.1f} s")
+            estimate = report.get("calibration", {}).get("estimate")
+            if estimate and (dataset / "calib.txt").is_file():
+                true_fx = float((dataset / "calib.txt").read_text().split()[0])
+                refined = report.get("sparse", {}).get("intrinsics", {})
+                run.notes.append(f"focal by tracking {estimate['fx']:.1f} px "
+                                 f"({100 * (estimate['fx'] / true_fx - 1):+.2f} %)")
+                if refined.get("refined"):  # the model's camera: the estimate, refined
+                    final = estimate["fx"] * (1 + refined["focal_change"])
+                    run.notes.append(f"refined by the model {final:.1f} px "
+                                     f"({100 * (final / true_fx - 1):+.2f} %)")
             if (run.out / "sparse" / "0").is_dir():
                 model_figures(run, run.out / "sparse" / "0")
         else:
@@ -289,6 +301,22 @@ def preset_for(dataset: Path) -> str | None:
     return "kitti" if dataset.name.lower().startswith("kitti") else None
 
 
+def withheld(dataset: Path, base: Path) -> Path:
+    """``base/calibration_withheld``: ``dataset`` without its ``calib.txt`` (links to its images,
+    depth and lists)."""
+    copy = base / "calibration_withheld"
+    for sub in ("rgb", "depth"):
+        if (dataset / sub).is_dir():
+            (copy / sub).mkdir(parents=True, exist_ok=True)
+            for f in sorted((dataset / sub).iterdir()):
+                if not (copy / sub / f.name).exists():
+                    (copy / sub / f.name).symlink_to(f.resolve())
+    for name in ("rgb.txt", "depth.txt", "groundtruth.txt"):
+        if (dataset / name).is_file():
+            (copy / name).write_text((dataset / name).read_text())
+    return copy
+
+
 def plan(
     dataset: Path, base: Path, args: argparse.Namespace, matchers: tuple[str, ...]
 ) -> list[Run]:
@@ -309,16 +337,20 @@ def plan(
             # the full run (maps and exports), and the trajectory only, which is what SfM
             # delivers; that one also with the reference ops where asked; where the dataset has
             # a preset, the full run also without it, as a user who knows no presets runs it
-            variants = [("", [], {}, preset), (", trajectory only", ["--no-maps"], {}, preset)]
+            variants = [("", [], {}, preset, dataset),
+                        (", trajectory only", ["--no-maps"], {}, preset, dataset)]
             if preset:
-                variants.append((", no preset", [], {}, None))
+                variants.append((", no preset", [], {}, None, dataset))
             if args.reference_ops:
                 variants.append((", trajectory only, torch reference ops", ["--no-maps"],
-                                 {"LGU_RECON_EXT": "0"}, preset))
-            for suffix, extra, env, preset in variants:
+                                 {"LGU_RECON_EXT": "0"}, preset, dataset))
+            if mode == "mono" and (dataset / "calib.txt").is_file():
+                variants.append((", calibration withheld", [], {}, preset,
+                                 withheld(dataset, base)))
+            for suffix, extra, env, preset, source in variants:
                 tag = f"lgu-recon {matcher} {mode}{suffix}"
                 out = base / tag.replace(" ", "_").replace(",", "")
-                cmd = [sys.executable, "-m", "lgu_recon.cli", "run", str(dataset), "--out", str(out),
+                cmd = [sys.executable, "-m", "lgu_recon.cli", "run", str(source), "--out", str(out),
                        "--matcher", matcher, "--quiet", "--overwrite", *select, *extra]
                 if matcher != "classical":
                     cmd += ["--weights", str(args.weights)]

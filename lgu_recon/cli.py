@@ -106,8 +106,9 @@ def main() -> None:
 @click.option("--no-refine", is_flag=True, default=None,
               help="Keep the SLAM's poses: no bundle adjustment of the measured tracks.")
 @click.option("--intrinsics", type=click.Choice(INTRINSICS_MODES),
-              help="fixed (default): the calibration as given; refine: the bundle adjustment refines "
-                   "the focal lengths, and the refined camera replaces it in the model, depth and mesh.")
+              help="auto (default): refine when the focal was guessed or read from EXIF, else fixed; "
+                   "fixed: the calibration as given; refine: tracking estimates the focal length and "
+                   "the bundle adjustment refines it; the estimate replaces the calibration everywhere.")
 @_MAP_SWITCHES
 @click.option("--device", help="torch device, e.g. cpu or cuda:0.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
@@ -126,9 +127,10 @@ def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scal
     maps = {"save_depth": save_depth, "colmap_format": colmap_format, "colmap_images": colmap_images,
             "enabled": None if no_maps is None else not no_maps, "mesh": None if no_mesh is None else not no_mesh}
     overrides["maps"] = {k: v for k, v in maps.items() if v is not None}
-    sparse = {"export_size": export_size, "refine": None if no_refine is None else not no_refine,
-              "intrinsics": intrinsics}
+    sparse = {"export_size": export_size, "refine": None if no_refine is None else not no_refine}
     overrides["sparse"] = {k: v for k, v in sparse.items() if v is not None}
+    if intrinsics:
+        overrides["calibration"] = {"intrinsics": intrinsics}
     if device:
         overrides["device"] = device
     try:

@@ -41,6 +41,7 @@ from .recon.dense_workspace import DenseTarget
 from .recon.maps import build_maps
 from .recon.sparse_model import IMAGES_DIR, build_sparse, model_dir, model_report, registered_frames
 from .slam.quality import FrameQuality, status_counts
+from .slam.calibration import estimates_focal
 from .slam.system import Slam, SlamResult
 
 LOG = logging.getLogger("lgu_recon")
@@ -224,6 +225,45 @@ def with_poses(res: SlamResult, frames: np.ndarray, poses_c2w: np.ndarray) -> Sl
     return dataclasses.replace(res, poses_c2w=poses, keyframe_poses_c2w=keyframe_poses)
 
 
+def segment_camera(seq: Sequence, res: SlamResult) -> Sequence:
+    """``seq`` with the focal length that tracking estimated for segment ``res`` (and used for
+    its poses and depths); ``seq`` itself where the focal stayed as given."""
+    if res.focal is None:
+        return seq
+    sx, sy = res.focal.scale
+    intrinsics = np.asarray(seq.intrinsics, np.float64) * np.array([sx, sy, 1.0, 1.0])
+    source = f"estimated by tracking, starting from {seq.calibration.source}"
+    return dataclasses.replace(seq, intrinsics=intrinsics,
+                               calibration=seq.calibration.with_focal_scale(sx, sy, source))
+
+
+def calibration_report(seq: Sequence, res: SlamResult, estimated: bool) -> tuple[dict, str | None]:
+    """report.json's ``calibration`` section for segment ``res`` of ``seq`` (the sequence as
+    given), in pixels of the input images, and the warning where the estimate did not converge
+    (logged; the log gets a line either way)."""
+    c = seq.calibration
+    section = {"estimated": estimated, "source": c.source,
+               "initial": {"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy}}
+    if res.focal is None:
+        return section, None
+    f = res.focal
+    sx, sy = f.scale
+    section.update({"estimate": {"fx": c.fx * sx, "fy": c.fy * sy}, "log_std": f.log_std,
+                    "relative_std": f.to_dict()["relative_std"], "converged": f.converged,
+                    "hypotheses": [{**h, "focal": h["focal"] * c.fx / f.initial[0]}
+                                   for h in f.tried]})
+    std = "unknown" if f.log_std is None else f"{100 * section['relative_std']:.2f} %"
+    line = (f"focal length estimated by tracking: {c.fx * sx:.1f} px (std {std}) from "
+            f"{c.source}")
+    if f.converged:
+        LOG.info(line, extra={"event": "focal_estimated"})
+        return section, None
+    warning = (f"{line}: it did not converge (the motion does not observe it, e.g. the camera "
+               "only translates); pass the camera's calibration with --calib")
+    LOG.warning(warning, extra={"event": "focal_not_converged"})
+    return section, warning
+
+
 def sparse_stage(res: SlamResult, seq: Sequence, cfg: Config, tmp: Path,
                  progress) -> tuple[SlamResult, Sequence, dict, DenseTarget]:
     """Measure, triangulate and refine one segment's sparse model, write it (``sparse/N``, images
@@ -234,7 +274,8 @@ def sparse_stage(res: SlamResult, seq: Sequence, cfg: Config, tmp: Path,
     names_all = colmap.workspace_image_names(list(seq.image_paths))
     names = [names_all[int(i)] for i in frames]
     model = build_sparse(res, seq, frames, names, cfg.sparse, tmp / IMAGES_DIR,
-                         lambda done, total: progress("sparse", done, total))
+                         lambda done, total: progress("sparse", done, total),
+                         refine_focal=res.focal is not None)
     colmap.write_model(model.reconstruction, tmp / model_dir(res.segment), cfg.maps.colmap_format)
     section, warnings = model_report(model)
     for w in warnings:
@@ -327,14 +368,18 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "per_frame": [{"frame": i, "timestamp": float(seq.timestamps[i]), **q.to_dict()}
                               for i, q in enumerate(res.quality)],
             }
+            report["calibration"], warning = calibration_report(
+                seq, res, estimates_focal(cfg.calibration, seq.calibration.nominal))
+            report["warnings"] += [warning] if warning else []
             dense = None
-            cameras = [seq] * len(segments)  # each segment's sequence, with its model's camera
+            # each segment's sequence, with its camera (estimated by tracking, refined by the model)
+            cameras = [segment_camera(seq, r) for r in segments]
             if cfg.maps.enabled and cfg.maps.colmap:
                 sections = []
                 with meter.stage("sparse") as sparse:
                     for n, segment in enumerate(segments):
-                        segments[n], cameras[n], section, target = sparse_stage(segment, seq, cfg,
-                                                                                tmp, progress)
+                        segments[n], cameras[n], section, target = sparse_stage(
+                            segment, cameras[n], cfg, tmp, progress)
                         sections.append(section)
                         sparse.frames += section["images"]
                         dense = dense or target  # segment 0's: COLMAP's workspace holds one model

@@ -144,15 +144,16 @@ def test_refinement_keeps_true_poses(tmp_path):
 
 
 def test_refined_intrinsics_recover_a_wrong_focal_length():
-    """``sparse.intrinsics: refine`` with the true poses and a focal length 3 % too long: the
+    """The adjustment refining the focal, with the true poses and a focal length 3 % too long: the
     adjustment finds the true one; the principal point is kept."""
     n = 24
     scene = syn.render_sequence(n_frames=n, size=(240, 320), seed=1)
     result, seq = ground_truth_inputs(scene, np.arange(0, n, 3), metric=True)
     true = np.asarray(seq.intrinsics).copy()
     seq.intrinsics = true * np.array([1.03, 1.03, 1.0, 1.0])
-    options = dataclasses.replace(SparseOptions(), export_size="working", intrinsics="refine")
-    model = build_sparse(result, seq, np.arange(n), [f"{i:06d}.png" for i in range(n)], options, None)
+    options = dataclasses.replace(SparseOptions(), export_size="working")
+    model = build_sparse(result, seq, np.arange(n), [f"{i:06d}.png" for i in range(n)], options, None,
+                         refine_focal=True)
     error = model.intrinsics[:2] / true[:2] - 1
     assert np.abs(error).max() < 0.00076, error  # measured 0.050 % (one focal length)
     np.testing.assert_allclose(model.intrinsics[2:], true[2:], atol=1e-12)
@@ -292,7 +293,7 @@ def test_export_depth_follows_the_rays():
     np.testing.assert_array_equal(full, np.repeat(np.repeat(depth, 2, 0), 2, 1))
 
 
-def _blank_wall(options: SparseOptions):
+def _blank_wall(options: SparseOptions, refine_focal: bool = False):
     """Three poses and no track (a blank wall) through :func:`refine`; returns the poses and the
     model."""
     from lgu_recon.recon.sparse_model import refine
@@ -301,7 +302,7 @@ def _blank_wall(options: SparseOptions):
     poses[:, 6], poses[:, 0] = 1.0, [0.0, 0.1, 0.2]
     return poses, refine(colmap.Observations.empty(), np.zeros((0, 3), np.uint8), poses,
                          np.array([100.0, 100.0, 49.5, 49.5]), (100, 100),
-                         ["a.png", "b.png", "c.png"], options)
+                         ["a.png", "b.png", "c.png"], options, refine_focal)
 
 
 def test_no_tracks_gives_a_model_of_poses_alone():
@@ -318,7 +319,7 @@ def test_no_tracks_gives_a_model_of_poses_alone():
 def test_asked_refinement_that_could_not_run_is_said():
     """--intrinsics refine, but nothing to adjust: the report says the focal was not refined
     and a warning says why, instead of reporting a refinement that never ran."""
-    _, model = _blank_wall(SparseOptions(intrinsics="refine"))
+    _, model = _blank_wall(SparseOptions(), refine_focal=True)
     report, warnings = model_report(model)
     assert not report["intrinsics"]["refined"] and report["intrinsics"]["focal_change"] == 0.0
     assert any("focal length was not refined" in w for w in warnings)

@@ -39,8 +39,12 @@ def test_unknown_key_and_bad_type_name_the_file(tmp_path):
     bad.write_text("tracking:\n  warmup: many\n")
     with pytest.raises(InputError, match=r"bad.yaml: tracking.warmup: expected int"):
         load_config(None, bad)
-    bad.write_text("sparse:\n  intrinsics: auto\n")
-    with pytest.raises(InputError, match=r"bad.yaml.*sparse.intrinsics = 'auto'; use one of fixed, refine"):
+    bad.write_text("calibration:\n  intrinsics: sometimes\n")
+    with pytest.raises(InputError, match=r"bad.yaml.*calibration.intrinsics = 'sometimes'; use one "
+                                         r"of auto, fixed, refine"):
+        load_config(None, bad)
+    bad.write_text("calibration:\n  fov_range: [60, 200]\n")
+    with pytest.raises(InputError, match=r"bad.yaml.*fov_range = \[60.0, 200.0\]: two fields"):
         load_config(None, bad)
     with pytest.raises(InputError, match="unknown pipeline preset 'nope'"):
         load_config("nope")

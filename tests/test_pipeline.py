@@ -53,6 +53,9 @@ def test_outputs_written(example_runs):
     assert report["matcher"] == "classical"
     assert report["working_resolution"] == {"height": 240, "width": 320}
     assert report["intrinsics_source"].startswith("calib.txt")
+    assert report["calibration"] == {  # a given calibration stays as it is (--intrinsics auto)
+        "estimated": False, "source": report["intrinsics_source"],
+        "initial": dict(zip(("fx", "fy", "cx", "cy"), (277.128129, 277.128129, 159.5, 119.5)))}
     assert set(report["wall_time_s"]) >= {"loading", "tracking", "global_ba", "filling", "total"}
     assert report["peak_memory_mb"] > 0
     profile = report["profile"]
@@ -147,8 +150,9 @@ def test_eval_command(example_runs, tmp_path):
 
 
 def test_refined_intrinsics_replace_a_wrong_calibration(tmp_path):
-    """--intrinsics refine with a focal length 3 % too long: the model, the dense workspace and
-    the maps get the refined camera, and the log says by how much it moved."""
+    """--intrinsics refine with a focal length 3 % too long: tracking estimates it, the model's
+    adjustment refines it, the model, the dense workspace and the maps get the refined camera,
+    and the log says by how much it moved."""
     import pycolmap
 
     true = np.loadtxt(EXAMPLE / "calib.txt")
@@ -158,13 +162,18 @@ def test_refined_intrinsics_replace_a_wrong_calibration(tmp_path):
     r = run_cli(EXAMPLE, "--out", out, "--quiet", "--end", "12", "--mono", "--calib", calib,
                 "--intrinsics", "refine")
     assert r.exit_code == 0, r.output
-    section = json.loads((out / "report.json").read_text())["sparse"]["intrinsics"]
+    report = json.loads((out / "report.json").read_text())
+    tracked = report["calibration"]["estimate"]["fx"] / true[0] - 1
+    assert report["calibration"]["estimated"] and 0 < tracked < 0.03  # tracking: measured +2.0 %
+    section = report["sparse"]["intrinsics"]
     assert section["refined"] and section["mode"] == "refine"
-    assert abs(section["fx"] / true[0] - 1) < 0.00074  # measured 0.049 % (started 3 % off)
+    assert abs(section["fx"] / true[0] - 1) < 0.00081  # measured 0.054 % (started 3 % off)
     for model in ("sparse/0", "dense/sparse"):
         params = pycolmap.Reconstruction(str(out / model)).cameras[1].params
         np.testing.assert_allclose(params[:2], [section["fx"], section["fy"]], rtol=1e-12)
-    assert "focal length refined by -2.86 %" in (out / "log.txt").read_text()
+    log = (out / "log.txt").read_text()
+    assert "focal length estimated by tracking: 282.7 px" in log  # the two steps, logged
+    assert f"focal length refined by {100 * section['focal_change']:+.2f} %" in log  # -1.93 %
 
 
 def test_overwrite_replaces_and_refuses(example_runs, tmp_path):

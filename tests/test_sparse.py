@@ -95,7 +95,7 @@ def test_registration_by_pnp_against_the_map_depth(seq):
         buf.append(k, float(k), image, {})
     buf.poses[0] = se3.inv(torch.as_tensor(seq.poses_c2w[0], dtype=torch.float32))
     buf.disps[0] = sensor_disparity(seq.depths[0], BLOCKS, "cpu", torch.float32)
-    placed = SparseRegistrar(seq.intrinsics, BLOCKS).register(buf, 1, [0])
+    placed = SparseRegistrar(BLOCKS).register(buf, 1, [0])
     assert placed is not None and placed.reference == 0
     assert placed.inliers >= 165  # measured 249
     position = se3.inv(buf.poses[1].double())[:3].numpy()
@@ -111,7 +111,7 @@ def test_no_registration_without_matches(seq):
     buf.append(1, 1.0, torch.full((3, *SIZE), 128, dtype=torch.uint8), {})
     buf.disps[0] = sensor_disparity(seq.depths[0], BLOCKS, "cpu", torch.float32)
     before = buf.poses[1].clone()
-    registrar = SparseRegistrar(seq.intrinsics, BLOCKS)
+    registrar = SparseRegistrar(BLOCKS)
     assert registrar.register(buf, 1, [0]) is None
     assert registrar.bootstrap(buf, 0, 1) is None
     assert torch.equal(buf.poses[1], before)

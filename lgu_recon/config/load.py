@@ -110,7 +110,7 @@ def load_config(pipeline: str | None = None, config_file: Path | None = None,
         cfg = merge(cfg, overrides, "command line")
     try:
         cfg.maps.check()
-        cfg.sparse.check()
+        cfg.calibration.check()
     except ValueError as e:
         raise InputError(f"{config_file or pipeline or 'command line'}: {e}") from None
     return cfg

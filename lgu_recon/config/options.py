@@ -163,8 +163,50 @@ class TrackOptions:
     min_length: int = 3
 
 
-INTRINSICS_MODES = ("fixed", "refine")
-"""``sparse.intrinsics`` (``--intrinsics``)."""
+INTRINSICS_MODES = ("auto", "fixed", "refine")
+"""``calibration.intrinsics`` (``--intrinsics``)."""
+
+FOCAL_FREE = ("focal", "fxfy")
+"""``calibration.free``: one focal (square pixels) or fx and fy."""
+
+
+@dataclass
+class CalibrationConfig:
+    """The focal length as an unknown (:mod:`lgu_recon.slam.calibration`).
+
+    ``intrinsics``: ``fixed`` keeps the calibration as given; ``refine`` estimates the focal: the
+    warm-up is tried with the given focal and with focal lengths ``focal_step`` apart whose fields
+    of view across the long side span ``fov_range`` (degrees), each with ``search_iters`` updates
+    per phase; the warm-up then runs in full with the one whose BA explains the flow best, the
+    focal is free in the frontend's BA for ``frontend_keyframes`` keyframes after it and in global
+    BA, and the sparse adjustment refines it at the export resolution; ``auto``: ``refine`` where
+    the focal was guessed or read from EXIF, ``fixed`` where a calibration was given.  ``free``:
+    a key of :data:`FOCAL_FREE`.  ``max_log_std``: an estimate whose marginal deviation (of
+    log f) in the last global BA step exceeds this is reported as not converged.
+    """
+
+    intrinsics: str = "auto"
+    free: str = "focal"
+    fov_range: list[float] = field(default_factory=lambda: [30.0, 120.0])
+    focal_step: float = 0.1
+    search_iters: int = 4
+    frontend_keyframes: int = 30
+    max_log_std: float = 0.02
+
+    def check(self) -> None:
+        """ValueError naming the setting that has an unknown value."""
+        if self.intrinsics not in INTRINSICS_MODES:
+            raise ValueError(f"calibration.intrinsics = {self.intrinsics!r}; use one of "
+                             f"{', '.join(INTRINSICS_MODES)}")
+        if self.free not in FOCAL_FREE:
+            raise ValueError(f"calibration.free = {self.free!r}; use one of {', '.join(FOCAL_FREE)}")
+        lo_hi = self.fov_range
+        if len(lo_hi) != 2 or not 5.0 <= lo_hi[0] <= lo_hi[1] <= 170.0:
+            raise ValueError(f"calibration.fov_range = {lo_hi}: two fields of view in degrees, "
+                             "the smaller first, between 5 and 170")
+        if not 0.01 <= self.focal_step <= 1.0:
+            raise ValueError(f"calibration.focal_step = {self.focal_step}: a fraction between "
+                             "0.01 and 1")
 
 
 @dataclass
@@ -179,14 +221,12 @@ class SparseOptions:
     iteration lowers the cost by less than that fraction);
     ``prior_steps``: standard deviation of the SLAM's camera centres as priors, in median
     distances between consecutive frames; ``export_size``: ``full`` (the input's), ``working``
-    or a long side in pixels (:mod:`lgu_recon.io.export`); ``intrinsics``: ``fixed`` (the
-    calibration as given) or ``refine`` (the adjustment refines the focal lengths too; the refined
-    camera then replaces the tracking's in the model, the depth maps and the mesh);
-    ``tracks``: :class:`TrackOptions`.
+    or a long side in pixels (:mod:`lgu_recon.io.export`); ``tracks``: :class:`TrackOptions`.
+    Whether the adjustment refines the focal is the run's calibration mode
+    (:class:`CalibrationConfig`), passed to :func:`~lgu_recon.recon.sparse_model.build_sparse`.
     """
 
     refine: bool = True
-    intrinsics: str = "fixed"
     prior_steps: float = 0.1
     export_size: str = "full"
     max_error: float = 2.0
@@ -196,12 +236,6 @@ class SparseOptions:
     function_tolerance: float = 1e-6
     seed: int = 0
     tracks: TrackOptions = field(default_factory=TrackOptions)
-
-    def check(self) -> None:
-        """ValueError naming the setting that has an unknown value."""
-        if self.intrinsics not in INTRINSICS_MODES:
-            raise ValueError(f"sparse.intrinsics = {self.intrinsics!r}; use one of "
-                             f"{', '.join(INTRINSICS_MODES)}")
 
 
 # -- the run --------------------------------------------------------------------------------
@@ -315,6 +349,7 @@ class Config:
     filler: FillerConfig = field(default_factory=FillerConfig)
     maps: MapsOptions = field(default_factory=MapsOptions)
     sparse: SparseOptions = field(default_factory=SparseOptions)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     device: str = "cpu"
 

@@ -57,6 +57,14 @@ class Grid:
         shift = intrinsics.new_tensor([0.0, 0.0, self.offset, self.offset])
         return (intrinsics - shift) / scale
 
+    def working_intrinsics(self, intrinsics: Tensor) -> Tensor:
+        """The inverse of :meth:`intrinsics`: the grid's ``[fx, fy, cx, cy]`` -> the working
+        images'."""
+        s = float(self.stride)
+        scale = intrinsics.new_tensor([s, s, s, s])
+        shift = intrinsics.new_tensor([0.0, 0.0, self.offset, self.offset])
+        return intrinsics * scale + shift
+
     def to_grid(self, x: Tensor) -> Tensor:
         """Working pixel coordinates -> grid coordinates, any shape."""
         return (x - self.offset) / self.stride

@@ -7,6 +7,8 @@ starts a comment.
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +43,8 @@ class Calibration:
 
     ``dist`` is in OpenCV order ``k1 k2 p1 p2 [k3 [k4 k5 k6]]`` (empty: no distortion).
     ``source`` says where the values came from, for the user; ``guessed`` is True when nothing was
-    given or found and the focal length is an assumption.
+    given or found and the focal length is an assumption; ``exif``: the focal came from the
+    image's EXIF (a nominal value, not a calibration).
     """
 
     fx: float
@@ -51,6 +54,18 @@ class Calibration:
     dist: tuple[float, ...] = ()
     source: str = ""
     guessed: bool = False
+    exif: bool = False
+
+    @property
+    def nominal(self) -> bool:
+        """Whether the focal is a guess or EXIF's nominal value rather than a calibration."""
+        return self.guessed or self.exif
+
+    def with_focal_scale(self, sx: float, sy: float, source: str) -> Calibration:
+        """The same camera with ``fx, fy`` times ``sx, sy`` (principal point and distortion kept),
+        its ``source`` now ``source``, no longer guessed."""
+        return dataclasses.replace(self, fx=self.fx * sx, fy=self.fy * sy, source=source,
+                                   guessed=False, exif=False)
 
     def matrix(self) -> np.ndarray:
         """The camera matrix K, ``(3, 3) float64``."""
@@ -135,7 +150,7 @@ def guess_calibration(width: int, height: int, exif_focal_35mm: float | None) ->
             f"EXIF 35mm-equivalent focal {exif_focal_35mm:g} mm: "
             f"{exif_focal_35mm:g}/36*max(W, H) = {focal:.1f} px"
         )
-        return Calibration(fx=focal, fy=focal, cx=cx, cy=cy, source=source)
+        return Calibration(fx=focal, fy=focal, cx=cx, cy=cy, source=source, exif=True)
     focal = GUESSED_FOCAL_FACTOR * long_side
     source = f"guessed: {GUESSED_FOCAL_FACTOR:g}*max(W, H) = {focal:.1f} px"
     return Calibration(fx=focal, fy=focal, cx=cx, cy=cy, source=source, guessed=True)

@@ -173,11 +173,11 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
         dx, dz, dk, fit = _schur_step(lin, graph, disps, eta, disps_sens, options)
         if dx is not None:
             poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
-        if dk is not None:
-            intrinsics = projective.scale_focal(intrinsics.reshape(4), dk)
+        if dk is not None:  # (1, 4) like the input
+            intrinsics = projective.scale_focal(intrinsics.reshape(4), dk)[None]
         kx = graph.kx
         disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
-    return poses, disps, intrinsics, fit
+    return poses, disps, intrinsics.reshape(-1)[:4] if nk else intrinsics, fit
 
 
 def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F, options,

@@ -62,7 +62,7 @@ class SparseModel:
 
     ``reconstruction``: the ``pycolmap.Reconstruction`` (image ``m + 1`` is registered frame ``m``);
     ``poses_c2w``: ``(N, 7)`` refined poses of the registered frames, in the SLAM's world frame;
-    ``intrinsics``: ``(4,)`` the model's camera (refined with ``sparse.intrinsics: refine``), in
+    ``intrinsics``: ``(4,)`` the model's camera (refined where the focal is), in
     lgu-recon's pixel convention; ``stats``: counts and errors for the report
     (:func:`model_report`); ``view``: the export images, with the model's camera;
     ``working_intrinsics``: the model's camera for the working images.
@@ -132,16 +132,16 @@ def position_priors(rec, poses_c2w: np.ndarray, sigma: float) -> list:
     return priors
 
 
-def bundle_adjust(rec, priors: list, options: SparseOptions) -> dict:
+def bundle_adjust(rec, priors: list, options: SparseOptions, refine_focal: bool = False) -> dict:
     """Ceres BA (in place) over every registered image's pose and every point of ``rec``, with
     the camera centres pulled to ``priors`` (which also fix the gauge); the intrinsics held fixed
-    unless ``options.intrinsics`` is ``refine`` (then the focal lengths are refined, one for both
+    unless ``refine_focal`` (then the focal lengths are refined, one for both
     axes where the camera is SIMPLE_PINHOLE; the principal point stays, as COLMAP's mapper keeps it
     by default: it is barely observable from tracks).
     Returns the solver's summary (costs, iterations, seconds)."""
     import pycolmap
 
-    refine_intrinsics = options.intrinsics == "refine"
+    refine_intrinsics = refine_focal
     opts = pycolmap.BundleAdjustmentOptions()
     opts.print_summary = False
     opts.refine_focal_length = refine_intrinsics
@@ -185,12 +185,12 @@ def prior_sigma(poses_c2w: np.ndarray, fraction: float) -> float:
 
 def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
            intrinsics: np.ndarray, size: tuple[int, int], names: list[str],
-           options: SparseOptions) -> SparseModel:
+           options: SparseOptions, refine_focal: bool = False) -> SparseModel:
     """Triangulate the tracks ``obs`` (colours ``rgb (M, 3) uint8``) with ``poses_c2w (N, 7)``,
     then, with ``options.refine``, bundle-adjust poses and points twice (outliers filtered after
     each), the SLAM's camera centres as priors (:func:`position_priors`, standard deviation
     :func:`prior_sigma`); else only filter the triangulated points.  Where the focal lengths are
-    refined and ``intrinsics`` has square pixels (fx = fy), one focal length is refined
+    refined (``refine_focal``) and ``intrinsics`` has square pixels (fx = fy), one focal length is refined
     (:func:`colmap.single_focal`).
 
     ``intrinsics (4,)`` and ``size (H, W)`` are those of the images the tracks were measured in;
@@ -219,11 +219,11 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
         square = math.isclose(intrinsics[0], intrinsics[1], rel_tol=1e-9)
         with colmap.single_focal(rec.cameras[1]) if square else contextlib.nullcontext():
             for _ in range(2):
-                passes.append(bundle_adjust(rec, priors, options))
+                passes.append(bundle_adjust(rec, priors, options, refine_focal))
                 passes[-1]["filtered_observations"] = int(pycolmap.ObservationManager(
                     rec).filter_all_points3D(options.max_error, options.min_angle))
         stats["bundle_adjustment"] = {"prior_sigma": sigma, "passes": passes}
-        intrinsics_refined = options.intrinsics == "refine"
+        intrinsics_refined = refine_focal
     else:
         stats["filtered_observations"] = int(pycolmap.ObservationManager(rec).filter_all_points3D(
             options.max_error, options.min_angle))
@@ -233,7 +233,7 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
         "max_translation": float(np.linalg.norm(refined[:, :3] - poses_c2w[:, :3], axis=1).max()),
         "median_translation": float(np.median(np.linalg.norm(refined[:, :3] - poses_c2w[:, :3], axis=1)))}
     camera = colmap.camera_intrinsics(rec.cameras[1])
-    stats["intrinsics"] = {"mode": options.intrinsics, "refined": intrinsics_refined,
+    stats["intrinsics"] = {"mode": "refine" if refine_focal else "fixed", "refined": intrinsics_refined,
                            **dict(zip(("fx", "fy", "cx", "cy"), map(float, camera))),
                            "focal_change": float(camera[0] / intrinsics[0] - 1.0)}
     return SparseModel(rec, refined, camera, stats)
@@ -248,7 +248,7 @@ def point_colours(obs: colmap.Observations, rgb: np.ndarray, n_points: int) -> n
 
 
 def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: SparseOptions,
-                 images_dir: Path | None, progress=None) -> SparseModel:
+                 images_dir: Path | None, progress=None, refine_focal: bool = False) -> SparseModel:
     """The sparse model of one tracked segment: export images (written to ``images_dir`` as they
     are read, unless None), tracks measured in them, triangulated and refined (:func:`refine`).
 
@@ -258,6 +258,7 @@ def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: Spa
         seq: the tracked ``Sequence``; frames: ``(N,)`` the registered frames' indices in it,
             in order; names: their image file names.
         progress: ``progress(done, N)`` per frame tracked, or None.
+        refine_focal: the adjustment refines the focal too (:func:`refine`).
     """
     view = export_view(seq, options.export_size)
     poses = np.asarray(result.poses_c2w, np.float64)[frames]
@@ -282,7 +283,7 @@ def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: Spa
         images_dir.mkdir(parents=True, exist_ok=True)
     obs, rgb = measure_tracks(images(), poses, view.intrinsics, lattice, options.tracks,
                               view.valid, progress)
-    model = refine(obs, rgb, poses, view.intrinsics, view.size, names, options)
+    model = refine(obs, rgb, poses, view.intrinsics, view.size, names, options, refine_focal)
     model.view = dataclasses.replace(view, intrinsics=model.intrinsics)
     model.working_intrinsics = to_working_intrinsics(view, working, model.intrinsics)
     return model

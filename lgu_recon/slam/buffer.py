@@ -71,6 +71,11 @@ class KeyframeBuffer:
         """Set the inverse depth of slots ``k`` to ``estimate``, the sensor's where it has one."""
         self.disps[k] = prefer_sensor(self.disps_sens[k], estimate.to(self.disps))
 
+    def working_intrinsics(self) -> np.ndarray:
+        """``(4,) float64``: the current intrinsics for the working images (the focal may have
+        been estimated since the buffer was made)."""
+        return self.grid.working_intrinsics(self.intrinsics.double()).cpu().numpy()
+
     def features_of(self, k: int) -> dict[str, Tensor]:
         return self.features[k]
 

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import logging
 
+import numpy as np
 import torch
 
 from ..config.options import TrackingConfig
 from ..geometry import se3
 from .buffer import KeyframeBuffer
+from .calibration import INLIERS, RESIDUAL, TWO_VIEW_PX, FocalCalibrator
 from .graph import FactorGraph
 from .registration import SparseRegistrar
 
@@ -49,11 +51,17 @@ class Frontend:
     confidence alone is no test there: a wider baseline overlaps less); otherwise it is removed and
     its frame marked lost (``lost``).  The warm-up is checked against the SIFT matches of consecutive
     keyframes and, where they disagree, placed by features and optimised again.
+
+    With a ``calibrator`` the focal is estimated (:mod:`lgu_recon.slam.calibration`): short
+    warm-ups try each focal hypothesis, the full warm-up runs with the best, and the focal is
+    then free in the BA until ``frontend_keyframes`` keyframes after the warm-up.
     """
 
-    def __init__(self, graph: FactorGraph, cfg: TrackingConfig, registrar: SparseRegistrar | None = None):
+    def __init__(self, graph: FactorGraph, cfg: TrackingConfig, registrar: SparseRegistrar | None = None,
+                 calibrator: FocalCalibrator | None = None):
         self.graph, self.buffer, self.cfg = graph, graph.buffer, cfg
         self.registrar = registrar
+        self.calibrator = calibrator
         self.initialized = False
         self.confidences: list[float] = []  # edge confidence of each accepted keyframe, in order
         self.frame_confidence: dict[int, float] = {}  # the same by input index
@@ -98,6 +106,8 @@ class Frontend:
         check against sparse features (see the class docstring)."""
         g, buf = self.graph, self.buffer
         state = buf.snapshot(), g.snapshot()
+        if self.calibrator is not None:
+            self._choose_focal(state)
         self._warm_up()
         if self.registrar is not None and not self._warm_up_agrees():
             LOG.info("warm-up: the dense estimate disagrees with the SIFT matches of its keyframes; "
@@ -112,20 +122,49 @@ class Frontend:
         for k in range(buf.n):
             self._accept(k, g.confidence(k))
         self.initialized = True
+        if self.calibrator is not None:
+            g.free_focal = self.calibrator.cfg.free
 
-    def _warm_up(self) -> None:
+    def _choose_focal(self, state) -> None:
+        """Score each focal hypothesis (:mod:`lgu_recon.slam.calibration`) and give the buffer the
+        best: for video by a short warm-up from ``state`` (restored after each), for photos by
+        the warm-up keyframes' SIFT matches."""
+        g, buf, cal = self.graph, self.buffer, self.calibrator
+        if cal.photos and self.registrar is not None:
+            pairs = [(a, b) for a in range(buf.n) for b in range(a + 1, min(a + 3, buf.n))]
+            for focal in cal.hypotheses():
+                fx, fy, cx, cy = cal.camera(focal).tolist()
+                K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+                cal.record(focal, sum(self.registrar.inliers(buf, a, b, K, TWO_VIEW_PX)
+                                       for a, b in pairs),
+                           INLIERS)
+        else:
+            for focal in cal.hypotheses():
+                cal.set_focal(focal)
+                cal.record(focal, self._warm_up(cal.cfg.search_iters), RESIDUAL)
+                buf.restore(state[0])
+                g.restore(state[1])
+        cal.set_focal(cal.best())
+
+    def _warm_up(self, iters: int | None = None) -> float | None:
+        """Neighbourhood edges, BA, proximity edges, BA (``iters`` updates each, default
+        ``init_iters``); returns the residual of the edges before all but the newest become
+        inactive (:meth:`FactorGraph.residual`)."""
         g, cfg, buf = self.graph, self.cfg, self.buffer
         n = buf.n
+        iters = cfg.init_iters if iters is None else iters
         buf.seed_disps(slice(0, n), buf.disps[:n])
         g.add_neighborhood_factors(0, n, r=cfg.init_radius)
-        for _ in range(cfg.init_iters):
+        for _ in range(iters):
             g.update(1, inactive_margin=cfg.inactive_margin)
         g.add_proximity_factors(0, 0, rad=cfg.init_proximity_radius, nms=cfg.init_proximity_nms,
                                 beta=cfg.beta, thresh=cfg.frontend_thresh,
                                 max_flow=cfg.proximity_max_flow, remove=False)
-        for _ in range(cfg.init_iters):
+        for _ in range(iters):
             g.update(1, inactive_margin=cfg.inactive_margin)
+        residual = g.residual()
         g.remove_factors(g.ii < n - cfg.init_keep, store=True)
+        return residual
 
     def _warm_up_agrees(self) -> bool:
         reg, buf = self.registrar, self.buffer
@@ -226,6 +265,8 @@ class Frontend:
             if placed.reference != k - 1:
                 self.jumped.append(self._frame(k))
         self._accept(k, confidence)
+        if g.free_focal and len(self.confidences) >= cfg.warmup + self.calibrator.cfg.frontend_keyframes:
+            g.free_focal = None  # until global BA: the frontend's BA runs compiled again
         t1 = buf.n
         if t1 < 3:
             return "kept"

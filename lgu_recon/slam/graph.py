@@ -13,7 +13,7 @@ import torch
 
 from ..config.options import BAOptions
 from ..matchers.base import Matcher
-from ..ops.ba import dense_ba
+from ..ops.ba import FocalFit, calibrating_ba, dense_ba
 from .buffer import KeyframeBuffer
 
 Tensor = torch.Tensor
@@ -44,6 +44,9 @@ class FactorGraph:
         self.buffer, self.matcher = buffer, matcher
         self.max_factors = max_factors
         self.ba = ba
+        # a key of FOCAL_PARAMS: the BA also moves the focal (buffer.intrinsics); None: fixed
+        self.free_focal: str | None = None
+        self.focal_fit: FocalFit | None = None  # of the last update with the focal free
         dev = buffer.device
         h, w = buffer.grid_size
         empty = torch.zeros(0, dtype=torch.long, device=dev)
@@ -73,11 +76,12 @@ class FactorGraph:
             return None
         return float(self.weight[touching].mean())
 
-    def residual(self, k: int) -> float | None:
+    def residual(self, k: int | None = None) -> float | None:
         """Confidence-weighted mean distance, in working pixels, between the flow targets of the
-        active edges touching slot ``k`` and where the current poses and depths reproject their
-        pixels (the BA's own residual); None when it has no edge."""
-        touching = (self.ii == k) | (self.jj == k)
+        active edges touching slot ``k`` (None: all active edges) and where the current poses and
+        depths reproject their pixels (the BA's own residual); None when there is no edge."""
+        touching = torch.ones_like(self.ii, dtype=torch.bool) if k is None else (
+            (self.ii == k) | (self.jj == k))
         if not bool(touching.any()):
             return None
         coords = self.buffer.reproject(self.ii[touching], self.jj[touching]).coords
@@ -233,7 +237,12 @@ class FactorGraph:
                        iters=self.ba.iters if iters is None else iters, motion_only=motion_only)
         n = buf.n
         sens = buf.disps_sens[:n] if bool((buf.disps_sens[:n] > 0).any()) else None
-        poses, disps = dense_ba(buf.poses[:n], buf.disps[:n], buf.intrinsics, target, weight,
-                                self.damping[:n], ii, jj, t0, t1, opts, disps_sens=sens)
+        if self.free_focal and not motion_only:
+            poses, disps, buf.intrinsics, self.focal_fit = calibrating_ba(
+                buf.poses[:n], buf.disps[:n], buf.intrinsics, target, weight, self.damping[:n],
+                ii, jj, t0, t1, opts, disps_sens=sens, free=self.free_focal)
+        else:
+            poses, disps = dense_ba(buf.poses[:n], buf.disps[:n], buf.intrinsics, target, weight,
+                                    self.damping[:n], ii, jj, t0, t1, opts, disps_sens=sens)
         buf.poses[:n], buf.disps[:n] = poses, disps
         self.age += 1

@@ -73,18 +73,23 @@ def densify(uv: np.ndarray, disp: np.ndarray, size: tuple[int, int], sigma: floa
     return out
 
 
+def camera_matrix(buffer: KeyframeBuffer) -> np.ndarray:
+    """``(3, 3)``: the buffer's current camera for the working images."""
+    fx, fy, cx, cy = buffer.working_intrinsics()
+    return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+
+
 class SparseRegistrar:
     """SIFT keypoints of buffer slots (cached by frame index) and the placements they give."""
 
-    def __init__(self, intrinsics: np.ndarray, grid: Grid, options: sparse.SparseOptions = sparse.SparseOptions(),
+    def __init__(self, grid: Grid, options: sparse.SparseOptions = sparse.SparseOptions(),
                  valid: np.ndarray | None = None):
         """``valid (H, W) bool``: where keypoints may be (outside undistortion's black border,
-        by a margin of ``BORDER_MARGIN_PX`` for the descriptor's support); None: anywhere."""
-        fx, fy, cx, cy = (float(v) for v in intrinsics)
+        by a margin of ``BORDER_MARGIN_PX`` for the descriptor's support); None: anywhere.
+        The camera is the buffer's at each call (its focal may be under estimation)."""
         self.mask = None
         if valid is not None:
             self.mask = inset(torch.from_numpy(valid), BORDER_MARGIN_PX).numpy().astype(np.uint8)
-        self.K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
         self.grid, self.options = grid, options
         self._keypoints: dict[int, sparse.Keypoints] = {}
         self._pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
@@ -127,12 +132,13 @@ class SparseRegistrar:
         Ri, ti = pose_matrix(buffer.poses[i])
         R = Ri @ Rk.T
         t = ti - R @ tk
-        X = sparse.triangulate(R, t, xk, xi, self.K)  # in camera k
+        K = camera_matrix(buffer)
+        X = sparse.triangulate(R, t, xk, xi, K)  # in camera k
         Xi = X @ R.T + t
         ok = (X[:, 2] > 1e-6) & (Xi[:, 2] > 1e-6)
         if ok.sum() < self.options.min_inliers:
             return
-        proj = Xi[ok] @ self.K.T
+        proj = Xi[ok] @ K.T
         err = np.linalg.norm(proj[:, :2] / proj[:, 2:] - xi[ok], axis=1)
         good = np.flatnonzero(ok)[err < 4 * self.options.ransac_px]
         if len(good) < self.options.min_inliers:
@@ -145,18 +151,19 @@ class SparseRegistrar:
         verified matches wins), then initialise its depth; None when no reference gives
         ``min_inliers`` verified matches.  Sets ``buffer.poses[k]`` and ``buffer.disps[k]``."""
         best = None
+        K = camera_matrix(buffer)
         for i in refs:
             xi, xk = self._matches(buffer, i, k)
             if len(xi) < self.options.min_inliers:
                 continue
             disp = self._sample_disp(buffer, i, xi)
             ok = disp > 1e-6
-            fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+            fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
             z = 1.0 / disp[ok]
             Xc = np.stack([(xi[ok, 0] - cx) / fx * z, (xi[ok, 1] - cy) / fy * z, z], -1)
             Ri, ti = pose_matrix(buffer.poses[i])
             Xw = (Xc - ti) @ Ri  # R^T (x - t)
-            found = sparse.absolute_pose(Xw, xk[ok], self.K, self.options.ransac_px)
+            found = sparse.absolute_pose(Xw, xk[ok], K, self.options.ransac_px)
             if found is None:
                 continue
             R, t, inl = found
@@ -173,7 +180,7 @@ class SparseRegistrar:
         """Place slot ``k`` relative to slot ``i`` by the essential matrix (unit baseline), and
         initialise the depth of both from the triangulated matches; for when no slot has depth."""
         xi, xk = self._matches(buffer, i, k)
-        rel = sparse.relative_pose(xi, xk, self.K, self.options.ransac_px)
+        rel = sparse.relative_pose(xi, xk, camera_matrix(buffer), self.options.ransac_px)
         if rel is None or rel[2].sum() < self.options.min_inliers:
             return None
         R, t, inl = rel
@@ -190,7 +197,8 @@ class SparseRegistrar:
         geometry; where the rotation explains a match the translation cannot move it much), and
         the inlier count (0 when the pair has no verified matches: nothing to check against)."""
         xi, xk = self._matches(buffer, i, k)
-        rel = sparse.relative_pose(xi, xk, self.K, self.options.ransac_px)
+        K = camera_matrix(buffer)
+        rel = sparse.relative_pose(xi, xk, K, self.options.ransac_px)
         if rel is None or rel[2].sum() < self.options.min_inliers:
             return 0.0, 0
         inl = rel[2]
@@ -199,10 +207,17 @@ class SparseRegistrar:
         R = Rk @ Ri.T
         t = tk - R @ ti
         px = 2 * self.options.ransac_px
-        agree = sparse.rotation_agreement(R, xi[inl], xk[inl], self.K, px)
+        agree = sparse.rotation_agreement(R, xi[inl], xk[inl], K, px)
         if np.linalg.norm(t) > 1e-9:
-            agree |= sparse.sampson_agreement(R, t, xi[inl], xk[inl], self.K, px)
+            agree |= sparse.sampson_agreement(R, t, xi[inl], xk[inl], K, px)
         return float(agree.mean()), int(inl.sum())
+
+    def inliers(self, buffer: KeyframeBuffer, i: int, k: int, K: np.ndarray, px: float) -> int:
+        """How many matches of slots ``i`` and ``k`` an essential matrix of camera ``K (3, 3)``
+        explains within ``px`` working pixels (RANSAC; 0 when it cannot be estimated)."""
+        xi, xk = self._matches(buffer, i, k)
+        rel = sparse.relative_pose(xi, xk, K, px)
+        return 0 if rel is None else int(rel[2].sum())
 
     def confirms(self, buffer: KeyframeBuffer, i: int, k: int, min_agreement: float) -> tuple[bool, float, int]:
         """Whether the estimated relative pose of slots ``i`` and ``k`` explains at least

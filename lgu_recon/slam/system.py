@@ -17,6 +17,7 @@ from ..geometry.grid import Grid
 from ..matchers.base import Matcher
 from .backend import global_ba
 from .buffer import KeyframeBuffer
+from .calibration import FocalCalibrator, FocalEstimate, estimates_focal
 from .filler import fill_trajectory
 from .frontend import Frontend
 from .graph import FactorGraph
@@ -50,6 +51,7 @@ class SlamResult:
     quality: list[FrameQuality]  # (N,) how each input frame was placed, in every segment
     segment: int = 0  # which segment this is (0: the one with the most frames)
     backend_edges: int = 0
+    focal: FocalEstimate | None = None  # where the focal was estimated: the one used throughout
 
     @property
     def placed(self) -> np.ndarray:
@@ -112,7 +114,7 @@ class Slam:
             LOG.info("the %d images are photos (%s): every one is a keyframe candidate", n_frames,
                      "no capture times" if seq.timestamp_source == "frame index"
                      else "frames 0.5 s or more apart")
-        registrar = (SparseRegistrar(seq.intrinsics, self.matcher.grid, valid=seq.valid)
+        registrar = (SparseRegistrar(self.matcher.grid, valid=seq.valid)
                      if tr.sparse_fallback else None)
         images: list[Tensor] = []
 
@@ -187,7 +189,9 @@ class Slam:
         buffer = KeyframeBuffer(n_frames - start + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
                                 self.matcher.grid, device=self.device, dtype=dtype, valid=seq.valid)
         graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
-        frontend = Frontend(graph, tr, registrar)
+        calibrator = (FocalCalibrator(self.cfg.calibration, buffer, photos=kind == "photos")
+                      if estimates_focal(self.cfg.calibration, seq.calibration.nominal) else None)
+        frontend = Frontend(graph, tr, registrar, calibrator)
         motion = MotionFilter(self.matcher, -1.0 if kind == "photos" else tr.filter_thresh)
 
         with meter.stage("tracking") as tracking:
@@ -199,14 +203,17 @@ class Slam:
             return None, max(end, start + 1)
 
         with meter.stage("global_ba", frames=buffer.n):
-            edges, residuals = 0, [None] * buffer.n
+            edges, residuals, fit = 0, [None] * buffer.n, graph.focal_fit
             if self.cfg.backend.enabled:
-                edges, residuals = global_ba(
+                edges, residuals, fit = global_ba(
                     buffer, self.matcher, self.cfg.backend, tr.beta, tr.proximity_max_flow, self.ba,
                     normalize=not metric,
-                    progress=(lambda d, n: progress("global BA", d, n)) if progress else None)
+                    progress=(lambda d, n: progress("global BA", d, n)) if progress else None,
+                    free_focal=calibrator and calibrator.cfg.free)
             elif not metric:
                 buffer.normalize()
+            if calibrator is not None and fit is not None:
+                calibrator.log_std = float(fit.log_std.max())
 
         with meter.stage("filling", frames=end - start - buffer.n):
             frames = [(k, float(seq[k].timestamp), image(k),
@@ -250,4 +257,5 @@ class Slam:
             quality=quality,
             segment=segment,
             backend_edges=edges,
+            focal=None if calibrator is None else calibrator.estimate(),
         ), end

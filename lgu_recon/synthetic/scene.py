@@ -239,11 +239,14 @@ def camera_path(n_frames: int, kind: str = "walk", seed: int = 0) -> np.ndarray:
     - ``pan``: a fixed centre at the origin, yaw 0.35 rad, pitch and roll as ``walk`` (pure
       rotation).
     - ``static``: frame 0 of ``walk`` repeated (a camera that never moves).
+    - ``slide``: the centre as ``walk``, the orientation fixed at ``walk``'s mean (pure
+      translation: the focal length is not observable, see :mod:`lgu_recon.slam.calibration`).
 
     ``seed`` sets the phases of the rotation oscillations.
     """
-    if kind not in ("walk", "pan", "static"):
-        raise ValueError(f"unknown camera path kind {kind!r}; use 'walk', 'pan' or 'static'")
+    if kind not in ("walk", "pan", "static", "slide"):
+        raise ValueError(f"unknown camera path kind {kind!r}; use 'walk', 'pan', 'static' or "
+                         "'slide'")
     rng = np.random.default_rng(seed)
     phase = np.array([rng.uniform(-0.4, 0.4), *rng.uniform(0.0, 2.0 * math.pi, 2)])
     frames = np.zeros(n_frames) if kind == "static" else np.arange(n_frames)
@@ -257,6 +260,8 @@ def camera_path(n_frames: int, kind: str = "walk", seed: int = 0) -> np.ndarray:
         centres = np.stack(
             [1.1 * np.sin(theta), 0.05 * np.sin(2.0 * theta), 1.3 * (1.0 - np.cos(theta))], 1)
         yaw = 0.2 * np.sin(theta + phase[0])
+    if kind == "slide":
+        yaw, pitch, roll = np.zeros(n_frames), np.full(n_frames, -0.05), np.zeros(n_frames)
     T = np.tile(np.eye(4), (n_frames, 1, 1))
     T[:, :3, :3] = Rotation.from_euler("YXZ", np.stack([yaw, pitch, roll], 1)).as_matrix()
     T[:, :3, 3] = centres
