@@ -16,8 +16,9 @@ from lgu_recon.eval.metrics import evaluate
 from lgu_recon.geometry.grid import BLOCKS
 from lgu_recon.io.trajectory import read_tum
 from lgu_recon.slam.buffer import KeyframeBuffer
-from lgu_recon.slam.calibration import (INLIERS, RESIDUAL, FocalCalibrator, focal_of_fov,
-                                        fov_of_focal, hypotheses)
+from lgu_recon.io.calib import Calibration, guess_calibration
+from lgu_recon.slam.calibration import (INLIERS, RESIDUAL, FocalCalibrator, estimates_focal,
+                                        focal_of_fov, fov_of_focal, hypotheses)
 from lgu_recon.synthetic import render_sequence, write_tum_folder
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti07_first160"
@@ -41,6 +42,19 @@ def uncalibrated(tmp_path: Path, path: str, n: int, hfov: float = 75.0):
 def test_field_of_view_and_focal_are_inverse():
     assert focal_of_fov(90.0, 320) == pytest.approx(160.0, rel=1e-12)
     assert fov_of_focal(focal_of_fov(63.0, 1000), 1000) == pytest.approx(63.0, rel=1e-12)
+
+
+def test_auto_estimates_only_a_nominal_focal():
+    exif, guessed = guess_calibration(4000, 3000, 26.0), guess_calibration(4000, 3000, None)
+    given = Calibration(fx=3000.0, fy=3000.0, cx=1999.5, cy=1499.5, source="calib.txt")
+    assert exif.nominal and exif.exif and guessed.nominal and not given.nominal
+    auto = CalibrationConfig()
+    assert estimates_focal(auto, exif.nominal) and not estimates_focal(auto, given.nominal)
+    assert estimates_focal(CalibrationConfig(intrinsics="refine"), given.nominal)
+    assert not estimates_focal(CalibrationConfig(intrinsics="fixed"), guessed.nominal)
+    scaled = exif.with_focal_scale(1.1, 1.1, "estimated")
+    assert scaled.fx == pytest.approx(1.1 * exif.fx) and not scaled.nominal
+    assert (scaled.cx, scaled.cy, scaled.dist) == (exif.cx, exif.cy, exif.dist)
 
 
 def test_hypotheses_span_the_range_in_steps():
