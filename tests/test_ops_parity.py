@@ -405,11 +405,12 @@ def ba_inputs(dtype, seed, per_edge_intr=False, P=6, h=12, w=20):
             ii, jj)
 
 
-def reference_linearize(args, huber, depth):
+def reference_linearize(args, huber, depth, nk=0):
     poses, disps, intr, targets, weights, ii, jj = args
     with build.reference_only():
         return ba._linearize(poses, disps, intr, targets.clone(), weights.clone(), ii, jj,
-                             ba.BAOptions(huber=huber), depth, ba._Workspace(disps.dtype, disps.device))
+                             ba.BAOptions(huber=huber), depth, ba._Workspace(disps.dtype, disps.device),
+                             nk)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -442,6 +443,43 @@ def test_ba_linearize_negative_weights(ext):
         assert rel_err(a, b) < 1e-5
 
 
+# The worst rel_err (SUM_FLOOR) of each piece over the cases of test_ba_linearize_focal, measured
+# as (float32, float64); the bounds are 1.5x these.  Float rounding: the extension sums blocks of
+# pixels in the input dtype and then in double, the reference sums whole edges in the input dtype.
+FOCAL_MEASURED = {"Hjj": (2.0e-7, 9.3e-16), "gj": (8.1e-7, 8.9e-16), "Eij": (1.2e-6, 2.4e-15),
+                  "Cz": (1.1e-6, 2.1e-15), "bz": (3.0e-6, 8.1e-15), "Hjf": (4.7e-7, 1.4e-15),
+                  "Hff": (1.4e-7, 1.3e-15), "gf": (1.9e-7, 1.2e-15), "Ef": (9.8e-7, 1.7e-15),
+                  "chi2": (1.3e-7, 6.2e-16)}
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("huber", [None, 1.0, 0.0])
+@pytest.mark.parametrize("depth", [True, False])
+@pytest.mark.parametrize("nk", [1, 2])
+@pytest.mark.parametrize("negative", [False, True])
+def test_ba_linearize_focal(ext, dtype, huber, depth, nk, negative):
+    """With free log-focals (calibrating_ba's linearisation): the focal pieces and the others,
+    against the reference's; negative weights take its explicit-W branch."""
+    args = list(ba_inputs(dtype, seed=6, per_edge_intr=huber == 1.0))
+    if negative:
+        args[4] = args[4] - 0.2
+    ref = reference_linearize(args, huber, depth, nk)
+    with poisoned():
+        out = ba._Linearization(*ba_ext.ba_linearize(*args, huber=huber, depth=depth, nk=nk))
+    assert rel_err(out.Ad, ref.Ad) < 1e-12
+    col = 0 if dtype == torch.float32 else 1
+    for name, measured in FOCAL_MEASURED.items():
+        a, b = getattr(out, name), getattr(ref, name)
+        if b is None:  # the per-pixel depth pieces without depth
+            assert not depth and a is None, name
+            continue
+        assert rel_err(a, b, SUM_FLOOR) < 1.5 * measured[col], name
+    assert out.Hjf.shape == (len(args[5]), 6, nk) and out.Hff.dtype == torch.float64
+    assert torch.equal(out.nobs, ref.nobs) and out.nobs.dtype == torch.float64
+    if huber != 0.0:  # (Huber 0 zeroes every weight) some of each edge's weights count, not all
+        assert (out.nobs > 0).all() and (out.nobs < args[4][0].numel()).any()
+
+
 def ba_scene(P, seed, near, shuffle=False, h=12, w=20):
     """A float64 BA problem: a random scene, edges ``0 < |i-j| <= near`` (in random order with
     ``shuffle``), noisy reprojections as targets and random weights."""
@@ -469,16 +507,48 @@ def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
               weights=f32(weights), eta=1e-3, ii=ii, jj=jj, t0=1, t1=P)
     with build.reference_only():
         p_ref, d_ref = ba.dense_ba(**pb)
-
-    def compiled(poses, disps, intrinsics, targets, weights, ii, jj, options, depth, ws):
-        return ba._Linearization(*ba_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
-                                                    ii, jj, options.huber, depth))
-
-    monkeypatch.setattr(ba, "_linearize", compiled)
+    use = build.use  # the torch Schur step, so that _linearize's own dispatch runs compiled
+    monkeypatch.setattr(build, "use", lambda op, *t: op != "ba_schur" and use(op, *t))
+    calls = []
+    linearize = ba_ext.ba_linearize
+    monkeypatch.setattr(ba_ext, "ba_linearize", lambda *a, **kw: calls.append(1) or linearize(*a, **kw))
     with poisoned():
         p, d = ba.dense_ba(**pb)
+    assert len(calls) == 2  # both iterations ran the compiled linearisation
     # float32 solves: the depths differ by 1.3e-5 of their own value at most (measured)
     assert rel_err(p, p_ref) < 1e-5 and rel_err(d, d_ref) < 2e-5
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("free, huber", [("focal", None), ("fxfy", 1.0)])
+def test_calibrating_ba_with_compiled_linearization(ext, dtype, free, huber, monkeypatch):
+    """``calibrating_ba`` with the compiled linearisation (free focals; the Schur step is the
+    torch one) gives the reference's poses, depths, intrinsics and focal deviation."""
+    P = 8
+    poses, disps, intr, ii, jj, targets, weights, g = ba_scene(P, seed=11, near=3, shuffle=True)
+    noisy = se3.retr(0.01 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
+    k0 = intr * torch.tensor([1.03, 0.98, 1.0, 1.0], dtype=torch.float64)
+    cast = lambda t: t.to(dtype)  # noqa: E731
+    pb = dict(poses=cast(noisy), disps=cast(disps * 1.05), intrinsics=cast(k0),
+              targets=cast(targets), weights=cast(weights), eta=1e-3, ii=ii, jj=jj, t0=1, t1=P,
+              options=ba.BAOptions(iters=2, huber=huber), free=free)
+    with build.reference_only():
+        ref = ba.calibrating_ba(**pb)
+    nks = []
+    linearize = ba_ext.ba_linearize
+    monkeypatch.setattr(ba_ext, "ba_linearize", lambda *a, **kw: nks.append(a[-1]) or linearize(*a, **kw))
+    with poisoned():
+        out = ba.calibrating_ba(**pb)
+    assert nks == [projective.FOCAL_PARAMS[free]] * 2  # both iterations ran compiled
+    assert (out[2][:2] / pb["intrinsics"][:2] - 1).abs().min() > 5e-3  # the focal moved
+    # measured (float32 / float64), worst of the two cases: poses 8.9e-6 / 2.9e-14, depths
+    # 2.2e-5 / 1.9e-14, intrinsics 1.7e-6 / 5.4e-15, log_std 3.9e-5 / 6.4e-14; in float32 the
+    # torch Schur step amplifies the linearisations' rounding (one sums in double, one not)
+    bounds = {torch.float32: (1.3e-5, 3.3e-5, 2.5e-6, 5.8e-5),
+              torch.float64: (4.3e-14, 2.8e-14, 8.1e-15, 9.6e-14)}[dtype]
+    errs = [rel_err(a, b) for a, b in zip(out[:3], ref[:3])] + [rel_err(out[3].log_std, ref[3].log_std)]
+    for name, err, bound in zip(("poses", "disps", "intrinsics", "log_std"), errs, bounds):
+        assert err < bound, (name, err)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -2,7 +2,9 @@
 // (ba_linearize), one Gauss-Newton system with the depths eliminated by the Schur complement
 // (ba_assemble: linearisation, depth blocks and Schur complement in one pass) and the depth
 // back-substitution (ba_backsub).  The pose solve stays in torch (a damped Cholesky of a
-// (6F, 6F) matrix).  The per-pixel maths is csrc/include/lgu/kernels.h.
+// (6F, 6F) matrix).  ba_linearize also takes free log-focals (the linearisation of
+// ops.ba.calibrating_ba, whose Schur step stays in torch).  The per-pixel maths is
+// csrc/include/lgu/kernels.h.
 #include <ATen/Parallel.h>
 
 #include <algorithm>
@@ -97,23 +99,84 @@ inline void row_sums(const T (*wJu)[kBlock], const T (*wJv)[kBlock], const T (*J
   }
 }
 
+// The per-edge sums of NK free log-focals (rows J_f), in double: J_j^T W J_f (6 x NK,
+// row-major), the upper triangle of J_f^T W J_f (row by row), J_f^T W r, r^T W r, and the
+// number of weights > 0
+template <int NK>
+struct FocalSums {
+  static constexpr int kHff = 6 * NK, kGf = kHff + NK * (NK + 1) / 2, kChi2 = kGf + NK;
+  static constexpr int kNobs = kChi2 + 1, kSize = kNobs + 1;
+};
+
+// The block sums of FocalSums from edge_block's per-pixel arrays and the rows F (unweighted
+// J_f), as row_sums does them: vector accumulators over the block, the tail one pixel at a time,
+// added to acc in double.
+template <typename T, int NK>
+inline void focal_sums(const T (*wJu)[kBlock], const T (*wJv)[kBlock], const T (*Fu)[kBlock],
+                       const T (*Fv)[kBlock], const T* W0, const T* W1, const T* R0,
+                       const T* R1, int n, double* acc) {
+  using S = FocalSums<NK>;
+  constexpr int L = kVecBytes / int(sizeof(T));
+  using V = Vec<T>;
+  // the sums over L pixels (ld: vectors, s: V[]) or one pixel (scalars, T[]) at q
+  auto step = [&](auto ld, int q, auto* s) {
+    const auto w0 = ld(W0 + q), w1 = ld(W1 + q), r0 = ld(R0 + q), r1 = ld(R1 + q);
+    decltype(ld(W0)) fu[NK], fv[NK], wfu[NK], wfv[NK];
+    for (int f = 0; f < NK; ++f) {
+      fu[f] = ld(Fu[f] + q);
+      fv[f] = ld(Fv[f] + q);
+      wfu[f] = w0 * fu[f];
+      wfv[f] = w1 * fv[f];
+    }
+#pragma GCC unroll 6
+    for (int a = 0; a < 6; ++a) {
+      const auto wu = ld(wJu[a] + q), wv = ld(wJv[a] + q);
+      for (int f = 0; f < NK; ++f) s[a * NK + f] += wu * fu[f] + wv * fv[f];
+    }
+    int i = S::kHff;
+    for (int f = 0; f < NK; ++f)
+      for (int g = f; g < NK; ++g) s[i++] += wfu[f] * fu[g] + wfv[f] * fv[g];
+    for (int f = 0; f < NK; ++f) s[S::kGf + f] += wfu[f] * r0 + wfv[f] * r1;
+    s[S::kChi2] += w0 * r0 * r0 + w1 * r1 * r1;
+  };
+  V s[S::kNobs] = {};
+  int q = 0;
+  for (; q + L <= n; q += L) step([](const T* x) { return *reinterpret_cast<const V*>(x); }, q, s);
+  T t[S::kNobs];
+  for (int i = 0; i < S::kNobs; ++i) {
+    t[i] = T(0);
+    for (int l = 0; l < L; ++l) t[i] += s[i][l];
+  }
+  for (; q < n; ++q) step([](const T* x) { return *x; }, q, t);
+  for (int i = 0; i < S::kNobs; ++i) acc[i] += double(t[i]);
+  int count = 0;
+  for (int p = 0; p < n; ++p) count += int(W0[p] > T(0)) + int(W1[p] > T(0));
+  acc[S::kNobs] += count;
+}
+
 // One block of n <= kBlock pixels of one edge (pointers at the block's first pixel): the
 // per-pixel pieces into small arrays (a vectorisable loop), then the block's 27 sums by
 // row_sums, added to the double accumulators acc (21 of the upper triangle of
 // J_j^T W J_j by lgu::tri, then 6 of J_j^T W r).  With E given: the 6 rows of J_j^T W J_z
 // (row a at E + a * es) and the depth pieces J_z^T W J_z, J_z^T W r into Cz, bz (stored, or
-// added when Accumulate).
+// added when Accumulate).  With NK > 0 free log-focals also their FocalSums into facc and,
+// with E, the NK rows of J_f^T W J_z (row f at Ef + f * es, stored).
 
-template <typename T, bool Accumulate>
+template <typename T, bool Accumulate, int NK = 0>
 void edge_block(const T* Gl, const lgu::Intr<T>& k, const T* rx, const T* ry, const T* d,
                 const T* tu, const T* tv, const T* wu, const T* wv, int n, double huber,
-                double* acc, T* E, int64_t es, T* Cz, T* bz) {
+                double* acc, T* E, int64_t es, T* Cz, T* bz, double* facc = nullptr,
+                T* Ef = nullptr) {
   alignas(64) T Ju[6][kBlock], Jv[6][kBlock], wJu[6][kBlock], wJv[6][kBlock];
   alignas(64) T R0[kBlock], R1[kBlock], Z0[kBlock], Z1[kBlock], W0[kBlock], W1[kBlock];
+  alignas(64) T Fu[NK > 0 ? NK : 1][kBlock], Fv[NK > 0 ? NK : 1][kBlock];  // unused at NK = 0
 #pragma omp simd
   for (int q = 0; q < n; ++q) {
     lgu::BAPixel<T> px;
     lgu::ba_pixel_ray<T>(Gl, k, rx[q], ry[q], d[q], tu[q], tv[q], wu[q], wv[q], huber, px);
+    if constexpr (NK > 0) {
+      lgu::ba_focal_ray<T, NK>(Gl, k, rx[q], ry[q], d[q], &Fu[0][q], &Fv[0][q], kBlock);
+    }
 #pragma GCC unroll 6
     for (int a = 0; a < 6; ++a) {
       Ju[a][q] = px.Ju[a];
@@ -131,11 +194,19 @@ void edge_block(const T* Gl, const lgu::Intr<T>& k, const T* rx, const T* ry, co
   // rows 0-2 (18 sums) and 3-5 (9): few enough accumulators to stay in registers
   row_sums<T, 0, 3>(wJu, wJv, Ju, Jv, R0, R1, n, acc);
   row_sums<T, 3, 6>(wJu, wJv, Ju, Jv, R0, R1, n, acc);
+  if constexpr (NK > 0) focal_sums<T, NK>(wJu, wJv, Fu, Fv, W0, W1, R0, R1, n, facc);
   if (!E) return;
   for (int a = 0; a < 6; ++a) {
     T* out = E + a * es;
 #pragma omp simd
     for (int q = 0; q < n; ++q) out[q] = wJu[a][q] * Z0[q] + wJv[a][q] * Z1[q];
+  }
+  if constexpr (NK > 0) {
+    for (int f = 0; f < NK; ++f) {
+      T* out = Ef + f * es;
+#pragma omp simd
+      for (int q = 0; q < n; ++q) out[q] = W0[q] * Fu[f][q] * Z0[q] + W1[q] * Fv[f][q] * Z1[q];
+    }
   }
 #pragma omp simd
   for (int q = 0; q < n; ++q) {
@@ -154,20 +225,45 @@ inline void unpack_sums(const double* acc, double* H, double* g) {
   }
 }
 
-// One edge of ba_linearize: targets and weights planar (2, hw), outputs at the edge's rows
+// Where ba_linearize writes the focal pieces of one edge (nk > 0; see there)
 template <typename T>
+struct FocalRows {
+  double *Hjf, *Hff, *gf, *chi2, *nobs;  // (6, nk), (nk, nk), (nk,), (1,), (1,)
+  T* Ef;  // (nk, hw), null without depth
+};
+
+// the FocalSums of NK log-focals into their FocalRows
+template <int NK, typename T>
+void unpack_focal(const double* acc, const FocalRows<T>& o) {
+  using S = FocalSums<NK>;
+  for (int i = 0; i < 6 * NK; ++i) o.Hjf[i] = acc[i];
+  int i = S::kHff;
+  for (int f = 0; f < NK; ++f)
+    for (int g = f; g < NK; ++g, ++i) o.Hff[f * NK + g] = o.Hff[g * NK + f] = acc[i];
+  for (int f = 0; f < NK; ++f) o.gf[f] = acc[S::kGf + f];
+  *o.chi2 = acc[S::kChi2];
+  *o.nobs = acc[S::kNobs];
+}
+
+// One edge of ba_linearize with NK free log-focals (fo unused at NK = 0): targets and weights
+// planar (2, hw), outputs at the edge's rows
+template <typename T, int NK>
 void ba_edge(const T* G, lgu::Intr<T> k, const T* ray, const T* d, const T* tg, const T* wt,
-             int64_t hw, double huber, double* Hout, double* gout, T* Ee, T* Cze, T* bze) {
+             int64_t hw, double huber, double* Hout, double* gout, T* Ee, T* Cze, T* bze,
+             const FocalRows<T>& fo) {
   double acc[27] = {0};
+  double facc[FocalSums<NK>::kSize] = {0};
   T Gl[12];
   for (int c = 0; c < 12; ++c) Gl[c] = G[c];
   for (int64_t p0 = 0; p0 < hw; p0 += kBlock) {
     const int n = int(hw - p0 < kBlock ? hw - p0 : kBlock);
-    edge_block<T, false>(Gl, k, ray + p0, ray + hw + p0, d + p0, tg + p0, tg + hw + p0,
-                         wt + p0, wt + hw + p0, n, huber, acc, Ee ? Ee + p0 : nullptr, hw,
-                         Cze ? Cze + p0 : nullptr, bze ? bze + p0 : nullptr);
+    edge_block<T, false, NK>(Gl, k, ray + p0, ray + hw + p0, d + p0, tg + p0, tg + hw + p0,
+                             wt + p0, wt + hw + p0, n, huber, acc, Ee ? Ee + p0 : nullptr, hw,
+                             Cze ? Cze + p0 : nullptr, bze ? bze + p0 : nullptr, facc,
+                             fo.Ef ? fo.Ef + p0 : nullptr);
   }
   unpack_sums(acc, Hout, gout);
+  if constexpr (NK > 0) unpack_focal<NK>(facc, fo);
 }
 
 }  // namespace
@@ -176,13 +272,15 @@ void ba_edge(const T* G, lgu::Intr<T> k, const T* ray, const T* d, const T* tg, 
 // J_j (J_i = -J_j Ad(G_ij) is applied by the caller).
 //   G (E, 12) as above (dtype of disps), disps (P, h, w), intrinsics (1 or E, 4),
 //   targets, weights (E, 2, hw) planar, ii (E,), huber < 0 for off, depth: also the per-pixel
-//   depth pieces.
+//   depth pieces, nk: 0, 1 or 2 free log-focals (J_f as projective.focal_jacobians_planar).
 // Returns Hjj (E, 6, 6) float64, gj (E, 6) float64 and, when depth, Eij (E, 6, hw),
-// Cz (E, hw), bz (E, hw) in the dtype of disps (empty tensors otherwise).
+// Cz (E, hw), bz (E, hw) in the dtype of disps (empty tensors otherwise); with nk > 0 also
+// Hjf (E, 6, nk), Hff (E, nk, nk), gf (E, nk), Ef (E, nk, hw) (dtype of disps; empty without
+// depth), chi2 = r^T W r (E,) and nobs (E,), the weights > 0, all float64 but Ef.
 std::vector<at::Tensor> ba_linearize(const at::Tensor& G, const at::Tensor& disps,
                                      const at::Tensor& intr, const at::Tensor& targets,
                                      const at::Tensor& weights, const at::Tensor& ii,
-                                     double huber, bool depth) {
+                                     double huber, bool depth, int64_t nk) {
   check_cpu(G, "G");
   check_cpu(disps, "disps");
   check_cpu(intr, "intrinsics");
@@ -198,12 +296,17 @@ std::vector<at::Tensor> ba_linearize(const at::Tensor& G, const at::Tensor& disp
               "targets and weights must be (E, 2, h*w)");
   for (const auto* t : {&G, &intr, &targets, &weights}) check_float(*t, disps, "inputs");
   check_index(ii, E, "ii");
+  TORCH_CHECK(nk >= 0 && nk <= 2, "nk must be 0, 1 or 2");
   auto f64 = disps.options().dtype(at::kDouble);
   auto H = at::empty({E, 6, 6}, f64);
   auto gj = at::empty({E, 6}, f64);
   at::Tensor Eij = depth ? at::empty({E, 6, hw}, disps.options()) : at::empty({0}, disps.options());
   at::Tensor Cz = depth ? at::empty({E, hw}, disps.options()) : at::empty({0}, disps.options());
   at::Tensor bz = depth ? at::empty({E, hw}, disps.options()) : at::empty({0}, disps.options());
+  at::Tensor Hjf = at::empty({E, 6, nk}, f64), Hff = at::empty({E, nk, nk}, f64);
+  at::Tensor gf = at::empty({E, nk}, f64), chi2 = at::empty({nk ? E : 0}, f64);
+  at::Tensor nobs = at::empty({nk ? E : 0}, f64);
+  at::Tensor Ef = depth ? at::empty({E, nk, hw}, disps.options()) : at::empty({0}, disps.options());
   const int64_t kstride = intr.size(0) == 1 ? 0 : 4;
   AT_DISPATCH_FLOATING_TYPES(disps.scalar_type(), "ba_linearize", [&] {
     using T = scalar_t;
@@ -218,6 +321,12 @@ std::vector<at::Tensor> ba_linearize(const at::Tensor& G, const at::Tensor& disp
     T* Ep = depth ? Eij.data_ptr<T>() : nullptr;
     T* Cp = depth ? Cz.data_ptr<T>() : nullptr;
     T* bp = depth ? bz.data_ptr<T>() : nullptr;
+    double* Hjfp = Hjf.data_ptr<double>();
+    double* Hffp = Hff.data_ptr<double>();
+    double* gfp = gf.data_ptr<double>();
+    double* chi2p = chi2.data_ptr<double>();
+    double* nobsp = nobs.data_ptr<double>();
+    T* Efp = depth && nk ? Ef.data_ptr<T>() : nullptr;
     for (int64_t e = 0; e < E; ++e) TORCH_CHECK(ip[e] >= 0 && ip[e] < P, "ii out of range");
     // rays of the shared intrinsics, computed once
     std::vector<T> rays;
@@ -228,13 +337,20 @@ std::vector<at::Tensor> ba_linearize(const at::Tensor& G, const at::Tensor& disp
         const lgu::Intr<T> k = lgu::load_intr(kp + kstride * e);
         if (kstride != 0) own = pixel_rays<T>(k, hw, w);
         const T* ray = kstride == 0 ? rays.data() : own.data();
-        ba_edge<T>(g + 12 * e, k, ray, dp + ip[e] * hw, tp + e * 2 * hw, wp + e * 2 * hw, hw,
-                   huber, Hp + 36 * e, gp + 6 * e, Ep ? Ep + e * 6 * hw : nullptr,
-                   Cp ? Cp + e * hw : nullptr, bp ? bp + e * hw : nullptr);
+        FocalRows<T> fo{};
+        if (nk)
+          fo = {Hjfp + 6 * nk * e, Hffp + nk * nk * e, gfp + nk * e, chi2p + e, nobsp + e,
+                Efp ? Efp + e * nk * hw : nullptr};
+        // nk picks the instantiation per edge, outside the loops over pixels
+        auto edge = nk == 0 ? ba_edge<T, 0> : nk == 1 ? ba_edge<T, 1> : ba_edge<T, 2>;
+        edge(g + 12 * e, k, ray, dp + ip[e] * hw, tp + e * 2 * hw, wp + e * 2 * hw, hw, huber,
+             Hp + 36 * e, gp + 6 * e, Ep ? Ep + e * 6 * hw : nullptr, Cp ? Cp + e * hw : nullptr,
+             bp ? bp + e * hw : nullptr, fo);
       }
     });
   });
-  return {H, gj, Eij, Cz, bz};
+  if (nk == 0) return {H, gj, Eij, Cz, bz};
+  return {H, gj, Eij, Cz, bz, Hjf, Hff, gf, Ef, chi2, nobs};
 }
 
 namespace {

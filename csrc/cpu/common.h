@@ -54,7 +54,7 @@ std::vector<at::Tensor> gaussian_mask_backward(const at::Tensor& volume, const a
 std::vector<at::Tensor> ba_linearize(const at::Tensor& G, const at::Tensor& disps,
                                      const at::Tensor& intr, const at::Tensor& targets,
                                      const at::Tensor& weights, const at::Tensor& ii,
-                                     double huber, bool depth);
+                                     double huber, bool depth, int64_t nk);
 std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                                     const at::Tensor& disps, const at::Tensor& intr,
                                     const at::Tensor& targets, const at::Tensor& weights,

@@ -18,7 +18,8 @@ solved in float64.
 
 :func:`calibrating_ba` adds a global intrinsics block (one log-focal, or log fx and log fy) to
 the same system: it borders the pose system, couples to every depth, and its marginal variance
-comes from the solved system.  It runs in this reference only.
+comes from the solved system.  Its linearisation has a compiled CPU twin; the bordered Schur
+step is this module's torch (the compiled ``ba_assemble`` and the CUDA ops know no focal).
 
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
 (``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
@@ -337,12 +338,13 @@ def _linearize(poses, disps, intrinsics, targets, weights, ii, jj, options,
     ``depth``: also the per-pixel depth pieces; ``nk``: also those of ``nk`` free log-focals
     (rows ``6 .. 6 + nk`` of the Jacobian block, after ``J_j``).  Edges are processed in chunks
     that fit in cache, into buffers of ``ws``.  The compiled twin (csrc/) runs instead when it is
-    built (focal fixed only).
+    built (with free focals: the CPU one only).
     """
-    if nk == 0 and build.use("ba_linearize", disps, poses, targets, weights) and (
+    if (nk == 0 or disps.device.type == "cpu") and build.use(
+            "ba_linearize", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
         return _Linearization(*ba_ext.ba_linearize(poses, disps, intrinsics, targets, weights,
-                                                 ii, jj, options.huber, depth))
+                                                 ii, jj, options.huber, depth, nk))
     P, h, w = disps.shape
     hw = h * w
     E = len(ii)

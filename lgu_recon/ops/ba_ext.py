@@ -14,28 +14,38 @@ Tensor = torch.Tensor
 
 
 def ba_linearize(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
-                 weights: Tensor, ii: Tensor, jj: Tensor, huber: float | None, depth: bool):
+                 weights: Tensor, ii: Tensor, jj: Tensor, huber: float | None, depth: bool,
+                 nk: int = 0):
     """The pieces of ``lgu_recon.ops.ba._Linearization`` ``(Ad, Hjj, gj, Eij, Cz, bz)``
-    computed by the extension (the per-depth ones None unless ``depth``).
+    computed by the extension (the per-depth ones None unless ``depth``); with ``nk`` (1 or 2)
+    free log-focals also ``(Hjf, Hff, gf, Ef, chi2, nobs)`` after them (``Ef`` None unless
+    ``depth``), in the order of the dataclass's fields.
 
     Inputs as ``_linearize`` takes them: ``targets``/``weights`` planar ``(E, 2, h*w)``,
     ``intrinsics (1 or E, 4)``, ``ii``/``jj (E,)``.  Call only where :func:`use` said yes
-    for ``("ba_linearize", disps)``.
+    for ``("ba_linearize", disps)``; free focals need CPU tensors (the CUDA build's
+    linearisation keeps the focal fixed).
     """
     mod = module_for(disps, poses, targets, weights)
     if mod is None:
         raise ExtensionUnavailable("ba_linearize: no extension for these tensors")
+    cpu = disps.device.type == "cpu"
+    if nk and not cpu:
+        raise ExtensionUnavailable("ba_linearize: free focals run on the CPU only")
     dtype = disps.dtype
     G, Gij = edge_transforms(poses, ii, jj, dtype)
-    Hjj, gj, Eij, Cz, bz = mod.ba_linearize(
+    # the CUDA build's ba_linearize takes no nk
+    Hjj, gj, Eij, Cz, bz, *focal = mod.ba_linearize(
         G, disps.contiguous(), intrinsics.reshape(-1, 4).to(dtype).contiguous(),
         targets.to(dtype).contiguous(), weights.to(dtype).contiguous(),
         ii.to(device=disps.device, dtype=torch.long).contiguous(),
-        -1.0 if huber is None else float(huber), bool(depth))
+        -1.0 if huber is None else float(huber), bool(depth), *((int(nk),) if cpu else ()))
     Ad = se3.adjoint(Gij.double())
-    if not depth:
-        return Ad, Hjj, gj, None, None, None
-    return Ad, Hjj, gj, Eij, Cz, bz
+    pieces = (Ad, Hjj, gj, Eij, Cz, bz) if depth else (Ad, Hjj, gj, None, None, None)
+    if not nk:
+        return pieces
+    Hjf, Hff, gf, Ef, chi2, nobs = focal
+    return (*pieces, Hjf, Hff, gf, Ef if depth else None, chi2, nobs)
 
 
 def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,

@@ -384,6 +384,36 @@ LGU_HD void ba_pixel(const T* G, Intr<T> k, int u, int v, T d, T tu, T tv, T wu,
   ba_pixel_ray<T>(G, k, (T(u) - k.cx) / k.fx, (T(v) - k.cy) / k.fy, d, tu, tv, wu, wv, huber, o);
 }
 
+// d uv / d log f of one pixel, the rows J_f of lgu_recon.ops.ba._linearize with NK free
+// log-focals: lgu_recon.geometry.projective.focal_jacobians_planar (NK = 1: fx and fy scaled
+// together, NK = 2: log fx, log fy).  The focal enters through the source ray [x, y, 1]
+// (d ray / d log fx = -[x, 0, 0], so the point moves by -R[:, 0] x) and through the projection
+// fx X/Z + cx (d / d log fx = fx X/Z).  Unweighted; the point as ba_pixel_ray forms it.  Row f
+// (u and v) goes to fu[f * fs], fv[f * fs]: straight into planar rows, so that a loop over
+// pixels vectorises (a local array per pixel kept the CPU loop scalar).
+template <typename T, int NK>
+LGU_HD void ba_focal_ray(const T* G, Intr<T> k, T x, T y, T d, T* fu, T* fv, int64_t fs) {
+  const T X = G[0] * x + G[1] * y + G[2] + G[9] * d;
+  const T Y = G[3] * x + G[4] * y + G[5] + G[10] * d;
+  const T Z = G[6] * x + G[7] * y + G[8] + G[11] * d;
+  const T a = Z < T(0.1) ? T(1) : T(1) / Z;
+  const T fxa = k.fx * a, fya = k.fy * a;
+  const T Xa = X * a, Ya = Y * a;
+  // the point's derivative along each ray coordinate: R[:, 0] x and R[:, 1] y
+  const T Dx0 = G[0] * x, Dx1 = G[3] * x, Dx2 = G[6] * x;
+  const T Dy0 = G[1] * y, Dy1 = G[4] * y, Dy2 = G[7] * y;
+  if (NK == 1) {
+    const T D0 = Dx0 + Dy0, D1 = Dx1 + Dy1, D2 = Dx2 + Dy2;
+    fu[0] = fxa * (X - D0 + Xa * D2);
+    fv[0] = fya * (Y - D1 + Ya * D2);
+  } else {
+    fu[0] = fxa * (X - Dx0 + Xa * Dx2);
+    fv[0] = fya * (Ya * Dx2 - Dx1);
+    fu[fs] = fxa * (Xa * Dy2 - Dy0);
+    fv[fs] = fya * (Y - Dy1 + Ya * Dy2);
+  }
+}
+
 // index of (a, b), a <= b < 6, in the packed upper triangle (21 entries)
 LGU_HD int tri(int a, int b) { return a * 6 - (a * (a - 1)) / 2 + (b - a); }
 
