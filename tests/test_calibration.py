@@ -93,6 +93,8 @@ def test_uncalibrated_video_finds_its_focal_length(tmp_path):
     section = json.loads((out / "report.json").read_text())["calibration"]
     assert section["estimated"] and section["converged"]
     assert section["initial"]["fx"] == pytest.approx(384.0)
+    # one focal: fx and fy scaled by one factor exactly, so the model keeps square pixels
+    assert section["estimate"]["fx"] == section["estimate"]["fy"]
     error = section["estimate"]["fx"] / true[0] - 1
     assert abs(error) < 0.0071, error  # measured +0.47 % (209.5 px, true 208.5 px)
     assert section["relative_std"] < 0.0011  # measured 0.07 %

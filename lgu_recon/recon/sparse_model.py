@@ -336,7 +336,8 @@ def model_report(model: SparseModel) -> tuple[dict, list[str]]:
     camera = model.stats.get("intrinsics", {})
     if camera.get("mode") == "refine" and not camera["refined"]:
         warnings.append("sparse model: the focal length was not refined (no bundle adjustment ran: "
-                        "--no-refine, or no track was triangulated); the calibration stays as given")
+                        "--no-refine, or no track was triangulated); the model keeps the camera it was "
+                        "given (the calibration, or the focal that tracking estimated)")
     return section, warnings
 
 

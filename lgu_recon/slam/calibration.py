@@ -143,6 +143,8 @@ class FocalCalibrator:
 
     def estimate(self) -> FocalEstimate:
         fx, fy = (float(v) for v in self.buffer.working_intrinsics()[:2])
+        if self.cfg.free == "focal":  # one factor: the buffer's float32 would part fx from fy
+            fy = self.initial[1] * fx / self.initial[0]
         converged = self.log_std is not None and self.log_std <= self.cfg.max_log_std
         return FocalEstimate(self.initial, fx, fy, self.log_std, converged, list(self.tried))
 
