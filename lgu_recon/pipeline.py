@@ -249,7 +249,7 @@ def calibration_report(seq: Sequence, res: SlamResult, estimated: bool) -> tuple
     f = res.focal
     sx, sy = f.scale
     section.update({"estimate": {"fx": c.fx * sx, "fy": c.fy * sy}, "log_std": f.log_std,
-                    "relative_std": f.to_dict()["relative_std"], "converged": f.converged,
+                    "relative_std": f.relative_std, "converged": f.converged,
                     "hypotheses": [{**h, "focal": h["focal"] * c.fx / f.initial[0]}
                                    for h in f.tried]})
     std = "unknown" if f.log_std is None else f"{100 * section['relative_std']:.2f} %"

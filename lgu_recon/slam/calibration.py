@@ -2,21 +2,23 @@
 
 Where the focal is unknown (guessed, or EXIF's nominal value) a wrong one bends the whole
 reconstruction, and neither the warm-up nor a BA with the focal free finds it from far off:
-measured on KITTI 07 (true focal 461 working px), the warm-up with a fixed focal converges to a
+measured on KITTI 07 (true focal 465 working px), the warm-up with a fixed focal converges to a
 map explaining the flow (residual 0.56-0.65 px) from 445 to 545 px and fails (1.1-1.3 px) at
 425 px and below or 600 px and above, and from a failed warm-up a free focal runs away (to
 ~160 px).  So the warm-up is tried, each time from the same start, with the given focal and
 with focal lengths ``focal_step`` apart across ``fov_range`` (short runs: the two regimes are
-far apart); the one whose BA leaves the smallest confidence-weighted flow residual is run in
-full with its focal fixed.  Photos (wide baselines) are different: there the dense warm-up
-often fails at every focal and the SIFT fallback places the keyframes, so the residual says
-nothing (Strecha castle: 1.5-4 px at every hypothesis, the smallest 80 % off); instead each
-hypothesis scores the SIFT matches of the warm-up's keyframe pairs that an essential matrix of
-its camera explains within :data:`TWO_VIEW_PX` (castle: the count peaks at 486 px, true 481 px;
-on KITTI's forward motion it does not peak, which is why video keeps the flow residual).  Only then is the focal a free unknown of the BA
-(:func:`lgu_recon.ops.ba.calibrating_ba`): in the frontend for the next ``frontend_keyframes``
-keyframes and in global BA; its marginal deviation in the last global step says whether the
-motion observed it (pure translation does not).
+far apart), and the best is run in full with its focal fixed.  Only then is the focal a free
+unknown of the BA (:func:`lgu_recon.ops.ba.calibrating_ba`): in the frontend for the next
+``frontend_keyframes`` keyframes and in global BA; its marginal deviation in the last global
+step says whether the motion observed it (pure translation does not).
+
+Video scores a hypothesis by the confidence-weighted flow residual its warm-up's BA leaves.
+Photos (wide baselines) cannot: there the dense warm-up often fails at every focal and the SIFT
+fallback places the keyframes, so the residual says nothing (Strecha castle: 1.5-4 px at every
+hypothesis, the smallest 80 % off).  Instead each hypothesis scores the SIFT matches of the
+warm-up's keyframe pairs that an essential matrix of its camera explains within
+:data:`TWO_VIEW_PX` (castle: the count peaks at 486 px, true 481 px; on KITTI's forward motion
+it falls monotonically with the focal, which is why video keeps the flow residual).
 """
 
 from __future__ import annotations
@@ -46,7 +48,6 @@ NEAR_BEST = 0.01
 best: a criterion with a plateau (Strecha fountain: the counts at 401-588 px lie within 0.8 %,
 with RANSAC's noise deciding the maximum) gets its centre rather than a random edge (at +11 %
 the warm-up lands in a wrong map: ATE 0.45 m against 5 mm)."""
-
 
 
 def focal_of_fov(fov_deg: float, long_side: int) -> float:
@@ -86,12 +87,10 @@ class FocalEstimate:
         """``(fx, fy)`` estimated over given."""
         return self.fx / self.initial[0], self.fy / self.initial[1]
 
-    def to_dict(self) -> dict:
-        return {"initial": {"fx": self.initial[0], "fy": self.initial[1]},
-                "estimate": {"fx": self.fx, "fy": self.fy},
-                "log_std": self.log_std, "relative_std": None if self.log_std is None
-                else math.expm1(self.log_std), "converged": self.converged,
-                "hypotheses": self.tried}
+    @property
+    def relative_std(self) -> float | None:
+        """The marginal deviation as a fraction of the focal."""
+        return None if self.log_std is None else math.expm1(self.log_std)
 
 
 class FocalCalibrator:

@@ -266,7 +266,7 @@ class Frontend:
                 self.jumped.append(self._frame(k))
         self._accept(k, confidence)
         if g.free_focal and len(self.confidences) >= cfg.warmup + self.calibrator.cfg.frontend_keyframes:
-            g.free_focal = None  # until global BA: the frontend's BA runs compiled again
+            g.free_focal = None  # until global BA: the frontend runs the compiled Schur step again
         t1 = buf.n
         if t1 < 3:
             return "kept"
