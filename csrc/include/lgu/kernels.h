@@ -329,16 +329,29 @@ struct BAPixel {
   T jz0, jz1, r0, r1, w0, w1;
 };
 
-// huber < 0: off.  (x, y) is the pixel's ray, (u - cx) / fx and (v - cy) / fy.
+// The pixel's point in frame j, G [x, y, 1, d] (homogeneous, W = d), and its perspective
+// factors with 1 / Z taken as 1 where Z < 0.1 (lgu_recon.geometry.projective.reproject_planar):
+// shared by the rows of ba_pixel_ray and ba_focal_ray.
 template <typename T>
-LGU_HD void ba_pixel_ray(const T* G, Intr<T> k, T x, T y, T d, T tu, T tv, T wu, T wv,
-                         double huber, BAPixel<T>& o) {
+struct RayPoint {
+  T X, Y, Z, fxa, fya, Xa, Ya;  // fxa = fx / Z, Xa = X / Z
+};
+
+template <typename T>
+LGU_HD RayPoint<T> ray_point(const T* G, Intr<T> k, T x, T y, T d) {
   const T X = G[0] * x + G[1] * y + G[2] + G[9] * d;
   const T Y = G[3] * x + G[4] * y + G[5] + G[10] * d;
   const T Z = G[6] * x + G[7] * y + G[8] + G[11] * d;
   const T a = Z < T(0.1) ? T(1) : T(1) / Z;
-  const T fxa = k.fx * a, fya = k.fy * a;
-  const T Xa = X * a, Ya = Y * a;
+  return {X, Y, Z, k.fx * a, k.fy * a, X * a, Y * a};
+}
+
+// huber < 0: off.  (x, y) is the pixel's ray, (u - cx) / fx and (v - cy) / fy.
+template <typename T>
+LGU_HD void ba_pixel_ray(const T* G, Intr<T> k, T x, T y, T d, T tu, T tv, T wu, T wv,
+                         double huber, BAPixel<T>& o) {
+  const RayPoint<T> q = ray_point<T>(G, k, x, y, d);
+  const T X = q.X, Y = q.Y, Z = q.Z, fxa = q.fxa, fya = q.fya, Xa = q.Xa, Ya = q.Ya;
   const T pu = k.cx + k.fx * Xa, pv = k.cy + k.fy * Ya;
   const T valid = Z > T(kMinDepth) ? T(kWeightScale) : T(0);
   T r0 = tu - pu, r1 = tv - pv;
@@ -388,17 +401,13 @@ LGU_HD void ba_pixel(const T* G, Intr<T> k, int u, int v, T d, T tu, T tv, T wu,
 // log-focals: lgu_recon.geometry.projective.focal_jacobians_planar (NK = 1: fx and fy scaled
 // together, NK = 2: log fx, log fy).  The focal enters through the source ray [x, y, 1]
 // (d ray / d log fx = -[x, 0, 0], so the point moves by -R[:, 0] x) and through the projection
-// fx X/Z + cx (d / d log fx = fx X/Z).  Unweighted; the point as ba_pixel_ray forms it.  Row f
-// (u and v) goes to fu[f * fs], fv[f * fs]: straight into planar rows, so that a loop over
-// pixels vectorises (a local array per pixel kept the CPU loop scalar).
+// fx X/Z + cx (d / d log fx = fx X/Z).  Unweighted; the point from ray_point, as for
+// ba_pixel_ray.  Row f (u and v) goes to fu[f * fs], fv[f * fs]: straight into planar rows, so
+// that a loop over pixels vectorises (a local array per pixel kept the CPU loop scalar).
 template <typename T, int NK>
 LGU_HD void ba_focal_ray(const T* G, Intr<T> k, T x, T y, T d, T* fu, T* fv, int64_t fs) {
-  const T X = G[0] * x + G[1] * y + G[2] + G[9] * d;
-  const T Y = G[3] * x + G[4] * y + G[5] + G[10] * d;
-  const T Z = G[6] * x + G[7] * y + G[8] + G[11] * d;
-  const T a = Z < T(0.1) ? T(1) : T(1) / Z;
-  const T fxa = k.fx * a, fya = k.fy * a;
-  const T Xa = X * a, Ya = Y * a;
+  const RayPoint<T> q = ray_point<T>(G, k, x, y, d);
+  const T X = q.X, Y = q.Y, fxa = q.fxa, fya = q.fya, Xa = q.Xa, Ya = q.Ya;
   // the point's derivative along each ray coordinate: R[:, 0] x and R[:, 1] y
   const T Dx0 = G[0] * x, Dx1 = G[3] * x, Dx2 = G[6] * x;
   const T Dy0 = G[1] * y, Dy1 = G[4] * y, Dy2 = G[7] * y;
