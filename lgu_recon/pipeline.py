@@ -41,7 +41,6 @@ from .recon.dense_workspace import DenseTarget
 from .recon.maps import build_maps
 from .recon.sparse_model import IMAGES_DIR, build_sparse, model_dir, model_report, registered_frames
 from .slam.quality import FrameQuality, status_counts
-from .slam.calibration import estimates_focal
 from .slam.system import Slam, SlamResult
 
 LOG = logging.getLogger("lgu_recon")
@@ -237,12 +236,12 @@ def segment_camera(seq: Sequence, res: SlamResult) -> Sequence:
                                calibration=seq.calibration.with_focal_scale(sx, sy, source))
 
 
-def calibration_report(seq: Sequence, res: SlamResult, estimated: bool) -> tuple[dict, str | None]:
+def calibration_report(seq: Sequence, res: SlamResult) -> tuple[dict, str | None]:
     """report.json's ``calibration`` section for segment ``res`` of ``seq`` (the sequence as
     given), in pixels of the input images, and the warning where the estimate did not converge
     (logged; the log gets a line either way)."""
     c = seq.calibration
-    section = {"estimated": estimated, "source": c.source,
+    section = {"estimated": res.focal is not None, "source": c.source,
                "initial": {"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy}}
     if res.focal is None:
         return section, None
@@ -368,8 +367,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "per_frame": [{"frame": i, "timestamp": float(seq.timestamps[i]), **q.to_dict()}
                               for i, q in enumerate(res.quality)],
             }
-            report["calibration"], warning = calibration_report(
-                seq, res, estimates_focal(cfg.calibration, seq.calibration.nominal))
+            report["calibration"], warning = calibration_report(seq, res)
             report["warnings"] += [warning] if warning else []
             dense = None
             # each segment's sequence, with its camera (estimated by tracking, refined by the model)

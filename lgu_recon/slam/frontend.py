@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import logging
 
-import numpy as np
 import torch
 
 from ..config.options import TrackingConfig
@@ -13,7 +12,7 @@ from ..geometry import se3
 from .buffer import KeyframeBuffer
 from .calibration import INLIERS, RESIDUAL, TWO_VIEW_PX, FocalCalibrator
 from .graph import FactorGraph
-from .registration import SparseRegistrar
+from .registration import SparseRegistrar, camera_matrix
 
 LOG = logging.getLogger("lgu_recon")
 
@@ -133,8 +132,7 @@ class Frontend:
         if cal.photos and self.registrar is not None:
             pairs = [(a, b) for a in range(buf.n) for b in range(a + 1, min(a + 3, buf.n))]
             for focal in cal.hypotheses():
-                fx, fy, cx, cy = cal.camera(focal).tolist()
-                K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+                K = camera_matrix(cal.camera(focal))
                 cal.record(focal, sum(self.registrar.inliers(buf, a, b, K, TWO_VIEW_PX)
                                        for a, b in pairs),
                            INLIERS)

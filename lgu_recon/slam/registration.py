@@ -73,9 +73,9 @@ def densify(uv: np.ndarray, disp: np.ndarray, size: tuple[int, int], sigma: floa
     return out
 
 
-def camera_matrix(buffer: KeyframeBuffer) -> np.ndarray:
-    """``(3, 3)``: the buffer's current camera for the working images."""
-    fx, fy, cx, cy = buffer.working_intrinsics()
+def camera_matrix(intrinsics) -> np.ndarray:
+    """``(3, 3)``: the camera matrix of ``[fx, fy, cx, cy]``."""
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
 
 
@@ -132,7 +132,7 @@ class SparseRegistrar:
         Ri, ti = pose_matrix(buffer.poses[i])
         R = Ri @ Rk.T
         t = ti - R @ tk
-        K = camera_matrix(buffer)
+        K = camera_matrix(buffer.working_intrinsics())
         X = sparse.triangulate(R, t, xk, xi, K)  # in camera k
         Xi = X @ R.T + t
         ok = (X[:, 2] > 1e-6) & (Xi[:, 2] > 1e-6)
@@ -151,7 +151,7 @@ class SparseRegistrar:
         verified matches wins), then initialise its depth; None when no reference gives
         ``min_inliers`` verified matches.  Sets ``buffer.poses[k]`` and ``buffer.disps[k]``."""
         best = None
-        K = camera_matrix(buffer)
+        K = camera_matrix(buffer.working_intrinsics())
         for i in refs:
             xi, xk = self._matches(buffer, i, k)
             if len(xi) < self.options.min_inliers:
@@ -180,7 +180,7 @@ class SparseRegistrar:
         """Place slot ``k`` relative to slot ``i`` by the essential matrix (unit baseline), and
         initialise the depth of both from the triangulated matches; for when no slot has depth."""
         xi, xk = self._matches(buffer, i, k)
-        rel = sparse.relative_pose(xi, xk, camera_matrix(buffer), self.options.ransac_px)
+        rel = sparse.relative_pose(xi, xk, camera_matrix(buffer.working_intrinsics()), self.options.ransac_px)
         if rel is None or rel[2].sum() < self.options.min_inliers:
             return None
         R, t, inl = rel
@@ -197,7 +197,7 @@ class SparseRegistrar:
         geometry; where the rotation explains a match the translation cannot move it much), and
         the inlier count (0 when the pair has no verified matches: nothing to check against)."""
         xi, xk = self._matches(buffer, i, k)
-        K = camera_matrix(buffer)
+        K = camera_matrix(buffer.working_intrinsics())
         rel = sparse.relative_pose(xi, xk, K, self.options.ransac_px)
         if rel is None or rel[2].sum() < self.options.min_inliers:
             return 0.0, 0
