@@ -1,11 +1,15 @@
 """COLMAP / GLOMAP structure from motion on a dataset folder, as a baseline for lgu-recon.
 
-``python benchmarks/colmap_sfm.py DATASET OUT [--mapper incremental|global] [--end N] [--stride S]``
+``python benchmarks/colmap_sfm.py DATASET OUT [--mapper incremental|global] [--end N] [--stride S]
+[--unknown-focal]``
 
 Runs pycolmap on the images of ``DATASET`` (``rgb.txt`` order, else the image folder's order,
 see :func:`lgu_recon.eval.colmap.image_timestamps`) with the known intrinsics of its
 ``calib.txt``: one shared camera (PINHOLE, or OPENCV / FULL_OPENCV when the file has
-distortion) whose intrinsics are fixed, never refined.  Pipeline: SIFT on the CPU at most
+distortion) whose intrinsics are fixed, never refined.  With ``--unknown-focal`` the calibration
+is not read and COLMAP runs as its users run it on uncalibrated images: one shared SIMPLE_RADIAL
+camera from its prior (focal 1.2 * max(W, H), principal point at the centre), focal and k1
+refined by its bundle adjustments, the principal point kept (COLMAP's defaults).  Pipeline: SIFT on the CPU at most
 ``--max-image-size`` (1024) pixels on the longer side, sequential matching with COLMAP's
 defaults (``--overlap`` 10, quadratic overlap, no loop detection; note that since COLMAP 3.12
 quadratic overlap pairs image ``i`` only with ``i+1, i+2, i+4, ..., i+512``, and
@@ -50,6 +54,7 @@ class SfmResult:
     num_models: int
     num_points3D: int
     camera_model: str
+    camera_params: list[float] = field(default_factory=list)  # the model's camera, input pixels
     times_s: dict[str, float] = field(default_factory=dict)
 
 
@@ -76,14 +81,17 @@ def run_sfm(
     overlap: int = DEFAULT_OVERLAP,
     quadratic_overlap: bool = True,
     seed: int = DEFAULT_SEED,
+    unknown_focal: bool = False,
     overwrite: bool = False,
     verbose: bool = False,
 ) -> SfmResult:
     """Run SfM on the images ``[:end:stride]`` of ``dataset`` (lgu-recon's ``--end`` and
-    ``--stride``), writing into ``out``.
+    ``--stride``), writing into ``out``; with ``unknown_focal`` from COLMAP's own prior camera,
+    refined (see the module's docstring), else with ``calib.txt``'s camera, fixed.
 
     Raises:
-        InputError: the dataset has no (selected) images or no readable ``calib.txt``.
+        InputError: the dataset has no (selected) images or (without ``unknown_focal``) no
+            readable ``calib.txt``.
         FileExistsError: ``out`` exists and is not empty, without ``overwrite``.
     """
     import pycolmap
@@ -102,9 +110,14 @@ def run_sfm(
     if not names:
         raise InputError(f"no images of {dataset} selected (end {end}, stride {stride})")
     calib_path = dataset / CALIB_FILE_NAME
-    if not calib_path.is_file():
-        raise InputError(f"{calib_path} not found; the COLMAP baseline needs known intrinsics")
-    camera_model, params = camera_for(read_calib(calib_path))
+    if unknown_focal:
+        camera_model, params = "SIMPLE_RADIAL", []  # COLMAP's default model and prior
+    elif not calib_path.is_file():
+        raise InputError(f"{calib_path} not found; the COLMAP baseline needs known intrinsics "
+                         "(or pass --unknown-focal)")
+    else:
+        camera_model, params = camera_for(read_calib(calib_path))
+    refine = unknown_focal  # COLMAP's defaults refine focal and k1; a calibration stays fixed
 
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -150,11 +163,11 @@ def run_sfm(
     t0 = time.perf_counter()
     if mapper == "incremental":
         opts = pycolmap.IncrementalPipelineOptions()
-        opts.ba_refine_focal_length = False
+        opts.ba_refine_focal_length = refine
         opts.ba_refine_principal_point = False
-        opts.ba_refine_extra_params = False
-        opts.mapper.abs_pose_refine_focal_length = False
-        opts.mapper.abs_pose_refine_extra_params = False
+        opts.ba_refine_extra_params = refine
+        opts.mapper.abs_pose_refine_focal_length = refine
+        opts.mapper.abs_pose_refine_extra_params = refine
         opts.min_model_size = MIN_MODEL_SIZE
         opts.random_seed = seed
         opts.mapper.random_seed = seed
@@ -168,9 +181,9 @@ def run_sfm(
         opts.image_names = names
         gm = opts.mapper
         gm.random_seed = seed
-        gm.bundle_adjustment.refine_focal_length = False
+        gm.bundle_adjustment.refine_focal_length = refine
         gm.bundle_adjustment.refine_principal_point = False
-        gm.bundle_adjustment.refine_extra_params = False
+        gm.bundle_adjustment.refine_extra_params = refine
         gm.bundle_adjustment.ceres.use_gpu = False
         gm.global_positioning.use_gpu = False
         models = pycolmap.global_mapping(database, dataset, work, options=opts)
@@ -191,6 +204,8 @@ def run_sfm(
         num_models=len(models),
         num_points3D=best.num_points3D() if best is not None else 0,
         camera_model=camera_model,
+        camera_params=[] if best is None else [float(v) for v in best.cameras[
+            next(iter(best.cameras))].params],
         times_s={k: round(v, 3) for k, v in times.items()},
     )
     (out / "sfm.json").write_text(json.dumps(asdict(result), indent=2) + "\n", encoding="utf-8")
@@ -212,6 +227,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="match each image with the next OVERLAP images instead of COLMAP's "
                          "default quadratic neighbours i+1, i+2, i+4, ..., i+2^(OVERLAP-1)")
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
+    ap.add_argument("--unknown-focal", action="store_true",
+                    help="ignore calib.txt: COLMAP's prior SIMPLE_RADIAL camera, focal and k1 "
+                         "refined (as on uncalibrated images)")
     ap.add_argument("--overwrite", action="store_true", help="replace a non-empty OUT")
     ap.add_argument("--verbose", action="store_true", help="COLMAP's own log on stderr")
     args = ap.parse_args(argv)
@@ -221,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
             args.dataset, args.out, args.mapper, end=args.end, stride=args.stride,
             max_image_size=args.max_image_size, overlap=args.overlap,
             quadratic_overlap=not args.linear_overlap, seed=args.seed,
-            overwrite=args.overwrite, verbose=args.verbose,
+            unknown_focal=args.unknown_focal, overwrite=args.overwrite, verbose=args.verbose,
         )
     except (InputError, FileExistsError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -2,10 +2,13 @@
 
 ``python benchmarks/run.py [DATASET ...] [--out DIR] [--table FILE] [--skip-colmap] [--skip-lgu]
 [--colmap-mappers incremental,global] [--lgu-modes rgbd,mono] [--reference-ops] [--end N]
-[--stride S] [--timeout S]``
+[--stride S] [--timeout S] [--rendered-fovs 50,70,90]``
 
 Datasets default to every folder of ``<repo>/../shared/data`` (skipped with a message when it
-is absent) plus ``examples/room``.  For each dataset, one after the other, every run is its own
+is absent), ``examples/room``, and the synthetic room rendered without depth at each horizontal
+field of view of ``--rendered-fovs`` (:func:`rendered_room`, ``room_hfovNN``; given DATASETs,
+only where ``--rendered-fovs`` is given too), whose ``calib.txt`` is the exact camera: their
+``calibration withheld`` rows measure the self-calibration over fields of view (issue 16).  For each dataset, one after the other, every run is its own
 child process (``OUT/<dataset>/<method>/``, its output in ``<method>.log``):
 
 * ``lgu-recon run`` with each matcher of :data:`lgu_recon.pipeline.MATCHERS`, with the preset
@@ -17,7 +20,9 @@ child process (``OUT/<dataset>/<method>/``, its output in ``<method>.log``):
   with ``--reference-ops`` each trajectory-only run is repeated with the plain-torch reference
   ops (``LGU_RECON_EXT=0``), which measures what the compiled ops in ``csrc/`` buy;
 * ``benchmarks/colmap_sfm.py`` with each ``--colmap-mappers`` entry (known intrinsics, SIFT at
-  1024 px, sequential matching, see that module).
+  1024 px, sequential matching, see that module), and for a dataset with a ``calib.txt`` once
+  more with ``--unknown-focal`` (COLMAP's own prior camera, focal and k1 refined: the baseline of
+  the ``calibration withheld`` rows), whose notes give its focal's error.
 
 Per run: wall time of the child process (start-up and imports included, the same for every
 method), peak memory, frames with a pose / frames given, ATE RMSE after a Sim(3) alignment to
@@ -60,6 +65,10 @@ EXAMPLE = REPO / "examples" / "room"
 DEFAULT_TABLE = HERE / "results.md"
 COLMAP_SCRIPT = HERE / "colmap_sfm.py"
 DEFAULT_TIMEOUT_S = 1800.0
+DEFAULT_RENDERED_FOVS = (50.0, 70.0, 90.0)
+"""Horizontal fields of view (degrees) the synthetic room is rendered at (issue 16's bar)."""
+RENDERED_FRAMES = 30
+RENDERED_SIZE = (240, 320)
 MAX_ERROR_CHARS = 140
 
 sys.path.insert(0, str(HERE))
@@ -240,6 +249,16 @@ def model_figures(run: Run, model_dir: Path) -> None:
     run.notes.append(f"model images {width} px wide")
 
 
+def true_focal(dataset: Path) -> float | None:
+    """fx of ``dataset``'s ``calib.txt`` (input pixels), None without one."""
+    calib = dataset / "calib.txt"
+    return float(calib.read_text().split()[0]) if calib.is_file() else None
+
+
+def focal_note(label: str, focal: float, truth: float) -> str:
+    return f"{label} {focal:.1f} px ({100 * (focal / truth - 1):+.2f} %)"
+
+
 def score(run: Run, dataset: Path) -> None:
     """Read the run's poses and counts and, with ground truth, its ATE."""
     try:
@@ -250,15 +269,13 @@ def score(run: Run, dataset: Path) -> None:
             run.notes.append(f"{report.get('keyframes', '?')} keyframes")
             run.notes.append(f"internal {report['wall_time_s']['total']:.1f} s")
             estimate = report.get("calibration", {}).get("estimate")
-            if estimate and (dataset / "calib.txt").is_file():
-                true_fx = float((dataset / "calib.txt").read_text().split()[0])
+            true_fx = true_focal(dataset)
+            if estimate and true_fx:
                 refined = report.get("sparse", {}).get("intrinsics", {})
-                run.notes.append(f"focal by tracking {estimate['fx']:.1f} px "
-                                 f"({100 * (estimate['fx'] / true_fx - 1):+.2f} %)")
+                run.notes.append(focal_note("focal by tracking", estimate["fx"], true_fx))
                 if refined.get("refined"):  # the model's camera: the estimate, refined
                     final = estimate["fx"] * (1 + refined["focal_change"])
-                    run.notes.append(f"refined by the model {final:.1f} px "
-                                     f"({100 * (final / true_fx - 1):+.2f} %)")
+                    run.notes.append(focal_note("refined by the model", final, true_fx))
             if (run.out / "sparse" / "0").is_dir():
                 model_figures(run, run.out / "sparse" / "0")
         else:
@@ -267,6 +284,10 @@ def score(run: Run, dataset: Path) -> None:
             if not info.get("model"):
                 raise InputError("no model was built")
             model_figures(run, Path(info["model"]))
+            true_fx = true_focal(dataset)
+            if info["camera_model"] == "SIMPLE_RADIAL" and true_fx:  # f cx cy k1
+                f, _, _, k1 = info["camera_params"]
+                run.notes.append(focal_note("focal", f, true_fx) + f", k1 {k1:+.4f}")
             est = read_colmap_trajectory(Path(info["model"]), image_timestamps(dataset))
             run.notes.append(f"{info['num_points3D']} points")
             if info.get("num_models", 1) > 1:
@@ -363,12 +384,28 @@ def plan(
                     run.notes.append(f"preset {preset}")
                 runs.append(run)
     if not args.skip_colmap:
-        for mapper in args.colmap_mappers:
-            out = base / f"colmap_{mapper}"
-            cmd = [sys.executable, str(COLMAP_SCRIPT), str(dataset), str(out), "--mapper", mapper,
-                   "--overwrite", *select]
-            runs.append(Run(f"colmap {mapper}", cmd, out, "colmap"))
+        unknown = [""] + ([", focal unknown"] if (dataset / "calib.txt").is_file() else [])
+        for suffix in unknown:
+            for mapper in args.colmap_mappers:
+                out = base / f"colmap_{mapper}{'_unknown_focal' if suffix else ''}"
+                cmd = [sys.executable, str(COLMAP_SCRIPT), str(dataset), str(out), "--mapper",
+                       mapper, "--overwrite", *select] + (["--unknown-focal"] if suffix else [])
+                runs.append(Run(f"colmap {mapper}{suffix}", cmd, out, "colmap"))
     return runs
+
+
+def rendered_room(base: Path, hfov_deg: float) -> Path:
+    """``base/room_hfovNN``: the synthetic room's ``walk`` (seed 0, as ``examples/room``), rendered
+    at ``hfov_deg`` degrees across without depth, with its exact ``calib.txt`` and ground truth;
+    rendered once (kept where it is already complete)."""
+    from lgu_recon.synthetic import render_sequence, write_tum_folder
+
+    folder = base / f"room_hfov{hfov_deg:g}"
+    if not (folder / "groundtruth.txt").is_file():  # written last
+        seq = render_sequence(n_frames=RENDERED_FRAMES, size=RENDERED_SIZE, hfov_deg=hfov_deg,
+                              path="walk", seed=0)
+        write_tum_folder(seq, folder, depth=False)
+    return folder
 
 
 # --- tables ----------------------------------------------------------------------------------
@@ -458,6 +495,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                          "(LGU_RECON_EXT=0)")
     ap.add_argument("--end", type=int, help="use the frames before this index only (all runs)")
     ap.add_argument("--stride", type=int, default=1, help="use every N-th frame (all runs)")
+    ap.add_argument("--rendered-fovs", default=None,
+                    help="comma-separated horizontal fields of view (degrees) to render the "
+                         "synthetic room at and benchmark (default "
+                         f"{','.join(f'{v:g}' for v in DEFAULT_RENDERED_FOVS)} when no DATASET "
+                         "is given, else none; '' for none)")
     ap.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
                     help=f"seconds per run before it is killed (default {DEFAULT_TIMEOUT_S:g})")
     args = ap.parse_args(argv)
@@ -471,6 +513,15 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     if not modes or any(m not in ("rgbd", "mono") for m in modes):
         ap.error(f"--lgu-modes {args.lgu_modes!r}: give rgbd, mono or rgbd,mono")
     args.lgu_modes = list(dict.fromkeys(modes))
+    if args.rendered_fovs is None:
+        args.rendered_fovs = [] if args.datasets else list(DEFAULT_RENDERED_FOVS)
+    else:
+        try:
+            args.rendered_fovs = [float(v) for v in args.rendered_fovs.split(",") if v.strip()]
+        except ValueError:
+            ap.error(f"--rendered-fovs {args.rendered_fovs!r}: give degrees such as 50,70,90")
+        if any(not 10 <= v <= 150 for v in args.rendered_fovs):
+            ap.error("--rendered-fovs: each field of view must lie in 10-150 degrees")
     if args.end is not None and args.end < 1:
         ap.error("--end must be >= 1")
     if args.stride < 1:
@@ -487,6 +538,9 @@ def main(argv: list[str] | None = None) -> int:
     out_root = args.out.resolve() if args.out else Path(tempfile.mkdtemp(prefix="lgu-bench-"))
     out_root.mkdir(parents=True, exist_ok=True)
     print(f"outputs in {out_root}", flush=True)
+    for hfov in args.rendered_fovs:
+        print(f"rendering the synthetic room at {hfov:g} degrees ...", flush=True)
+        datasets.append(rendered_room(out_root / "rendered", hfov))
     sections = ["\n".join(header_lines(argv))]
 
     def flush_table() -> None:

@@ -87,10 +87,16 @@ def test_failed_run_is_a_row_and_the_benchmark_goes_on(tmp_path):
 def test_colmap_rows_and_ratios(tmp_path):
     _, text = run_benchmark(tmp_path, str(EXAMPLE), "--end", "30", "--stride", "4", "--skip-lgu")
     rows = table_rows(text)
-    assert set(rows) == {"colmap incremental", "colmap global"}
+    assert set(rows) == {"colmap incremental", "colmap global", "colmap incremental, focal unknown",
+                         "colmap global, focal unknown"}  # the example has a calib.txt
     for row in rows.values():
         assert row["registered"] == "8/8", row
         assert float(row["ATE RMSE m"]) < 0.0015  # measured 0.0009 (incremental), 0.0010 (global)
+    # COLMAP's own focal, from its prior 384 px (true 277.13); % bounds, measured +0.05, +0.35
+    for mapper, bound in (("incremental", 0.08), ("global", 0.53)):
+        notes = rows[f"colmap {mapper}, focal unknown"]["notes"]
+        error = float(notes.split("focal ", 1)[1].split("(", 1)[1].split(" %", 1)[0])
+        assert abs(error) < bound, notes
     ref = rows["colmap incremental"]
     assert ref["time x colmap incremental"] == "1.00" and ref["ATE x colmap incremental"] == "1.00"
     assert float(rows["colmap global"]["time x colmap incremental"]) > 0
@@ -162,3 +168,20 @@ def test_reference_ops_rows_run_the_torch_ops(tmp_path):
     assert ref.env == {"LGU_RECON_EXT": "0"} and "--no-maps" in ref.command
     assert ref.out != by_method["lgu-recon classical mono, trajectory only"].out
     assert all(r.env == {} for r in runs if r is not ref)
+
+
+def test_rendered_rooms_and_uncalibrated_rows_are_planned(tmp_path):
+    import run as bench
+
+    assert bench.parse_args([]).rendered_fovs == [50.0, 70.0, 90.0]  # issue 16's three rooms
+    assert bench.parse_args([str(EXAMPLE)]).rendered_fovs == []
+    assert bench.parse_args([str(EXAMPLE), "--rendered-fovs", "75"]).rendered_fovs == [75.0]
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--rendered-fovs", "wide"])
+    args = bench.parse_args([str(EXAMPLE), "--lgu-modes", "mono", "--colmap-mappers", "incremental"])
+    runs = {r.method: r for r in bench.plan(EXAMPLE, tmp_path, args, ("classical",))}
+    withheld = runs["lgu-recon classical mono, calibration withheld"]
+    source = Path(withheld.command[withheld.command.index("run") + 1])
+    assert not (source / "calib.txt").exists() and (source / "groundtruth.txt").is_file()
+    assert "--unknown-focal" in runs["colmap incremental, focal unknown"].command
+    assert "--unknown-focal" not in runs["colmap incremental"].command
