@@ -136,3 +136,5 @@ calibration:              # the focal length as an unknown (lgu_recon/slam/calib
   search_iters: 4         # updates per warm-up phase when a hypothesis is tried (video: the flow residual decides; photos: SIFT matches an essential matrix explains)
   frontend_keyframes: 30  # after the warm-up the focal is free in the frontend's BA for this many keyframes, then fixed until global BA frees it again
   max_log_std: 0.02       # an estimate whose marginal deviation of log f (last global BA step) exceeds this did not converge: warning, naming --calib
+  distortion: k1          # radial distortion the sparse model estimates beside an estimated focal (none | k1: SIMPLE_RADIAL | k1k2: RADIAL); images and depth are re-undistorted with it before the maps
+  retrack_fraction: 0.01  # where that distortion moves image points by more than this fraction of the half-diagonal, the images are undistorted with the model's camera and tracked again (synthetic room, 70 deg: at 1.4 % one pass left the focal +0.86 %, two +0.48 %; at 3.3 % +2.05 % and +0.73 %)

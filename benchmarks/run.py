@@ -2,13 +2,16 @@
 
 ``python benchmarks/run.py [DATASET ...] [--out DIR] [--table FILE] [--skip-colmap] [--skip-lgu]
 [--colmap-mappers incremental,global] [--lgu-modes rgbd,mono] [--reference-ops] [--end N]
-[--stride S] [--timeout S] [--rendered-fovs 50,70,90]``
+[--stride S] [--timeout S] [--rendered-fovs 50,70,90] [--rendered-k1 -0.15]``
 
 Datasets default to every folder of ``<repo>/../shared/data`` (skipped with a message when it
 is absent), ``examples/room``, and the synthetic room rendered without depth at each horizontal
-field of view of ``--rendered-fovs`` (:func:`rendered_room`, ``room_hfovNN``; given DATASETs,
-only where ``--rendered-fovs`` is given too), whose ``calib.txt`` is the exact camera: their
-``calibration withheld`` rows measure the self-calibration over fields of view (issue 16).  For each dataset, one after the other, every run is its own
+field of view of ``--rendered-fovs`` (:func:`rendered_room`, ``room_hfovNN``) and at 70 degrees
+through a radial lens of each ``--rendered-k1`` (``room_hfov70_k1K``); given DATASETs, only
+those asked for.  Their ``calib.txt`` is the exact camera: their ``calibration withheld`` rows
+measure the self-calibration over fields of view and through a lens (issue 16); the notes of
+every row that estimated the camera give the mean and largest distance between the true and
+the estimated ray of the input's pixels (:func:`lgu_recon.eval.camera.ray_error_px`, in pixels).  For each dataset, one after the other, every run is its own
 child process (``OUT/<dataset>/<method>/``, its output in ``<method>.log``):
 
 * ``lgu-recon run`` with each matcher of :data:`lgu_recon.pipeline.MATCHERS`, with the preset
@@ -67,6 +70,8 @@ COLMAP_SCRIPT = HERE / "colmap_sfm.py"
 DEFAULT_TIMEOUT_S = 1800.0
 DEFAULT_RENDERED_FOVS = (50.0, 70.0, 90.0)
 """Horizontal fields of view (degrees) the synthetic room is rendered at (issue 16's bar)."""
+DEFAULT_RENDERED_K1 = (-0.15,)
+"""Radial distortion of the lens the room is also rendered through (at 70 degrees)."""
 RENDERED_FRAMES = 30
 RENDERED_SIZE = (240, 320)
 MAX_ERROR_CHARS = 140
@@ -77,6 +82,7 @@ import colmap_sfm  # noqa: E402  (benchmarks/ is not a package)
 import numpy as np  # noqa: E402
 
 from lgu_recon.errors import InputError  # noqa: E402
+from lgu_recon.eval.camera import Camera, exported_cameras, ray_error_px  # noqa: E402
 from lgu_recon.eval.colmap import (image_timestamps, observation_errors,  # noqa: E402
                                    read_colmap_trajectory)
 from lgu_recon.eval.metrics import evaluate  # noqa: E402
@@ -234,6 +240,14 @@ def _short(exc: BaseException) -> str:
     return text if len(text) <= MAX_ERROR_CHARS else text[: MAX_ERROR_CHARS - 3] + "..."
 
 
+def pycolmap_model_size(model_dir: Path) -> tuple[int, int]:
+    """``(H, W)`` of the (first) camera of the COLMAP model in ``model_dir``."""
+    import pycolmap
+
+    camera = next(iter(pycolmap.Reconstruction(str(model_dir)).cameras.values()))
+    return camera.height, camera.width
+
+
 def model_figures(run: Run, model_dir: Path) -> None:
     """The sparse model's figures, measured the same way for every method: the mean reprojection
     error of all observations, the mean track length, the fewest observations of an image."""
@@ -259,6 +273,13 @@ def focal_note(label: str, focal: float, truth: float) -> str:
     return f"{label} {focal:.1f} px ({100 * (focal / truth - 1):+.2f} %)"
 
 
+def ray_note(dataset: Path, cameras: list[Camera], size: tuple[int, int]) -> str:
+    """The estimated camera chain's ray error against ``dataset``'s ``calib.txt``."""
+    values = [float(v) for v in (dataset / "calib.txt").read_text().split()]
+    error = ray_error_px(Camera(tuple(values[:4]), tuple(values[4:])), cameras, size)
+    return f"rays {error['mean']:.2f}/{error['max']:.2f} px (mean/max)"
+
+
 def score(run: Run, dataset: Path) -> None:
     """Read the run's poses and counts and, with ground truth, its ATE."""
     try:
@@ -276,6 +297,14 @@ def score(run: Run, dataset: Path) -> None:
                 if refined.get("refined"):  # the model's camera: the estimate, refined
                     final = estimate["fx"] * (1 + refined["focal_change"])
                     run.notes.append(focal_note("refined by the model", final, true_fx))
+                    lens = refined.get("distortion")
+                    if report["calibration"].get("first_pass"):
+                        run.notes.append("tracked again undistorted")
+                    if lens:
+                        run.notes.append(f"k1 {lens['k1']:+.4f}")
+                    size = (report["original_resolution"]["height"],
+                            report["original_resolution"]["width"])
+                    run.notes.append(ray_note(dataset, exported_cameras(report), size))
             if (run.out / "sparse" / "0").is_dir():
                 model_figures(run, run.out / "sparse" / "0")
         else:
@@ -286,8 +315,12 @@ def score(run: Run, dataset: Path) -> None:
             model_figures(run, Path(info["model"]))
             true_fx = true_focal(dataset)
             if info["camera_model"] == "SIMPLE_RADIAL" and true_fx:  # f cx cy k1
-                f, _, _, k1 = info["camera_params"]
+                f, cx, cy, k1 = info["camera_params"]
                 run.notes.append(focal_note("focal", f, true_fx) + f", k1 {k1:+.4f}")
+                rec = pycolmap_model_size(Path(info["model"]))
+                offset = 0.5  # COLMAP's pixel centres
+                run.notes.append(ray_note(dataset, [Camera((f, f, cx - offset, cy - offset),
+                                                           (k1,))], rec))
             est = read_colmap_trajectory(Path(info["model"]), image_timestamps(dataset))
             run.notes.append(f"{info['num_points3D']} points")
             if info.get("num_models", 1) > 1:
@@ -394,16 +427,17 @@ def plan(
     return runs
 
 
-def rendered_room(base: Path, hfov_deg: float) -> Path:
-    """``base/room_hfovNN``: the synthetic room's ``walk`` (seed 0, as ``examples/room``), rendered
-    at ``hfov_deg`` degrees across without depth, with its exact ``calib.txt`` and ground truth;
-    rendered once (kept where it is already complete)."""
+def rendered_room(base: Path, hfov_deg: float, k1: float = 0.0) -> Path:
+    """``base/room_hfovNN[_k1K]``: the synthetic room's ``walk`` (seed 0, as ``examples/room``),
+    rendered at ``hfov_deg`` degrees across (through a radial lens ``k1`` where non-zero) without
+    depth, with its exact ``calib.txt`` and ground truth; rendered once (kept where it is already
+    complete)."""
     from lgu_recon.synthetic import render_sequence, write_tum_folder
 
-    folder = base / f"room_hfov{hfov_deg:g}"
+    folder = base / (f"room_hfov{hfov_deg:g}" + (f"_k1{k1:g}" if k1 else ""))
     if not (folder / "groundtruth.txt").is_file():  # written last
         seq = render_sequence(n_frames=RENDERED_FRAMES, size=RENDERED_SIZE, hfov_deg=hfov_deg,
-                              path="walk", seed=0)
+                              path="walk", seed=0, dist=(k1, 0.0) if k1 else ())
         write_tum_folder(seq, folder, depth=False)
     return folder
 
@@ -500,6 +534,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                          "synthetic room at and benchmark (default "
                          f"{','.join(f'{v:g}' for v in DEFAULT_RENDERED_FOVS)} when no DATASET "
                          "is given, else none; '' for none)")
+    ap.add_argument("--rendered-k1", default=None,
+                    help="comma-separated radial distortions k1 to render the room at 70 degrees "
+                         "through (default "
+                         f"{','.join(f'{v:g}' for v in DEFAULT_RENDERED_K1)} when no DATASET is "
+                         "given, else none; '' for none)")
     ap.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
                     help=f"seconds per run before it is killed (default {DEFAULT_TIMEOUT_S:g})")
     args = ap.parse_args(argv)
@@ -522,6 +561,15 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             ap.error(f"--rendered-fovs {args.rendered_fovs!r}: give degrees such as 50,70,90")
         if any(not 10 <= v <= 150 for v in args.rendered_fovs):
             ap.error("--rendered-fovs: each field of view must lie in 10-150 degrees")
+    if args.rendered_k1 is None:
+        args.rendered_k1 = [] if args.datasets else list(DEFAULT_RENDERED_K1)
+    else:
+        try:
+            args.rendered_k1 = [float(v) for v in args.rendered_k1.split(",") if v.strip()]
+        except ValueError:
+            ap.error(f"--rendered-k1 {args.rendered_k1!r}: give distortions such as -0.15")
+        if any(not -0.5 <= v <= 0.5 for v in args.rendered_k1):
+            ap.error("--rendered-k1: each k1 must lie in -0.5..0.5")
     if args.end is not None and args.end < 1:
         ap.error("--end must be >= 1")
     if args.stride < 1:
@@ -541,6 +589,10 @@ def main(argv: list[str] | None = None) -> int:
     for hfov in args.rendered_fovs:
         print(f"rendering the synthetic room at {hfov:g} degrees ...", flush=True)
         datasets.append(rendered_room(out_root / "rendered", hfov))
+    for k1 in args.rendered_k1:
+        print(f"rendering the synthetic room at 70 degrees through a lens of k1 {k1:g} ...",
+              flush=True)
+        datasets.append(rendered_room(out_root / "rendered", 70.0, k1))
     sections = ["\n".join(header_lines(argv))]
 
     def flush_table() -> None:

@@ -30,6 +30,7 @@ from .config import Config
 from .errors import InputError, TrackingError
 from .eval.plots import plot_tracking, plot_trajectory
 from .eval.profile import StageMeter
+from .io.calib import Calibration
 from .io.frames import Sequence, open_sequence
 from .io import colmap
 from .io.atomic import write_text_atomic
@@ -38,6 +39,7 @@ from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
 from .recon.dense_workspace import DenseTarget
+from .recon.lens import largest_shift_px, undistort_segment, undistort_sequence
 from .recon.maps import build_maps
 from .recon.sparse_model import IMAGES_DIR, build_sparse, model_dir, model_report, registered_frames
 from .slam.quality import FrameQuality, status_counts
@@ -236,24 +238,29 @@ def segment_camera(seq: Sequence, res: SlamResult) -> Sequence:
                                calibration=seq.calibration.with_focal_scale(sx, sy, source))
 
 
-def calibration_report(seq: Sequence, res: SlamResult) -> tuple[dict, str | None]:
-    """report.json's ``calibration`` section for segment ``res`` of ``seq`` (the sequence as
-    given), in pixels of the input images, and the warning where the estimate did not converge
-    (logged; the log gets a line either way)."""
-    c = seq.calibration
+def calibration_report(given: Sequence, seq: Sequence, res: SlamResult,
+                       first_pass: dict | None = None) -> tuple[dict, str | None]:
+    """report.json's ``calibration`` section for segment ``res`` of ``seq`` (the sequence tracked:
+    ``given``, the sequence as given, or its re-undistorted copy after a ``first_pass``), in pixels
+    of the input images, and the warning where the estimate did not converge (logged; the log gets
+    a line either way)."""
+    c, tracked = given.calibration, seq.calibration
     section = {"estimated": res.focal is not None, "source": c.source,
                "initial": {"fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy}}
+    if first_pass is not None:
+        section["first_pass"] = {k: v for k, v in first_pass.items() if k != "message"}
     if res.focal is None:
         return section, None
     f = res.focal
     sx, sy = f.scale
-    section.update({"estimate": {"fx": c.fx * sx, "fy": c.fy * sy}, "log_std": f.log_std,
-                    "relative_std": f.relative_std, "converged": f.converged,
-                    "hypotheses": [{**h, "focal": h["focal"] * c.fx / f.initial[0]}
+    section.update({"estimate": {"fx": tracked.fx * sx, "fy": tracked.fy * sy},
+                    "log_std": f.log_std, "relative_std": f.relative_std,
+                    "converged": f.converged,
+                    "hypotheses": [{**h, "focal": h["focal"] * tracked.fx / f.initial[0]}
                                    for h in f.tried]})
     std = "unknown" if f.log_std is None else f"{100 * section['relative_std']:.2f} %"
-    line = (f"focal length estimated by tracking: {c.fx * sx:.1f} px (std {std}) from "
-            f"{c.source}")
+    line = (f"focal length estimated by tracking: {tracked.fx * sx:.1f} px (std {std}) from "
+            f"{tracked.source}")
     if f.converged:
         LOG.info(line, extra={"event": "focal_estimated"})
         return section, None
@@ -267,14 +274,18 @@ def sparse_stage(res: SlamResult, seq: Sequence, cfg: Config, tmp: Path,
                  progress) -> tuple[SlamResult, Sequence, dict, DenseTarget]:
     """Measure, triangulate and refine one segment's sparse model, write it (``sparse/N``, images
     in ``images/``); returns the segment with the refined poses (unless ``sparse.refine`` is off),
-    the sequence with the model's camera (refined with ``sparse.intrinsics: refine``), the
-    report's section, and the dense workspace the model can seed."""
+    the sequence with the model's camera (refined where tracking estimated the focal, and
+    undistorted with the radial distortion the model estimated beside it, the segment's keyframe
+    depth too: :func:`~lgu_recon.recon.lens.undistort_segment`), the report's section, and the
+    dense workspace the model can seed."""
     frames = registered_frames(res, cfg.maps.colmap_images)
     names_all = colmap.workspace_image_names(list(seq.image_paths))
     names = [names_all[int(i)] for i in frames]
+    estimated = res.focal is not None
+    lens = cfg.calibration.distortion if estimated else "none"  # of the images as exported
     model = build_sparse(res, seq, frames, names, cfg.sparse, tmp / IMAGES_DIR,
                          lambda done, total: progress("sparse", done, total),
-                         refine_focal=res.focal is not None)
+                         refine_focal=estimated, lens=lens)
     colmap.write_model(model.reconstruction, tmp / model_dir(res.segment), cfg.maps.colmap_format)
     section, warnings = model_report(model)
     for w in warnings:
@@ -293,9 +304,93 @@ def sparse_stage(res: SlamResult, seq: Sequence, cfg: Config, tmp: Path,
                  100 * section["intrinsics"]["focal_change"],
                  np.round(model.working_intrinsics, 3).tolist())
         seq = dataclasses.replace(seq, intrinsics=model.working_intrinsics)
+    if model.dist:
+        LOG.info("sparse: radial distortion estimated (%s): k1 %.5f, k2 %.5f; the working images "
+                 "and keyframe depth are undistorted with it for the maps",
+                 section["intrinsics"]["model"], *model.dist[:2], extra={"event": "lens_estimated"})
+        res, seq = undistort_segment(res, seq, model.dist)
     dense = DenseTarget(tmp, model_dir(res.segment), IMAGES_DIR,
-                        {int(f): n for f, n in zip(frames, names)}, model.view)
+                        {int(f): n for f, n in zip(frames, names)})
     return res, seq, section, dense
+
+
+def track(source: Path, seq: Sequence, cfg: Config, matcher: Matcher, progress,
+          meter: StageMeter) -> list[SlamResult]:
+    """Track ``seq``: its segments (:meth:`Slam.run`), the placement logged; raises
+    :class:`TrackingError` when under half of the frames were placed."""
+    segments = Slam(cfg, matcher, device=cfg.device).run(seq, progress, meter)
+    res = segments[0]
+    summary = placement_summary(res.quality)
+    n_placed = sum(q.status != "lost" for q in res.quality)
+    if n_placed * 2 < len(seq):
+        raise TrackingError(f"{source}: {summary}; check that consecutive frames "
+                            "overlap (a video, or photos taken in order) and are not blank "
+                            "or blurred, or pass --calib if the focal length is unknown")
+    (LOG.warning if n_placed < len(seq) or len(segments) > 1 else LOG.info)(summary)
+    return segments
+
+
+def model_segments(segments: list[SlamResult], cameras: list[Sequence], cfg: Config, tmp: Path,
+                   progress, meter: StageMeter):
+    """:func:`sparse_stage` for every segment: ``(segments, cameras, sections, dense)``, the
+    segments refined, their cameras, their report sections and segment 0's dense workspace
+    (COLMAP's workspace holds one model)."""
+    segments, cameras, sections, dense = list(segments), list(cameras), [], None
+    with meter.stage("sparse") as sparse:
+        for n, segment in enumerate(segments):
+            segments[n], cameras[n], section, target = sparse_stage(segment, cameras[n], cfg,
+                                                                    tmp, progress)
+            sections.append(section)
+            sparse.frames += section["images"]
+            dense = dense or target
+    return segments, cameras, sections, dense
+
+
+def model_distortion(section: dict) -> tuple[float, ...]:
+    """The radial distortion a model section (:func:`sparse_stage`) estimated, OpenCV order
+    ``(k1, k2, 0, 0)``; ``()`` for none."""
+    lens = section["intrinsics"]["distortion"]
+    return (lens["k1"], lens["k2"], 0.0, 0.0) if lens else ()
+
+
+def retrack_camera(given: Sequence, camera: Sequence, section: dict,
+                   options) -> Calibration | None:
+    """The camera to track ``given`` again with, or None: where segment 0's model (report
+    ``section``; ``camera``: the segment's sequence after it) estimated a radial distortion that
+    moves the working image's points by more than ``options.retrack_fraction`` of its
+    half-diagonal somewhere, tracking's pinhole was wrong by that much; the input-resolution
+    calibration returned has the model's focal and distortion, marked ``estimated`` (to be
+    refined again).  Never where the given calibration has a distortion (the images were
+    undistorted with it; the model's is what is left, and stays the exported camera's)."""
+    dist = () if given.calibration.has_distortion else model_distortion(section)
+    half_diagonal = 0.5 * float(np.hypot(*camera.size))
+    shift = largest_shift_px(camera.intrinsics, camera.size, dist) if dist else 0.0
+    if shift <= options.retrack_fraction * half_diagonal:
+        return None
+    ratio = float(camera.intrinsics[0] / given.intrinsics[0])
+    source = (f"focal and radial distortion estimated by a first pass, starting from "
+              f"{given.calibration.source}")
+    return dataclasses.replace(given.calibration.with_focal_scale(ratio, ratio, source),
+                               dist=tuple(dist), estimated=True)
+
+
+def first_pass_entry(given: Sequence, res: SlamResult, camera: Sequence, section: dict) -> dict:
+    """report.json's ``calibration.first_pass``: what the pass that tracked with a pinhole found,
+    in input pixels, and the line that says why the images are tracked again."""
+    focal = given.calibration.fx * float(camera.intrinsics[0] / given.intrinsics[0])
+    tracking = None if res.focal is None else given.calibration.fx * res.focal.scale[0]
+    dist = model_distortion(section)
+    shift = largest_shift_px(camera.intrinsics, camera.size, dist)
+    k1, k2 = dist[:2]
+    share = shift / (0.5 * float(np.hypot(*camera.size)))
+    message = (f"the sparse model found radial distortion (k1 {k1:.4f}, k2 {k2:.4f}) that moves "
+               f"image points by up to {shift:.1f} working px ({100 * share:.1f} % of the "
+               "half-diagonal), which tracking took for a pinhole: tracking again on the images "
+               f"undistorted with it (focal {focal:.1f} px)")
+    return {"focal_by_tracking": tracking, "model_focal": focal, "distortion": {"k1": k1, "k2": k2},
+            "largest_shift_px": shift, "model": section["intrinsics"]["model"],
+            "mean_reprojection_error_px": section["mean_reprojection_error_px"],
+            "message": message}
 
 
 def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = False) -> dict:
@@ -331,16 +426,29 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 LOG.warning(w)
             LOG.info("%d frames at %dx%d, intrinsics %s (%s)", len(seq), seq.size[1], seq.size[0],
                      np.round(seq.intrinsics, 3).tolist(), seq.calibration.source)
-            segments = Slam(cfg, matcher, device=cfg.device).run(seq, progress, meter)
+            given = seq
+            segments = track(paths.input, seq, cfg, matcher, progress, meter)
+            # each segment's sequence, with its camera (estimated by tracking, refined by the model)
+            cameras = [segment_camera(seq, r) for r in segments]
+            sections, dense, first_pass = [], None, None
+            if cfg.maps.enabled and cfg.maps.colmap:
+                segments, cameras, sections, dense = model_segments(segments, cameras, cfg, tmp,
+                                                                    progress, meter)
+                lens = retrack_camera(given, cameras[0], sections[0], cfg.calibration)
+                if lens is not None:  # tracking assumed a pinhole; the lens bends it: again
+                    first_pass = first_pass_entry(given, segments[0], cameras[0], sections[0])
+                    LOG.warning(first_pass["message"], extra={"event": "retracked"})
+                    for folder in (IMAGES_DIR, "sparse"):
+                        shutil.rmtree(tmp / folder, ignore_errors=True)
+                    seq = undistort_sequence(given, lens.dist, lens, cameras[0].intrinsics)
+                    matcher = make_matcher(cfg)
+                    segments = track(paths.input, seq, cfg, matcher, progress, meter)
+                    cameras = [segment_camera(seq, r) for r in segments]
+                    segments, cameras, sections, dense = model_segments(segments, cameras, cfg,
+                                                                        tmp, progress, meter)
             res = segments[0]
             LOG.info("%d keyframes, %d global-BA edges", len(res.keyframes), res.backend_edges)
-            summary = placement_summary(res.quality)
             n_placed = sum(q.status != "lost" for q in res.quality)
-            if n_placed * 2 < len(seq):
-                raise TrackingError(f"{paths.input}: {summary}; check that consecutive frames "
-                                    "overlap (a video, or photos taken in order) and are not blank "
-                                    "or blurred, or pass --calib if the focal length is unknown")
-            (LOG.warning if n_placed < len(seq) or len(segments) > 1 else LOG.info)(summary)
             report = {
                 "version": __version__,
                 "input": str(paths.input),
@@ -356,32 +464,24 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "host": platform.node(),
                 "working_resolution": {"height": seq.size[0], "width": seq.size[1]},
                 "original_resolution": {"height": seq.original_size[0], "width": seq.original_size[1]},
-                "intrinsics": dict(zip(("fx", "fy", "cx", "cy"), map(float, seq.intrinsics))),
-                "intrinsics_source": seq.calibration.source,
-                "focal_guessed": bool(seq.calibration.guessed),
+                "intrinsics": dict(zip(("fx", "fy", "cx", "cy"), map(float, given.intrinsics))),
+                "intrinsics_source": given.calibration.source,
+                "focal_guessed": bool(given.calibration.guessed),
                 "timestamps_from": seq.timestamp_source,
                 "scale": "metric" if res.metric else "arbitrary",
-                "warnings": list(seq.warnings),
+                "warnings": list(seq.warnings) + ([first_pass["message"]] if first_pass else []),
                 "wall_time_s": {},  # filled at the end, with "profile"
                 "config": cfg.to_dict(),
                 "per_frame": [{"frame": i, "timestamp": float(seq.timestamps[i]), **q.to_dict()}
                               for i, q in enumerate(res.quality)],
             }
-            report["calibration"], warning = calibration_report(seq, res)
+            report["calibration"], warning = calibration_report(given, seq, res, first_pass)
             report["warnings"] += [warning] if warning else []
-            dense = None
-            # each segment's sequence, with its camera (estimated by tracking, refined by the model)
-            cameras = [segment_camera(seq, r) for r in segments]
-            if cfg.maps.enabled and cfg.maps.colmap:
-                sections = []
-                with meter.stage("sparse") as sparse:
-                    for n, segment in enumerate(segments):
-                        segments[n], cameras[n], section, target = sparse_stage(
-                            segment, cameras[n], cfg, tmp, progress)
-                        sections.append(section)
-                        sparse.frames += section["images"]
-                        dense = dense or target  # segment 0's: COLMAP's workspace holds one model
-                res = segments[0]
+            if report["calibration"]["estimated"] and not sections:
+                report["calibration"]["distortion"] = (
+                    "not estimated: the lens is estimated by the sparse model, which this run did "
+                    "not build (--no-maps or maps.colmap off); tracking took it for a pinhole")
+            if sections:
                 report["sparse"] = {**sections[0], "segments": sections[1:]}
             if cfg.maps.enabled:
                 with meter.stage("maps", frames=sum(len(r.keyframes) for r in segments)):

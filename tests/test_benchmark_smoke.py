@@ -174,7 +174,9 @@ def test_rendered_rooms_and_uncalibrated_rows_are_planned(tmp_path):
     import run as bench
 
     assert bench.parse_args([]).rendered_fovs == [50.0, 70.0, 90.0]  # issue 16's three rooms
+    assert bench.parse_args([]).rendered_k1 == [-0.15]  # and one through a lens
     assert bench.parse_args([str(EXAMPLE)]).rendered_fovs == []
+    assert bench.parse_args([str(EXAMPLE)]).rendered_k1 == []
     assert bench.parse_args([str(EXAMPLE), "--rendered-fovs", "75"]).rendered_fovs == [75.0]
     with pytest.raises(SystemExit):
         bench.parse_args(["--rendered-fovs", "wide"])

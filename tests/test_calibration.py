@@ -12,7 +12,9 @@ from click.testing import CliRunner
 
 from lgu_recon.cli import main
 from lgu_recon.config.options import CalibrationConfig
+from lgu_recon.eval.camera import Camera, exported_cameras, ray_error_px
 from lgu_recon.eval.metrics import evaluate
+from lgu_recon.io.colmap import read_array
 from lgu_recon.geometry.grid import BLOCKS
 from lgu_recon.io.trajectory import read_tum
 from lgu_recon.slam.buffer import KeyframeBuffer
@@ -99,6 +101,7 @@ def test_uncalibrated_video_finds_its_focal_length(tmp_path):
     assert abs(error) < 0.0071, error  # measured +0.47 % (209.5 px, true 208.5 px)
     assert section["relative_std"] < 0.0011  # measured 0.07 %
     assert len(section["hypotheses"]) == 20
+    assert section["distortion"].startswith("not estimated")  # --no-maps: no model, no lens
     res = evaluate(read_tum(out / "trajectory.txt"), read_tum(folder / "groundtruth.txt"), "sim3")
     assert res.ate_rmse < 0.0089, res.ate_rmse  # m; measured 0.0059
     log = (out / "log.txt").read_text()
@@ -148,3 +151,47 @@ def test_kitti_without_its_calibration(tmp_path):
     assert abs(error) < 0.021, error  # measured -1.41 % (697.1 px)
     res = evaluate(read_tum(out / "trajectory.txt"), read_tum(KITTI / "groundtruth.txt"), "sim3")
     assert res.ate_rmse < 0.47, res.ate_rmse  # m; measured 0.3178
+
+
+def test_uncalibrated_distorting_lens_is_found_and_tracked_again(tmp_path):
+    """The walk at 70 degrees through a barrel lens (k1 -0.15: points move by up to 20 px, 10 %
+    of the half-diagonal), no calibration.  The first pass tracks a pinhole and its focal search,
+    fooled by the bending, picks a focal far too long; the sparse model finds the lens (focal and
+    k1), the run says so and tracks again on the images undistorted with it; the second model
+    estimates what is left.  Exported: the images undistorted with the first estimate, their
+    SIMPLE_RADIAL camera in sparse/0, a PINHOLE dense workspace."""
+    import pycolmap
+
+    dist = (-0.15, 0.0, 0.0, 0.0)
+    seq = render_sequence(n_frames=30, size=(240, 320), hfov_deg=70.0, path="walk", seed=0,
+                          dist=dist[:2])
+    folder = tmp_path / "lens"
+    write_tum_folder(seq, folder, depth=False)
+    (folder / "calib.txt").unlink()
+    out = tmp_path / "out"
+    r = run_cli(folder, "--out", out, "--quiet")
+    assert r.exit_code == 0, r.output
+    report = json.loads((out / "report.json").read_text())
+    section, model = report["calibration"], report["sparse"]["intrinsics"]
+    first = section["first_pass"]
+    assert first["largest_shift_px"] > 0.05 * 200  # the lens bends more than the threshold
+    assert first["distortion"]["k1"] < -0.1  # measured -0.155
+    retracked = [w for w in report["warnings"] if "tracking again" in w]
+    assert len(retracked) == 1 and "k1 -0.15" in retracked[0]
+    log = (out / "log.txt").read_text()
+    assert log.count("tracking again on the images undistorted") == 1
+    # the camera the export describes, against the true lens, ray by ray (eval.camera)
+    stages = exported_cameras(report)
+    assert len(stages) == 2 and stages[0].intrinsics[0] == first["model_focal"]
+    error = ray_error_px(Camera(tuple(seq.intrinsics), dist), stages, (240, 320))
+    assert error["mean"] < 1.95 and error["max"] < 8.1, error  # px; measured 1.30, 5.39
+    assert abs(model["fx"] / seq.intrinsics[0] - 1) < 0.0126  # measured +0.84 % (first: +6.5 %)
+    res = evaluate(read_tum(out / "trajectory.txt"), read_tum(folder / "groundtruth.txt"), "sim3")
+    assert res.ate_rmse < 0.0032, res.ate_rmse  # m; measured 0.0021 (one pass: 0.0143)
+    camera = pycolmap.Reconstruction(str(out / "sparse" / "0")).cameras[1]
+    assert camera.model.name == "SIMPLE_RADIAL"
+    dense = pycolmap.Reconstruction(str(out / "dense" / "sparse")).cameras[1]
+    assert dense.model.name == "PINHOLE" and report["maps"]["dense"]["camera"] == "PINHOLE"
+    name = sorted((out / "dense" / "stereo" / "depth_maps").iterdir())[0]
+    depth = read_array(name)
+    assert depth.shape == (dense.height, dense.width) and (depth > 0).mean() > 0.2

@@ -151,8 +151,9 @@ def test_eval_command(example_runs, tmp_path):
 
 def test_refined_intrinsics_replace_a_wrong_calibration(tmp_path):
     """--intrinsics refine with a focal length 3 % too long: tracking estimates it, the model's
-    adjustment refines it, the model, the dense workspace and the maps get the refined camera,
-    and the log says by how much it moved."""
+    adjustment refines it with a radial k1 (SIMPLE_RADIAL, COLMAP's own default), the model
+    carries the refined camera, the dense workspace its undistorted PINHOLE, and the log says
+    by how much the focal moved."""
     import pycolmap
 
     true = np.loadtxt(EXAMPLE / "calib.txt")
@@ -167,10 +168,16 @@ def test_refined_intrinsics_replace_a_wrong_calibration(tmp_path):
     assert report["calibration"]["estimated"] and 0 < tracked < 0.03  # tracking: measured +2.0 %
     section = report["sparse"]["intrinsics"]
     assert section["refined"] and section["mode"] == "refine"
-    assert abs(section["fx"] / true[0] - 1) < 0.00081  # measured 0.054 % (started 3 % off)
-    for model in ("sparse/0", "dense/sparse"):
-        params = pycolmap.Reconstruction(str(out / model)).cameras[1].params
-        np.testing.assert_allclose(params[:2], [section["fx"], section["fy"]], rtol=1e-12)
+    # measured +0.745 % (started 3 % off; +0.054 % where the model refined the focal alone: k1
+    # costs precision where the lens is a pinhole, as in COLMAP)
+    assert abs(section["fx"] / true[0] - 1) < 0.0112
+    camera = pycolmap.Reconstruction(str(out / "sparse/0")).cameras[1]
+    assert camera.model.name == section["model"] == "SIMPLE_RADIAL"
+    np.testing.assert_allclose([camera.focal_length_x, camera.focal_length_y],
+                               [section["fx"], section["fy"]], rtol=1e-12)
+    assert abs(section["distortion"]["k1"]) < 0.005  # the example is a pinhole: measured +0.0033
+    dense = pycolmap.Reconstruction(str(out / "dense/sparse")).cameras[1]
+    assert dense.model.name == report["maps"]["dense"]["camera"] == "PINHOLE"
     log = (out / "log.txt").read_text()
     assert "focal length estimated by tracking: 282.7 px" in log  # the two steps, logged
     assert f"focal length refined by {100 * section['focal_change']:+.2f} %" in log  # -1.93 %

@@ -167,6 +167,9 @@ INTRINSICS_MODES = ("auto", "fixed", "refine")
 """``calibration.intrinsics`` (``--intrinsics``)."""
 
 FOCAL_FREE = ("focal", "fxfy")
+LENSES = ("none", "k1", "k1k2")
+"""Radial distortion the sparse model may estimate: none, k1 (COLMAP's SIMPLE_RADIAL), k1 and k2
+(RADIAL)."""
 """``calibration.free``: one focal (square pixels) or fx and fy."""
 
 
@@ -183,6 +186,13 @@ class CalibrationConfig:
     the focal was guessed or read from EXIF, ``fixed`` where a calibration was given.  ``free``:
     a key of :data:`FOCAL_FREE`.  ``max_log_std``: an estimate whose marginal deviation (of
     log f) in the last global BA step exceeds this is reported as not converged.
+    ``distortion`` (one of :data:`LENSES`): the radial distortion that the sparse model's
+    adjustment estimates beside the focal, where tracking estimated the focal and the calibration
+    gave no distortion; the working images and the keyframes' depth are re-undistorted with it
+    before the maps (tracking itself assumes a pinhole).  Where that distortion moves a working
+    image's points by more than ``retrack_fraction`` of its half-diagonal somewhere, tracking's
+    pinhole was that wrong: the images are undistorted with the model's camera and tracked (and
+    modelled) again.
     """
 
     intrinsics: str = "auto"
@@ -192,12 +202,17 @@ class CalibrationConfig:
     search_iters: int = 4
     frontend_keyframes: int = 30
     max_log_std: float = 0.02
+    distortion: str = "k1"
+    retrack_fraction: float = 0.01
 
     def check(self) -> None:
         """ValueError naming the setting that has an unknown value."""
         if self.intrinsics not in INTRINSICS_MODES:
             raise ValueError(f"calibration.intrinsics = {self.intrinsics!r}; use one of "
                              f"{', '.join(INTRINSICS_MODES)}")
+        if self.distortion not in LENSES:
+            raise ValueError(f"calibration.distortion = {self.distortion!r}; use one of "
+                             f"{', '.join(LENSES)}")
         if self.free not in FOCAL_FREE:
             raise ValueError(f"calibration.free = {self.free!r}; use one of {', '.join(FOCAL_FREE)}")
         lo_hi = self.fov_range

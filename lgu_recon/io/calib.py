@@ -44,7 +44,8 @@ class Calibration:
     ``dist`` is in OpenCV order ``k1 k2 p1 p2 [k3 [k4 k5 k6]]`` (empty: no distortion).
     ``source`` says where the values came from, for the user; ``guessed`` is True when nothing was
     given or found and the focal length is an assumption; ``exif``: the focal came from the
-    image's EXIF (a nominal value, not a calibration).
+    image's EXIF (a nominal value, not a calibration); ``estimated``: the camera is an estimate
+    of lgu-recon's own first pass over the images, to be refined by the next.
     """
 
     fx: float
@@ -55,11 +56,13 @@ class Calibration:
     source: str = ""
     guessed: bool = False
     exif: bool = False
+    estimated: bool = False
 
     @property
     def nominal(self) -> bool:
-        """Whether the focal is a guess or EXIF's nominal value rather than a calibration."""
-        return self.guessed or self.exif
+        """Whether the focal is a guess, EXIF's nominal value or a first pass's estimate rather
+        than a calibration."""
+        return self.guessed or self.exif or self.estimated
 
     def with_focal_scale(self, sx: float, sy: float, source: str) -> Calibration:
         """The same camera with ``fx, fy`` times ``sx, sy`` (principal point and distortion kept),

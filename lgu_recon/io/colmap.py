@@ -1,7 +1,8 @@
 """COLMAP sparse models (pycolmap 4.x): the reconstruction object, its files, its images.
 
-``OUT/images/`` holds the undistorted export images (:mod:`lgu_recon.io.export`) and
-``OUT/sparse/0/`` the model (binary by default, or text): one PINHOLE camera, one image per
+``OUT/images/`` holds the export images (:mod:`lgu_recon.io.export`), undistorted with the
+calibration's distortion, and ``OUT/sparse/0/`` the model (binary by default, or text): one
+PINHOLE camera (SIMPLE_RADIAL or RADIAL where the model estimated the lens's distortion), one image per
 registered frame with its pose and its measured keypoints, and Points3D with colours and tracks
 (what they are measured from: :mod:`lgu_recon.recon.sparse_model`).
 
@@ -110,28 +111,45 @@ def pinhole_camera(intrinsics: np.ndarray, size: tuple[int, int], camera_id: int
 
 
 def camera_intrinsics(camera) -> np.ndarray:
-    """``[fx, fy, cx, cy]`` ``(4,)`` of a PINHOLE ``pycolmap.Camera`` in lgu-recon's pixel
-    convention (the inverse of :func:`pinhole_camera`)."""
-    fx, fy, cx, cy = (float(v) for v in camera.params)
-    return np.array([fx, fy, cx - COLMAP_PIXEL_OFFSET, cy - COLMAP_PIXEL_OFFSET])
+    """``[fx, fy, cx, cy]`` ``(4,)`` of a pinhole or radial ``pycolmap.Camera`` in lgu-recon's
+    pixel convention (the inverse of :func:`pinhole_camera`)."""
+    return np.array([camera.focal_length_x, camera.focal_length_y,
+                     camera.principal_point_x - COLMAP_PIXEL_OFFSET,
+                     camera.principal_point_y - COLMAP_PIXEL_OFFSET], dtype=np.float64)
+
+
+LENS_MODELS = {"none": ("SIMPLE_PINHOLE", 0), "k1": ("SIMPLE_RADIAL", 1), "k1k2": ("RADIAL", 2)}
+"""COLMAP's one-focal camera model, and its number of radial terms, for each lens the model may
+estimate: none, radial k1, radial k1 k2."""
+
+
+def camera_distortion(camera) -> tuple[float, ...]:
+    """The radial distortion of a ``pycolmap.Camera`` in OpenCV order ``(k1, k2, p1, p2)``
+    (COLMAP's SIMPLE_RADIAL and RADIAL are OpenCV's model with those terms only); ``()`` for
+    a pinhole."""
+    extra = [float(camera.params[i]) for i in camera.extra_params_idxs()]
+    return tuple((extra + [0.0] * 4)[:4]) if any(extra) else ()
 
 
 @contextmanager
-def single_focal(camera) -> Iterator[None]:
-    """A PINHOLE ``pycolmap.Camera`` as SIMPLE_PINHOLE inside the block (one focal length for both
-    axes, the mean of the two) and PINHOLE again after it: an adjustment inside refines one focal
-    length, as square pixels have."""
+def single_focal(camera, lens: str = "none") -> Iterator[None]:
+    """A PINHOLE ``pycolmap.Camera`` with one focal length for both axes (the mean of the two)
+    inside the block, with ``lens``'s radial terms (:data:`LENS_MODELS`, starting at 0): an
+    adjustment inside refines one focal length, as square pixels have, and the distortion.
+    After the block a pinhole is PINHOLE again; a radial camera keeps its model and terms."""
     import pycolmap
 
     fx, fy, cx, cy = (float(v) for v in camera.params)
-    camera.model = pycolmap.CameraModelId.SIMPLE_PINHOLE
-    camera.params = [(fx + fy) / 2, cx, cy]
+    model, terms = LENS_MODELS[lens]
+    camera.model = getattr(pycolmap.CameraModelId, model)
+    camera.params = [(fx + fy) / 2, cx, cy] + [0.0] * terms
     try:
         yield
     finally:
-        f, cx, cy = (float(v) for v in camera.params)
-        camera.model = pycolmap.CameraModelId.PINHOLE
-        camera.params = [f, f, cx, cy]
+        if lens == "none":
+            f, cx, cy = (float(v) for v in camera.params)
+            camera.model = pycolmap.CameraModelId.PINHOLE
+            camera.params = [f, f, cx, cy]
 
 
 def build_reconstruction(intrinsics: np.ndarray, size: tuple[int, int], names: list[str],

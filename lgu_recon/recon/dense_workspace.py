@@ -4,8 +4,10 @@ Laid out as ``colmap image_undistorter`` leaves it, because pycolmap's undistort
 ``sparse/0`` and ``images/``: ``dense/images/`` (hard links to ``images/``; the export images are
 undistorted already), ``dense/sparse/`` (the model files directly), ``dense/stereo/`` with
 ``depth_maps/``, ``normal_maps/``, ``consistency_graphs/``, ``patch-match.cfg`` and
-``fusion.cfg``.  The keyframes' filtered depth and its normals (camera frame, facing the camera)
-are written as COLMAP's geometric maps (``NAME.geometric.bin``) at the export resolution, and
+``fusion.cfg``; where the model carries an estimated radial distortion (SIMPLE_RADIAL, RADIAL) the
+undistorter writes undistorted images and a PINHOLE camera of its choosing, which the maps follow.
+The keyframes' filtered depth and its normals (camera frame, facing the camera)
+are written as COLMAP's geometric maps (``NAME.geometric.bin``) at the dense images' size, and
 ``fusion.cfg`` lists the keyframes, so COLMAP's CPU tools continue from our depth::
 
     colmap stereo_fusion --workspace_path OUT/dense --input_type geometric --output_path fused.ply
@@ -25,7 +27,7 @@ import cv2
 import numpy as np
 import torch
 
-from lgu_recon.io.colmap import write_array
+from lgu_recon.io.colmap import camera_intrinsics, write_array
 from lgu_recon.io.export import ExportView, to_working
 from lgu_recon.recon.pointcloud import backproject_camera, depth_normals
 
@@ -36,13 +38,12 @@ DENSE_DIR = "dense"
 class DenseTarget:
     """Where the workspace goes and what it is built from: ``out_dir / DENSE_DIR`` from the model
     folder ``model`` and images folder ``images`` (relative to ``out_dir``); ``names`` maps a
-    frame index to its image name; ``view`` is the export images' camera."""
+    frame index to its image name."""
 
     out_dir: Path
     model: str
     images: str
     names: dict[int, str]
-    view: ExportView
 
 
 @contextmanager
@@ -82,13 +83,15 @@ def write_dense_workspace(target: DenseTarget, keyframes: np.ndarray, depth: np.
         pycolmap.undistort_images(str(dense), str(target.out_dir / target.model),
                                   str(target.out_dir / target.images), output_type="COLMAP",
                                   copy_policy=pycolmap.FileCopyType.hardlink)
-    intrinsics = torch.as_tensor(target.view.intrinsics)
+    camera = next(iter(pycolmap.Reconstruction(str(dense / "sparse")).cameras.values()))
+    view = ExportView((camera.height, camera.width), camera_intrinsics(camera), None, None)
+    intrinsics = torch.as_tensor(view.intrinsics)
     names = []
     for k, d in zip(keyframes, depth):
         if int(k) not in target.names:
             continue
         name = target.names[int(k)]
-        full = export_depth(d, working_intrinsics, target.view)
+        full = export_depth(d, working_intrinsics, view)
         valid = full > 0
         points = backproject_camera(torch.from_numpy(full[None]).double(), intrinsics)
         normals = depth_normals(points, torch.from_numpy(valid[None]))[0].numpy()
@@ -98,5 +101,5 @@ def write_dense_workspace(target: DenseTarget, keyframes: np.ndarray, depth: np.
                     normals.astype(np.float32))
         names.append(name)
     (dense / "stereo" / "fusion.cfg").write_text("".join(f"{n}\n" for n in names))
-    return {"folder": DENSE_DIR, "depth_maps": len(names),
-            "size": {"height": target.view.size[0], "width": target.view.size[1]}}
+    return {"folder": DENSE_DIR, "depth_maps": len(names), "camera": camera.model.name,
+            "size": {"height": view.size[0], "width": view.size[1]}}

@@ -63,8 +63,9 @@ class SparseModel:
     ``reconstruction``: the ``pycolmap.Reconstruction`` (image ``m + 1`` is registered frame ``m``);
     ``poses_c2w``: ``(N, 7)`` refined poses of the registered frames, in the SLAM's world frame;
     ``intrinsics``: ``(4,)`` the model's camera (refined where the focal is), in
-    lgu-recon's pixel convention; ``stats``: counts and errors for the report
-    (:func:`model_report`); ``view``: the export images, with the model's camera;
+    lgu-recon's pixel convention; ``dist``: its radial distortion where the model estimated one,
+    OpenCV order ``(k1, k2, p1, p2)`` (``()``: a pinhole); ``stats``: counts and errors for the
+    report (:func:`model_report`); ``view``: the export images, with the model's camera;
     ``working_intrinsics``: the model's camera for the working images.
     """
 
@@ -72,6 +73,7 @@ class SparseModel:
     poses_c2w: np.ndarray
     intrinsics: np.ndarray
     stats: dict
+    dist: tuple[float, ...] = ()
     view: ExportView | None = None
     working_intrinsics: np.ndarray | None = None
 
@@ -185,13 +187,17 @@ def prior_sigma(poses_c2w: np.ndarray, fraction: float) -> float:
 
 def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
            intrinsics: np.ndarray, size: tuple[int, int], names: list[str],
-           options: SparseOptions, refine_focal: bool = False) -> SparseModel:
+           options: SparseOptions, refine_focal: bool = False, lens: str = "none") -> SparseModel:
     """Triangulate the tracks ``obs`` (colours ``rgb (M, 3) uint8``) with ``poses_c2w (N, 7)``,
     then, with ``options.refine``, bundle-adjust poses and points twice (outliers filtered after
     each), the SLAM's camera centres as priors (:func:`position_priors`, standard deviation
     :func:`prior_sigma`); else only filter the triangulated points.  Where the focal lengths are
-    refined (``refine_focal``) and ``intrinsics`` has square pixels (fx = fy), one focal length is refined
-    (:func:`colmap.single_focal`).
+    refined (``refine_focal``) and ``intrinsics`` has square pixels (fx = fy), one focal length is
+    refined (:func:`colmap.single_focal`), and with it the radial distortion ``lens`` (a key of
+    :data:`colmap.LENS_MODELS`; the images are taken to be distorted by it, the tracks measured in
+    them; the tracks are triangulated with a pinhole, so the observations that a strong lens
+    moves by more than ``max_error`` are rejected: the pipeline then tracks again on images
+    undistorted with the model's estimate).
 
     ``intrinsics (4,)`` and ``size (H, W)`` are those of the images the tracks were measured in;
     ``names`` the images' file names.
@@ -217,7 +223,8 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
         priors = position_priors(rec, poses_c2w, sigma)
         passes = []
         square = math.isclose(intrinsics[0], intrinsics[1], rel_tol=1e-9)
-        with colmap.single_focal(rec.cameras[1]) if square else contextlib.nullcontext():
+        lens = lens if refine_focal and square else "none"
+        with colmap.single_focal(rec.cameras[1], lens) if square else contextlib.nullcontext():
             for _ in range(2):
                 passes.append(bundle_adjust(rec, priors, options, refine_focal))
                 passes[-1]["filtered_observations"] = int(pycolmap.ObservationManager(
@@ -233,10 +240,13 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
         "max_translation": float(np.linalg.norm(refined[:, :3] - poses_c2w[:, :3], axis=1).max()),
         "median_translation": float(np.median(np.linalg.norm(refined[:, :3] - poses_c2w[:, :3], axis=1)))}
     camera = colmap.camera_intrinsics(rec.cameras[1])
+    dist = colmap.camera_distortion(rec.cameras[1])
     stats["intrinsics"] = {"mode": "refine" if refine_focal else "fixed", "refined": intrinsics_refined,
+                           "model": rec.cameras[1].model.name,
                            **dict(zip(("fx", "fy", "cx", "cy"), map(float, camera))),
-                           "focal_change": float(camera[0] / intrinsics[0] - 1.0)}
-    return SparseModel(rec, refined, camera, stats)
+                           "focal_change": float(camera[0] / intrinsics[0] - 1.0),
+                           "distortion": dict(zip(("k1", "k2"), dist[:2])) if dist else None}
+    return SparseModel(rec, refined, camera, stats, dist)
 
 
 def point_colours(obs: colmap.Observations, rgb: np.ndarray, n_points: int) -> np.ndarray:
@@ -248,7 +258,8 @@ def point_colours(obs: colmap.Observations, rgb: np.ndarray, n_points: int) -> n
 
 
 def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: SparseOptions,
-                 images_dir: Path | None, progress=None, refine_focal: bool = False) -> SparseModel:
+                 images_dir: Path | None, progress=None, refine_focal: bool = False,
+                 lens: str = "none") -> SparseModel:
     """The sparse model of one tracked segment: export images (written to ``images_dir`` as they
     are read, unless None), tracks measured in them, triangulated and refined (:func:`refine`).
 
@@ -258,7 +269,8 @@ def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: Spa
         seq: the tracked ``Sequence``; frames: ``(N,)`` the registered frames' indices in it,
             in order; names: their image file names.
         progress: ``progress(done, N)`` per frame tracked, or None.
-        refine_focal: the adjustment refines the focal too (:func:`refine`).
+        refine_focal: the adjustment refines the focal too (:func:`refine`), and ``lens``'s
+            radial distortion.
     """
     view = export_view(seq, options.export_size)
     poses = np.asarray(result.poses_c2w, np.float64)[frames]
@@ -283,7 +295,7 @@ def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: Spa
         images_dir.mkdir(parents=True, exist_ok=True)
     obs, rgb = measure_tracks(images(), poses, view.intrinsics, lattice, options.tracks,
                               view.valid, progress)
-    model = refine(obs, rgb, poses, view.intrinsics, view.size, names, options, refine_focal)
+    model = refine(obs, rgb, poses, view.intrinsics, view.size, names, options, refine_focal, lens)
     model.view = dataclasses.replace(view, intrinsics=model.intrinsics)
     model.working_intrinsics = to_working_intrinsics(view, working, model.intrinsics)
     return model

@@ -26,6 +26,7 @@ class SyntheticSequence:
         timestamps: ``(N,)`` float64 seconds.
         intrinsics: ``(4,)`` float64 ``[fx fy cx cy]``.
         scene: the rendered scene (for surface samples and distances).
+        dist: the lens's distortion, OpenCV order ``k1 k2 [p1 p2]`` (empty: a pinhole).
     """
 
     images: np.ndarray
@@ -34,6 +35,7 @@ class SyntheticSequence:
     timestamps: np.ndarray
     intrinsics: np.ndarray
     scene: Scene
+    dist: tuple[float, ...] = ()
 
     def c2w_matrices(self) -> np.ndarray:
         """Camera-to-world matrices ``(N, 4, 4)`` float64."""
@@ -180,17 +182,57 @@ def render(scene: Scene, c2w: np.ndarray, intrinsics: np.ndarray, size: tuple[in
     return np.clip(np.rint(image), 0, 255).astype(np.uint8), depth.astype(np.float32)
 
 
+def distorted_rays(intrinsics: np.ndarray, size: tuple[int, int],
+                   dist: tuple[float, ...]) -> np.ndarray:
+    """``(H, W, 2)`` float64 normalised coordinates ``(x, y)`` of the ray that a lens with OpenCV
+    distortion ``dist`` images at each pixel centre of an ``(H, W)`` image: the distortion
+    ``x_d = x (1 + k1 r^2 + k2 r^4) + ...`` inverted (``cv2.undistortPoints``, to 1e-12)."""
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    h, w = size
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    camera = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    coeffs = np.array((tuple(dist) + (0.0,) * 4)[:max(4, len(dist))], np.float64)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    rays = cv2.undistortPoints(np.stack([u, v], -1).reshape(-1, 1, 2), camera, coeffs,
+                               criteria=criteria)
+    return rays.reshape(h, w, 2)
+
+
+def render_distorted(scene: Scene, c2w: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int],
+                     dist: tuple[float, ...], supersample: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`render` through a lens with OpenCV distortion ``dist``: a pinhole frame of the same
+    focal length, wide enough for every pixel's ray (:func:`distorted_rays`), is rendered and then
+    sampled at those rays (bilinear colour; depth, the camera z, from the nearest pinhole pixel)."""
+    fx, fy = float(intrinsics[0]), float(intrinsics[1])
+    rays = distorted_rays(intrinsics, size, dist)
+    lo, hi = rays.reshape(-1, 2).min(0), rays.reshape(-1, 2).max(0)
+    margin = 2.0  # pinhole pixels beyond the outermost ray
+    ccx, ccy = margin - lo[0] * fx, margin - lo[1] * fy
+    wide = (int(np.ceil((hi[1] - lo[1]) * fy + 2 * margin)) + 1,
+            int(np.ceil((hi[0] - lo[0]) * fx + 2 * margin)) + 1)
+    image, depth = render(scene, c2w, np.array([fx, fy, ccx, ccy]), wide, supersample)
+    map_x = (rays[..., 0] * fx + ccx).astype(np.float32)
+    map_y = (rays[..., 1] * fy + ccy).astype(np.float32)
+    colour = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR)
+    return colour, cv2.remap(depth, map_x, map_y, cv2.INTER_NEAREST)
+
+
 def render_sequence(n_frames: int = 60, size: tuple[int, int] = (240, 320), hfov_deg: float = 60.0,
                     path: str = "walk", seed: int = 0, fps: float = 30.0,
-                    supersample: int = 2) -> SyntheticSequence:
-    """Render ``n_frames`` of :func:`camera_path` ``path`` through :func:`make_scene` ``seed``.
+                    supersample: int = 2, dist: tuple[float, ...] = ()) -> SyntheticSequence:
+    """Render ``n_frames`` of :func:`camera_path` ``path`` through :func:`make_scene` ``seed``,
+    through a lens with OpenCV distortion ``dist`` (:func:`render_distorted`) where given.
 
-    Intrinsics from :func:`intrinsics_for` ``(size, hfov_deg)``; timestamps ``i / fps``.
+    Intrinsics from :func:`intrinsics_for` ``(size, hfov_deg)`` (the field of view is that of the
+    pinhole; distortion changes it); timestamps ``i / fps``.
     """
     scene = make_scene(seed)
     c2w = camera_path(n_frames, path, seed)
     intrinsics = intrinsics_for(size, hfov_deg)
-    frames = [render(scene, T, intrinsics, size, supersample) for T in c2w]
+    if any(dist):
+        frames = [render_distorted(scene, T, intrinsics, size, dist, supersample) for T in c2w]
+    else:
+        frames = [render(scene, T, intrinsics, size, supersample) for T in c2w]
     return SyntheticSequence(
         images=np.stack([f[0] for f in frames]),
         depths=np.stack([f[1] for f in frames]),
@@ -198,6 +240,7 @@ def render_sequence(n_frames: int = 60, size: tuple[int, int] = (240, 320), hfov
         timestamps=np.arange(n_frames) / fps,
         intrinsics=intrinsics,
         scene=scene,
+        dist=tuple(float(k) for k in dist) if any(dist) else (),
     )
 
 
@@ -205,7 +248,7 @@ def write_tum_folder(seq: SyntheticSequence, out_dir: Path, depth: bool = True) 
     """Write ``seq`` as a TUM-style folder (the layout of the datasets the project reads).
 
     Files: ``rgb/NNNNNN.png``, ``rgb.txt`` (``timestamp rgb/NNNNNN.png``), ``calib.txt``
-    (``fx fy cx cy``), ``groundtruth.txt`` (``timestamp tx ty tz qx qy qz qw``, camera-to-world)
+    (``fx fy cx cy``, then ``k1 k2 p1 p2`` for a distorting lens), ``groundtruth.txt`` (``timestamp tx ty tz qx qy qz qw``, camera-to-world)
     and, with ``depth``, ``depth/NNNNNN.png`` (uint16, metres * 5000, 0 = invalid or beyond
     13.1 m) with ``depth.txt`` (``timestamp depth/NNNNNN.png``).
     """
@@ -217,7 +260,8 @@ def write_tum_folder(seq: SyntheticSequence, out_dir: Path, depth: bool = True) 
         cv2.imwrite(str(out_dir / "rgb" / name), image[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
     lines = ["# timestamp filename"] + [f"{t} rgb/{n}" for t, n in zip(stamps, names)]
     (out_dir / "rgb.txt").write_text("\n".join(lines) + "\n")
-    (out_dir / "calib.txt").write_text(" ".join(f"{v:.6f}" for v in seq.intrinsics) + "\n")
+    calib = list(seq.intrinsics) + ((list(seq.dist) + [0.0] * 4)[:4] if seq.dist else [])
+    (out_dir / "calib.txt").write_text(" ".join(f"{v:.6f}" for v in calib) + "\n")
     lines = [
         "# lgu-recon synthetic room, camera-to-world, metres, world y down (floor at y = "
         f"{FLOOR_Y}), timestamp = frame / fps",
