@@ -30,6 +30,7 @@ matcher:
     chunk: 8              # new edges whose correlation is built in one batch
     update_chunk: 64      # edges per batch of the update operator (bounds its activations in global BA)
     volume_dtype: auto    # float16 | float32 | auto (float16 on CUDA, float32 on the CPU)
+    lgu_semantics: auto   # rules an LGU checkpoint runs under: auto (NAME.json beside NAME.pth, else LGU-SLAM's) | upstream | lgu-recon (--lgu-semantics)
     keep_upsample_masks: true  # keep each keyframe's convex-upsampling mask for the depth maps
 
 tracking:                 # motion filter and frontend (local BA over a sliding window), DROID-SLAM's policy

@@ -11,6 +11,7 @@ from pathlib import Path
 import click
 
 from . import __version__
+from .config.model import SEMANTICS
 from .config.options import INTRINSICS_MODES
 from .errors import InputError, TrackingError
 
@@ -98,6 +99,10 @@ def main() -> None:
 @click.option("--matcher", type=click.Choice(MATCHERS),
               help="Correspondence model: classical (no weights) or the droid / lgu network.")
 @_WEIGHTS
+@click.option("--lgu-semantics", type=click.Choice(SEMANTICS),
+              help="Rules an LGU checkpoint runs under: auto (default) reads NAME.json beside NAME.pth "
+                   "(lgu-recon train writes it) and takes a file without one as LGU-SLAM's; "
+                   "upstream: LGU-SLAM's code; lgu-recon: lgu-recon's.")
 @click.option("--save-depth", type=click.Choice(["png", "npy"]), help="Also write keyframe depth maps (OUT/depth/).")
 @click.option("--colmap-format", type=click.Choice(["binary", "text"]), help="COLMAP model format (default binary).")
 @click.option("--colmap-images", type=click.Choice(["all", "keyframes"]), help="Register every input frame (default) or keyframes only.")
@@ -114,8 +119,8 @@ def main() -> None:
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bars or warnings on the terminal.")
 def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scale, mono, kind,
-            stride, start, end, image_size, matcher, weights, save_depth, colmap_format, colmap_images,
-            export_size, no_refine, intrinsics, no_maps, no_mesh, device, overwrite, quiet):
+            stride, start, end, image_size, matcher, weights, lgu_semantics, save_depth, colmap_format,
+            colmap_images, export_size, no_refine, intrinsics, no_maps, no_mesh, device, overwrite, quiet):
     """Track INPUT and write the trajectory, keyframes, plot and report into OUT."""
     from .config import load_config
     from .pipeline import RunPaths, run
@@ -124,6 +129,8 @@ def run_cmd(input_path, out, config_file, pipeline, calib, depth_dir, depth_scal
            "end": end, "image_size": _image_size(image_size)}
     overrides = {"input": {k: v for k, v in inp.items() if v is not None}}
     overrides["matcher"] = {k: v for k, v in (("name", matcher), ("weights", weights and str(weights))) if v}
+    if lgu_semantics:
+        overrides["matcher"]["network"] = {"lgu_semantics": lgu_semantics}
     maps = {"save_depth": save_depth, "colmap_format": colmap_format, "colmap_images": colmap_images,
             "enabled": None if no_maps is None else not no_maps, "mesh": None if no_mesh is None else not no_mesh}
     overrides["maps"] = {k: v for k, v in maps.items() if v is not None}

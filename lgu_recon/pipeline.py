@@ -495,6 +495,8 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                             for r, s in zip(segments[1:], cameras[1:])]
                 if report["maps"]["message"]:
                     LOG.warning(report["maps"]["message"])
+            if matcher.weights():
+                report["network"] = matcher.weights()
             if matcher.stats():
                 report["matcher_memory"] = matcher.stats()
             with meter.stage("writing", frames=len(seq)):

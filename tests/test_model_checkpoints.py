@@ -2,13 +2,17 @@
 bad files are refused; a droid.pth-initialised LGU network computes exactly what DROID computes."""
 
 import pickle
+from dataclasses import replace
 
 import pytest
 import torch
 
 from lgu_recon.errors import InputError
+from lgu_recon.config.options import NetworkMatcherOptions
+from lgu_recon.geometry.projective import coords_grid
+from lgu_recon.matchers.network import load_network_matcher
 from lgu_recon.model.checkpoints import (describe_checkpoint, detect_layout, load_checkpoint, load_network,
-                                         network_from_state_dict)
+                                         network_from_state_dict, write_options)
 from lgu_recon.model.kan import uniform_knots
 from lgu_recon.config.model import LGUOptions, NetworkOptions
 from lgu_recon.ops.correlation import all_pairs_volume
@@ -194,3 +198,51 @@ def test_lgu_initialised_from_droid_computes_droid():
         # (measured 9.4e-8, float32 rounding)
         for a, b in zip(od, ol):
             assert torch.allclose(a, b, rtol=1e-6, atol=1e-6), (a - b).abs().max()
+
+
+def test_lgu_file_runs_under_the_rules_it_was_trained_with(tmp_path):
+    """An LGU-layout file alone is LGU-SLAM's and runs as its code does; with the options file
+    ``lgu-recon train`` writes beside it, under those options; ``--lgu-semantics`` overrides.
+    The two rules compute different lookups from the same tensors, so the choice matters."""
+    path = tmp_path / "lgu.pth"
+    torch.save(lgu_state_dict(), path)
+    bare = load_network_matcher("lgu", path)
+    assert bare.network.options.lgu == LGUOptions.upstream()
+    assert bare.weights()["semantics"] == "upstream" and "no lgu.json" in bare.weights()["reason"]
+    assert "semantics:  upstream for the 'lgu' matcher (no lgu.json" in describe_checkpoint(path)
+
+    trained = replace(LGUOptions(), theta_radius=2)
+    written = write_options(path, NetworkOptions(variant="lgu", lgu=trained), trained_by="a test", step=7)
+    assert written == tmp_path / "lgu.json" and torch.load(path, weights_only=True).keys() == lgu_state_dict().keys()
+    own = load_network_matcher("lgu", path)
+    assert own.network.options.lgu == trained
+    assert own.weights()["semantics"] == "lgu-recon" and own.weights()["lgu"]["theta_radius"] == 2
+    assert "semantics:  lgu-recon for the 'lgu' matcher (lgu.json beside the weights (written by a test))" \
+        in describe_checkpoint(path)
+    forced = load_network_matcher("lgu", path, options=NetworkMatcherOptions(lgu_semantics="upstream"))
+    assert forced.network.options.lgu == LGUOptions.upstream()
+
+    torch.manual_seed(0)
+    f1, f2 = torch.randn(2, 1, 128, 8, 10)
+    coords = coords_grid(8, 10)[None] + 0.5 * torch.randn(1, 8, 10, 2)  # samples over every border
+    ours = load_network_matcher("lgu", path, options=NetworkMatcherOptions(lgu_semantics="lgu-recon")).network
+    with torch.no_grad():
+        a = bare.network.lookup(bare.network.correlation(f1, f2), coords)[0]
+        b = ours.lookup(ours.correlation(f1, f2), coords)[0]
+    assert float((a - b).norm() / a.norm()) > 0.22  # measured 0.332
+
+
+def test_droid_weights_and_bad_options_files(tmp_path):
+    path = tmp_path / "droid.pth"
+    torch.save(droid_state_dict(), path)
+    m = load_network_matcher("lgu", path)  # LGU modules set to compute DROID: exact under lgu-recon's rules
+    assert m.network.options.lgu == LGUOptions() and m.weights()["layout"] == "droid"
+    assert "semantics" not in load_network_matcher("droid", path).weights()
+    (tmp_path / "droid.json").write_text('{"format": "something else"}')
+    with pytest.raises(InputError, match=r"droid\.json: not the options of droid\.pth \(format is "
+                                         r"'something else'.*--lgu-semantics"):
+        load_network_matcher("lgu", path)
+    (tmp_path / "droid.json").write_text(
+        '{"format": "lgu-recon network options", "lgu": {"theta_radius": 1, "radius_of_doom": 3}}')
+    with pytest.raises(InputError, match="unknown LGU options radius_of_doom"):
+        load_network_matcher("lgu", path)

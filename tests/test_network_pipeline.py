@@ -40,6 +40,9 @@ def test_random_network_runs_end_to_end(tmp_path, variant):
     assert len(traj) == 10 and np.isfinite(traj.poses).all()
     report = json.loads((out / "report.json").read_text())
     assert report["matcher"] == variant
+    assert report["network"]["weights"] == str(weights) and report["network"]["layout"] == variant
+    if variant == "lgu":  # a bare LGU file is LGU-SLAM's: run, and reported, under its code's rules
+        assert report["network"]["semantics"] == "upstream" and report["network"]["lgu"]["border"] == "top_left"
     mem = report["matcher_memory"]
     assert mem["peak_edges"] > 0 and mem["edge_mb_volume"] > 0 and mem["volume_dtype"] == "float32"
 
@@ -47,7 +50,7 @@ def test_random_network_runs_end_to_end(tmp_path, variant):
 def test_weights_command(tmp_path):
     r = CliRunner().invoke(main, ["weights", str(_weights(tmp_path, "lgu"))])
     assert r.exit_code == 0, r.output
-    assert "lgu" in r.output.lower()
+    assert "layout:     lgu" in r.output and "semantics:  upstream for the 'lgu' matcher" in r.output
     bad = tmp_path / "bad.pth"
     bad.write_text("not a checkpoint")
     r = CliRunner().invoke(main, ["weights", str(bad)])

@@ -2,6 +2,8 @@
 bad input, and the proof that a short run on synthetic clips improves held-out clips."""
 
 import csv
+import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -11,8 +13,9 @@ from click.testing import CliRunner
 
 from lgu_recon.cli import main
 from lgu_recon.io.trajectory import read_tum
-from lgu_recon.model.checkpoints import detect_layout, load_checkpoint, load_network
+from lgu_recon.model.checkpoints import detect_layout, load_checkpoint, load_network, resolve_semantics
 from lgu_recon.model.network import NetworkOptions, build_network
+from lgu_recon.config.model import LGUOptions
 from lgu_recon.train.data import SyntheticSource, normalize_scale, sample_clip
 from lgu_recon.train.trainer import build_model, evaluate, load_train_config
 
@@ -36,8 +39,8 @@ def test_train_writes_checkpoints_and_resumes(tmp_path):
     out = tmp_path / "ckpt"
     r = _train(out, "--steps", "2", "--checkpoint-every", "1")
     assert r.exit_code == 0, r.output
-    assert {p.name for p in out.iterdir()} == {"lgu_000001.pth", "lgu_000002.pth", "state.pt",
-                                               "log.csv", "loss.png"}
+    assert {p.name for p in out.iterdir()} == {"lgu_000001.pth", "lgu_000001.json", "lgu_000002.pth",
+                                               "lgu_000002.json", "state.pt", "log.csv", "loss.png"}
     rows = _rows(out)
     assert [int(r["step"]) for r in rows] == [1, 2]
     assert all(np.isfinite(float(r[k])) for r in rows for k in ("loss", "pose", "flow", "self", "epe"))
@@ -66,6 +69,9 @@ def test_trained_checkpoint_runs_the_lgu_matcher(tmp_path):
     assert r.exit_code == 0, r.output
     traj = read_tum(out / "trajectory.txt")
     assert len(traj) == 8 and np.isfinite(traj.poses).all()
+    network = json.loads((out / "report.json").read_text())["network"]  # run under its trainer's rules
+    assert network["semantics"] == "lgu-recon" and network["reason"].startswith("lgu_000001.json beside")
+    assert network["lgu"] == dataclasses.asdict(LGUOptions())
 
 
 def test_init_from_droid_trains_only_the_lgu_modules(tmp_path):
@@ -137,7 +143,10 @@ def test_short_run_improves_held_out_clips(tmp_path, deterministic_torch):
     out = tmp_path / "ckpt"
     r = _train(out, "--steps", "120")
     assert r.exit_code == 0, r.output
-    after = evaluate(load_network(out / "lgu_000120.pth", NetworkOptions(variant="lgu")), clips, cfg)
+    semantics = resolve_semantics(out / "lgu_000120.pth", "lgu")  # the trainer's own rules, from lgu_000120.json
+    assert semantics.kind == "lgu-recon" and semantics.lgu == LGUOptions() and "lgu-recon train" in semantics.reason
+    after = evaluate(load_network(out / "lgu_000120.pth", NetworkOptions(variant="lgu", lgu=semantics.lgu)),
+                     clips, cfg)
     assert after["flow"] < 0.903 * before["flow"], (before, after)
     assert after["epe"] < 0.904 * before["epe"], (before, after)
     assert after["1px"] > 1.123 * before["1px"], (before, after)

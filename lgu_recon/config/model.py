@@ -3,7 +3,26 @@
 Defaults follow one rule: a **hyperparameter** takes the value of LGU's code at HEAD (a4166b2),
 since that is what any LGU checkpoint was trained with; a **bug or quirk** takes the correct /
 paper semantics, with a flag that reproduces the upstream code.  :meth:`LGUOptions.upstream`
-returns the setting that reproduces LGU's code as shipped.
+returns the setting that reproduces LGU's code as shipped; a checkpoint says which of the two it
+was trained under (:func:`lgu_recon.model.checkpoints.resolve_semantics`).
+
+Where LGU-SLAM's code (HEAD a4166b2) has a defect that no checkpoint can have learned to rely on,
+lgu-recon does what the code means, with no flag:
+
+- Its on-the-fly deformable sampler (``lowMem_defSample``, the backend's path) indexes the offsets
+  by ``b * n`` with ``n`` always 0, so every edge samples with edge 0's offsets.  lgu-recon gives
+  each edge its own: training only ever ran the volume path, where each edge has its own, so the
+  weights expect that.  The backend path applies no Gaussian mask, upstream and here.
+- ``gru_kanBias.py`` ends in git merge-conflict markers whose other side is empty (a
+  SyntaxError: the module cannot be imported as shipped).  lgu-recon's KAN-bias GRU is the class
+  above them (``convz``/``convr``/``convq`` plus ``kan*_glo`` on the pooled state), whose
+  120-tensor layout LGU's train.py saves.  Another version of that file in LGU's history
+  (599c62a, a cross-attention GRU) has no ``convz``; its checkpoints are refused as unknown.
+- Its motion filter and factor graph pass the ``(corr, mean, theta)`` tuple that ``CorrBlock``
+  returns to the update operator, which fails (``'tuple' object has no attribute 'view'``,
+  CUEMP issue #5).  lgu-recon hands the update operator the correlation features (the tuple's
+  first element), the input its first layer is built for.
+- Its grid is fixed at 48x64 (384x512 images only); lgu-recon builds it from the input.
 """
 
 from __future__ import annotations
@@ -16,6 +35,9 @@ Border = Literal["corner", "top_left"]
 Variant = Literal["droid", "lgu"]
 Activation = Literal["tanh", "gelu"]
 ThetaSource = Literal["filtered", "original"]
+SEMANTICS = ("auto", "upstream", "lgu-recon")
+"""Which rules an LGU checkpoint runs under (``--lgu-semantics``; see
+:func:`lgu_recon.model.checkpoints.resolve_semantics`)."""
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from .model import SEMANTICS
+
 CorrImpl = Literal["volume", "on_the_fly", "auto"]
 VolumeDtype = Literal["auto", "float32", "float16"]
 
@@ -65,6 +67,11 @@ class NetworkMatcherOptions:
     volume_dtype: VolumeDtype = "auto"
     """Storage of the correlation volumes: ``float16`` halves their memory (DROID keeps them in
     fp16); ``auto`` is float16 on CUDA and float32 on the CPU, where fp16 arithmetic is slow."""
+    lgu_semantics: str = "auto"
+    """The rules an LGU checkpoint runs under (one of :data:`lgu_recon.config.model.SEMANTICS`):
+    ``auto`` reads them from ``NAME.json`` beside ``NAME.pth`` (``lgu-recon train`` writes it) and
+    takes a file without one as LGU-SLAM's; ``upstream`` / ``lgu-recon`` override
+    (:func:`lgu_recon.model.checkpoints.resolve_semantics`)."""
     keep_upsample_masks: bool = True
     """Keep each frame's latest convex-upsampling logits for :meth:`lgu_recon.matchers.network.NetworkMatcher.upsample_mask`
     (576 x h x w values per keyframe)."""
@@ -74,6 +81,8 @@ class NetworkMatcherOptions:
             raise ValueError(f"unknown corr_impl {self.corr_impl!r}; use volume, on_the_fly or auto")
         if self.volume_dtype not in ("auto", "float32", "float16"):
             raise ValueError(f"unknown volume_dtype {self.volume_dtype!r}; use auto, float32 or float16")
+        if self.lgu_semantics not in SEMANTICS:
+            raise ValueError(f"unknown lgu_semantics {self.lgu_semantics!r}; use one of {', '.join(SEMANTICS)}")
         if self.chunk < 1 or self.update_chunk < 1:
             raise ValueError("chunk and update_chunk must be >= 1")
 

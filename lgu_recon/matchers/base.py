@@ -69,6 +69,11 @@ class Matcher(ABC):
         """Figures for report.json (learned matchers: memory per edge and peaks); none by default."""
         return {}
 
+    def weights(self) -> dict:
+        """The weights the matcher runs, for report.json (learned matchers: the file, its layout
+        and the rules it runs under); none by default."""
+        return {}
+
     def upsample_mask(self, frame_id: int) -> Tensor | None:
         """Convex-upsampling logits ``(576, h, w)`` of a frame's depth, for learned matchers;
         ``None`` (the maps stage then upsamples edge-aware) by default."""

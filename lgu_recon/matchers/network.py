@@ -24,7 +24,8 @@ from ..config.options import NetworkMatcherOptions
 from ..errors import InputError
 from ..geometry.grid import NETWORK
 from ..geometry.projective import coords_grid
-from ..model.checkpoints import WEIGHTS_HELP, load_network
+from ..model.checkpoints import (WEIGHTS_HELP, detect_layout, load_checkpoint, network_from_state_dict,
+                                 resolve_semantics)
 from ..model.network import FEATURE_DIM, MIN_GRID, CorrState, DroidNet
 from ..model.update import HIDDEN
 from ..config.model import LGUOptions, NetworkOptions
@@ -58,6 +59,7 @@ class NetworkMatcher(Matcher):
             self.volume_dtype = getattr(torch, options.volume_dtype)
         self._peak = {"edges": 0, "state_bytes": 0, "update_edges": 0}
         self._grid_size: tuple[int, int] | None = None
+        self.checkpoint: dict = {}  # see weights(); set by load_network_matcher
 
     # -- per frame ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -99,6 +101,9 @@ class NetworkMatcher(Matcher):
 
     def _edge_bytes(self, e: _Edge) -> int:
         return e.corr.nbytes() + e.net.numel() * e.net.element_size() + e.target.numel() * e.target.element_size()
+
+    def weights(self) -> dict:
+        return self.checkpoint
 
     def stats(self) -> dict:
         """Memory figures of the run so far: the estimated state of one edge at this grid (volume
@@ -217,12 +222,21 @@ def edge_state_bytes(network: DroidNet, h: int, w: int, *, on_the_fly: bool, ite
 
 def load_network_matcher(kind: str, weights: str | Path | None, *,
                          options: NetworkMatcherOptions = NetworkMatcherOptions(),
-                         lgu: LGUOptions = LGUOptions(), device: torch.device | str = "cpu",
+                         device: torch.device | str = "cpu",
                          dtype: torch.dtype = torch.float32) -> NetworkMatcher:
-    """The ``droid`` or ``lgu`` matcher with weights from ``weights`` (droid.pth or an LGU file)."""
+    """The ``droid`` or ``lgu`` matcher with weights from ``weights`` (droid.pth or an LGU file),
+    an LGU network under the rules the file was trained with (``options.lgu_semantics``,
+    :func:`~lgu_recon.model.checkpoints.resolve_semantics`)."""
     if kind not in ("droid", "lgu"):
         raise InputError(f"unknown network matcher {kind!r}; use 'droid' or 'lgu'")
     if weights is None:
         raise InputError(f"the {kind!r} matcher needs network weights: pass --weights FILE; {WEIGHTS_HELP}")
-    network = load_network(weights, NetworkOptions(variant=kind, lgu=lgu))
-    return NetworkMatcher(network, options, device=device, dtype=dtype)
+    sd = load_checkpoint(weights)
+    layout = detect_layout(sd)
+    semantics = resolve_semantics(weights, layout, options.lgu_semantics) if kind == "lgu" else None
+    network = network_from_state_dict(sd, NetworkOptions(variant=kind, lgu=semantics.lgu if semantics
+                                                         else LGUOptions()), source=str(weights))
+    matcher = NetworkMatcher(network, options, device=device, dtype=dtype)
+    matcher.checkpoint = {"weights": str(weights), "layout": layout,
+                          **(semantics.report() if semantics else {})}
+    return matcher

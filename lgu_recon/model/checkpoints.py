@@ -8,19 +8,30 @@ Upstream's rule for both: strip ``module.``, keep the first 2 output rows of
 ``update.{weight,delta}.2.*``, load strictly.  droid.pth can also initialise an LGU network
 (:func:`init_lgu_from_droid`): shared modules are copied, the LGU-only modules are set so that the
 network computes exactly what DROID computes (see that function).
+
+What an LGU file computes depends on more than its tensors: LGU-SLAM's code skips a lookup sample
+whose top-left corner is off the grid and shrinks the level-1 offsets at every lookup, lgu-recon's
+defaults do neither (:class:`~lgu_recon.config.model.LGUOptions`), and the same 120 tensors run
+under the other rules compute something they were never trained for.  So ``lgu-recon train``
+writes the options it trained with beside each checkpoint, ``NAME.json`` next to ``NAME.pth``
+(:func:`write_options`), which keeps the ``.pth`` a plain state dict that upstream's loader
+reads; :func:`resolve_semantics` takes them from there, and a file without one as upstream's.
 """
 
 from __future__ import annotations
 
+import json
 import warnings
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal
 
 import torch
 
 from ..errors import InputError
+from ..io.atomic import write_text_atomic
 from .network import DroidNet, LGUNet, build_network
-from ..config.model import NetworkOptions
+from ..config.model import SEMANTICS, LGUOptions, NetworkOptions
 
 Tensor = torch.Tensor
 Layout = Literal["droid", "lgu", "unknown"]
@@ -158,6 +169,85 @@ def load_network(path: str | Path, options: NetworkOptions = NetworkOptions()) -
     return network_from_state_dict(load_checkpoint(path), options, source=str(path))
 
 
+OPTIONS_FORMAT = "lgu-recon network options"
+"""The ``format`` entry of a ``NAME.json`` beside a checkpoint."""
+
+
+def options_file(weights: str | Path) -> Path:
+    """Where the options of checkpoint ``weights`` are written: ``NAME.json`` beside ``NAME.pth``."""
+    return Path(weights).with_suffix(".json")
+
+
+def write_options(weights: str | Path, options: NetworkOptions, **provenance) -> Path:
+    """Write ``options`` (and ``provenance``, e.g. ``trained_by``, ``step``) to the options file
+    of ``weights``; returns its path."""
+    record = {"format": OPTIONS_FORMAT, "variant": options.variant, "lgu": asdict(options.lgu),
+              "grid": "network (intrinsics / 8, feature u centred at image pixel 8u)", **provenance}
+    path = options_file(weights)
+    write_text_atomic(path, json.dumps(record, indent=1) + "\n")
+    return path
+
+
+def read_options(weights: str | Path) -> tuple[LGUOptions, dict] | None:
+    """The LGU options and the whole record of the options file of ``weights``; ``None`` where
+    there is none.  A file that is not one :func:`write_options` wrote is an :class:`InputError`."""
+    path = options_file(weights)
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+        if record.get("format") != OPTIONS_FORMAT:
+            raise ValueError(f"format is {record.get('format')!r}, not {OPTIONS_FORMAT!r}")
+        known = {f.name for f in fields(LGUOptions)}
+        unknown = sorted(set(record["lgu"]) - known)
+        if unknown:
+            raise ValueError(f"unknown LGU options {', '.join(unknown)}")
+        return LGUOptions(**record["lgu"]), record
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise InputError(f"{path}: not the options of {Path(weights).name} ({e}); remove it to run "
+                         "the weights as LGU-SLAM's, or pass --lgu-semantics") from None
+
+
+@dataclass(frozen=True)
+class Semantics:
+    """How an LGU network runs a checkpoint: its options and why."""
+
+    lgu: LGUOptions
+    kind: str  # "lgu-recon" or "upstream"
+    reason: str
+
+    def report(self) -> dict:
+        return {"semantics": self.kind, "reason": self.reason, "lgu": asdict(self.lgu)}
+
+
+def resolve_semantics(weights: str | Path, layout: Layout, choice: str = "auto") -> Semantics:
+    """The rules an LGU network runs the checkpoint ``weights`` (of ``layout``) under.
+
+    ``choice`` (one of :data:`~lgu_recon.config.model.SEMANTICS`): ``auto`` takes the options file
+    where there is one; an LGU-layout file without one is LGU-SLAM's and runs as its code does
+    (:meth:`LGUOptions.upstream`); droid.pth initialises the LGU modules to compute DROID's
+    result, exactly so under lgu-recon's defaults.  ``upstream`` and ``lgu-recon`` override: the
+    former LGU-SLAM's code, the latter the options file's options or lgu-recon's defaults.
+    """
+    if choice not in SEMANTICS:
+        raise InputError(f"unknown LGU semantics {choice!r}; use one of {', '.join(SEMANTICS)}")
+    own = read_options(weights) if choice != "upstream" else None
+    name = options_file(weights).name
+    if choice == "upstream":
+        return Semantics(LGUOptions.upstream(), "upstream", "asked for (--lgu-semantics upstream)")
+    if own is not None:
+        by = own[1].get("trained_by", "an unnamed writer")
+        return Semantics(own[0], "lgu-recon", f"{name} beside the weights (written by {by})")
+    if choice == "lgu-recon":
+        return Semantics(LGUOptions(), "lgu-recon", "asked for (--lgu-semantics lgu-recon); lgu-recon's defaults")
+    if layout == "lgu":
+        return Semantics(LGUOptions.upstream(), "upstream",
+                         f"no {name} beside the weights: taken as trained by LGU-SLAM's code")
+    return Semantics(LGUOptions(), "lgu-recon",
+                     "DROID weights: the LGU modules are set to compute DROID's result, exact under "
+                     "lgu-recon's defaults")
+
+
 def describe_checkpoint(path: str | Path) -> str:
     """A few lines about a weights file, for ``lgu-recon weights FILE``."""
     path = Path(path)
@@ -182,4 +272,10 @@ def describe_checkpoint(path: str | Path) -> str:
         except InputError as e:
             usable = f"none: {e}"
     lines.append(f"usable by:  {usable}")
+    if layout != "unknown":
+        try:
+            sem = resolve_semantics(path, layout)
+            lines.append(f"semantics:  {sem.kind} for the 'lgu' matcher ({sem.reason})")
+        except InputError as e:
+            lines.append(f"semantics:  none: {e}")
     return "\n".join(lines)

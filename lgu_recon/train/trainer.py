@@ -5,7 +5,9 @@ Upstream's LGU recipe by default (TartanAir, batch 2, clips of 4 frames, 8 itera
 10 / 0.05 / 0.01 / 0.08), starting from ``droid.pth`` with only the LGU modules trainable.
 
 The output folder holds ``lgu_<step>.pth`` checkpoints (plain state dicts in the checkpoint
-layout of the network, loadable with ``--matcher lgu --weights FILE``), ``state.pt`` (model,
+layout of the network, loadable with ``--matcher lgu --weights FILE``), each with the network
+options it was trained under beside it in ``lgu_<step>.json``
+(:func:`~lgu_recon.model.checkpoints.write_options`), ``state.pt`` (model,
 optimiser, schedule and step, for ``--resume``), ``log.csv`` (one row per step) and
 ``loss.png``.  Every file is written to a temporary name first and renamed.
 """
@@ -21,12 +23,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .. import __version__
 from ..config import merge, read_yaml
 from ..config.train import TrainConfig, Trainable
 from ..errors import InputError
 from ..geometry.grid import NETWORK
 from ..io.atomic import replacing
-from ..model.checkpoints import LGU_ONLY, load_checkpoint, network_from_state_dict
+from ..model.checkpoints import LGU_ONLY, load_checkpoint, network_from_state_dict, write_options
 from ..model.network import DroidNet, build_network
 from ..config.model import NetworkOptions
 from .data import Clip, ClipStream, open_source
@@ -251,6 +254,7 @@ def train(cfg: TrainConfig, data: str | Path, out: Path, init: Path | None = Non
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 last = out / f"{cfg.variant}_{step:06d}.pth"
                 _save_atomic(net.state_dict(), last)
+                write_options(last, net.options, trained_by=f"lgu-recon train {__version__}", step=step)
                 _save_atomic({"model": net.state_dict(), "optimizer": opt.state_dict(),
                               "scheduler": sched.state_dict(), "scaler": scaler.state_dict(),
                               "step": step}, state_path)
