@@ -9,7 +9,11 @@
 4. times the whole frontend (tracking) at 384x512 on a rendered sequence, with the compiled ops
    and without (``LGU_RECON_EXT=0`` in a child process), and reports frames/s and the peak GPU
    memory.  ``--weights FILE`` uses a real checkpoint; without it the network is randomly
-   initialised and every frame is made a keyframe (a worst-case timing, not a real run).
+   initialised and every frame is made a keyframe (a worst-case timing, not a real run);
+5. runs the DROID and LGU networks (the same weights) on three rendered frames at 384x512 under
+   fp16 autocast and in fp32, and reports how far the flow targets and confidences of the
+   autocast run are from the fp32 run's (:func:`autocast_error`).  A figure to note: nothing in
+   lgu-recon runs the network in fp16 by default.
 
 Prints markdown tables; exits 0 when everything passed, 1 on a parity failure or a build error,
 2 when no GPU is visible (it cannot run on a CPU-only machine).
@@ -275,6 +279,42 @@ def frontend(n_frames: int, weights: str | None) -> list[tuple[str, dict]]:
     return rows
 
 
+def autocast_error(dev, variant: str, weights: str | None, dtype: torch.dtype = torch.float16,
+                   size: tuple[int, int] = (384, 512), iters: int = 3) -> dict:
+    """The ``variant`` network's correspondences under ``torch.autocast(dtype)`` against float32
+    on ``dev``: the largest and mean absolute difference of the flow targets (grid px) and of the
+    confidences after ``iters`` updates of the edges between three rendered frames (identity
+    poses, constant depth: the network's own refinement from a poor start, as at a new edge).
+    Random weights (seed 0) without ``weights``."""
+    from lgu_recon import synthetic
+    from lgu_recon.config.model import NetworkOptions
+    from lgu_recon.matchers.network import NetworkMatcher, load_network_matcher
+    from lgu_recon.model.network import build_network
+    from lgu_recon.slam.buffer import KeyframeBuffer
+
+    syn = synthetic.render_sequence(n_frames=3, size=size)
+    images = torch.from_numpy(syn.images).permute(0, 3, 1, 2).contiguous()
+    ii, jj = torch.tensor([0, 1, 1, 2]), torch.tensor([1, 0, 2, 1])
+    out = {}
+    for mode in ("float32", str(dtype).replace("torch.", "")):
+        torch.manual_seed(0)
+        matcher = (load_network_matcher(variant, weights, device=dev) if weights else
+                   NetworkMatcher(build_network(NetworkOptions(variant=variant)), device=dev))
+        buf = KeyframeBuffer(3, size, torch.as_tensor(syn.intrinsics, dtype=torch.float32), matcher.grid,
+                             device=dev)
+        with torch.no_grad(), torch.autocast(torch.device(dev).type, dtype=dtype, enabled=mode != "float32"):
+            for k in range(3):
+                buf.append(k, float(k), images[k].to(dev), matcher.features(images[k].to(dev)))
+                buf.disps[k] = 0.5
+            for _ in range(iters):
+                c = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
+        out[mode] = (c.targets.float(), c.weights.float())
+    (t32, w32), (t16, w16) = out.values()
+    dt, dw = (t16 - t32).abs(), (w16 - w32).abs()
+    return {"target_max_px": float(dt.max()), "target_mean_px": float(dt.mean()),
+            "weight_max": float(dw.max()), "weight_mean": float(dw.mean())}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=10)
@@ -319,6 +359,14 @@ def main(argv=None) -> int:
             else:
                 print(f"| {label} | {r['fps']:.1f} | {r['tracking_s']:.2f} | {r['keyframes']} "
                       f"| {r['peak_gpu_mib']:.0f} |")
+    print("\n| network, fp16 autocast against fp32 (384x512, 3 updates) | target max (grid px) "
+          "| target mean | confidence max | confidence mean |\n|---|---:|---:|---:|---:|")
+    for variant in ("droid", "lgu"):
+        weights = args.weights if variant == "lgu" else None
+        e = autocast_error(dev, variant, weights)
+        print(f"| {variant} ({'weights ' + weights if weights else 'random weights'}) "
+              f"| {e['target_max_px']:.2e} | {e['target_mean_px']:.2e} | {e['weight_max']:.2e} "
+              f"| {e['weight_mean']:.2e} |")
     print(f"\ngpu_check: {'PASSED' if all_ok else 'PARITY FAILED'}")
     return 0 if all_ok else 1
 

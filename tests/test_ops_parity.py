@@ -32,6 +32,28 @@ FLOOR = 1e-2  # see rel_err
 SUM_FLOOR = 0.1
 
 
+ROUNDING_FACTOR = 3.0
+EPS32 = float(torch.finfo(torch.float32).eps)
+
+
+def rounding_check(out: torch.Tensor, ref: torch.Tensor, exact: torch.Tensor,
+                   floor: float = FLOOR) -> tuple[bool, float, float]:
+    """Whether the compiled float32 result ``out`` is as accurate as the torch reference's float32
+    ``ref``: its :func:`rel_err` against ``exact`` (the reference run in float64 on the same input
+    values) within :data:`ROUNDING_FACTOR` of the reference's own plus 4 float32 epsilons;
+    returns ``(ok, out's error, ref's error)``.
+
+    Float32 parity is held to this instead of a fixed figure because the rounding itself is the
+    machine's: the extension is built with ``-march=native``, whose vector width sets the order of
+    its sums (a fixed bound measured on one CPU failed on another by 1.5-2.5x), and torch's own
+    kernels differ by CPU too.  Measured on an AMD EPYC: the compiled error over the reference's
+    at most 0.93 for the linearisations' pieces and 1.6 for the BA's solved poses and depths
+    (where the solve amplifies rounding); a defect is far beyond either (errors of 1e-3 and more)."""
+    e_out = rel_err(out.double(), exact.double(), floor)
+    e_ref = rel_err(ref.double(), exact.double(), floor)
+    return e_out <= ROUNDING_FACTOR * e_ref + 4 * EPS32, e_out, e_ref
+
+
 @pytest.fixture(scope="module")
 def ext():
     t0 = time.perf_counter()
@@ -443,13 +465,7 @@ def test_ba_linearize_negative_weights(ext):
         assert rel_err(a, b) < 1e-5
 
 
-# The worst rel_err (SUM_FLOOR) of each piece over the cases of test_ba_linearize_focal, measured
-# as (float32, float64); the bounds are 1.5x these.  Float rounding: the extension sums blocks of
-# pixels in the input dtype and then in double, the reference sums whole edges in the input dtype.
-FOCAL_MEASURED = {"Hjj": (2.0e-7, 9.3e-16), "gj": (8.1e-7, 8.9e-16), "Eij": (1.2e-6, 2.4e-15),
-                  "Cz": (1.1e-6, 2.1e-15), "bz": (3.0e-6, 8.1e-15), "Hjf": (4.7e-7, 1.4e-15),
-                  "Hff": (1.4e-7, 1.3e-15), "gf": (1.9e-7, 1.2e-15), "Ef": (9.8e-7, 1.7e-15),
-                  "chi2": (1.3e-7, 6.2e-16)}
+FOCAL_PIECES = ("Hjj", "gj", "Eij", "Cz", "bz", "Hjf", "Hff", "gf", "Ef", "chi2")
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -467,13 +483,19 @@ def test_ba_linearize_focal(ext, dtype, huber, depth, nk, negative):
     with poisoned():
         out = ba._Linearization(*ba_ext.ba_linearize(*args, huber=huber, depth=depth, nk=nk))
     assert rel_err(out.Ad, ref.Ad) < 1e-12
-    col = 0 if dtype == torch.float32 else 1
-    for name, measured in FOCAL_MEASURED.items():
+    # float32: as accurate as the reference (rounding_check); float64: TOL.  The extension sums
+    # blocks of pixels in the input dtype and then in double, the reference whole edges
+    exact = reference_linearize([a.double() for a in args[:5]] + args[5:], huber, depth, nk)
+    for name in FOCAL_PIECES:
         a, b = getattr(out, name), getattr(ref, name)
         if b is None:  # the per-pixel depth pieces without depth
             assert not depth and a is None, name
             continue
-        assert rel_err(a, b, SUM_FLOOR) < 1.5 * measured[col], name
+        if dtype == torch.float32:
+            ok, e_out, e_ref = rounding_check(a, b, getattr(exact, name), SUM_FLOOR)
+            assert ok, (name, e_out, e_ref)
+        else:
+            assert rel_err(a, b, SUM_FLOOR) < TOL[dtype], name
     assert out.Hjf.shape == (len(args[5]), 6, nk) and out.Hff.dtype == torch.float64
     assert torch.equal(out.nobs, ref.nobs) and out.nobs.dtype == torch.float64
     if huber != 0.0:  # (Huber 0 zeroes every weight) some of each edge's weights count, not all
@@ -541,14 +563,20 @@ def test_calibrating_ba_with_compiled_linearization(ext, dtype, free, huber, mon
         out = ba.calibrating_ba(**pb)
     assert nks == [projective.FOCAL_PARAMS[free]] * 2  # both iterations ran compiled
     assert (out[2][:2] / pb["intrinsics"][:2] - 1).abs().min() > 5e-3  # the focal moved
-    # measured (float32 / float64), worst of the two cases: poses 8.9e-6 / 2.9e-14, depths
-    # 2.2e-5 / 1.9e-14, intrinsics 1.7e-6 / 5.4e-15, log_std 3.9e-5 / 6.4e-14; in float32 the
-    # torch Schur step amplifies the linearisations' rounding (one sums in double, one not)
-    bounds = {torch.float32: (1.3e-5, 3.3e-5, 2.5e-6, 5.8e-5),
-              torch.float64: (4.3e-14, 2.8e-14, 8.1e-15, 9.6e-14)}[dtype]
-    errs = [rel_err(a, b) for a, b in zip(out[:3], ref[:3])] + [rel_err(out[3].log_std, ref[3].log_std)]
-    for name, err, bound in zip(("poses", "disps", "intrinsics", "log_std"), errs, bounds):
-        assert err < bound, (name, err)
+    # float32 (the torch Schur step amplifies the linearisations' rounding: one sums in double,
+    # one not): as accurate as the reference, against its float64 run; float64: TOL
+    names = ("poses", "disps", "intrinsics", "log_std")
+    outs, refs = [*out[:3], out[3].log_std], [*ref[:3], ref[3].log_std]
+    if dtype == torch.float32:
+        with build.reference_only():
+            exact = ba.calibrating_ba(**{k: v.double() if torch.is_tensor(v) and v.is_floating_point()
+                                         else v for k, v in pb.items()})
+        for name, a, b, x in zip(names, outs, refs, [*exact[:3], exact[3].log_std]):
+            ok, e_out, e_ref = rounding_check(a, b, x)
+            assert ok, (name, e_out, e_ref)
+    else:
+        for name, a, b in zip(names, outs, refs):
+            assert rel_err(a, b) < TOL[dtype], name
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -594,8 +622,16 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
         assert S.shape == S_ref.shape == (6 * (t1 - t0),) * 2
         if it == 0 or dtype == torch.float64:
             assert rel_err(S, S_ref, SUM_FLOOR) < TOL[dtype] and rel_err(r, r_ref, SUM_FLOOR) < TOL[dtype], it
-    for name, a, b in (("poses", p, p_ref), ("disps", d, d_ref)):
-        assert rel_err(a, b) < TOL[dtype], name
+    if dtype == torch.float32:  # as accurate as the reference, against its float64 run
+        with build.reference_only():
+            p64, d64 = ba.dense_ba(**{k: v.double() if torch.is_tensor(v) and v.is_floating_point() else v
+                                      for k, v in pb.items()})
+        for name, a, b, x in (("poses", p, p_ref, p64), ("disps", d, d_ref, d64)):
+            ok, e_out, e_ref = rounding_check(a, b, x)
+            assert ok, (name, e_out, e_ref)
+    else:
+        for name, a, b in (("poses", p, p_ref), ("disps", d, d_ref)):
+            assert rel_err(a, b) < TOL[dtype], name
     assert (p != pb["poses"]).any() and (case == "motion_only") == bool((d == pb["disps"]).all())
 
 
