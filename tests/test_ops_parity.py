@@ -537,8 +537,12 @@ def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
     with poisoned():
         p, d = ba.dense_ba(**pb)
     assert len(calls) == 2  # both iterations ran the compiled linearisation
-    # float32 solves: the depths differ by 1.3e-5 of their own value at most (measured)
-    assert rel_err(p, p_ref) < 1e-5 and rel_err(d, d_ref) < 2e-5
+    with build.reference_only():  # float32 solves: as accurate as the reference's
+        p64, d64 = ba.dense_ba(**{k: v.double() if torch.is_tensor(v) and v.is_floating_point() else v
+                                  for k, v in pb.items()})
+    for name, a, b, x in (("poses", p, p_ref, p64), ("disps", d, d_ref, d64)):
+        ok, e_out, e_ref = rounding_check(a, b, x)
+        assert ok, (name, e_out, e_ref)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
