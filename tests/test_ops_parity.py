@@ -36,12 +36,17 @@ ROUNDING_FACTOR = 3.0
 EPS32 = float(torch.finfo(torch.float32).eps)
 
 
-def rounding_check(out: torch.Tensor, ref: torch.Tensor, exact: torch.Tensor,
-                   floor: float = FLOOR) -> tuple[bool, float, float]:
-    """Whether the compiled float32 result ``out`` is as accurate as the torch reference's float32
-    ``ref``: its :func:`rel_err` against ``exact`` (the reference run in float64 on the same input
-    values) within :data:`ROUNDING_FACTOR` of the reference's own plus 4 float32 epsilons;
-    returns ``(ok, out's error, ref's error)``.
+def as_float64(kwargs: dict) -> dict:
+    """``kwargs`` with its floating-point tensors in float64 (the same values): the inputs of the
+    reference's float64 run that :func:`assert_as_accurate` measures against."""
+    return {k: v.double() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in kwargs.items()}
+
+
+def assert_as_accurate(name: str, out: torch.Tensor, ref: torch.Tensor, exact: torch.Tensor,
+                       floor: float = FLOOR) -> None:
+    """The compiled float32 result ``out`` is as accurate as the torch reference's float32 ``ref``:
+    its :func:`rel_err` against ``exact`` (the reference run in float64 on the same input values)
+    within :data:`ROUNDING_FACTOR` of the reference's own plus 4 float32 epsilons.
 
     Float32 parity is held to this instead of a fixed figure because the rounding itself is the
     machine's: the extension is built with ``-march=native``, whose vector width sets the order of
@@ -51,7 +56,7 @@ def rounding_check(out: torch.Tensor, ref: torch.Tensor, exact: torch.Tensor,
     (where the solve amplifies rounding); a defect is far beyond either (errors of 1e-3 and more)."""
     e_out = rel_err(out.double(), exact.double(), floor)
     e_ref = rel_err(ref.double(), exact.double(), floor)
-    return e_out <= ROUNDING_FACTOR * e_ref + 4 * EPS32, e_out, e_ref
+    assert e_out <= ROUNDING_FACTOR * e_ref + 4 * EPS32, (name, e_out, e_ref)
 
 
 @pytest.fixture(scope="module")
@@ -483,7 +488,7 @@ def test_ba_linearize_focal(ext, dtype, huber, depth, nk, negative):
     with poisoned():
         out = ba._Linearization(*ba_ext.ba_linearize(*args, huber=huber, depth=depth, nk=nk))
     assert rel_err(out.Ad, ref.Ad) < 1e-12
-    # float32: as accurate as the reference (rounding_check); float64: TOL.  The extension sums
+    # float32: as accurate as the reference (assert_as_accurate); float64: TOL.  The extension sums
     # blocks of pixels in the input dtype and then in double, the reference whole edges
     exact = reference_linearize([a.double() for a in args[:5]] + args[5:], huber, depth, nk)
     for name in FOCAL_PIECES:
@@ -492,8 +497,7 @@ def test_ba_linearize_focal(ext, dtype, huber, depth, nk, negative):
             assert not depth and a is None, name
             continue
         if dtype == torch.float32:
-            ok, e_out, e_ref = rounding_check(a, b, getattr(exact, name), SUM_FLOOR)
-            assert ok, (name, e_out, e_ref)
+            assert_as_accurate(name, a, b, getattr(exact, name), SUM_FLOOR)
         else:
             assert rel_err(a, b, SUM_FLOOR) < TOL[dtype], name
     assert out.Hjf.shape == (len(args[5]), 6, nk) and out.Hff.dtype == torch.float64
@@ -538,11 +542,9 @@ def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
         p, d = ba.dense_ba(**pb)
     assert len(calls) == 2  # both iterations ran the compiled linearisation
     with build.reference_only():  # float32 solves: as accurate as the reference's
-        p64, d64 = ba.dense_ba(**{k: v.double() if torch.is_tensor(v) and v.is_floating_point() else v
-                                  for k, v in pb.items()})
-    for name, a, b, x in (("poses", p, p_ref, p64), ("disps", d, d_ref, d64)):
-        ok, e_out, e_ref = rounding_check(a, b, x)
-        assert ok, (name, e_out, e_ref)
+        p64, d64 = ba.dense_ba(**as_float64(pb))
+    assert_as_accurate("poses", p, p_ref, p64)
+    assert_as_accurate("disps", d, d_ref, d64)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -573,11 +575,9 @@ def test_calibrating_ba_with_compiled_linearization(ext, dtype, free, huber, mon
     outs, refs = [*out[:3], out[3].log_std], [*ref[:3], ref[3].log_std]
     if dtype == torch.float32:
         with build.reference_only():
-            exact = ba.calibrating_ba(**{k: v.double() if torch.is_tensor(v) and v.is_floating_point()
-                                         else v for k, v in pb.items()})
+            exact = ba.calibrating_ba(**as_float64(pb))
         for name, a, b, x in zip(names, outs, refs, [*exact[:3], exact[3].log_std]):
-            ok, e_out, e_ref = rounding_check(a, b, x)
-            assert ok, (name, e_out, e_ref)
+            assert_as_accurate(name, a, b, x)
     else:
         for name, a, b in zip(names, outs, refs):
             assert rel_err(a, b) < TOL[dtype], name
@@ -628,11 +628,9 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
             assert rel_err(S, S_ref, SUM_FLOOR) < TOL[dtype] and rel_err(r, r_ref, SUM_FLOOR) < TOL[dtype], it
     if dtype == torch.float32:  # as accurate as the reference, against its float64 run
         with build.reference_only():
-            p64, d64 = ba.dense_ba(**{k: v.double() if torch.is_tensor(v) and v.is_floating_point() else v
-                                      for k, v in pb.items()})
-        for name, a, b, x in (("poses", p, p_ref, p64), ("disps", d, d_ref, d64)):
-            ok, e_out, e_ref = rounding_check(a, b, x)
-            assert ok, (name, e_out, e_ref)
+            p64, d64 = ba.dense_ba(**as_float64(pb))
+        assert_as_accurate("poses", p, p_ref, p64)
+        assert_as_accurate("disps", d, d_ref, d64)
     else:
         for name, a, b in (("poses", p, p_ref), ("disps", d, d_ref)):
             assert rel_err(a, b) < TOL[dtype], name
