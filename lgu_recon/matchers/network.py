@@ -46,7 +46,10 @@ class NetworkMatcher(Matcher):
     grid = NETWORK  # the weights were trained with intrinsics / 8
 
     def __init__(self, network: DroidNet, options: NetworkMatcherOptions = NetworkMatcherOptions(), *,
-                 device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32):
+                 device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
+                 checkpoint: dict | None = None):
+        """``checkpoint``: the weights file, its layout and the rules an LGU file runs under
+        (:meth:`weights`), as :func:`load_network_matcher` found them."""
         self.network = network.to(device=device, dtype=dtype).eval()
         self.options = options
         self.device, self.dtype = torch.device(device), dtype
@@ -59,7 +62,7 @@ class NetworkMatcher(Matcher):
             self.volume_dtype = getattr(torch, options.volume_dtype)
         self._peak = {"edges": 0, "state_bytes": 0, "update_edges": 0}
         self._grid_size: tuple[int, int] | None = None
-        self.checkpoint: dict = {}  # see weights(); set by load_network_matcher
+        self.checkpoint = checkpoint or {}
 
     # -- per frame ---------------------------------------------------------------------------
     @torch.no_grad()
@@ -236,7 +239,5 @@ def load_network_matcher(kind: str, weights: str | Path | None, *,
     semantics = resolve_semantics(weights, layout, options.lgu_semantics) if kind == "lgu" else None
     network = network_from_state_dict(sd, NetworkOptions(variant=kind, lgu=semantics.lgu if semantics
                                                          else LGUOptions()), source=str(weights))
-    matcher = NetworkMatcher(network, options, device=device, dtype=dtype)
-    matcher.checkpoint = {"weights": str(weights), "layout": layout,
-                          **(semantics.report() if semantics else {})}
-    return matcher
+    checkpoint = {"weights": str(weights), "layout": layout, **(semantics.report() if semantics else {})}
+    return NetworkMatcher(network, options, device=device, dtype=dtype, checkpoint=checkpoint)

@@ -231,10 +231,10 @@ def resolve_semantics(weights: str | Path, layout: Layout, choice: str = "auto")
     """
     if choice not in SEMANTICS:
         raise InputError(f"unknown LGU semantics {choice!r}; use one of {', '.join(SEMANTICS)}")
-    own = read_options(weights) if choice != "upstream" else None
-    name = options_file(weights).name
     if choice == "upstream":
         return Semantics(LGUOptions.upstream(), "upstream", "asked for (--lgu-semantics upstream)")
+    own = read_options(weights)
+    name = options_file(weights).name
     if own is not None:
         by = own[1].get("trained_by", "an unnamed writer")
         return Semantics(own[0], "lgu-recon", f"{name} beside the weights (written by {by})")
