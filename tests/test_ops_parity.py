@@ -550,8 +550,8 @@ def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("free, huber", [("focal", None), ("fxfy", 1.0)])
 def test_calibrating_ba_with_compiled_linearization(ext, dtype, free, huber, monkeypatch):
-    """``calibrating_ba`` with the compiled linearisation (free focals; the Schur step is the
-    torch one) gives the reference's poses, depths, intrinsics and focal deviation."""
+    """``calibrating_ba`` with the compiled linearisation (free focals) and the torch Schur step
+    gives the reference's poses, depths, intrinsics and focal deviation."""
     P = 8
     poses, disps, intr, ii, jj, targets, weights, g = ba_scene(P, seed=11, near=3, shuffle=True)
     noisy = se3.retr(0.01 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
@@ -562,6 +562,8 @@ def test_calibrating_ba_with_compiled_linearization(ext, dtype, free, huber, mon
               options=ba.BAOptions(iters=2, huber=huber), free=free)
     with build.reference_only():
         ref = ba.calibrating_ba(**pb)
+    use = build.use  # the torch Schur step, so that _linearize's own dispatch runs compiled
+    monkeypatch.setattr(build, "use", lambda op, *t: op != "ba_schur" and use(op, *t))
     nks = []
     linearize = ba_ext.ba_linearize
     monkeypatch.setattr(ba_ext, "ba_linearize", lambda *a, **kw: nks.append(a[-1]) or linearize(*a, **kw))
@@ -635,6 +637,57 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
         for name, a, b in (("poses", p, p_ref), ("disps", d, d_ref)):
             assert rel_err(a, b) < TOL[dtype], name
     assert (p != pb["poses"]).any() and (case == "motion_only") == bool((d == pb["disps"]).all())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("free, case", [("focal", "window"), ("fxfy", "window"),
+                                        ("focal", "all_free"), ("fxfy", "fixed_tail"),
+                                        ("focal", "sensor_huber"), ("fxfy", "poses_fixed")])
+def test_ba_schur_focal(ext, dtype, free, case, monkeypatch):
+    """``calibrating_ba`` on the compiled system bordered by the free log-focals: the bordered
+    matrix and right-hand side handed to the solve, and the poses, depths, intrinsics and focal
+    deviation after two steps, against the torch reference's."""
+    P, h, w = 8, 12, 20
+    poses, disps, intr, ii, jj, targets, weights, g = ba_scene(P, seed=12, near=3, shuffle=True)
+    noisy = se3.retr(0.01 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
+    k0 = intr * torch.tensor([1.03, 0.98, 1.0, 1.0], dtype=torch.float64)
+    cast = lambda t: t.to(dtype)  # noqa: E731
+    t0, t1 = {"all_free": (0, P), "fixed_tail": (2, 6), "poses_fixed": (3, 3)}.get(case, (1, P))
+    pb = dict(poses=cast(noisy), disps=cast(disps * 1.05), intrinsics=cast(k0),
+              targets=cast(targets), weights=cast(weights), eta=1e-3, ii=ii, jj=jj, t0=t0, t1=t1,
+              options=ba.BAOptions(iters=2, huber=1.0 if case == "sensor_huber" else None),
+              free=free)
+    if case == "sensor_huber":
+        sens = disps.clone()
+        sens[:, ::3] = 0  # missing sensor depth
+        pb["disps_sens"] = cast(sens)
+    solves = []
+    solve = ba._solve
+    monkeypatch.setattr(ba, "_solve", lambda S, rhs, lm, ep: solves.append(
+        (S.clone(), rhs.clone())) or solve(S, rhs, lm, ep))
+    with build.reference_only():
+        ref = ba.calibrating_ba(**pb)
+    assembled = []
+    assemble = ba_ext.ba_assemble
+    monkeypatch.setattr(ba_ext, "ba_assemble", lambda *a, **kw: assembled.append(kw["nk"]) or assemble(*a, **kw))
+    with poisoned():
+        out = ba.calibrating_ba(**pb)
+    nk = projective.FOCAL_PARAMS[free]
+    assert assembled == [nk] * 2  # both steps ran compiled
+    (S_ref, r_ref), (S, r) = solves[0], solves[2]  # the first step's systems
+    assert S.shape == S_ref.shape == (6 * (t1 - t0) + nk,) * 2
+    assert rel_err(S, S_ref, SUM_FLOOR) < TOL[dtype] and rel_err(r, r_ref, SUM_FLOOR) < TOL[dtype]
+    assert (out[2][:2] / pb["intrinsics"][:2] - 1).abs().min() > 1e-3  # the focal moved
+    names = ("poses", "disps", "intrinsics", "log_std")
+    outs, refs = [*out[:3], out[3].log_std], [*ref[:3], ref[3].log_std]
+    if dtype == torch.float32:  # as accurate as the reference, against its float64 run
+        with build.reference_only():
+            exact = ba.calibrating_ba(**as_float64(pb))
+        for name, a, b, x in zip(names, outs, refs, [*exact[:3], exact[3].log_std]):
+            assert_as_accurate(name, a, b, x)
+    else:
+        for name, a, b in zip(names, outs, refs):
+            assert rel_err(a, b) < TOL[dtype], name
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

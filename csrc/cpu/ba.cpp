@@ -2,9 +2,8 @@
 // (ba_linearize), one Gauss-Newton system with the depths eliminated by the Schur complement
 // (ba_assemble: linearisation, depth blocks and Schur complement in one pass) and the depth
 // back-substitution (ba_backsub).  The pose solve stays in torch (a damped Cholesky of a
-// (6F, 6F) matrix).  ba_linearize also takes free log-focals (the linearisation of
-// ops.ba.calibrating_ba, whose Schur step stays in torch).  The per-pixel maths is
-// csrc/include/lgu/kernels.h.
+// (6F, 6F) matrix).  All three also take free log-focals (ops.ba.calibrating_ba: the pose system
+// bordered by them, the depths eliminated).  The per-pixel maths is csrc/include/lgu/kernels.h.
 #include <ATen/Parallel.h>
 
 #include <algorithm>
@@ -160,7 +159,7 @@ inline void focal_sums(const T (*wJu)[kBlock], const T (*wJv)[kBlock], const T (
 // J_j^T W J_j by lgu::tri, then 6 of J_j^T W r).  With E given: the 6 rows of J_j^T W J_z
 // (row a at E + a * es) and the depth pieces J_z^T W J_z, J_z^T W r into Cz, bz (stored, or
 // added when Accumulate).  With NK > 0 free log-focals also their FocalSums into facc and,
-// with E, the NK rows of J_f^T W J_z (row f at Ef + f * es, stored).
+// with E, the NK rows of J_f^T W J_z (row f at Ef + f * es, stored or added as Cz).
 
 template <typename T, bool Accumulate, int NK = 0>
 void edge_block(const T* Gl, const lgu::Intr<T>& k, const T* rx, const T* ry, const T* d,
@@ -205,7 +204,10 @@ void edge_block(const T* Gl, const lgu::Intr<T>& k, const T* rx, const T* ry, co
     for (int f = 0; f < NK; ++f) {
       T* out = Ef + f * es;
 #pragma omp simd
-      for (int q = 0; q < n; ++q) out[q] = W0[q] * Fu[f][q] * Z0[q] + W1[q] * Fv[f][q] * Z1[q];
+      for (int q = 0; q < n; ++q) {
+        const T v = W0[q] * Fu[f][q] * Z0[q] + W1[q] * Fv[f][q] * Z1[q];
+        out[q] = Accumulate ? out[q] + v : v;
+      }
     }
   }
 #pragma omp simd
@@ -374,20 +376,26 @@ inline void mat_nn(const double* A, const double* B, double* out) {  // A B
     }
 }
 
-// S (6F x 6F) += sign * block (transposed when `trans`) at pose pair (p, q); fixed poses (>= F)
-// are skipped
-inline void add_block(double* S, int64_t F, int64_t p, int64_t q, const double* blk,
-                      double sign, bool trans = false) {
-  if (p >= F || q >= F) return;
-  const int64_t n = 6 * F;
+// The system being assembled: S (n x n) and rhs (n,), n = 6F + nk: the F free poses, then the
+// nk free log-focals
+struct System {
+  double *S, *rhs;
+  int64_t F, n;
+  double& at(int64_t r, int64_t c) const { return S[r * n + c]; }
+};
+
+// S += sign * block (transposed when `trans`) at pose pair (p, q); fixed poses (>= F) are skipped
+inline void add_block(const System& s, int64_t p, int64_t q, const double* blk, double sign,
+                      bool trans = false) {
+  if (p >= s.F || q >= s.F) return;
   for (int a = 0; a < 6; ++a)
     for (int b = 0; b < 6; ++b)
-      S[(6 * p + a) * n + 6 * q + b] += sign * (trans ? blk[b * 6 + a] : blk[a * 6 + b]);
+      s.at(6 * p + a, 6 * q + b) += sign * (trans ? blk[b * 6 + a] : blk[a * 6 + b]);
 }
 
-inline void add_vec(double* v, int64_t F, int64_t p, const double* x, double sign) {
-  if (p >= F) return;
-  for (int a = 0; a < 6; ++a) v[6 * p + a] += sign * x[a];
+inline void add_vec(const System& s, int64_t p, const double* x, double sign) {
+  if (p >= s.F) return;
+  for (int a = 0; a < 6; ++a) s.rhs[6 * p + a] += sign * x[a];
 }
 
 // edges of each depth frame (CSR): start (K + 1), order (E) from kidx (E) in [0, K)
@@ -406,8 +414,8 @@ void frame_edges(const int64_t* kidx, int64_t E, int64_t K, std::vector<int64_t>
 
 // The Gram matrix of one depth frame from its rows over all hw pixels:
 //   G[a * ld + b] = sum_p Q[p] X_a[p] X_b[p]  for a < n - 1, b >= (a's tile of 4 rows),
-// with rows X (n pointers, hw each): the frame's 6m rows of E, then bz, so that column 6m is
-// E C^-1 bz.  Tiles of 4 x 4 rows, each lane summing its pixels in T (16 vector accumulators);
+// with rows X (n pointers, hw each): the frame's 6m rows of E, its nk rows of Ef, then bz, so
+// that the last column is E C^-1 bz (and Ef C^-1 bz).  Tiles of 4 x 4 rows, each lane summing its pixels in T (16 vector accumulators);
 // the lower triangle of diagonal tiles is written too, the rest of it is left to the caller.
 template <typename T>
 void frame_gram(const T* const* X, const T* Q, int64_t n, int64_t hw, double* G, int64_t ld) {
@@ -452,19 +460,24 @@ struct Assembly {
   const int64_t* kx;
   double *H, *g;  // (E, 36), (E, 6)
   T *E, *Q, *bz;  // (E, 6, hw), (K, hw), (K, hw); null without depth
+  double* facc;   // (E, FocalSums<NK>::kSize) each edge's focal sums (NK > 0)
+  T* Ef;          // (K, NK, hw) the depth frames' J_f^T W J_z (NK > 0)
 };
 
 // One depth frame k with m edges (edge numbers `edges`): linearise its edges block by block,
 // sum their depth pieces into C = sum Cz + eta + 1e-7 (+ the sensor prior) and bz, and, when
-// `gram`, the frame's Gram matrix G (6m x (6m + 1), see frame_gram) from its rows while
-// they are in cache.  Writes the edges' Hjj, gj and E rows and the frame's C^-1 and bz.
-template <typename T>
+// `gram`, the frame's Gram matrix G (6m + NK rows, 6m + NK + 1 columns, see frame_gram) from
+// its rows while they are in cache.  Writes the edges' Hjj, gj and E rows and the frame's C^-1
+// and bz; with NK free log-focals also the edges' focal sums and the frame's Ef rows.
+template <typename T, int NK>
 void frame_assemble(const Assembly<T>& c, int64_t k, const int64_t* edges, int64_t m, bool gram,
                     std::vector<double>& G) {
+  constexpr int FS = FocalSums<NK>::kSize;
   const int64_t hw = c.hw, f = c.kx[k], R = 6 * m;
   const T* d = c.disps + f * hw;
   const bool depth = c.E != nullptr;
-  std::vector<double> acc(27 * m, 0.0);
+  T* Efk = NK > 0 ? c.Ef + k * NK * hw : nullptr;  // NK > 0 needs depth
+  std::vector<double> acc(27 * m, 0.0), facc(FS * m, 0.0);
   std::vector<T> Gl(12 * m);
   std::vector<lgu::Intr<T>> K(m);
   for (int64_t q = 0; q < m; ++q) {
@@ -477,6 +490,8 @@ void frame_assemble(const Assembly<T>& c, int64_t k, const int64_t* edges, int64
     const int n = int(hw - p0 < kBlock ? hw - p0 : kBlock);
     if (depth) {
       for (int i = 0; i < n; ++i) Cz[i] = bz[i] = T(0);
+      for (int r = 0; r < NK; ++r)
+        for (int i = 0; i < n; ++i) Efk[r * hw + p0 + i] = T(0);
     }
     for (int64_t q = 0; q < m; ++q) {
       const int64_t e = edges[q];
@@ -498,9 +513,10 @@ void frame_assemble(const Assembly<T>& c, int64_t k, const int64_t* edges, int64
           ly[i] = (T((p0 + i) / c.w) - K[q].cy) / K[q].fy;
         }
       }
-      edge_block<T, true>(Gl.data() + 12 * q, K[q], rx, ry, d + p0, tu, tv, wu, wv, n, c.huber,
-                          acc.data() + 27 * q, depth ? c.E + e * 6 * hw + p0 : nullptr, hw, Cz,
-                          bz);
+      edge_block<T, true, NK>(Gl.data() + 12 * q, K[q], rx, ry, d + p0, tu, tv, wu, wv, n,
+                              c.huber, acc.data() + 27 * q,
+                              depth ? c.E + e * 6 * hw + p0 : nullptr, hw, Cz, bz,
+                              facc.data() + FS * q, NK > 0 ? Efk + p0 : nullptr);
     }
     if (!depth) continue;
     const T* eta = c.eta + f * hw + p0;
@@ -518,51 +534,53 @@ void frame_assemble(const Assembly<T>& c, int64_t k, const int64_t* edges, int64
       bo[i] = b;
     }
   }
-  for (int64_t q = 0; q < m; ++q)
+  for (int64_t q = 0; q < m; ++q) {
     unpack_sums(acc.data() + 27 * q, c.H + 36 * edges[q], c.g + 6 * edges[q]);
+    for (int i = 0; i < FS && NK > 0; ++i) c.facc[FS * edges[q] + i] = facc[FS * q + i];
+  }
   if (!gram) return;
-  std::vector<const T*> rows(R + 1);
+  const int64_t Rg = R + NK, ld = Rg + 1;
+  std::vector<const T*> rows(ld);
   for (int64_t q = 0; q < m; ++q)
     for (int a = 0; a < 6; ++a) rows[6 * q + a] = c.E + (edges[q] * 6 + a) * hw;
-  rows[R] = c.bz + k * hw;
-  const int64_t ld = R + 1;
-  G.assign(R * ld, 0.0);
-  frame_gram<T>(rows.data(), c.Q + k * hw, R + 1, hw, G.data(), ld);
-  for (int64_t a = 0; a < R; ++a)  // the lower triangle
+  for (int r = 0; r < NK; ++r) rows[R + r] = Efk + r * hw;
+  rows[Rg] = c.bz + k * hw;
+  G.assign(Rg * ld, 0.0);
+  frame_gram<T>(rows.data(), c.Q + k * hw, ld, hw, G.data(), ld);
+  for (int64_t a = 0; a < Rg; ++a)  // the lower triangle
     for (int64_t b = 0; b < a; ++b) G[a * ld + b] = G[b * ld + a];
 }
 
 // The pose blocks of every edge into S and rhs: J_i = -J_j A, so H_ii = A^T H_jj A,
 // H_ij = -A^T H_jj, g_i = -A^T g_j
-void add_pose_blocks(double* S, double* rhs, int64_t F, int64_t E, const double* Ad,
-                     const double* Hjj, const double* gj, const int64_t* pi, const int64_t* pj) {
+void add_pose_blocks(const System& s, int64_t E, const double* Ad, const double* Hjj,
+                     const double* gj, const int64_t* pi, const int64_t* pj) {
   double AtH[36], Hii[36], gi[6];
   for (int64_t e = 0; e < E; ++e) {
     const double* A = Ad + 36 * e;
     const double* H = Hjj + 36 * e;
     mat_tn(A, H, AtH);
     mat_nn(AtH, A, Hii);
-    add_block(S, F, pi[e], pi[e], Hii, 1.0);
-    add_block(S, F, pi[e], pj[e], AtH, -1.0);
-    add_block(S, F, pj[e], pi[e], AtH, -1.0, true);
-    add_block(S, F, pj[e], pj[e], H, 1.0);
+    add_block(s, pi[e], pi[e], Hii, 1.0);
+    add_block(s, pi[e], pj[e], AtH, -1.0);
+    add_block(s, pj[e], pi[e], AtH, -1.0, true);
+    add_block(s, pj[e], pj[e], H, 1.0);
     for (int a = 0; a < 6; ++a) {
-      double s = 0.0;
-      for (int c = 0; c < 6; ++c) s += A[c * 6 + a] * gj[6 * e + c];
-      gi[a] = s;
+      double sum = 0.0;
+      for (int c = 0; c < 6; ++c) sum += A[c * 6 + a] * gj[6 * e + c];
+      gi[a] = sum;
     }
-    add_vec(rhs, F, pi[e], gi, -1.0);
-    add_vec(rhs, F, pj[e], gj + 6 * e, 1.0);
+    add_vec(s, pi[e], gi, -1.0);
+    add_vec(s, pj[e], gj + 6 * e, 1.0);
   }
 }
 
-// The Schur complement of one depth frame (pose window index pk) from its Gram matrix G
-// (6m x (6m + 1), see frame_assemble): the coupling of edge e = (k -> j) is E_e for pose j and
+// The Schur complement of one depth frame (pose window index pk) from its Gram matrix G (row
+// length ld, see frame_assemble): the coupling of edge e = (k -> j) is E_e for pose j and
 // -A_e^T E_e for pose k, so S_jj -= G[e, f], S_kj += T_f = sum_e A_e^T G[e, f],
-// S_kk -= sum_f T_f A_f; rhs -= u_e at pose j, += A_e^T u_e at pose k (u_e = G[e, R]).
-void add_frame_schur(double* S, double* rhs, int64_t F, const double* G, const int64_t* edges,
+// S_kk -= sum_f T_f A_f; rhs -= u_e at pose j, += A_e^T u_e at pose k (u_e = G[e, ld - 1]).
+void add_frame_schur(const System& s, const double* G, int64_t ld, const int64_t* edges,
                      int64_t m, int64_t pk, const double* Ad, const int64_t* pj) {
-  const int64_t R = 6 * m, Rp = R + 1;
   double Gef[36], AtG[36], Tf[36], Skk[36] = {0}, tmp[36], ua[6];
   for (int64_t f = 0; f < m; ++f) {
     const int64_t ef = edges[f];
@@ -570,38 +588,96 @@ void add_frame_schur(double* S, double* rhs, int64_t F, const double* G, const i
     for (int64_t e = 0; e < m; ++e) {
       const int64_t ee = edges[e];
       for (int a = 0; a < 6; ++a)
-        for (int b = 0; b < 6; ++b) Gef[a * 6 + b] = G[(6 * e + a) * Rp + 6 * f + b];
-      add_block(S, F, pj[ee], pj[ef], Gef, -1.0);
+        for (int b = 0; b < 6; ++b) Gef[a * 6 + b] = G[(6 * e + a) * ld + 6 * f + b];
+      add_block(s, pj[ee], pj[ef], Gef, -1.0);
       mat_tn(Ad + 36 * ee, Gef, AtG);
       for (int i = 0; i < 36; ++i) Tf[i] += AtG[i];
     }
-    add_block(S, F, pk, pj[ef], Tf, 1.0);
-    add_block(S, F, pj[ef], pk, Tf, 1.0, true);
+    add_block(s, pk, pj[ef], Tf, 1.0);
+    add_block(s, pj[ef], pk, Tf, 1.0, true);
     mat_nn(Tf, Ad + 36 * ef, tmp);
     for (int i = 0; i < 36; ++i) Skk[i] += tmp[i];
   }
-  add_block(S, F, pk, pk, Skk, -1.0);
+  add_block(s, pk, pk, Skk, -1.0);
   for (int64_t e = 0; e < m; ++e) {
     const int64_t ee = edges[e];
     double u[6];
-    for (int a = 0; a < 6; ++a) u[a] = G[(6 * e + a) * Rp + R];
-    add_vec(rhs, F, pj[ee], u, -1.0);
+    for (int a = 0; a < 6; ++a) u[a] = G[(6 * e + a) * ld + ld - 1];
+    add_vec(s, pj[ee], u, -1.0);
     const double* A = Ad + 36 * ee;
     for (int a = 0; a < 6; ++a) {
-      double s = 0.0;
-      for (int c = 0; c < 6; ++c) s += A[c * 6 + a] * u[c];
-      ua[a] = s;
+      double sum = 0.0;
+      for (int c = 0; c < 6; ++c) sum += A[c * 6 + a] * u[c];
+      ua[a] = sum;
     }
-    add_vec(rhs, F, pk, ua, 1.0);
+    add_vec(s, pk, ua, 1.0);
   }
 }
 
-// dz of one depth frame: Qk (bzk - sum_e y_e^T E_e), y (m x 6) the edges' pose steps
+// The focal border of one depth frame (pose window index pk) with NK free log-focals (rows
+// 6F.. of the system), from its Gram matrix G (rows 6m of E, NK of Ef; row length ld) and the
+// edges' focal sums facc (E, FocalSums<NK>::kSize): per edge B = H_jf - E_e C^-1 Ef_k^T at
+// pose j and -A_e^T B at pose k (and their transposes), the focal block gets H_ff and loses
+// Ef_k C^-1 Ef_k^T, the focal gradient g_f and loses Ef_k C^-1 bz_k.  Adds r^T W r and the
+// number of weights > 0 of the frame's edges to stats.
+template <int NK>
+void add_frame_focal(const System& s, const double* G, int64_t ld, const int64_t* edges,
+                     int64_t m, int64_t pk, const double* Ad, const int64_t* pj,
+                     const double* facc, double* stats) {
+  using FSm = FocalSums<NK>;
+  const int64_t R = 6 * m, o = 6 * s.F;
+  for (int64_t q = 0; q < m; ++q) {
+    const int64_t e = edges[q];
+    const double* acc = facc + FSm::kSize * e;
+    double B[6][NK];
+    for (int a = 0; a < 6; ++a)
+      for (int f = 0; f < NK; ++f) B[a][f] = acc[a * NK + f] - G[(6 * q + a) * ld + R + f];
+    if (pj[e] < s.F)
+      for (int a = 0; a < 6; ++a)
+        for (int f = 0; f < NK; ++f) {
+          s.at(6 * pj[e] + a, o + f) += B[a][f];
+          s.at(o + f, 6 * pj[e] + a) += B[a][f];
+        }
+    if (pk < s.F) {
+      const double* A = Ad + 36 * e;
+      for (int a = 0; a < 6; ++a)
+        for (int f = 0; f < NK; ++f) {
+          double AtB = 0.0;
+          for (int c = 0; c < 6; ++c) AtB += A[c * 6 + a] * B[c][f];
+          s.at(6 * pk + a, o + f) -= AtB;
+          s.at(o + f, 6 * pk + a) -= AtB;
+        }
+    }
+    int i = FSm::kHff;
+    for (int f = 0; f < NK; ++f)
+      for (int g = f; g < NK; ++g, ++i) {
+        s.at(o + f, o + g) += acc[i];
+        if (g != f) s.at(o + g, o + f) += acc[i];
+      }
+    for (int f = 0; f < NK; ++f) s.rhs[o + f] += acc[FSm::kGf + f];
+    stats[0] += acc[FSm::kChi2];
+    stats[1] += acc[FSm::kNobs];
+  }
+  for (int f = 0; f < NK; ++f) {
+    for (int g = 0; g < NK; ++g) s.at(o + f, o + g) -= G[(R + f) * ld + R + g];
+    s.rhs[o + f] -= G[(R + f) * ld + ld - 1];
+  }
+}
+
+// dz of one depth frame: Qk (bzk - sum_e y_e^T E_e - df^T Efk), y (m x 6) the edges' pose
+// steps, df (nk,) the focal step and Efk (nk, hw) the frame's focal rows
 template <typename T>
 void frame_backsub(const T* Eij, const T* Qk, const T* bzk, const int64_t* edges,
-                   const double* y, int64_t m, int64_t hw, std::vector<T>& acc, T* out) {
+                   const double* y, int64_t m, int64_t hw, const T* Efk, const double* df,
+                   int64_t nk, std::vector<T>& acc, T* out) {
   acc.assign(hw, T(0));
   T* ap = acc.data();
+  for (int64_t f = 0; f < nk; ++f) {
+    const T dfv = T(df[f]);
+    const T* row = Efk + f * hw;
+#pragma omp simd
+    for (int64_t p = 0; p < hw; ++p) ap[p] += dfv * row[p];
+  }
   for (int64_t q = 0; q < m; ++q) {
     for (int a = 0; a < 6; ++a) {
       const T ya = T(y[6 * q + a]);
@@ -625,8 +701,12 @@ void frame_backsub(const T* Eij, const T* Qk, const T* bzk, const int64_t* edges
 // sens (P, h, w) or empty (no sensor prior), huber < 0 for off, the window indices of the poses
 // (F for a fixed one): pi, pj (E,) of each edge's source and target, pk (K,) of each depth frame.
 // Eij_out: the Eij an earlier call returned, overwritten (or anything else: a new one).
+// nk: 0, 1 or 2 free log-focals (as ba_linearize; they need depth and shared intrinsics),
+// which border the system: S (6F + nk, 6F + nk), rhs (6F + nk,), the focal rows last.
 // Returns S, rhs and, when depth, what ba_backsub needs: Eij (E, 6, hw), C^-1 and bz (K, hw);
-// without depth (motion only) S = H and rhs = v.  Frames run in parallel, largest first.
+// with nk also the depth frames' Ef (K, nk, hw) and stats (2,) float64: r^T W r and the number
+// of weights > 0 over all edges.  Without depth (motion only) S = H and rhs = v.  Frames run in
+// parallel, largest first.
 std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                                     const at::Tensor& disps, const at::Tensor& intr,
                                     const at::Tensor& targets, const at::Tensor& weights,
@@ -634,7 +714,7 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                                     const at::Tensor& eta, const at::Tensor& sens,
                                     double sensor_weight, double huber, const at::Tensor& pi,
                                     const at::Tensor& pj, const at::Tensor& pk, int64_t F,
-                                    bool depth, const at::Tensor& Eij_out) {
+                                    bool depth, const at::Tensor& Eij_out, int64_t nk) {
   for (const auto* t : {&G, &Ad, &disps, &intr, &targets, &weights, &eta}) check_cpu(*t, "inputs");
   TORCH_CHECK(disps.dim() == 3, "disps must be (P, h, w)");
   const int64_t E = G.size(0), P = disps.size(0), w = disps.size(2);
@@ -660,12 +740,17 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
   check_index(pj, E, "pj");
   check_index(pk, K, "pk");
   TORCH_CHECK(F >= 0, "F must be >= 0");
+  TORCH_CHECK(nk >= 0 && nk <= 2, "nk must be 0, 1 or 2");
+  TORCH_CHECK(nk == 0 || (depth && intr.size(0) == 1),
+              "free focals need the depths and one (1, 4) intrinsics shared by all edges");
   const int64_t* kxp = kx.data_ptr<int64_t>();
   for (int64_t k = 0; k < K; ++k) TORCH_CHECK(kxp[k] >= 0 && kxp[k] < P, "kx out of range");
 
   auto f64 = Ad.options();
-  auto S = at::zeros({6 * F, 6 * F}, f64);
-  auto rhs = at::zeros({6 * F}, f64);
+  const int64_t n = 6 * F + nk;
+  auto S = at::zeros({n, n}, f64);
+  auto rhs = at::zeros({n}, f64);
+  auto stats = at::zeros({2}, f64);
   auto H = at::empty({E, 36}, f64);
   auto gj = at::empty({E, 6}, f64);
   auto opt = disps.options();
@@ -676,15 +761,19 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                          : depth ? at::empty({E, 6, hw}, opt) : at::empty({0}, opt);
   at::Tensor Q = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
   at::Tensor bz = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
+  at::Tensor Ef = at::empty({K, nk, hw}, opt);
+  static constexpr int64_t kFocalSize[3] = {FocalSums<0>::kSize, FocalSums<1>::kSize,
+                                            FocalSums<2>::kSize};
+  std::vector<double> facc(E * kFocalSize[nk]);
   std::vector<int64_t> start, order;
   frame_edges(kidx.data_ptr<int64_t>(), E, K, start, order);
   const int64_t* pip = pi.data_ptr<int64_t>();
   const int64_t* pjp = pj.data_ptr<int64_t>();
   const int64_t* pkp = pk.data_ptr<int64_t>();
-  // the Gram matrix is needed where the frame's depths touch a free pose
+  // the Gram matrix is needed where the frame's depths touch a free pose or a free focal
   std::vector<char> gram_needed(K, 0);
   for (int64_t k = 0; k < K; ++k) {
-    gram_needed[k] = depth && F > 0 && pkp[k] < F;
+    gram_needed[k] = depth && (pkp[k] < F || nk > 0);
     for (int64_t q = start[k]; q < start[k + 1]; ++q) gram_needed[k] |= depth && pjp[order[q]] < F;
   }
   // frames by decreasing edge count, handed out one at a time
@@ -704,36 +793,49 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                         has_sens ? sens.data_ptr<T>() : nullptr, kstride, hw, w, sensor_weight,
                         huber, kxp, H.data_ptr<double>(), gj.data_ptr<double>(),
                         depth ? Eij.data_ptr<T>() : nullptr, depth ? Q.data_ptr<T>() : nullptr,
-                        depth ? bz.data_ptr<T>() : nullptr};
+                        depth ? bz.data_ptr<T>() : nullptr, facc.data(),
+                        nk ? Ef.data_ptr<T>() : nullptr};
+    // nk picks the instantiation, outside the loops over pixels
+    auto assemble = nk == 0 ? frame_assemble<T, 0> : nk == 1 ? frame_assemble<T, 1>
+                                                             : frame_assemble<T, 2>;
     std::atomic<int64_t> next{0};
     at::parallel_for(0, at::get_num_threads(), 1, [&](int64_t, int64_t) {
       for (int64_t i = next++; i < K; i = next++) {
         const int64_t k = work[i];
-        frame_assemble<T>(c, k, order.data() + start[k], start[k + 1] - start[k],
-                          gram_needed[k], gram[k]);
+        assemble(c, k, order.data() + start[k], start[k + 1] - start[k], gram_needed[k],
+                 gram[k]);
       }
     });
   });
-  if (F == 0) return {S, rhs, Eij, Q, bz};
-  double* Sp = S.data_ptr<double>();
-  double* vp = rhs.data_ptr<double>();
+  auto result = [&]() -> std::vector<at::Tensor> {
+    if (nk == 0) return {S, rhs, Eij, Q, bz};
+    return {S, rhs, Eij, Q, bz, Ef, stats};
+  };
+  if (n == 0) return result();
+  const System sys{S.data_ptr<double>(), rhs.data_ptr<double>(), F, n};
   const double* Ap = Ad.data_ptr<double>();
-  add_pose_blocks(Sp, vp, F, E, Ap, H.data_ptr<double>(), gj.data_ptr<double>(), pip, pjp);
+  add_pose_blocks(sys, E, Ap, H.data_ptr<double>(), gj.data_ptr<double>(), pip, pjp);
+  auto focal = nk == 1 ? add_frame_focal<1> : add_frame_focal<2>;
   for (int64_t k = 0; k < K; ++k) {  // serial: the frames' blocks overlap
-    if (gram_needed[k])
-      add_frame_schur(Sp, vp, F, gram[k].data(), order.data() + start[k],
-                      start[k + 1] - start[k], pkp[k], Ap, pjp);
+    if (!gram_needed[k]) continue;
+    const int64_t m = start[k + 1] - start[k], ld = 6 * m + nk + 1;
+    const int64_t* edges = order.data() + start[k];
+    add_frame_schur(sys, gram[k].data(), ld, edges, m, pkp[k], Ap, pjp);
+    if (nk)
+      focal(sys, gram[k].data(), ld, edges, m, pkp[k], Ap, pjp, facc.data(),
+            stats.data_ptr<double>());
   }
-  return {S, rhs, Eij, Q, bz};
+  return result();
 }
 
-// Depth back-substitution of ops.ba._schur_step: dz = C^-1 (bz - sum_e E_e^T (dx_j - A_e dx_k))
-// per depth frame -> (K, hw) in the dtype of Eij.  dx (F, 6) float64 (fixed poses: a zero step);
-// Q, bz (K, hw) from ba_assemble; other inputs as there.
+// Depth back-substitution of ops.ba._schur_step: dz = C^-1 (bz - sum_e E_e^T (dx_j - A_e dx_k)
+// - Ef_k^T df) per depth frame -> (K, hw) in the dtype of Eij.  dx (F, 6) float64 (fixed poses:
+// a zero step); Q, bz (K, hw) and, with free focals, Ef (K, nk, hw) from ba_assemble, and their
+// step df (nk,) float64 (both empty without); other inputs as there.
 at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tensor& Eij,
                       const at::Tensor& Q, const at::Tensor& bz, const at::Tensor& kidx,
                       const at::Tensor& pi, const at::Tensor& pj, const at::Tensor& pk,
-                      int64_t F) {
+                      int64_t F, const at::Tensor& Ef, const at::Tensor& df) {
   for (const auto* t : {&dx, &Ad, &Eij, &Q, &bz}) check_cpu(*t, "inputs");
   const int64_t E = Ad.size(0);
   TORCH_CHECK(Ad.scalar_type() == at::kDouble && Ad.numel() == 36 * E,
@@ -748,6 +850,14 @@ at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tens
   check_index(pj, E, "pj");
   check_index(pk, Q.size(0), "pk");
   const struct { int64_t E, K, hw; } r{E, Q.size(0), Q.size(1)};
+  const int64_t nk = df.numel();
+  if (nk) {
+    check_cpu(Ef, "Ef");
+    check_cpu(df, "df");
+    TORCH_CHECK(df.scalar_type() == at::kDouble && nk <= 2, "df must be (nk,) float64, nk <= 2");
+    TORCH_CHECK(Ef.numel() == r.K * nk * r.hw && Ef.is_contiguous(), "Ef must be (K, nk, hw)");
+    check_float(Ef, Eij, "Ef");
+  }
   auto dz = at::empty({r.K, r.hw}, Eij.options());
   std::vector<int64_t> start, order;
   frame_edges(kidx.data_ptr<int64_t>(), r.E, r.K, start, order);
@@ -779,7 +889,10 @@ at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tens
       for (int64_t k = k0; k < k1; ++k) {
         frame_backsub<T>(Eij.data_ptr<T>(), Q.data_ptr<T>() + k * hw, bz.data_ptr<T>() + k * hw,
                          order.data() + start[k], y.data() + 6 * start[k],
-                         start[k + 1] - start[k], hw, acc, dz.data_ptr<T>() + k * hw);
+                         start[k + 1] - start[k], hw,
+                         nk ? Ef.data_ptr<T>() + k * nk * hw : nullptr,
+                         nk ? df.data_ptr<double>() : nullptr, nk, acc,
+                         dz.data_ptr<T>() + k * hw);
       }
     });
   });

@@ -62,10 +62,10 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                                     const at::Tensor& eta, const at::Tensor& sens,
                                     double sensor_weight, double huber, const at::Tensor& pi,
                                     const at::Tensor& pj, const at::Tensor& pk, int64_t F,
-                                    bool depth, const at::Tensor& Eij_out);
+                                    bool depth, const at::Tensor& Eij_out, int64_t nk);
 at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tensor& Eij,
                       const at::Tensor& Q, const at::Tensor& bz, const at::Tensor& kidx,
                       const at::Tensor& pi, const at::Tensor& pj, const at::Tensor& pk,
-                      int64_t F);
+                      int64_t F, const at::Tensor& Ef, const at::Tensor& df);
 
 }  // namespace lgu_cpu

@@ -18,8 +18,8 @@ solved in float64.
 
 :func:`calibrating_ba` adds a global intrinsics block (one log-focal, or log fx and log fy) to
 the same system: it borders the pose system, couples to every depth, and its marginal variance
-comes from the solved system.  Its linearisation has a compiled CPU twin; the bordered Schur
-step is this module's torch (the compiled ``ba_assemble`` and the CUDA ops know no focal).
+comes from the solved system.  The compiled CPU twins take it too; on CUDA it runs this
+module's torch (the CUDA linearisation keeps the focal fixed).
 
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
 (``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
@@ -148,10 +148,11 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
     E = len(ii)
     ii = ii.to(device=disps.device, dtype=torch.long)
     jj = jj.to(device=disps.device, dtype=torch.long)
-    if nk == 0 and build.use("ba_schur", disps, poses, targets, weights) and (
+    if (nk == 0 or disps.device.type == "cpu") and build.use(
+            "ba_schur", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
-        return (*_compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
-                              options, disps_sens), intrinsics, None)
+        return _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
+                            options, disps_sens, nk)
     graph = _Graph(ii, jj, t0, F, h * w, options.chunk)
     # the observations as planar (E, 2, hw) copies, in graph order
     order = graph.perm if graph.perm is not None else torch.arange(E, device=disps.device)
@@ -182,31 +183,39 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
 
 
 def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F, options,
-                 disps_sens) -> tuple[Tensor, Tensor]:
-    """The iterations of :func:`dense_ba` with the compiled system and back-substitution
+                 disps_sens, nk: int) -> tuple[Tensor, Tensor, Tensor, FocalFit | None]:
+    """The iterations of :func:`_iterate` with the compiled system and back-substitution
     (``ba_ext.ba_assemble``/``ba_backsub``: the function of ``_linearize`` and ``_schur_step``,
-    in the edges' own order); inputs already copied and checked by the caller."""
+    in the edges' own order); inputs already copied and checked by the caller, returns as
+    :func:`_iterate`."""
     P, h, w = disps.shape
     kx, kidx, pi, pj, pk = _frame_index(ii, jj, t0, F)
     depth = not options.motion_only
     # the extension's layouts and dtype, once for all iterations
     dtype = disps.dtype
     targets, weights, eta = (t.to(dtype).contiguous() for t in (targets, weights, eta))
+    k_in = intrinsics
     intrinsics = intrinsics.reshape(-1, 4).to(dtype).contiguous()
-    Eij = None
+    Eij, fit, Ef, df = None, None, None, None
     for _ in range(options.iters):
-        S, rhs, Ad, Eij, Q, bz = ba_ext.ba_assemble(
+        S, rhs, Ad, Eij, Q, bz, *focal = ba_ext.ba_assemble(
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
-            pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij)
-        if F > 0:
+            pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij, nk=nk)
+        if nk:
+            Ef, chi2, nobs = focal
+            x, fit = _solve_bordered(S, rhs, float(chi2), float(nobs), options, nk)
+            dx, df = x[:6 * F].view(F, 6), x[6 * F:]
+            intrinsics = projective.scale_focal(intrinsics.reshape(4), df)[None]
+        elif F > 0:
             dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
-            poses[t0:t0 + F] = se3.retr(dx.to(poses.dtype), poses[t0:t0 + F])
         else:
             dx = S.new_zeros(0, 6)
+        if F > 0:
+            poses[t0:t0 + F] = se3.retr(dx.to(poses.dtype), poses[t0:t0 + F])
         if depth:
-            dz = ba_ext.ba_backsub(dx, Ad, Eij, Q, bz, kidx, pi, pj, pk, F).view(-1, h, w)
+            dz = ba_ext.ba_backsub(dx, Ad, Eij, Q, bz, kidx, pi, pj, pk, F, Ef, df).view(-1, h, w)
             disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
-    return poses, disps
+    return poses, disps, (intrinsics.reshape(4).to(k_in.dtype) if nk else k_in), fit
 
 
 def _frame_index(ii: Tensor, jj: Tensor, t0: int, F: int) -> tuple[Tensor, ...]:
@@ -529,7 +538,8 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
     fit = df = None
     if nk:
         S, rhs = _focal_border(lin, graph, S, rhs, Eij, EfK, QEf, Qb)
-        x, fit = _solve_bordered(S, rhs, lin, options, nk)
+        x, fit = _solve_bordered(S, rhs, float(lin.chi2.sum()), float(lin.nobs.sum()), options,
+                                 nk)
         dx, df = x[:6 * F].view(F, 6), x[6 * F:]
     else:
         dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
@@ -571,15 +581,15 @@ def _focal_border(lin: _Linearization, graph: _Graph, S: Tensor, rhs: Tensor, Ei
     return torch.cat([top, torch.cat([Spf.T, Sff], 1)]), torch.cat([rhs, rf])
 
 
-def _solve_bordered(S: Tensor, rhs: Tensor, lin: _Linearization, options,
+def _solve_bordered(S: Tensor, rhs: Tensor, chi2: float, nobs: float, options,
                     n: int) -> tuple[Tensor, FocalFit]:
     """The damped step of the bordered system, and the focal's marginal standard deviation
-    ``sqrt(sigma^2 [S^-1]_ff)``, ``sigma^2`` the weighted squared residual per observation (the
-    weights' scale cancels).  The marginal is taken of ``S`` damped by :data:`MARGINAL_DAMPING`
+    ``sqrt(sigma^2 [S^-1]_ff)``, ``sigma^2 = chi2 / (nobs - unknowns)`` the weighted squared
+    residual per observation (``chi2 = r^T W r`` over the ``nobs`` positively weighted residual
+    coordinates; the weights' scale cancels).  The marginal is taken of ``S`` damped by :data:`MARGINAL_DAMPING`
     of its mean diagonal only: enough to bound the gauge directions (the monocular scale, which
     the focal does not move along), too little to hide a focal that the motion does not observe
     (pure translation), whose deviation then comes out large."""
-    chi2, nobs = float(lin.chi2.sum()), float(lin.nobs.sum())
     sigma2 = chi2 / max(nobs - len(rhs), 1.0)
     x = _solve(S.clone(), rhs, options.lm, options.ep)
     L = _damped_cholesky(S, 0.0, MARGINAL_DAMPING * float(torch.diagonal(S).mean()))

@@ -33,8 +33,9 @@ next to it:
 ``ba_linearize``  ``lgu_recon.ops.ba._linearize`` (per-edge normal-equation pieces)
 ``ba_schur``      one Gauss-Newton system of ``lgu_recon.ops.ba.dense_ba`` with the depths
                   eliminated (``ba._linearize``, ``_pose_system`` and the Schur complement of
-                  ``_schur_step`` in one pass) and its depth back-substitution (the pose
-                  solve stays in torch); both twins in :mod:`lgu_recon.ops.ba_ext`
+                  ``_schur_step`` in one pass; on the CPU also ``calibrating_ba``'s, bordered
+                  by the free focals) and its depth back-substitution (the pose solve stays
+                  in torch); both twins in :mod:`lgu_recon.ops.ba_ext`
 ================  =================================================================
 """
 
