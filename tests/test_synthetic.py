@@ -260,3 +260,40 @@ def test_flying_pixels_lie_between_the_surfaces_of_an_edge(seq):
     assert changed.any() and not (changed & ~edge).any()  # only depth edges, and all of them moved
     assert changed.sum() == edge.sum()
     assert ((flying >= lo) & (flying <= hi))[edge].all()
+
+
+def test_sensor_depth_noise_grows_with_depth(seq):
+    """The deviation of the sensor's error is the model's at each depth (binned), and pixels seen
+    at grazing incidence or beyond the range return nothing."""
+    rng = np.random.default_rng(0)
+    noise = syn.DepthNoise(range_max=6.0)
+    depth = seq.depths[0]
+    measured = syn.sensor_depth(depth, seq.intrinsics, rng, noise)
+    cos = syn.incidence_cosine(depth, seq.intrinsics)
+    grazing = cos < np.cos(np.radians(noise.grazing_deg))
+    assert grazing.any() and (measured[grazing] == 0).all()
+    assert (measured[depth > 6.0] == 0).all() and (depth > 6.0).any()
+    kept = measured > 0
+    assert kept.mean() > 0.5, kept.mean()
+    err = (measured - depth)[kept]
+    z = depth[kept]
+    for lo, hi in ((2.9, 3.5), (4.0, 5.0), (5.0, 6.0)):
+        band = (z >= lo) & (z < hi)
+        ratio = err[band].std() / noise.sigma(z[band]).mean()
+        assert abs(ratio - 1) < 0.05, (lo, hi, ratio)  # a few thousand samples per band
+
+
+def test_incidence_cosine_of_a_fronto_parallel_and_a_slanted_plane():
+    """A plane facing the camera and one tilted 60 degrees about the x axis: at every pixel the
+    cosine between its ray (x, y, 1) and the plane's normal."""
+    k = np.array([100.0, 100.0, 31.5, 23.5])
+    u, v = np.meshgrid(np.arange(64.0), np.arange(48.0))
+    x, y = (u - k[2]) / k[0], (v - k[3]) / k[1]
+    ray_norm = np.sqrt(x * x + y * y + 1)
+    flat = np.full((48, 64), 2.0)  # Z = 2, normal (0, 0, 1)
+    np.testing.assert_allclose(syn.incidence_cosine(flat, k), 1 / ray_norm, rtol=1e-9)
+    # Z - tan(60) Y = 2, normal (0, -sin 60, cos 60): along the ray (x, y, 1), z = 2 / (1 - y tan 60)
+    t = np.radians(60.0)
+    slanted = 2.0 / (1.0 - y * np.tan(t))
+    expected = np.abs(np.cos(t) - y * np.sin(t)) / ray_norm
+    np.testing.assert_allclose(syn.incidence_cosine(slanted, k), expected, rtol=1e-6)

@@ -167,12 +167,24 @@ def integrate(depths: np.ndarray, images: np.ndarray, intrinsics: np.ndarray, w2
     mult = params.trunc / params.voxel
     for depth, image, pose in _fusable(depths, images, w2c, depth_max=params.depth_max):
         K, ext = _camera_tensors(intrinsics, pose)
+        K_lookup, _ = _camera_tensors(lookup_intrinsics(intrinsics), pose)
         d = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth, np.float32))).to(device)
         colour = np.ascontiguousarray(image, np.float32) / 255.0
         c = o3d.t.geometry.Image(o3c.Tensor(colour)).to(device)
         coords = grid.compute_unique_block_coordinates(d, K, ext, 1.0, params.depth_max, mult)
-        grid.integrate(coords, d, c, K, K, ext, 1.0, params.depth_max, mult)
+        grid.integrate(coords, d, c, K_lookup, K_lookup, ext, 1.0, params.depth_max, mult)
     return grid
+
+
+def lookup_intrinsics(intrinsics: np.ndarray) -> np.ndarray:
+    """``[fx fy cx + 0.5 cy + 0.5]``: what ``VoxelBlockGrid.integrate`` must be given for the
+    depth and colour of the pixel *nearest* each voxel's projection.  open3d (0.20,
+    ``VoxelBlockGridImpl.h``) takes the pixel ``int(u), int(v)``, truncating instead of rounding,
+    which with the true intrinsics fuses every map half a pixel off (measured on the synthetic
+    room with true depth and poses, 1 cm voxel: the mesh a median 8.1 mm off the true surfaces,
+    a mean offset of (2.6, 4.5) mm; shifted, see tests/test_tsdf.py)."""
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    return np.array([fx, fy, cx + 0.5, cy + 0.5])
 
 
 def extract_mesh(grid, min_weight: float) -> Mesh:

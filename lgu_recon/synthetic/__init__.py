@@ -19,17 +19,19 @@ them like the datasets the project reads; :func:`ground_truth_flow`, :func:`samp
 
 Modules: :mod:`.scene` (the room, textures, camera paths, pose helpers), :mod:`.render` (ray
 casting, sequences, TUM-style folders), :mod:`.truth` (the references), :mod:`.sensor` (a depth
-sensor's artefacts: :func:`flying_pixels`); this package is their public face.
+sensor's artefacts: :func:`flying_pixels`, :func:`sensor_depth` with a :class:`DepthNoise`); this
+package is their public face.
 """
 from .render import SyntheticSequence, render, render_sequence, write_tum_folder
 from .scene import (BOXES, CEILING_Y, DEPTH_SCALE, FLOOR_Y, PANELS, ROOM_X, ROOM_Z, TEXEL_SIZE,
                     WALK_PERIOD, Scene, camera_path, intrinsics_for, make_scene, make_texture,
                     matrix_to_pose, pose_to_matrix)
-from .sensor import flying_pixels
+from .sensor import DepthNoise, flying_pixels, incidence_cosine, sensor_depth
 from .truth import backproject, ground_truth_flow, project, sample_surface, surface_distance
 
 __all__ = ["BOXES", "CEILING_Y", "DEPTH_SCALE", "FLOOR_Y", "PANELS", "ROOM_X", "ROOM_Z", "TEXEL_SIZE",
-           "WALK_PERIOD", "Scene", "SyntheticSequence", "backproject", "camera_path", "flying_pixels",
-           "ground_truth_flow", "intrinsics_for", "make_scene", "make_texture", "matrix_to_pose",
-           "pose_to_matrix", "project", "render", "render_sequence", "sample_surface",
-           "surface_distance", "write_tum_folder"]
+           "WALK_PERIOD", "DepthNoise", "Scene", "SyntheticSequence", "backproject", "camera_path",
+           "flying_pixels", "ground_truth_flow", "incidence_cosine", "intrinsics_for", "make_scene",
+           "make_texture", "matrix_to_pose", "pose_to_matrix", "project", "render",
+           "render_sequence", "sample_surface", "sensor_depth", "surface_distance",
+           "write_tum_folder"]
