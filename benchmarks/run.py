@@ -2,13 +2,18 @@
 
 ``python benchmarks/run.py [DATASET ...] [--out DIR] [--table FILE] [--skip-colmap] [--skip-lgu]
 [--colmap-mappers incremental,global] [--lgu-modes rgbd,mono] [--reference-ops] [--end N]
-[--stride S] [--timeout S] [--rendered-fovs 50,70,90] [--rendered-k1 -0.15]``
+[--stride S] [--timeout S] [--rendered-fovs 50,70,90] [--rendered-k1 -0.15]
+[--[no-]rendered-rgbd]``
 
 Datasets default to every folder of ``<repo>/../shared/data`` (skipped with a message when it
 is absent), ``examples/room``, and the synthetic room rendered without depth at each horizontal
 field of view of ``--rendered-fovs`` (:func:`rendered_room`, ``room_hfovNN``) and at 70 degrees
-through a radial lens of each ``--rendered-k1`` (``room_hfov70_k1K``); given DATASETs, only
-those asked for.  Their ``calib.txt`` is the exact camera: their ``calibration withheld`` rows
+through a radial lens of each ``--rendered-k1`` (``room_hfov70_k1K``), and with the depth of a
+Kinect-class sensor (:func:`rendered_rgbd_room`, ``room_rgbd_noise``: noise growing with the
+square of the depth, no return at grazing incidence; ``--no-rendered-rgbd`` to skip); given
+DATASETs, only those asked for.  The notes of every lgu-recon row on the synthetic room (all
+of them seed 0) give its all-frame path length over the true one, the median distance of its
+mesh to the room's true surfaces, and for RGB-D its metric (SE3-aligned) ATE (issue 20).  Their ``calib.txt`` is the exact camera: their ``calibration withheld`` rows
 measure the self-calibration over fields of view and through a lens (issue 16); the notes of
 every row that estimated the camera give the mean and largest distance between the true and
 the estimated ray of the input's pixels (:func:`lgu_recon.eval.camera.ray_error_px`, in pixels).  For each dataset, one after the other, every run is its own
@@ -85,7 +90,7 @@ from lgu_recon.errors import InputError  # noqa: E402
 from lgu_recon.eval.camera import Camera, exported_cameras, ray_error_px  # noqa: E402
 from lgu_recon.eval.colmap import (image_timestamps, observation_errors,  # noqa: E402
                                    read_colmap_trajectory)
-from lgu_recon.eval.metrics import evaluate  # noqa: E402
+from lgu_recon.eval.metrics import associate, evaluate, path_length, umeyama  # noqa: E402
 from lgu_recon.io.atomic import write_text_atomic  # noqa: E402
 from lgu_recon.io.trajectory import read_tum  # noqa: E402
 
@@ -342,6 +347,40 @@ def score(run: Run, dataset: Path) -> None:
     run.worst_over_path = res.ate_max / res.path_length if res.path_length > 0 else math.nan
     if res.matched != run.registered:
         run.notes.append(f"{res.matched} matched to GT")
+    if run.kind == "lgu" and is_room(dataset):
+        run.notes.extend(room_notes(run, est, read_tum(gt_path)))
+
+
+def is_room(dataset: Path) -> bool:
+    """Whether ``dataset`` is the synthetic room of seed 0 (``examples/room`` and every room this
+    script renders), whose true surfaces :func:`room_notes` measures against."""
+    return dataset.name.startswith("room")
+
+
+def room_notes(run: Run, est, gt) -> list[str]:
+    """For a lgu-recon run on the synthetic room: the all-frame path length over the true one, the
+    median distance of ``mesh.ply`` to the true surfaces, and for RGB-D the metric ATE; the
+    trajectory aligned by SE3 where RGB-D (metric), by Sim3 otherwise, and the mesh with it."""
+    import trimesh
+
+    from lgu_recon.synthetic import make_scene, surface_distance
+
+    metric = " rgbd" in run.method
+    ie, ig = associate(est.timestamps, gt.timestamps, 0.02)
+    p_est, p_gt = est.matrices()[ie][:, :3, 3], gt.matrices()[ig][:, :3, 3]
+    s, R, t = umeyama(p_est, p_gt, with_scale=not metric)
+    aligned = s * p_est @ R.T + t
+    notes = [f"path {path_length(aligned) / path_length(p_gt):.4f} of the true"]
+    if metric:
+        rmse = float(np.sqrt(np.mean(np.sum((aligned - p_gt) ** 2, axis=1))))
+        notes.insert(0, f"metric ATE {1000 * rmse:.2f} mm")
+    mesh = run.out / "mesh.ply"
+    if mesh.is_file():
+        vertices = np.asarray(trimesh.load(mesh).vertices, np.float64)
+        if len(vertices):
+            off = surface_distance(make_scene(0), s * vertices @ R.T + t)
+            notes.append(f"mesh median {1000 * float(np.median(off)):.1f} mm off the true surfaces")
+    return notes
 
 
 # --- planning --------------------------------------------------------------------------------
@@ -442,6 +481,23 @@ def rendered_room(base: Path, hfov_deg: float, k1: float = 0.0) -> Path:
     return folder
 
 
+def rendered_rgbd_room(base: Path) -> Path:
+    """``base/room_rgbd_noise``: the room as ``examples/room`` renders it (seed 0, 60 degrees), with
+    the depth a Kinect-class sensor returns (:class:`lgu_recon.synthetic.DepthNoise`'s defaults,
+    the noise seeded); rendered once (kept where it is already complete)."""
+    from dataclasses import replace
+
+    from lgu_recon.synthetic import DepthNoise, render_sequence, sensor_depth, write_tum_folder
+
+    folder = base / "room_rgbd_noise"
+    if not (folder / "groundtruth.txt").is_file():  # written last
+        seq = render_sequence(n_frames=RENDERED_FRAMES, size=RENDERED_SIZE, path="walk", seed=0)
+        rng = np.random.default_rng(0)
+        depths = np.stack([sensor_depth(d, seq.intrinsics, rng, DepthNoise()) for d in seq.depths])
+        write_tum_folder(replace(seq, depths=depths), folder)
+    return folder
+
+
 # --- tables ----------------------------------------------------------------------------------
 
 
@@ -539,6 +595,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
                          "through (default "
                          f"{','.join(f'{v:g}' for v in DEFAULT_RENDERED_K1)} when no DATASET is "
                          "given, else none; '' for none)")
+    ap.add_argument("--rendered-rgbd", action=argparse.BooleanOptionalAction, default=None,
+                    help="also render the room with a noisy sensor's depth (room_rgbd_noise) and "
+                         "benchmark it (default: when no DATASET is given)")
     ap.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
                     help=f"seconds per run before it is killed (default {DEFAULT_TIMEOUT_S:g})")
     args = ap.parse_args(argv)
@@ -561,6 +620,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
             ap.error(f"--rendered-fovs {args.rendered_fovs!r}: give degrees such as 50,70,90")
         if any(not 10 <= v <= 150 for v in args.rendered_fovs):
             ap.error("--rendered-fovs: each field of view must lie in 10-150 degrees")
+    if args.rendered_rgbd is None:
+        args.rendered_rgbd = not args.datasets
     if args.rendered_k1 is None:
         args.rendered_k1 = [] if args.datasets else list(DEFAULT_RENDERED_K1)
     else:
@@ -593,6 +654,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rendering the synthetic room at 70 degrees through a lens of k1 {k1:g} ...",
               flush=True)
         datasets.append(rendered_room(out_root / "rendered", 70.0, k1))
+    if args.rendered_rgbd:
+        print("rendering the synthetic room with a noisy sensor's depth ...", flush=True)
+        datasets.append(rendered_rgbd_room(out_root / "rendered"))
     sections = ["\n".join(header_lines(argv))]
 
     def flush_table() -> None:
