@@ -143,14 +143,19 @@ def version(package: str) -> str:
         return "not installed"
 
 
-def header_lines(argv: list[str]) -> list[str]:
+def machine_line() -> str:
+    """The machine, the time and the versions, one line."""
     now = dt.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
+    return (f"Machine: {platform.node()}, {os.cpu_count()} CPUs, {cpu_model()}; {now}; "
+            f"Python {platform.python_version()}, torch {version('torch')}, "
+            f"pycolmap {version('pycolmap')}, lgu-recon {version('lgu-recon')}.")
+
+
+def header_lines(argv: list[str]) -> list[str]:
     return [
         "# lgu-recon benchmark",
         "",
-        f"Machine: {platform.node()}, {os.cpu_count()} CPUs, {cpu_model()}; {now}; "
-        f"Python {platform.python_version()}, torch {version('torch')}, "
-        f"pycolmap {version('pycolmap')}, lgu-recon {version('lgu-recon')}.",
+        machine_line(),
         "",
         f"Command: `python benchmarks/run.py {' '.join(argv)}`".rstrip() + ".",
         "",

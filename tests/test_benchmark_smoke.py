@@ -67,6 +67,11 @@ def test_room_table_has_finite_ate(tmp_path):
     assert row["registered"] == "12/12"
     assert float(row["wall s"]) > 0 and float(row["peak RSS MB"]) > 0
     assert row["ATE/path"].endswith("%")
+    # the synthetic room's notes: the all-frame path over the true one, the mesh against the room
+    path = float(row["notes"].split("path ", 1)[1].split(" of the true", 1)[0])
+    assert abs(path - 1) < 0.0006, row["notes"]  # measured 1.0004
+    mesh_mm = float(row["notes"].split("mesh median ", 1)[1].split(" mm", 1)[0])
+    assert 0 < mesh_mm < 34, row["notes"]  # measured 22.4 mm (monocular depth, 12 frames)
     assert not any(method.startswith("colmap") for method in rows)
     assert "room" in proc.stdout  # the table is printed as well
 
@@ -187,3 +192,22 @@ def test_rendered_rooms_and_uncalibrated_rows_are_planned(tmp_path):
     assert not (source / "calib.txt").exists() and (source / "groundtruth.txt").is_file()
     assert "--unknown-focal" in runs["colmap incremental, focal unknown"].command
     assert "--unknown-focal" not in runs["colmap incremental"].command
+
+
+def test_long_sequence_table(tmp_path):
+    """benchmarks/long_sequence.py renders the room once and prints a row per frame count, each
+    relative to the shortest run."""
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "long_sequence.py"), "--frames", "12,24",
+         "--colmap-frames", "0", "--out", str(tmp_path)],
+        capture_output=True, text=True, timeout=HANG_TIMEOUT_S, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert (tmp_path / "room_24_240x320" / "groundtruth.txt").is_file()
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("| lgu-recon")]
+    assert len(lines) == 2, proc.stdout
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
+    assert [c[1] for c in cells] == ["12", "24"]
+    assert cells[0][5] == "1.00" and cells[0][6] == "1.00"
+    assert float(cells[1][5]) > 0 and float(cells[1][4]) > 0
+    for c in cells:
+        assert 0 <= float(c[7]) < 0.0029, c  # m; measured 0.0016 and 0.0019
