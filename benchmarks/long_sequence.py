@@ -1,7 +1,7 @@
 """Time and peak memory of lgu-recon over the length of a sequence (issue 19, item 3).
 
 ``python benchmarks/long_sequence.py [--frames 1000,2000,4000] [--size 240x320] [--out DIR]
-[--maps] [--colmap-frames N] [--timeout S]``
+[--table FILE] [--maps] [--colmap-frames N] [--timeout S]``
 
 Renders the synthetic room's ``walk`` (seed 0, examples/room's camera, with its depth: the
 RGB-D case) once at the largest count (the rendering is not timed; kept in ``OUT/room_N`` for
@@ -10,7 +10,8 @@ trajectory only unless ``--maps``) in a child process, timed and its peak RSS ta
 ``benchmarks/run.py`` takes them; then COLMAP incremental (``benchmarks/colmap_sfm.py``) on the
 first ``--colmap-frames`` (default: the smallest count; 0: none) as the reference row.  Prints
 a markdown table: frames, wall seconds, milliseconds per frame, peak RSS, each also over the
-shortest lgu-recon run's, and the ATE after Sim(3) alignment.  Issue 19's bar: from 1000 to
+shortest lgu-recon run's, and the ATE after Sim(3) alignment; the same into ``--table``
+(default ``benchmarks/long_results.md``).  Issue 19's bar: from 1000 to
 4000 frames the time grows at most 4.4x and the peak memory at most 1.5x.
 """
 
@@ -26,9 +27,11 @@ from pathlib import Path
 import run as bench  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from lgu_recon.eval.metrics import evaluate
+from lgu_recon.io.atomic import write_text_atomic
 from lgu_recon.io.trajectory import read_tum
 
 DEFAULT_FRAMES = (1000, 2000, 4000)
+DEFAULT_TABLE = bench.HERE / "long_results.md"
 
 
 def render(folder: Path, n_frames: int, size: tuple[int, int]) -> Path:
@@ -71,10 +74,13 @@ def table(rows: list[tuple[str, int, dict]]) -> str:
             "RSS x shortest", "ATE m"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
     for method, n, r in rows:
-        ratio = (lambda a, b: f"{a / b:.2f}" if base and method.startswith("lgu-recon") else "n/a")
+        relative = base is not None and method.startswith("lgu-recon")
+
+        def ratio(key: str) -> str:
+            return f"{r[key] / base[key]:.2f}" if relative else "n/a"
+
         cells = [method, str(n), f"{r['wall_s']:.1f}", f"{1000 * r['wall_s'] / n:.0f}",
-                 f"{r['rss_mb']:.0f}", ratio(r["wall_s"], base["wall_s"]) if base else "n/a",
-                 ratio(r["rss_mb"], base["rss_mb"]) if base else "n/a",
+                 f"{r['rss_mb']:.0f}", ratio("wall_s"), ratio("rss_mb"),
                  r["error"] or f"{r['ate']:.4f}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -87,6 +93,8 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     ap.add_argument("--size", default="240x320", help="HxW of the rendered frames (default %(default)s)")
     ap.add_argument("--out", type=Path, help="folder for the rendering and the runs (default: a new "
                     "temporary folder)")
+    ap.add_argument("--table", type=Path, default=DEFAULT_TABLE,
+                    help="markdown file for the table (default: benchmarks/long_results.md)")
     ap.add_argument("--maps", action="store_true", help="full runs (maps and exports), not the "
                     "trajectory only")
     ap.add_argument("--colmap-frames", type=int, default=None,
@@ -131,8 +139,12 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(("colmap incremental", n, measure(cmd, run_out, dataset, args.timeout, "colmap")))
         print(f"{rows[-1][2]['wall_s']:.1f} s", flush=True)
     command = " ".join(sys.argv[1:] if argv is None else argv)
-    print(f"\n{bench.machine_line()}\n\nCommand: `python benchmarks/long_sequence.py {command}`.\n")
-    print(table(rows))
+    text = (f"# lgu-recon over the length of a sequence\n\n{bench.machine_line()}\n\n"
+            f"Command: `python benchmarks/long_sequence.py {command}`.\n\n{table(rows)}\n")
+    print("\n" + text)
+    args.table.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.table, text)
+    print(f"table written to {args.table}", flush=True)
     return 0
 
 

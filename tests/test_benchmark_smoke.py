@@ -199,7 +199,7 @@ def test_long_sequence_table(tmp_path):
     relative to the shortest run."""
     proc = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "long_sequence.py"), "--frames", "12,24",
-         "--colmap-frames", "0", "--out", str(tmp_path)],
+         "--colmap-frames", "0", "--out", str(tmp_path), "--table", str(tmp_path / "long.md")],
         capture_output=True, text=True, timeout=HANG_TIMEOUT_S, cwd=ROOT)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (tmp_path / "room_24_240x320" / "groundtruth.txt").is_file()
@@ -211,3 +211,4 @@ def test_long_sequence_table(tmp_path):
     assert float(cells[1][5]) > 0 and float(cells[1][4]) > 0
     for c in cells:
         assert 0 <= float(c[7]) < 0.0029, c  # m; measured 0.0016 and 0.0019
+    assert lines[0] in (tmp_path / "long.md").read_text()

@@ -586,10 +586,10 @@ def _solve_bordered(S: Tensor, rhs: Tensor, chi2: float, nobs: float, options,
     """The damped step of the bordered system, and the focal's marginal standard deviation
     ``sqrt(sigma^2 [S^-1]_ff)``, ``sigma^2 = chi2 / (nobs - unknowns)`` the weighted squared
     residual per observation (``chi2 = r^T W r`` over the ``nobs`` positively weighted residual
-    coordinates; the weights' scale cancels).  The marginal is taken of ``S`` damped by :data:`MARGINAL_DAMPING`
-    of its mean diagonal only: enough to bound the gauge directions (the monocular scale, which
-    the focal does not move along), too little to hide a focal that the motion does not observe
-    (pure translation), whose deviation then comes out large."""
+    coordinates; the weights' scale cancels).  The marginal is taken of ``S`` damped by
+    :data:`MARGINAL_DAMPING` of its mean diagonal only: enough to bound the gauge directions (the
+    monocular scale, which the focal does not move along), too little to hide a focal that the
+    motion does not observe (pure translation), whose deviation then comes out large."""
     sigma2 = chi2 / max(nobs - len(rhs), 1.0)
     x = _solve(S.clone(), rhs, options.lm, options.ep)
     L = _damped_cholesky(S, 0.0, MARGINAL_DAMPING * float(torch.diagonal(S).mean()))

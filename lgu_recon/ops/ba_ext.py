@@ -113,4 +113,5 @@ def ba_backsub(dx: Tensor, Ad: Tensor, Eij: Tensor, Q: Tensor, bz: Tensor, kidx:
                           pi.to(**long).contiguous(), pj.to(**long).contiguous(),
                           pk.to(**long).contiguous(), int(F),
                           Q.new_empty(0) if Ef is None else Ef.contiguous(),
-                          dx.new_empty(0, dtype=torch.float64) if df is None else df.double().contiguous())
+                          dx.new_empty(0, dtype=torch.float64) if df is None
+                          else df.double().contiguous())
