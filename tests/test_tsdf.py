@@ -42,3 +42,20 @@ def test_fused_true_depth_lies_on_the_true_surfaces(room):
 def test_lookup_intrinsics_move_the_principal_point_by_half_a_pixel():
     k = np.array([277.0, 278.0, 159.5, 119.5])
     np.testing.assert_array_equal(tsdf.lookup_intrinsics(k), [277.0, 278.0, 160.0, 120.0])
+
+
+def test_merge_duplicate_vertices_keeps_the_surface_connected():
+    """Two triangles whose shared corner comes twice: one vertex, the faces remapped in order,
+    a face that collapses to a line dropped."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [1, 1, 0]], np.float32)
+    faces = np.array([[0, 1, 2], [3, 4, 2], [1, 3, 4]], np.int32)  # the last collapses
+    rgb = np.arange(15, dtype=np.uint8).reshape(5, 3)
+    mesh = tsdf.merge_duplicate_vertices(tsdf.Mesh(v, faces, rgb, np.zeros_like(v)))
+    np.testing.assert_array_equal(mesh.vertices, v[[0, 1, 2, 4]])
+    np.testing.assert_array_equal(mesh.faces, [[0, 1, 2], [1, 3, 2]])
+    np.testing.assert_array_equal(mesh.rgb, rgb[[0, 1, 2, 4]])
+
+
+def test_fused_mesh_has_no_duplicate_vertices(room):
+    mesh = fused_mesh(room)
+    assert len(np.unique(mesh.vertices, axis=0)) == len(mesh.vertices)

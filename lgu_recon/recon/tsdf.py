@@ -196,9 +196,29 @@ def extract_mesh(grid, min_weight: float) -> Mesh:
     rgb = np.clip(np.rint(mesh.vertex.colors.numpy() * 255.0), 0, 255).astype(np.uint8)
     normals = (mesh.vertex.normals.numpy() if "normals" in mesh.vertex
                else np.zeros_like(mesh.vertex.positions.numpy()))
-    return Mesh(vertices=mesh.vertex.positions.numpy().astype(np.float32),
-                faces=mesh.triangle.indices.numpy().astype(np.int32), rgb=rgb,
-                normals=normals.astype(np.float32))
+    return merge_duplicate_vertices(Mesh(
+        vertices=mesh.vertex.positions.numpy().astype(np.float32),
+        faces=mesh.triangle.indices.numpy().astype(np.int32), rgb=rgb,
+        normals=normals.astype(np.float32)))
+
+
+def merge_duplicate_vertices(mesh: Mesh) -> Mesh:
+    """``mesh`` with vertices at exactly the same position made one (the first, its colour and
+    normal kept, the order of first occurrences kept) and the faces that collapse dropped.
+    open3d's marching cubes can emit a vertex twice where voxel blocks meet (measured: 12 of
+    195816 on the synthetic room), which splits the surface there for the connected components
+    and makes the file's vertex count differ from what mesh readers that merge (trimesh) see."""
+    _, first, inverse = np.unique(mesh.vertices, axis=0, return_index=True, return_inverse=True)
+    if len(first) == len(mesh.vertices):
+        return mesh
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    faces = rank[inverse.reshape(-1)][mesh.faces].astype(np.int32)
+    solid = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    keep = first[order]
+    return Mesh(vertices=mesh.vertices[keep], faces=faces[solid], rgb=mesh.rgb[keep],
+                normals=mesh.normals[keep])
 
 
 def component_labels(n_vertices: int, faces: np.ndarray) -> np.ndarray:
