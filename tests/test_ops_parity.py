@@ -547,6 +547,38 @@ def test_dense_ba_with_compiled_linearization(ext, monkeypatch):
     assert_as_accurate("disps", d, d_ref, d64)
 
 
+def missing_sensor_depth(disps: torch.Tensor) -> torch.Tensor:
+    """The scene's inverse depth as a sensor's, missing (0) on every third row."""
+    sens = disps.clone()
+    sens[:, ::3] = 0
+    return sens
+
+
+def record_solves(monkeypatch) -> list:
+    """The ``(S, rhs)`` of every pose solve ``ba._solve`` is handed from now on, in order."""
+    solves = []
+    solve = ba._solve
+    monkeypatch.setattr(ba, "_solve", lambda S, rhs, lm, ep: solves.append(
+        (S.clone(), rhs.clone())) or solve(S, rhs, lm, ep))
+    return solves
+
+
+def assert_calibrated_like(out, ref, pb: dict, dtype) -> None:
+    """``calibrating_ba``'s poses, depths, intrinsics and focal deviation ``out`` against the
+    reference's ``ref`` for the inputs ``pb``: float32 as accurate as the reference (against its
+    float64 run), float64 within TOL."""
+    names = ("poses", "disps", "intrinsics", "log_std")
+    outs, refs = [*out[:3], out[3].log_std], [*ref[:3], ref[3].log_std]
+    if dtype == torch.float32:
+        with build.reference_only():
+            exact = ba.calibrating_ba(**as_float64(pb))
+        for name, a, b, x in zip(names, outs, refs, [*exact[:3], exact[3].log_std]):
+            assert_as_accurate(name, a, b, x)
+    else:
+        for name, a, b in zip(names, outs, refs):
+            assert rel_err(a, b) < TOL[dtype], name
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("free, huber", [("focal", None), ("fxfy", 1.0)])
 def test_calibrating_ba_with_compiled_linearization(ext, dtype, free, huber, monkeypatch):
@@ -571,18 +603,9 @@ def test_calibrating_ba_with_compiled_linearization(ext, dtype, free, huber, mon
         out = ba.calibrating_ba(**pb)
     assert nks == [projective.FOCAL_PARAMS[free]] * 2  # both iterations ran compiled
     assert (out[2][:2] / pb["intrinsics"][:2] - 1).abs().min() > 5e-3  # the focal moved
-    # float32 (the torch Schur step amplifies the linearisations' rounding: one sums in double,
-    # one not): as accurate as the reference, against its float64 run; float64: TOL
-    names = ("poses", "disps", "intrinsics", "log_std")
-    outs, refs = [*out[:3], out[3].log_std], [*ref[:3], ref[3].log_std]
-    if dtype == torch.float32:
-        with build.reference_only():
-            exact = ba.calibrating_ba(**as_float64(pb))
-        for name, a, b, x in zip(names, outs, refs, [*exact[:3], exact[3].log_std]):
-            assert_as_accurate(name, a, b, x)
-    else:
-        for name, a, b in zip(names, outs, refs):
-            assert rel_err(a, b) < TOL[dtype], name
+    # float32: the torch Schur step amplifies the linearisations' rounding (one sums in double,
+    # one not)
+    assert_calibrated_like(out, ref, pb, dtype)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -609,13 +632,8 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
         pb["weights"][::5, :2] = -0.3  # in float32 a second step drifts past 1e-5)
         pb["options"] = ba.BAOptions(iters=1)
     if case == "sensor":
-        sens = disps.clone()
-        sens[:, ::3] = 0  # missing sensor depth
-        pb["disps_sens"] = cast(sens)
-    solves = []
-    solve = ba._solve
-    monkeypatch.setattr(ba, "_solve", lambda S, rhs, lm, ep: solves.append(
-        (S.clone(), rhs.clone())) or solve(S, rhs, lm, ep))
+        pb["disps_sens"] = cast(missing_sensor_depth(disps))
+    solves = record_solves(monkeypatch)
     with build.reference_only():
         p_ref, d_ref = ba.dense_ba(**pb)
     with poisoned():
@@ -658,13 +676,8 @@ def test_ba_schur_focal(ext, dtype, free, case, monkeypatch):
               options=ba.BAOptions(iters=2, huber=1.0 if case == "sensor_huber" else None),
               free=free)
     if case == "sensor_huber":
-        sens = disps.clone()
-        sens[:, ::3] = 0  # missing sensor depth
-        pb["disps_sens"] = cast(sens)
-    solves = []
-    solve = ba._solve
-    monkeypatch.setattr(ba, "_solve", lambda S, rhs, lm, ep: solves.append(
-        (S.clone(), rhs.clone())) or solve(S, rhs, lm, ep))
+        pb["disps_sens"] = cast(missing_sensor_depth(disps))
+    solves = record_solves(monkeypatch)
     with build.reference_only():
         ref = ba.calibrating_ba(**pb)
     assembled = []
@@ -678,16 +691,7 @@ def test_ba_schur_focal(ext, dtype, free, case, monkeypatch):
     assert S.shape == S_ref.shape == (6 * (t1 - t0) + nk,) * 2
     assert rel_err(S, S_ref, SUM_FLOOR) < TOL[dtype] and rel_err(r, r_ref, SUM_FLOOR) < TOL[dtype]
     assert (out[2][:2] / pb["intrinsics"][:2] - 1).abs().min() > 1e-3  # the focal moved
-    names = ("poses", "disps", "intrinsics", "log_std")
-    outs, refs = [*out[:3], out[3].log_std], [*ref[:3], ref[3].log_std]
-    if dtype == torch.float32:  # as accurate as the reference, against its float64 run
-        with build.reference_only():
-            exact = ba.calibrating_ba(**as_float64(pb))
-        for name, a, b, x in zip(names, outs, refs, [*exact[:3], exact[3].log_std]):
-            assert_as_accurate(name, a, b, x)
-    else:
-        for name, a, b in zip(names, outs, refs):
-            assert rel_err(a, b) < TOL[dtype], name
+    assert_calibrated_like(out, ref, pb, dtype)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
