@@ -89,11 +89,14 @@ maps:                     # dense depth, multi-view filter, point cloud, TSDF me
   points_voxel: null      # voxel size of points.ply in scene units; null: points_voxel_px pixel footprints at the median depth
   points_voxel_px: 1.5
   mesh: true              # write mesh.ply (TSDF fusion in open3d's VoxelBlockGrid) (--no-mesh to skip)
-  tsdf_voxel: null        # TSDF voxel in scene units; null: tsdf_voxel_metric for RGB-D, tsdf_voxel_px pixel footprints for mono
-  tsdf_voxel_metric: 0.02 # metres
+  tsdf_voxel: null        # TSDF voxel in scene units; null: from the sensor noise for RGB-D (at least tsdf_voxel_metric), tsdf_voxel_px pixel footprints for mono
+  tsdf_voxel_metric: 0.01 # metres: the smallest voxel of an RGB-D run
   tsdf_voxel_px: 3.0
   tsdf_trunc_voxels: 4.0  # truncation distance in voxels
-  tsdf_depth_max: null    # ignore depth beyond this (scene units); null: from the depth statistics
+  tsdf_depth_max: null    # ignore depth beyond this (scene units); null: RGB-D, where the sensor noise exceeds the truncation / tsdf_noise_sigmas; mono, the largest depth
+  tsdf_frames: auto       # keyframes (their filtered depth) | all (the sensor depth of every placed frame) | auto: all for RGB-D
+  tsdf_fuse_quantile: 0.8 # RGB-D: the truncation holds tsdf_noise_sigmas deviations of the sensor noise at this quantile of the depth
+  tsdf_noise_sigmas: 1.5
   tsdf_min_weight: 2.0    # voxels observed fewer times are not meshed
   tsdf_max_memory_mb: 4096.0   # cap on the voxel-block hash map
   mesh_min_component_frac: 0.002   # remove connected components with fewer triangles than this fraction
@@ -123,6 +126,13 @@ sparse:                   # the COLMAP model OUT/sparse/N: tracks measured in th
     fb_thresh: 0.5        # px of forward-backward disagreement allowed (in the anchor's pixels)
     back: 20              # frames before its first that a new track is searched in
     min_length: 3         # frames a track must be seen in (two-view tracks dropped, as COLMAP's triangulator does)
+
+sensor:                   # the depth camera of RGB-D input (lgu_recon/io/sensor_depth.py)
+  sigma0: 0.001           # random error sigma0 + sigma2 z^2 (metres) of a depth z (metres); Kinect-class defaults (4 cm at 5 m)
+  sigma2: 0.0016
+  range_max: null         # metres: depth beyond is dropped (and counted in the report); null keeps all
+  edge_ratio: 0.05        # flying pixels: a pixel whose 3x3 neighbourhood spans more than max(edge_ratio z, edge_sigmas sigma(z)) is dropped; null keeps them
+  edge_sigmas: 6.0
 
 output:
   plots: true             # write trajectory.png

@@ -13,7 +13,8 @@ Kinect-class sensor (:func:`rendered_rgbd_room`, ``room_rgbd_noise``: noise grow
 square of the depth, no return at grazing incidence; ``--no-rendered-rgbd`` to skip); given
 DATASETs, only those asked for.  The notes of every lgu-recon row on the synthetic room (all
 of them seed 0) give its all-frame path length over the true one, the median distance of its
-mesh to the room's true surfaces, and for RGB-D its metric (SE3-aligned) ATE (issue 20).  Their ``calib.txt`` is the exact camera: their ``calibration withheld`` rows
+mesh to the room's true surfaces (the mesh placed by the frames' whole poses,
+:func:`pose_alignment`), and for RGB-D its metric (SE3-aligned) ATE (issue 20).  Their ``calib.txt`` is the exact camera: their ``calibration withheld`` rows
 measure the self-calibration over fields of view and through a lens (issue 16); the notes of
 every row that estimated the camera give the mean and largest distance between the true and
 the estimated ray of the input's pixels (:func:`lgu_recon.eval.camera.ray_error_px`, in pixels).  For each dataset, one after the other, every run is its own
@@ -364,15 +365,17 @@ def is_room(dataset: Path) -> bool:
 
 def room_notes(run: Run, est, gt) -> list[str]:
     """For a lgu-recon run on the synthetic room: the all-frame path length over the true one, the
-    median distance of ``mesh.ply`` to the true surfaces, and for RGB-D the metric ATE; the
-    trajectory aligned by SE3 where RGB-D (metric), by Sim3 otherwise, and the mesh with it."""
+    median distance of ``mesh.ply`` to the true surfaces, and for RGB-D the metric ATE.  The
+    trajectory is aligned by SE3 where RGB-D (metric), by Sim3 otherwise; the mesh by
+    :func:`pose_alignment`."""
     import trimesh
 
     from lgu_recon.synthetic import make_scene, surface_distance
 
     metric = " rgbd" in run.method
     ie, ig = associate(est.timestamps, gt.timestamps, 0.02)
-    p_est, p_gt = est.matrices()[ie][:, :3, 3], gt.matrices()[ig][:, :3, 3]
+    T_est, T_gt = est.matrices()[ie], gt.matrices()[ig]
+    p_est, p_gt = T_est[:, :3, 3], T_gt[:, :3, 3]
     s, R, t = umeyama(p_est, p_gt, with_scale=not metric)
     aligned = s * p_est @ R.T + t
     notes = [f"path {path_length(aligned) / path_length(p_gt):.4f} of the true"]
@@ -380,12 +383,32 @@ def room_notes(run: Run, est, gt) -> list[str]:
         rmse = float(np.sqrt(np.mean(np.sum((aligned - p_gt) ** 2, axis=1))))
         notes.insert(0, f"metric ATE {1000 * rmse:.2f} mm")
     mesh = run.out / "mesh.ply"
-    if mesh.is_file():
+    report = json.loads((run.out / "report.json").read_text())
+    depth = report.get("maps", {}).get("depth", {}).get("median_depth")
+    if mesh.is_file() and depth:
         vertices = np.asarray(trimesh.load(mesh).vertices, np.float64)
         if len(vertices):
+            s, R, t = pose_alignment(T_est, T_gt, depth, with_scale=not metric)
             off = surface_distance(make_scene(0), s * vertices @ R.T + t)
             notes.append(f"mesh median {1000 * float(np.median(off)):.1f} mm off the true surfaces")
     return notes
+
+
+def pose_alignment(T_est: np.ndarray, T_gt: np.ndarray, depth: float,
+                   with_scale: bool) -> tuple[float, np.ndarray, np.ndarray]:
+    """``(s, R, t)`` taking the run's world onto the true one by the frames' whole poses
+    ``(N, 4, 4)``: Umeyama over the camera centres and the points ``depth`` (the run's median
+    scene depth, in its units; scaled by the centres' Sim3 on the true side) along each camera's
+    three axes.  The centres alone leave the roll about a nearly straight path to their noise
+    (the 30-frame room walk, RGB-D: 3 mrad, 15 mm at 5 m, measured against 0.1-1.0 mrad from the poses),
+    and a mesh placed by them is off by that, not by its own error."""
+    scale, _, _ = umeyama(T_est[:, :3, 3], T_gt[:, :3, 3], with_scale=with_scale)
+
+    def points(T: np.ndarray, d: float) -> np.ndarray:
+        centres = T[:, :3, 3]
+        return np.concatenate([centres] + [centres + d * T[:, :3, k] for k in range(3)])
+
+    return umeyama(points(T_est, depth), points(T_gt, scale * depth), with_scale=with_scale)
 
 
 # --- planning --------------------------------------------------------------------------------

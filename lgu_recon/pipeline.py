@@ -35,6 +35,7 @@ from .io.frames import Sequence, open_sequence
 from .io import colmap
 from .io.atomic import write_text_atomic
 from .io.export import check_export_size
+from .io.sensor_depth import drop_beyond_range
 from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
@@ -421,7 +422,11 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                                     start=cfg.input.start, end=cfg.input.end, stride=cfg.input.stride,
                                     working_size=size, target_area=cfg.input.target_area,
                                     progress=lambda d, n: progress("loading", d, n))
+                sensor_depth = drop_beyond_range(seq, cfg.sensor)
                 loading.frames += len(seq)
+            if sensor_depth:
+                LOG.info("sensor depth: %.1f%% of pixels valid, %.1f%% beyond the range (dropped)",
+                         100 * sensor_depth["valid_fraction"], 100 * sensor_depth["beyond_range_dropped"])
             for w in seq.warnings:
                 LOG.warning(w)
             LOG.info("%d frames at %dx%d, intrinsics %s (%s)", len(seq), seq.size[1], seq.size[0],
@@ -475,6 +480,8 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "per_frame": [{"frame": i, "timestamp": float(seq.timestamps[i]), **q.to_dict()}
                               for i, q in enumerate(res.quality)],
             }
+            if sensor_depth:
+                report["sensor_depth"] = sensor_depth
             report["calibration"], warning = calibration_report(given, seq, res, first_pass)
             report["warnings"] += [warning] if warning else []
             if report["calibration"]["estimated"] and not sections:
@@ -487,11 +494,12 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 with meter.stage("maps", frames=sum(len(r.keyframes) for r in segments)):
                     report["maps"] = build_maps(res, cameras[0], cfg.maps, tmp, LOG,
                                                 upsample_masks=_upsample_masks(matcher, res),
-                                                dense=dense)
+                                                dense=dense, sensor=cfg.sensor)
                     if len(segments) > 1:  # each further segment's own points and mesh
                         report["maps"]["segments"] = [
                             build_maps(r, s, cfg.maps, tmp, LOG,
-                                       upsample_masks=_upsample_masks(matcher, r))
+                                       upsample_masks=_upsample_masks(matcher, r),
+                                       sensor=cfg.sensor)
                             for r, s in zip(segments[1:], cameras[1:])]
                 if report["maps"]["message"]:
                     LOG.warning(report["maps"]["message"])

@@ -71,7 +71,7 @@ def test_room_table_has_finite_ate(tmp_path):
     path = float(row["notes"].split("path ", 1)[1].split(" of the true", 1)[0])
     assert abs(path - 1) < 0.0006, row["notes"]  # measured 1.0004
     mesh_mm = float(row["notes"].split("mesh median ", 1)[1].split(" mm", 1)[0])
-    assert 0 < mesh_mm < 34, row["notes"]  # measured 22.4 mm (monocular depth, 12 frames)
+    assert 0 < mesh_mm < 30.6, row["notes"]  # measured 20.4 mm (monocular depth, 12 frames)
     assert not any(method.startswith("colmap") for method in rows)
     assert "room" in proc.stdout  # the table is printed as well
 
@@ -173,6 +173,33 @@ def test_reference_ops_rows_run_the_torch_ops(tmp_path):
     assert ref.env == {"LGU_RECON_EXT": "0"} and "--no-maps" in ref.command
     assert ref.out != by_method["lgu-recon classical mono, trajectory only"].out
     assert all(r.env == {} for r in runs if r is not ref)
+
+
+def test_mesh_alignment_fixes_the_roll_about_a_straight_path():
+    """A straight 1 m walk seen from a world turned by 0.2 rad, its centres 2 mm noisy: the
+    centres alone leave the roll about the path to the noise, the whole poses recover it."""
+    import run as bench
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    n = 30
+    T_gt = np.repeat(np.eye(4)[None], n, 0)
+    T_gt[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.05, (n, 3))).as_matrix()
+    T_gt[:, 0, 3] = np.linspace(0, 1, n)  # along x
+    G = np.eye(4)
+    G[:3, :3] = Rotation.from_rotvec([0.2, -0.1, 0.05]).as_matrix()
+    G[:3, 3] = [0.3, 0.1, -0.2]
+    T_est = np.linalg.inv(G) @ T_gt
+    T_est[:, :3, 3] += rng.normal(0, 0.002, (n, 3))
+
+    def rotation_error(R):
+        return np.linalg.norm(Rotation.from_matrix(R.T @ G[:3, :3]).as_rotvec())
+
+    _, R_centres, _ = bench.umeyama(T_est[:, :3, 3], T_gt[:, :3, 3], with_scale=False)
+    s, R_poses, _ = bench.pose_alignment(T_est, T_gt, 4.0, with_scale=False)
+    assert rotation_error(R_poses) < 2.8e-5  # rad; measured 1.8e-5
+    assert rotation_error(R_centres) > 0.1  # measured 1.21: any roll fits a straight line
+    assert s == 1.0
 
 
 def test_rendered_rooms_and_uncalibrated_rows_are_planned(tmp_path):

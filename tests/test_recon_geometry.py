@@ -6,7 +6,7 @@ import pytest
 import torch
 import trimesh
 
-from lgu_recon.config.options import MapsOptions
+from lgu_recon.config.options import MapsOptions, SensorOptions
 from lgu_recon.geometry import se3
 from lgu_recon.io.ply import write_mesh, write_point_cloud
 from lgu_recon.recon.pointcloud import (
@@ -96,11 +96,40 @@ def test_tsdf_parameters_follow_the_scene_or_the_metric_default():
     assert mono.voxel == pytest.approx(3.0 * 2.5 / 100.0)
     assert mono.trunc == pytest.approx(4 * mono.voxel)
     assert mono.depth_max == pytest.approx(9.0 + mono.trunc)
-    assert tsdf_parameters(values, 100.0, True, MapsOptions()).voxel == 0.02
+    assert tsdf_parameters(values, 100.0, True, MapsOptions()).voxel == 0.01  # no noise model
     given = tsdf_parameters(values, 100.0, True, MapsOptions(tsdf_voxel=0.1, tsdf_depth_max=4.0))
     assert given.voxel == 0.1 and given.depth_max == pytest.approx(4.4)
     scaled = tsdf_parameters(values * 10, 100.0, False, MapsOptions())
     assert scaled.voxel == pytest.approx(10 * mono.voxel)
+
+
+def test_tsdf_parameters_of_sensor_depth_hold_its_noise():
+    """The truncation holds 1.5 deviations of the sensor noise at the 0.8 quantile of the depth,
+    the voxel a quarter of it but at least 1 cm, and depth noisier than truncation / 1.5 is out."""
+    sensor = SensorOptions()
+    values = np.linspace(1.0, 8.0, 1001)  # 0.8 quantile: 6.6 m, sigma 7.07 cm
+    far = tsdf_parameters(values, 100.0, True, MapsOptions(), sensor)
+    sigma = 0.001 + 0.0016 * 6.6 ** 2
+    assert far.trunc == pytest.approx(1.5 * sigma) and far.voxel == pytest.approx(far.trunc / 4)
+    assert far.depth_max == pytest.approx(6.6)  # where sigma = trunc / 1.5
+    assert "quantile" in far.rule and "truncation" in far.depth_rule
+    near = tsdf_parameters(values / 4, 100.0, True, MapsOptions(), sensor)  # sigma(1.65 m) 5.4 mm
+    assert near.voxel == 0.01 and near.trunc == pytest.approx(0.04)
+    # 1 cm voxel: the 4 cm truncation holds sigma <= 2.67 cm, to 4.03 m: beyond every depth here
+    assert near.depth_max == pytest.approx(2.0 + 0.04) and near.depth_rule == "the largest depth"
+    given = tsdf_parameters(values, 100.0, True, MapsOptions(tsdf_depth_max=3.0), sensor)
+    assert given.depth_max == pytest.approx(3.0 + given.trunc) and given.depth_rule == "given"
+
+
+def test_sensor_options_name_their_errors():
+    assert SensorOptions().depth_at_sigma(0.001 + 0.0016 * 25) == pytest.approx(5.0)
+    assert SensorOptions().depth_at_sigma(0.0005) == 0.0
+    with pytest.raises(ValueError, match="sensor.range_max"):
+        SensorOptions(range_max=0)
+    with pytest.raises(ValueError, match="sensor.sigma0"):
+        SensorOptions(sigma0=-1)
+    with pytest.raises(ValueError, match="tsdf_fuse_quantile"):
+        MapsOptions(tsdf_fuse_quantile=0).check()
 
 
 def test_tsdf_of_a_wall_is_flat():

@@ -26,7 +26,8 @@ from scipy.spatial import cKDTree
 
 from lgu_recon import synthetic as syn
 from lgu_recon.geometry import se3
-from lgu_recon.config.options import MapsOptions
+from lgu_recon.config.options import MapsOptions, SensorOptions
+from lgu_recon.io.sensor_depth import drop_edges
 from lgu_recon.recon.maps import build_maps
 from helpers.oracle import ground_truth_inputs, undo_sim3
 
@@ -89,7 +90,9 @@ def _chamfer(scene, mesh_path, to_world=lambda p: p):
 def test_rgbd_mesh_is_close_to_the_surface(scene, rgbd):
     out, report = rgbd
     assert report["message"] is None
-    assert report["mesh"]["voxel"] == pytest.approx(0.02)  # metric default
+    # every frame's sensor depth, the grid from its noise model
+    assert report["mesh"]["depth"] == f"sensor depth of {N_FRAMES} placed frames"
+    assert "quantile" in report["mesh"]["voxel_rule"]
     acc, comp = _chamfer(scene, out / "mesh.ply")
     assert acc.mean() < 0.001 * DIAGONAL
     assert np.percentile(acc, 90) < 0.002 * DIAGONAL
@@ -136,7 +139,7 @@ def test_points_face_the_cameras(scene, rgbd):
     assert np.mean(((nearest - xyz) * normals).sum(1) > 0) > 0.95
 
 
-def test_report_has_stage_timings_and_counts(rgbd):
+def test_report_has_stage_timings_and_counts(scene, rgbd):
     out, report = rgbd
     assert set(report["timings_s"]) >= {"depth", "filter", "points", "mesh"}
     assert report["points"]["count"] > 0 and report["mesh"]["triangles"] > 0
@@ -145,9 +148,14 @@ def test_report_has_stage_timings_and_counts(rgbd):
     mesh = trimesh.load(out / "mesh.ply")
     assert report["mesh"]["area"] == pytest.approx(mesh.area, rel=1e-4)
     np.testing.assert_allclose(report["mesh"]["extent"], mesh.extents, atol=1e-4)
-    # every keyframe fused; all the depth the filter kept lies within depth_max
-    assert report["mesh"]["keyframes_fused"] == len(KEYFRAMES)
-    assert report["mesh"]["fused_fraction"] == pytest.approx(report["depth"]["kept_fraction"], abs=1e-4)
+    # every frame fused, the depth within depth_max and off the depth edges counted
+    assert report["mesh"]["maps_fused"] == N_FRAMES
+    depths = np.stack([drop_edges(d, SensorOptions())[0] for d in scene.depths])
+    within = (depths > 0) & (depths <= report["mesh"]["depth_max"])
+    assert report["mesh"]["fused_fraction"] == pytest.approx(within.mean(), abs=1e-4)
+    assert report["mesh"]["fused_of_valid"] == pytest.approx(within.sum() / (depths > 0).sum(), abs=1e-4)
+    assert report["mesh"]["edges_dropped"] == pytest.approx((depths == 0).mean(), abs=1e-4)
+    assert report["mesh"]["edges_dropped"] > 0.02  # the true depth has none missing
 
 
 def test_flying_pixels_are_rejected_by_the_filter(scene, tmp_path):
@@ -181,7 +189,7 @@ def test_a_keyframe_without_depth_is_left_out_of_the_mesh(scene, tmp_path):
     result.keyframe_disps[1] = 0
     report = build_maps(result, seq, MapsOptions(), tmp_path, LOG)
     assert report["mesh"]["triangles"] > 0 and (tmp_path / "mesh.ply").is_file()
-    assert report["mesh"]["keyframes_fused"] == 3
+    assert report["mesh"]["maps_fused"] == 3
 
 
 def test_fusion_skips_maps_that_touch_no_block():
@@ -232,3 +240,37 @@ def test_invalid_options_are_named():
         MapsOptions(colmap_format="json").check()
     with pytest.raises(ValueError, match="save_depth"):
         MapsOptions(save_depth="tiff").check()
+
+
+@pytest.fixture(scope="module")
+def noisy_scene(scene):
+    """The room with a Kinect-class sensor's depth (noise growing with depth, holes at grazing
+    incidence; seeded)."""
+    rng = np.random.default_rng(0)
+    depths = np.stack([syn.sensor_depth(d, scene.intrinsics, rng, syn.DepthNoise()) for d in scene.depths])
+    return dataclasses.replace(scene, depths=depths)
+
+
+RIGID = (1.0, SIM3[1])
+"""A rigid move of the world: the room's walls no longer lie along the voxel grid's axes (along
+them, marching cubes meets the noise on one axis only, which flatters the mesh: measured 3.3 mm
+against 6.6 mm off the true surfaces, the keyframes' filtered noisy depth, true poses)."""
+
+
+# frames fused: (median distance bound (m), area bound (m^2)); measured keyframes 3.80 mm and
+# 18.6 m^2, all 2.75 mm and 35.7 m^2 (voxel 2.1 and 2.3 cm, depth fused to 5.8 and 6.2 m)
+NOISY_MESH = {"keyframes": (0.0057, 12.4), "all": (0.0041, 23.8)}
+
+
+@pytest.mark.parametrize("frames", sorted(NOISY_MESH))
+def test_noisy_sensor_depth_mesh(scene, noisy_scene, frames, tmp_path):
+    """Every frame's noisy depth averages in the TSDF, the far depth whose noise exceeds the
+    truncation is left out; the keyframes' filtered depth alone is noisier and covers less."""
+    result, seq = ground_truth_inputs(noisy_scene, KEYFRAMES, True, RIGID)
+    report = build_maps(result, seq, MapsOptions(tsdf_frames=frames), tmp_path, LOG)
+    vertices = np.asarray(trimesh.load(tmp_path / "mesh.ply").vertices, np.float64)
+    off = syn.surface_distance(scene.scene, undo_sim3(RIGID, vertices))
+    median, area = NOISY_MESH[frames]
+    assert np.median(off) < median, np.median(off)
+    assert report["mesh"]["area"] > area, report["mesh"]["area"]
+    assert report["mesh"]["depth_max_rule"] == "sensor sigma within the truncation / 1.5"

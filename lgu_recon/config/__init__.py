@@ -5,8 +5,8 @@ user files and CLI flags (:mod:`.load`)."""
 
 from .load import load_config, merge, preset_names, preset_path, read_yaml
 from .options import (BackendConfig, BatchOptions, ClassicalOptions, Config, FillerConfig, InputConfig, MapsOptions,
-                      MatcherConfig, NetworkMatcherOptions, OutputConfig, TrackingConfig)
+                      MatcherConfig, NetworkMatcherOptions, OutputConfig, SensorOptions, TrackingConfig)
 
 __all__ = ["BackendConfig", "BatchOptions", "ClassicalOptions", "Config", "FillerConfig", "InputConfig", "MapsOptions",
-           "MatcherConfig", "NetworkMatcherOptions", "OutputConfig", "TrackingConfig",
+           "MatcherConfig", "NetworkMatcherOptions", "OutputConfig", "SensorOptions", "TrackingConfig",
            "load_config", "merge", "preset_names", "preset_path", "read_yaml"]

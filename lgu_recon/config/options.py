@@ -8,6 +8,7 @@ modules that take these options import them from here.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -23,6 +24,7 @@ FILTER_NEIGHBOURS = ("symmetric", "droid")
 """Named neighbour sets of the depth filter (:data:`lgu_recon.ops.depth_filter.NEIGHBOURS`)."""
 COLMAP_FORMATS = ("binary", "text")
 COLMAP_IMAGES = ("all", "keyframes")
+TSDF_FRAMES = ("auto", "keyframes", "all")
 DEPTH_FORMATS = ("png", "npy")
 INPUT_KINDS = ("auto", "video", "photos")
 
@@ -101,7 +103,9 @@ class MapsOptions:
     agreeing neighbours, the fraction of the mean inverse depth to keep, and the neighbour set
     (``symmetric``: -3..+3, ``droid``: -1, -2, -3, +3, +4, +5).
     ``points_voxel``: voxel of ``points.ply`` (default ``points_voxel_px`` pixel footprints at the
-    median depth).  ``tsdf_*`` / ``mesh_*``: the TSDF fusion (:mod:`lgu_recon.recon.tsdf`).
+    median depth).  ``tsdf_*`` / ``mesh_*``: the TSDF fusion (:mod:`lgu_recon.recon.tsdf`);
+    ``tsdf_frames``: ``keyframes`` (their filtered depth), ``all`` (the sensor depth of every placed
+    frame, for RGB-D input) or ``auto`` (``all`` where there is sensor depth).
     ``colmap_format``: ``binary`` | ``text``; ``colmap_images``: ``all`` input frames or
     ``keyframes`` (the model itself: :class:`SparseOptions`).  ``save_depth``: None, ``png`` or ``npy``.  ``device``: torch
     device of the depth work and open3d device of the TSDF (``cpu``, ``cuda``, ``cuda:1``).
@@ -120,10 +124,13 @@ class MapsOptions:
     points_voxel_px: float = 1.5
     mesh: bool = True
     tsdf_voxel: float | None = None
-    tsdf_voxel_metric: float = 0.02
+    tsdf_voxel_metric: float = 0.01
     tsdf_voxel_px: float = 3.0
     tsdf_trunc_voxels: float = 4.0
     tsdf_depth_max: float | None = None
+    tsdf_frames: str = "auto"
+    tsdf_fuse_quantile: float = 0.8
+    tsdf_noise_sigmas: float = 1.5
     tsdf_min_weight: float = 2.0
     tsdf_max_memory_mb: float = 4096.0
     mesh_min_component_frac: float = 0.002
@@ -137,7 +144,7 @@ class MapsOptions:
         """ValueError naming the first invalid setting."""
         choices = {"depth_source": DEPTH_SOURCES, "upsample": UPSAMPLERS,
                    "filter_neighbours": FILTER_NEIGHBOURS, "colmap_format": COLMAP_FORMATS,
-                   "colmap_images": COLMAP_IMAGES}
+                   "colmap_images": COLMAP_IMAGES, "tsdf_frames": TSDF_FRAMES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"maps.{name} = {getattr(self, name)!r}; use one of "
@@ -146,6 +153,9 @@ class MapsOptions:
             raise ValueError(f"maps.save_depth = {self.save_depth!r}; use png or npy")
         if self.filter_count < 0 or self.filter_thresh <= 0:
             raise ValueError("maps.filter_count >= 0 and maps.filter_thresh > 0 are required")
+        if not 0 < self.tsdf_fuse_quantile <= 1 or not self.tsdf_noise_sigmas > 0:
+            raise ValueError("maps.tsdf_fuse_quantile in (0, 1] and maps.tsdf_noise_sigmas > 0 "
+                             "are required")
 
 
 @dataclass
@@ -262,6 +272,42 @@ class SparseOptions:
     tracks: TrackOptions = field(default_factory=TrackOptions)
 
 
+# -- the depth sensor -------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SensorOptions:
+    """A depth camera's errors and what is done about them (``sensor``).
+
+    ``sigma0`` + ``sigma2`` z^2: the random error (metres) of a depth ``z`` (metres); the defaults
+    are a Kinect-class structured-light sensor's (Khoshelham and Elberink, Sensors 2012: about
+    4 cm at 5 m).  ``range_max``: depth beyond it is dropped (None: keep all).  Flying pixels: a
+    pixel whose 3x3 neighbourhood spans more than ``max(edge_ratio * z, edge_sigmas *
+    sigma(z))`` of its nearest depth ``z`` straddles a depth edge and is dropped (None: keep).
+    """
+
+    sigma0: float = 0.001
+    sigma2: float = 0.0016
+    range_max: float | None = None
+    edge_ratio: float | None = 0.05
+    edge_sigmas: float = 6.0
+
+    def sigma(self, depth):
+        """Deviation (metres, same shape) of the depth (metres): numpy array or float."""
+        return self.sigma0 + self.sigma2 * depth * depth
+
+    def depth_at_sigma(self, sigma: float) -> float:
+        """The depth whose deviation is ``sigma`` (0 when even the floor ``sigma0`` exceeds it)."""
+        return math.sqrt(max(sigma - self.sigma0, 0.0) / self.sigma2) if self.sigma2 > 0 else math.inf
+
+    def __post_init__(self):
+        if self.sigma0 < 0 or self.sigma2 < 0 or self.sigma0 + self.sigma2 <= 0:
+            raise ValueError("sensor.sigma0 and sensor.sigma2 must be >= 0, not both 0")
+        if self.range_max is not None and not self.range_max > 0:
+            raise ValueError(f"sensor.range_max = {self.range_max}; give metres > 0 or null")
+        if self.edge_ratio is not None and not self.edge_ratio > 0:
+            raise ValueError(f"sensor.edge_ratio = {self.edge_ratio}; give a ratio > 0 or null")
+
+
 # -- the run --------------------------------------------------------------------------------
 
 @dataclass
@@ -372,6 +418,7 @@ class Config:
     backend: BackendConfig = field(default_factory=BackendConfig)
     filler: FillerConfig = field(default_factory=FillerConfig)
     maps: MapsOptions = field(default_factory=MapsOptions)
+    sensor: SensorOptions = field(default_factory=SensorOptions)
     sparse: SparseOptions = field(default_factory=SparseOptions)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
     output: OutputConfig = field(default_factory=OutputConfig)

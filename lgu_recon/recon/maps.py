@@ -4,8 +4,8 @@
 frames (:class:`lgu_recon.io.frames.Sequence`) and writes, into ``out_dir``:
 
 - ``points.ply``: filtered keyframe depth as world points (xyz, normals, rgb), voxel-downsampled;
-- ``mesh.ply``: the TSDF mesh of the filtered depth with vertex colours, small floating
-  components removed;
+- ``mesh.ply``: the TSDF mesh with vertex colours, small floating components removed: of the
+  sensor depth of every placed frame for RGB-D input, else of the filtered keyframe depth;
 - ``dense/`` when asked: COLMAP's dense workspace with the filtered depth (:mod:`lgu_recon.recon.dense_workspace`);
 - ``depth/`` with ``save_depth``: the filtered keyframe depth (0 = rejected) as 16-bit PNG or .npy.
 
@@ -25,9 +25,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lgu_recon.config.options import MapsOptions
+from lgu_recon.config.options import MapsOptions, SensorOptions
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
+from lgu_recon.io.sensor_depth import drop_edges
 from lgu_recon.io.ply import write_mesh, write_point_cloud
 from lgu_recon.recon import depth as dense_depth
 from lgu_recon.ops import depth_filter_ext
@@ -36,6 +37,7 @@ from lgu_recon.recon.dense_workspace import DenseTarget, write_dense_workspace
 from lgu_recon.recon.pointcloud import keyframe_points, voxel_downsample
 from lgu_recon.recon.tsdf import (
     BLOCK_RESOLUTION,
+    TOUCH_STRIDE,
     extract_mesh,
     fit_memory,
     fusable,
@@ -95,7 +97,8 @@ def _voxel_from_px(px: float, depth_values: np.ndarray, fx: float) -> float:
 
 
 def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Logger,
-               upsample_masks: Tensor | None = None, dense: DenseTarget | None = None) -> dict:
+               upsample_masks: Tensor | None = None, dense: DenseTarget | None = None,
+               sensor: SensorOptions = SensorOptions()) -> dict:
     """Write the maps of one tracked segment into ``out_dir`` (named by ``result.segment``:
     :func:`points_file`, :func:`mesh_file`, :func:`model_dir`); returns the report section.
 
@@ -110,6 +113,7 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
         upsample_masks: ``(K, 576, h, w)`` convex-upsampling logits of a learned matcher, or None.
         dense: where to build COLMAP's dense workspace with the filtered depth
             (:mod:`lgu_recon.recon.dense_workspace`), or None.
+        sensor: the depth camera's noise model (RGB-D: the TSDF's voxel, truncation and range).
     """
     options.check()
     out_dir = Path(out_dir)
@@ -187,8 +191,8 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
         timings["points"] = time.perf_counter() - t
         if options.mesh:
             t = time.perf_counter()
-            report["mesh"] = _mesh(filtered.cpu().numpy(), np.stack(images), kf_w2c, seq, result,
-                                   valid_values, options, out_dir, report["notes"])
+            report["mesh"] = _mesh(filtered.cpu().numpy(), kf_w2c, seq, result, valid_values,
+                                   source, options, sensor, out_dir, report["notes"])
             timings["mesh"] = time.perf_counter() - t
             if "skipped" in report["mesh"]:
                 log.warning("maps: mesh skipped: %s", report["mesh"]["skipped"])
@@ -219,28 +223,60 @@ def _no_depth_reason(result, disps: Tensor, counts: Tensor, options: MapsOptions
     return f"every consistent pixel is beyond 1/{options.filter_frac:g} of the mean depth"
 
 
-def _mesh(filtered: np.ndarray, images: np.ndarray, kf_w2c: Tensor, seq, result,
-          valid_values: np.ndarray, options: MapsOptions, out_dir: Path, notes: list) -> dict:
-    """TSDF fusion and ``mesh.ply``; the report's mesh section: the grid's parameters, the
-    keyframes fused and the fraction of all keyframe pixels whose depth went into the TSDF, and
-    the mesh's vertices, triangles, ``area`` (in the scene's units squared: m^2 when metric) and
-    ``extent`` (its bounding box's sides)."""
+def fusion_frames(result, seq, filtered: np.ndarray, kf_w2c: Tensor, options: MapsOptions,
+                  sensor: SensorOptions):
+    """What the TSDF fuses: ``(depths, images, w2c (K, 4, 4), description, edge pixels
+    dropped)``.  The sensor depth of every placed frame without its flying pixels
+    (:func:`~lgu_recon.io.sensor_depth.drop_edges`) where ``tsdf_frames`` asks for it (``auto``:
+    wherever the run is metric and has sensor depth), each frame's noisy map averaging the
+    others' in the TSDF; else the keyframes' filtered depth (the filter rejects flying pixels)."""
+    placed = result.placed & np.isfinite(result.poses_c2w).all(axis=1)
+    frames = [i for i in np.flatnonzero(placed) if seq[int(i)].depth is not None]
+    if options.tsdf_frames != "keyframes" and result.metric and frames:
+        poses = torch.as_tensor(result.poses_c2w[frames], dtype=torch.float64)
+        w2c = se3.to_matrix(se3.inv(poses)).numpy()
+        depths, dropped = zip(*(drop_edges(seq[int(i)].depth, sensor) for i in frames))
+        return (list(depths), [seq[int(i)].image for i in frames], w2c,
+                f"sensor depth of {len(frames)} placed frames", sum(dropped))
+    images = [seq[int(k)].image for k in result.keyframes]
+    return (filtered, images, se3.to_matrix(kf_w2c).cpu().numpy(),
+            f"filtered depth of {len(filtered)} keyframes", 0)
+
+
+def _mesh(filtered: np.ndarray, kf_w2c: Tensor, seq, result, valid_values: np.ndarray, source: str,
+          options: MapsOptions, sensor: SensorOptions, out_dir: Path, notes: list) -> dict:
+    """TSDF fusion (:func:`fusion_frames`) and ``mesh.ply``; the report's mesh section: the grid's
+    parameters and the rules that chose them, the maps fused and the fraction of their pixels
+    whose depth went into the TSDF, and the mesh's vertices, triangles, ``area`` (in the scene's
+    units squared: m^2 when metric) and ``extent`` (its bounding box's sides).  The sensor's noise
+    model sets the grid wherever the depth is the sensor's (:func:`~lgu_recon.recon.tsdf.tsdf_parameters`)."""
     o3d_device, note = open3d_device(options.device)
     if note:
         notes.append(note)
-    w2c = se3.to_matrix(kf_w2c).cpu().numpy()
-    params = tsdf_parameters(valid_values, float(seq.intrinsics[0]), bool(result.metric), options)
-    params, blocks = fit_memory(filtered, np.asarray(seq.intrinsics), w2c, params, options, o3d_device)
-    grid = integrate(filtered, images, np.asarray(seq.intrinsics), w2c, params,
+    depths, images, w2c, what, edges = fusion_frames(result, seq, filtered, kf_w2c, options, sensor)
+    if options.tsdf_frames == "all" and what.startswith("filtered"):
+        notes.append("maps.tsdf_frames all needs metric sensor depth; the keyframes were fused")
+    from_sensor = what.startswith("sensor") or source.startswith("sensor")
+    if what.startswith("sensor"):
+        valid_values = np.concatenate([d[::TOUCH_STRIDE, ::TOUCH_STRIDE].reshape(-1) for d in depths])
+        valid_values = valid_values[valid_values > 0]
+    params = tsdf_parameters(valid_values, float(seq.intrinsics[0]), bool(result.metric), options,
+                             sensor if from_sensor else None)
+    params, blocks = fit_memory(depths, np.asarray(seq.intrinsics), w2c, params, options, o3d_device)
+    grid = integrate(depths, images, np.asarray(seq.intrinsics), w2c, params,
                      BLOCK_RESOLUTION, int(blocks * 1.2) + 16, o3d_device)
     mesh, removed = remove_small_components(extract_mesh(grid, options.tsdf_min_weight),
                                             options.mesh_min_component_frac)
-    used = fusable(filtered, params.depth_max)
-    fused = (filtered[used] > 0) & (filtered[used] <= params.depth_max)
-    section = {"voxel": params.voxel, "trunc": params.trunc, "depth_max": params.depth_max,
-               "voxel_rule": params.rule, "blocks": blocks, "device": str(o3d_device),
-               "components_removed": removed, "keyframes_fused": int(used.sum()),
-               "fused_fraction": round(float(fused.sum() / filtered.size), 4)}
+    used = fusable(depths, params.depth_max)
+    fused = sum(int(((d > 0) & (d <= params.depth_max)).sum()) for d, u in zip(depths, used) if u)
+    valid = sum(int((d > 0).sum()) for d in depths)
+    section = {"depth": what, "voxel": params.voxel, "trunc": params.trunc,
+               "depth_max": params.depth_max, "voxel_rule": params.rule,
+               "depth_max_rule": params.depth_rule, "blocks": blocks, "device": str(o3d_device),
+               "components_removed": removed, "maps_fused": int(used.sum()),
+               "edges_dropped": round(edges / sum(d.size for d in depths), 4),
+               "fused_fraction": round(fused / sum(d.size for d in depths), 4),
+               "fused_of_valid": round(fused / max(valid, 1), 4)}
     if len(mesh.faces) == 0:
         return {**section, "skipped": f"the TSDF holds no surface with weight >= "
                 f"{options.tsdf_min_weight:g} (maps.tsdf_min_weight)"}

@@ -1,14 +1,21 @@
-"""TSDF fusion of keyframe depth into open3d's tensor ``VoxelBlockGrid``, and mesh extraction.
+"""TSDF fusion of depth maps into open3d's tensor ``VoxelBlockGrid``, and mesh extraction.
 
 open3d 0.20.0's legacy ``ScalableTSDFVolume`` integrates nothing (0 vertices whatever the
 settings), so this module uses ``open3d.t.geometry.VoxelBlockGrid`` on a CPU or CUDA device.
 
-Settings: the ``tsdf_*`` / ``mesh_*`` fields of :class:`~lgu_recon.config.options.MapsOptions`.
-Scale: for metric (RGB-D) input the voxel is ``tsdf_voxel_metric`` metres; for monocular input,
-whose scale is arbitrary, it is ``tsdf_voxel_px`` pixel footprints at the median depth
-(``tsdf_voxel_px * median_depth / fx``).  The truncation is ``tsdf_trunc_voxels`` voxels.  Both
-follow the scene unless ``tsdf_voxel`` / ``tsdf_depth_max`` override them.  When the grid would
-need more than ``tsdf_max_memory_mb`` the voxel grows until it fits (reported, never silent).
+Settings: the ``tsdf_*`` / ``mesh_*`` fields of :class:`~lgu_recon.config.options.MapsOptions`
+(:func:`tsdf_parameters`).  Monocular input, whose scale is arbitrary: the voxel is
+``tsdf_voxel_px`` pixel footprints at the median depth (``tsdf_voxel_px * median_depth / fx``),
+every depth fused.  Sensor depth (RGB-D): its noise ``sigma(z)`` grows with the depth
+(:class:`~lgu_recon.config.options.SensorOptions`), and where it exceeds the truncation the
+averaged signed distances are clipped and the surface lies wherever the noise put it (measured
+on the synthetic room, every frame's sensor depth: a mesh 8.3 mm off the true surfaces, 2.9 mm
+with the far depth left out).  So the truncation holds ``tsdf_noise_sigmas`` deviations of the
+noise at the ``tsdf_fuse_quantile`` quantile of the depth, the voxel is a
+``tsdf_trunc_voxels``-th of it but at least ``tsdf_voxel_metric``, and depth whose deviation
+exceeds the truncation over ``tsdf_noise_sigmas`` is not fused.  ``tsdf_voxel`` /
+``tsdf_depth_max`` override the rule.  When the grid would need more than
+``tsdf_max_memory_mb`` the voxel grows until it fits (reported, never silent).
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from lgu_recon.config.options import MapsOptions
+from lgu_recon.config.options import MapsOptions, SensorOptions
 
 ATTR_BYTES = 4 + 4 + 12
 """Bytes per voxel: tsdf, weight (float32) and colour (3 x float32)."""
@@ -44,6 +51,7 @@ class TsdfParameters:
     trunc: float
     depth_max: float
     rule: str
+    depth_rule: str = "the largest depth"
 
 
 @dataclass
@@ -57,19 +65,34 @@ class Mesh:
     normals: np.ndarray
 
 
-def tsdf_parameters(depth_values: np.ndarray, fx: float, metric: bool,
-                    options: MapsOptions) -> TsdfParameters:
-    """Voxel, truncation and depth range from the valid depth values ``(n,)`` (non-empty)."""
+def tsdf_parameters(depth_values: np.ndarray, fx: float, metric: bool, options: MapsOptions,
+                    sensor: SensorOptions | None = None) -> TsdfParameters:
+    """Voxel, truncation and depth range from the valid depth values ``(n,)`` (non-empty);
+    ``sensor`` is the noise model of sensor depth (None: estimated depth, fused to its largest)."""
+    k = options.tsdf_noise_sigmas
+    z_ref = None
     if options.tsdf_voxel is not None:
         voxel, rule = float(options.tsdf_voxel), "given"
+    elif metric and sensor is not None:
+        z_ref = float(np.quantile(depth_values, options.tsdf_fuse_quantile))
+        voxel = max(options.tsdf_voxel_metric, k * float(sensor.sigma(z_ref)) / options.tsdf_trunc_voxels)
+        rule = (f"truncation {k:g} sensor sigma at the {options.tsdf_fuse_quantile:g} quantile "
+                f"of the depth ({z_ref:.3g} m), voxel at least {options.tsdf_voxel_metric:g}")
     elif metric:
         voxel, rule = options.tsdf_voxel_metric, "metric default"
     else:
         voxel = options.tsdf_voxel_px * float(np.median(depth_values)) / fx
         rule = f"{options.tsdf_voxel_px:g} px at the median depth"
     trunc = options.tsdf_trunc_voxels * voxel
-    depth_max = options.tsdf_depth_max if options.tsdf_depth_max is not None else float(depth_values.max())
-    return TsdfParameters(voxel=voxel, trunc=trunc, depth_max=depth_max + trunc, rule=rule)
+    largest = float(depth_values.max())
+    if options.tsdf_depth_max is not None:
+        return TsdfParameters(voxel, trunc, options.tsdf_depth_max + trunc, rule, "given")
+    if sensor is not None:
+        noise_max = sensor.depth_at_sigma(trunc / k)
+        if noise_max < largest:
+            return TsdfParameters(voxel, trunc, noise_max, rule,
+                                  f"sensor sigma within the truncation / {k:g}")
+    return TsdfParameters(voxel, trunc, largest + trunc, rule)
 
 
 def open3d_device(device: str):
@@ -104,24 +127,24 @@ def _grid(voxel: float, block_resolution: int, block_count: int, device):
         device=device)
 
 
-def fusable(depths: np.ndarray, depth_max: float) -> np.ndarray:
-    """``(K,) bool``: which depth maps ``(K, H, W)`` touch a voxel block; open3d aborts on one that
-    does not (a keyframe whose depth the filter rejected everywhere, or nearly: open3d finds the
-    blocks from every :data:`TOUCH_STRIDE`-th pixel of each row and column only)."""
-    sampled = depths[:, ::TOUCH_STRIDE, ::TOUCH_STRIDE]
-    return ((sampled > 0) & (sampled <= depth_max)).reshape(len(depths), -1).any(axis=1)
+def fusable(depths, depth_max: float) -> np.ndarray:
+    """``(K,) bool``: which depth maps (``K`` of ``(H, W)``) touch a voxel block; open3d aborts on
+    one that does not (a keyframe whose depth the filter rejected everywhere, or nearly: open3d
+    finds the blocks from every :data:`TOUCH_STRIDE`-th pixel of each row and column only)."""
+    return np.array([bool(((s > 0) & (s <= depth_max)).any())
+                     for s in (d[::TOUCH_STRIDE, ::TOUCH_STRIDE] for d in depths)], dtype=bool)
 
 
-def _fusable(depths: np.ndarray, *per_map, depth_max: float):
+def _fusable(depths, *per_map, depth_max: float):
     """``zip(depths, *per_map)`` without the maps that are not :func:`fusable`."""
     for ok, depth, *rest in zip(fusable(depths, depth_max), depths, *per_map):
         if ok:
             yield depth, *rest
 
 
-def count_blocks(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
+def count_blocks(depths, intrinsics: np.ndarray, w2c: np.ndarray,
                  params: TsdfParameters, block_resolution: int, device) -> int:
-    """Number of distinct voxel blocks the depth maps ``(K, H, W)`` touch."""
+    """Number of distinct voxel blocks the depth maps (``K`` of ``(H, W)``) touch."""
     import open3d as o3d
     import open3d.core as o3c
 
@@ -135,7 +158,7 @@ def count_blocks(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
     return len(np.unique(np.concatenate(coords), axis=0)) if coords else 0
 
 
-def fit_memory(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
+def fit_memory(depths, intrinsics: np.ndarray, w2c: np.ndarray,
                params: TsdfParameters, options: MapsOptions, device) -> tuple[TsdfParameters, int]:
     """``params`` with the voxel grown (and truncation with it) until the grid fits
     ``options.tsdf_max_memory_mb`` (at most :data:`MAX_GROWTHS` times); returns the parameters and
@@ -148,18 +171,18 @@ def fit_memory(depths: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
             break
         grow = 1.1 * math.sqrt(mb / options.tsdf_max_memory_mb)  # blocks ~ surface / voxel^2
         params = TsdfParameters(voxel=params.voxel * grow, trunc=params.trunc * grow,
-                                depth_max=params.depth_max - params.trunc + params.trunc * grow,
-                                rule=params.rule + f", grown x{grow:.2f} to fit "
-                                f"{options.tsdf_max_memory_mb:g} MB")
+                                depth_max=params.depth_max, rule=params.rule + f", grown "
+                                f"x{grow:.2f} to fit {options.tsdf_max_memory_mb:g} MB",
+                                depth_rule=params.depth_rule)
         blocks = count_blocks(depths, intrinsics, w2c, params, BLOCK_RESOLUTION, device)
     return params, blocks
 
 
-def integrate(depths: np.ndarray, images: np.ndarray, intrinsics: np.ndarray, w2c: np.ndarray,
+def integrate(depths, images, intrinsics: np.ndarray, w2c: np.ndarray,
               params: TsdfParameters, block_resolution: int, block_count: int, device):
-    """Fuse depth maps ``(K, H, W)`` float32 (0 = invalid) with ``images (K, H, W, 3) uint8`` seen
-    from world-to-camera ``w2c (K, 4, 4)`` into a new ``VoxelBlockGrid`` on ``device`` (maps that are not
-    :func:`fusable` are skipped)."""
+    """Fuse ``K`` depth maps ``(H, W)`` float32 (0 = invalid; a ``(K, H, W)`` array or a list)
+    with ``K`` images ``(H, W, 3) uint8`` seen from world-to-camera ``w2c (K, 4, 4)`` into a new
+    ``VoxelBlockGrid`` on ``device`` (maps that are not :func:`fusable` are skipped)."""
     import open3d as o3d
     import open3d.core as o3c
 

@@ -1,0 +1,68 @@
+"""A depth camera's depth made fit for use: depth it cannot have measured is dropped and counted.
+
+Two kinds of sensor depth mislead rather than merely miss (missing depth, 0, is invalid
+everywhere in the package):
+
+- **flying pixels**: where a pixel's footprint straddles a depth edge, time-of-flight and
+  structured-light sensors return a depth between the foreground and the background, on neither
+  surface.  A pixel whose 3x3 neighbourhood spans more than ``max(edge_ratio * z, edge_sigmas *
+  sigma(z))`` (``z`` its nearest depth, ``sigma`` the sensor's noise,
+  :class:`~lgu_recon.config.options.SensorOptions`) lies on such an edge and is dropped, with the
+  pixels on both sides of the edge: the noise term keeps far, noisy depth from reading as edges.
+- **beyond the range**: depth past ``range_max`` (the sensor's own cutoff, where it is known).
+
+Depth beyond the range is dropped as the frames load (:func:`drop_beyond_range`), for tracking
+and maps alike.  Flying pixels are dropped from the depth the TSDF fuses only
+(:func:`drop_edges`): tracking keeps them, as its robust BA outweighs them and the grid's
+sensor prior needs the pixels beside the edges (measured on the synthetic room with flying
+pixels at every edge, RGB-D ATE over the path: 0.071 % keeping them, 0.178 % dropping them).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from lgu_recon.config.options import SensorOptions
+
+_KERNEL = np.ones((3, 3), np.uint8)
+_NONE = 1e6  # metres: a missing neighbour never sets the nearest depth
+
+
+def depth_edges(depth: np.ndarray, options: SensorOptions) -> np.ndarray:
+    """``(H, W) bool``: valid pixels of ``depth (H, W)`` (metres, 0 = none) on a depth edge; the
+    neighbourhood's missing pixels do not count (a hole is no edge)."""
+    valid = depth > 0
+    d = depth.astype(np.float32)
+    hi = cv2.dilate(d, _KERNEL)
+    lo = cv2.erode(np.where(valid, d, np.float32(_NONE)), _KERNEL)
+    jump = np.maximum(options.edge_ratio * lo, options.edge_sigmas * options.sigma(lo))
+    return valid & (hi - lo > jump)
+
+
+def drop_edges(depth: np.ndarray, options: SensorOptions) -> tuple[np.ndarray, int]:
+    """``depth (H, W)`` with its :func:`depth_edges` set to 0 (unchanged when ``edge_ratio`` is
+    None), and how many pixels that dropped."""
+    if options.edge_ratio is None:
+        return depth, 0
+    edges = depth_edges(depth, options)
+    return np.where(edges, np.zeros_like(depth), depth), int(edges.sum())
+
+
+def drop_beyond_range(seq, options: SensorOptions) -> dict | None:
+    """Set every frame's sensor depth of ``seq`` beyond ``range_max`` to 0, in place; the report's
+    ``sensor_depth`` section (fractions of all depth frames' pixels), or None without depth."""
+    frames = [f for f in seq.frames if f.depth is not None]
+    if not frames:
+        return None
+    valid = beyond = 0
+    for frame in frames:
+        valid += int((frame.depth > 0).sum())
+        if options.range_max is not None:
+            far = frame.depth > options.range_max
+            beyond += int(far.sum())
+            frame.depth = np.where(far, np.zeros_like(frame.depth), frame.depth)
+    pixels = sum(f.depth.size for f in frames)
+    return {"frames": len(frames), "valid_fraction": round(valid / pixels, 4),
+            "range_max": options.range_max, "beyond_range_dropped": round(beyond / pixels, 4),
+            "noise": {"sigma0": options.sigma0, "sigma2": options.sigma2}}

@@ -1,0 +1,72 @@
+"""Sensor depth that misleads (lgu_recon.io.sensor_depth): flying pixels at depth edges and
+depth beyond the sensor's range are dropped and counted; noise and holes are not edges."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lgu_recon import synthetic as syn
+from lgu_recon.config.options import SensorOptions
+from lgu_recon.io.frames import Frame
+from lgu_recon.io.sensor_depth import drop_beyond_range, drop_edges
+
+
+@pytest.fixture(scope="module")
+def room():
+    return syn.render_sequence(n_frames=8, size=(240, 320), seed=0)
+
+
+def test_flying_pixels_are_dropped(room):
+    """Every pixel on a depth edge of the room made a flying pixel (a depth between the two
+    surfaces): they are dropped, with the band of pixels on both sides of each edge."""
+    rng = np.random.default_rng(0)
+    flying = caught = others = others_dropped = 0
+    for depth in room.depths:
+        mixed = syn.flying_pixels(depth, rng)
+        fly = mixed != depth
+        cleaned, dropped = drop_edges(mixed, SensorOptions())
+        assert dropped == int(((cleaned == 0) & (mixed > 0)).sum())
+        flying += fly.sum()
+        caught += (fly & (cleaned == 0)).sum()
+        others += (~fly).sum()
+        others_dropped += (~fly & (cleaned == 0)).sum()
+    assert flying > 20000  # 20617
+    assert caught / flying > 0.998  # measured 0.9987
+    assert others_dropped / others < 0.054  # measured 0.036: the pixels beside the edges
+    unchanged, none = drop_edges(mixed, SensorOptions(edge_ratio=None))
+    assert none == 0 and unchanged is mixed
+
+
+def test_noise_and_holes_are_not_edges():
+    """A wall at 5 m with the noise of the model (sigma 4.1 cm): the 3x3 spans stay under
+    6 sigma but for a few (measured: 98 of 76800 pixels dropped, 0.13 %); a hole's border keeps
+    its depth."""
+    rng = np.random.default_rng(0)
+    sensor = SensorOptions()
+    wall = (5.0 + rng.standard_normal((240, 320)) * sensor.sigma(5.0)).astype(np.float32)
+    _, dropped = drop_edges(wall, sensor)
+    assert dropped <= 147  # measured 98
+    holed = np.full((240, 320), 2.0, np.float32)
+    holed[100:140, 100:140] = 0
+    cleaned, dropped = drop_edges(holed, sensor)
+    assert dropped == 0 and np.array_equal(cleaned, holed)
+
+
+def test_depth_beyond_the_range_is_dropped_and_counted(room):
+    class Seq:
+        frames = [Frame(i, 0.0, room.images[i], room.depths[i].astype(np.float32)) for i in range(2)]
+        frames.append(Frame(2, 0.0, room.images[2], None))
+
+    seq = Seq()
+    beyond = [f.depth > 5.0 for f in seq.frames[:2]]
+    kept = [f.depth[~b] for f, b in zip(seq.frames, beyond)]
+    report = drop_beyond_range(seq, SensorOptions(range_max=5.0))
+    assert report["frames"] == 2 and report["valid_fraction"] == 1.0 and report["range_max"] == 5.0
+    far = sum(int(b.sum()) for b in beyond)
+    assert far > 0 and report["beyond_range_dropped"] == pytest.approx(far / (2 * 240 * 320), abs=1e-4)
+    for frame, b, k in zip(seq.frames, beyond, kept):
+        assert (frame.depth[b] == 0).all() and np.array_equal(frame.depth[~b], k)
+    assert seq.frames[2].depth is None
+    Seq.frames = [Frame(0, 0.0, room.images[0], None)]
+    assert drop_beyond_range(Seq(), SensorOptions()) is None
