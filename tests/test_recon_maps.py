@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 from lgu_recon import synthetic as syn
 from lgu_recon.geometry import se3
 from lgu_recon.config.options import MapsOptions, SensorOptions
-from lgu_recon.io.sensor_depth import drop_edges
+from lgu_recon.io.sensor_depth import depth_edges
 from lgu_recon.recon.maps import build_maps
 from helpers.oracle import ground_truth_inputs, undo_sim3
 
@@ -150,7 +150,7 @@ def test_report_has_stage_timings_and_counts(scene, rgbd):
     np.testing.assert_allclose(report["mesh"]["extent"], mesh.extents, atol=1e-4)
     # every frame fused, the depth within depth_max and off the depth edges counted
     assert report["mesh"]["maps_fused"] == N_FRAMES
-    depths = np.stack([drop_edges(d, SensorOptions())[0] for d in scene.depths])
+    depths = np.stack([np.where(depth_edges(d, SensorOptions()), 0, d) for d in scene.depths])
     within = (depths > 0) & (depths <= report["mesh"]["depth_max"])
     assert report["mesh"]["fused_fraction"] == pytest.approx(within.mean(), abs=1e-4)
     assert report["mesh"]["fused_of_valid"] == pytest.approx(within.sum() / (depths > 0).sum(), abs=1e-4)

@@ -9,7 +9,7 @@ import pytest
 from lgu_recon import synthetic as syn
 from lgu_recon.config.options import SensorOptions
 from lgu_recon.io.frames import Frame
-from lgu_recon.io.sensor_depth import drop_beyond_range, drop_edges
+from lgu_recon.io.sensor_depth import depth_edges, drop_beyond_range
 
 
 @pytest.fixture(scope="module")
@@ -25,17 +25,15 @@ def test_flying_pixels_are_dropped(room):
     for depth in room.depths:
         mixed = syn.flying_pixels(depth, rng)
         fly = mixed != depth
-        cleaned, dropped = drop_edges(mixed, SensorOptions())
-        assert dropped == int(((cleaned == 0) & (mixed > 0)).sum())
+        edges = depth_edges(mixed, SensorOptions())
         flying += fly.sum()
-        caught += (fly & (cleaned == 0)).sum()
+        caught += (fly & edges).sum()
         others += (~fly).sum()
-        others_dropped += (~fly & (cleaned == 0)).sum()
+        others_dropped += (~fly & edges).sum()
     assert flying > 20000  # 20617
     assert caught / flying > 0.998  # measured 0.9987
     assert others_dropped / others < 0.054  # measured 0.036: the pixels beside the edges
-    unchanged, none = drop_edges(mixed, SensorOptions(edge_ratio=None))
-    assert none == 0 and unchanged is mixed
+    assert not depth_edges(mixed, SensorOptions(edge_ratio=None)).any()
 
 
 def test_noise_and_holes_are_not_edges():
@@ -45,12 +43,10 @@ def test_noise_and_holes_are_not_edges():
     rng = np.random.default_rng(0)
     sensor = SensorOptions()
     wall = (5.0 + rng.standard_normal((240, 320)) * sensor.sigma(5.0)).astype(np.float32)
-    _, dropped = drop_edges(wall, sensor)
-    assert dropped <= 147  # measured 98
+    assert depth_edges(wall, sensor).sum() <= 147  # measured 98
     holed = np.full((240, 320), 2.0, np.float32)
     holed[100:140, 100:140] = 0
-    cleaned, dropped = drop_edges(holed, sensor)
-    assert dropped == 0 and np.array_equal(cleaned, holed)
+    assert not depth_edges(holed, sensor).any()
 
 
 def test_depth_beyond_the_range_is_dropped_and_counted(room):

@@ -12,8 +12,8 @@ everywhere in the package):
 - **beyond the range**: depth past ``range_max`` (the sensor's own cutoff, where it is known).
 
 Depth beyond the range is dropped as the frames load (:func:`drop_beyond_range`), for tracking
-and maps alike.  Flying pixels are dropped from the depth the TSDF fuses only
-(:func:`drop_edges`): tracking keeps them, as its robust BA outweighs them and the grid's
+and maps alike.  Flying pixels (:func:`depth_edges`) are dropped from the depth the TSDF fuses
+only (:class:`lgu_recon.recon.maps.EdgeFreeDepths`): tracking keeps them, as its robust BA outweighs them and the grid's
 sensor prior needs the pixels beside the edges (measured on the synthetic room with flying
 pixels at every edge, RGB-D ATE over the path: 0.071 % keeping them, 0.178 % dropping them).
 """
@@ -31,22 +31,16 @@ _NONE = 1e6  # metres: a missing neighbour never sets the nearest depth
 
 def depth_edges(depth: np.ndarray, options: SensorOptions) -> np.ndarray:
     """``(H, W) bool``: valid pixels of ``depth (H, W)`` (metres, 0 = none) on a depth edge; the
-    neighbourhood's missing pixels do not count (a hole is no edge)."""
+    neighbourhood's missing pixels do not count (a hole is no edge).  All False where
+    ``options.edge_ratio`` is None."""
     valid = depth > 0
+    if options.edge_ratio is None:
+        return np.zeros_like(valid)
     d = depth.astype(np.float32)
     hi = cv2.dilate(d, _KERNEL)
     lo = cv2.erode(np.where(valid, d, np.float32(_NONE)), _KERNEL)
     jump = np.maximum(options.edge_ratio * lo, options.edge_sigmas * options.sigma(lo))
     return valid & (hi - lo > jump)
-
-
-def drop_edges(depth: np.ndarray, options: SensorOptions) -> tuple[np.ndarray, int]:
-    """``depth (H, W)`` with its :func:`depth_edges` set to 0 (unchanged when ``edge_ratio`` is
-    None), and how many pixels that dropped."""
-    if options.edge_ratio is None:
-        return depth, 0
-    edges = depth_edges(depth, options)
-    return np.where(edges, np.zeros_like(depth), depth), int(edges.sum())
 
 
 def drop_beyond_range(seq, options: SensorOptions) -> dict | None:

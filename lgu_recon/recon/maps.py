@@ -18,6 +18,7 @@ depth.  (The COLMAP model is :mod:`lgu_recon.recon.sparse_model`'s.)
 
 from __future__ import annotations
 
+import collections.abc
 import logging
 import time
 from pathlib import Path
@@ -28,7 +29,7 @@ import torch
 from lgu_recon.config.options import MapsOptions, SensorOptions
 from lgu_recon.geometry import se3
 from lgu_recon.io import colmap
-from lgu_recon.io.sensor_depth import drop_edges
+from lgu_recon.io.sensor_depth import depth_edges
 from lgu_recon.io.ply import write_mesh, write_point_cloud
 from lgu_recon.recon import depth as dense_depth
 from lgu_recon.ops import depth_filter_ext
@@ -223,11 +224,33 @@ def _no_depth_reason(result, disps: Tensor, counts: Tensor, options: MapsOptions
     return f"every consistent pixel is beyond 1/{options.filter_frac:g} of the mean depth"
 
 
+class EdgeFreeDepths(collections.abc.Sequence):
+    """The sensor depth of frames ``frames`` of ``seq`` without its flying pixels
+    (:func:`~lgu_recon.io.sensor_depth.depth_edges`), made as each map is read from the edges
+    found once and kept as bits: the fusion reads the maps several times, and copies of a long
+    recording's depth would double the memory it takes."""
+
+    def __init__(self, seq, frames: list[int], sensor: SensorOptions):
+        self.seq, self.frames = seq, frames
+        self.shape = seq[int(frames[0])].depth.shape
+        edges = [depth_edges(seq[int(i)].depth, sensor) for i in frames]
+        self.dropped = sum(int(e.sum()) for e in edges)
+        self.edges = [np.packbits(e) for e in edges]
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        depth = self.seq[int(self.frames[k])].depth
+        edges = np.unpackbits(self.edges[k], count=depth.size).reshape(depth.shape).astype(bool)
+        return np.where(edges, np.zeros_like(depth), depth)
+
+
 def fusion_frames(result, seq, filtered: np.ndarray, kf_w2c: Tensor, options: MapsOptions,
                   sensor: SensorOptions):
     """What the TSDF fuses: ``(depths, images, w2c (K, 4, 4), description, edge pixels
     dropped)``.  The sensor depth of every placed frame without its flying pixels
-    (:func:`~lgu_recon.io.sensor_depth.drop_edges`) where ``tsdf_frames`` asks for it (``auto``:
+    (:class:`EdgeFreeDepths`) where ``tsdf_frames`` asks for it (``auto``:
     wherever the run is metric and has sensor depth), each frame's noisy map averaging the
     others' in the TSDF; else the keyframes' filtered depth (the filter rejects flying pixels)."""
     placed = result.placed & np.isfinite(result.poses_c2w).all(axis=1)
@@ -235,9 +258,9 @@ def fusion_frames(result, seq, filtered: np.ndarray, kf_w2c: Tensor, options: Ma
     if options.tsdf_frames != "keyframes" and result.metric and frames:
         poses = torch.as_tensor(result.poses_c2w[frames], dtype=torch.float64)
         w2c = se3.to_matrix(se3.inv(poses)).numpy()
-        depths, dropped = zip(*(drop_edges(seq[int(i)].depth, sensor) for i in frames))
-        return (list(depths), [seq[int(i)].image for i in frames], w2c,
-                f"sensor depth of {len(frames)} placed frames", sum(dropped))
+        depths = EdgeFreeDepths(seq, frames, sensor)
+        return (depths, [seq[int(i)].image for i in frames], w2c,
+                f"sensor depth of {len(frames)} placed frames", depths.dropped)
     images = [seq[int(k)].image for k in result.keyframes]
     return (filtered, images, se3.to_matrix(kf_w2c).cpu().numpy(),
             f"filtered depth of {len(filtered)} keyframes", 0)
@@ -268,14 +291,16 @@ def _mesh(filtered: np.ndarray, kf_w2c: Tensor, seq, result, valid_values: np.nd
     mesh, removed = remove_small_components(extract_mesh(grid, options.tsdf_min_weight),
                                             options.mesh_min_component_frac)
     used = fusable(depths, params.depth_max)
-    fused = sum(int(((d > 0) & (d <= params.depth_max)).sum()) for d, u in zip(depths, used) if u)
-    valid = sum(int((d > 0).sum()) for d in depths)
+    fused = valid = pixels = 0
+    for depth, use in zip(depths, used):
+        valid += int((depth > 0).sum())
+        fused += int(((depth > 0) & (depth <= params.depth_max)).sum()) if use else 0
+        pixels += depth.size
     section = {"depth": what, "voxel": params.voxel, "trunc": params.trunc,
                "depth_max": params.depth_max, "voxel_rule": params.rule,
                "depth_max_rule": params.depth_rule, "blocks": blocks, "device": str(o3d_device),
                "components_removed": removed, "maps_fused": int(used.sum()),
-               "edges_dropped": round(edges / sum(d.size for d in depths), 4),
-               "fused_fraction": round(fused / sum(d.size for d in depths), 4),
+               "edges_dropped": round(edges / pixels, 4), "fused_fraction": round(fused / pixels, 4),
                "fused_of_valid": round(fused / max(valid, 1), 4)}
     if len(mesh.faces) == 0:
         return {**section, "skipped": f"the TSDF holds no surface with weight >= "
