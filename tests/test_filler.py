@@ -1,12 +1,14 @@
-"""The trajectory filler's starting point for a frame between two keyframes: the pose
-interpolated in time, and a depth from the frame's sensor or the keyframe nearer in time."""
+"""The trajectory filler: its starting point for a frame between two keyframes (the pose
+interpolated in time, and a depth from the frame's sensor or the keyframe nearer in time), and
+a frame placed with its own sensor depth."""
 
+import numpy as np
 import torch
 
 from lgu_recon.geometry import se3
 from lgu_recon.geometry.grid import BLOCKS
 from lgu_recon.slam.buffer import KeyframeBuffer
-from lgu_recon.slam.filler import bracket, initial_disparity, interpolate_pose
+from lgu_recon.slam.filler import bracket, fill_trajectory, initial_disparity, interpolate_pose
 
 H, W = 64, 96
 
@@ -46,3 +48,39 @@ def test_filled_depth_is_the_sensors_else_the_nearer_keyframes():
     assert torch.equal(got[:, w // 2:], buf.disps[1][:, w // 2:])
     got[:] = 0  # a copy: the keyframe's map is left alone
     assert float(buf.disps[1].min()) == 0.75
+
+
+def _filled_errors(with_depth: bool) -> np.ndarray:
+    """Translation errors (m) of frames 1-5 of the room filled between keyframes 0 and 6 whose
+    depth is 15 % too near (a keyframe map the BA got wrong), the filled frames carrying their
+    true sensor depth or none."""
+    from lgu_recon import synthetic
+    from lgu_recon.config.options import BAOptions
+    from lgu_recon.geometry import se3
+    from lgu_recon.matchers.classical import ClassicalMatcher
+    from lgu_recon.slam.system import sensor_disparity
+
+    seq = synthetic.render_sequence(n_frames=7, size=(240, 320), seed=0)
+    matcher = ClassicalMatcher()
+    buf = KeyframeBuffer(16, (240, 320), torch.as_tensor(seq.intrinsics, dtype=torch.float32), matcher.grid)
+    w2c = se3.inv(torch.as_tensor(seq.poses_c2w, dtype=torch.float32))
+    images = [torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).contiguous() for im in seq.images]
+    sens = [sensor_disparity(d, buf.grid, "cpu", torch.float32) for d in seq.depths]
+    for k in (0, 6):
+        slot = buf.append(k, float(seq.timestamps[k]), images[k], matcher.features(images[k]), sens[k])
+        buf.poses[slot] = w2c[k]
+        buf.disps[slot] = sens[k] * 1.15
+    frames = [(k, float(seq.timestamps[k]), images[k], sens[k] if with_depth else None) for k in range(7)]
+    out, _ = fill_trajectory(buf, matcher, frames, iters=6, ba=BAOptions(), chunk=8)
+    centres = se3.inv(out)[:, :3].numpy()
+    return np.linalg.norm(centres - seq.poses_c2w[:, :3], axis=1)[1:6]
+
+
+def test_filled_frames_are_placed_with_their_own_depth():
+    """A filled frame with sensor depth is measured against its keyframes both ways, its own
+    depth in the edges from it: the keyframes' wrong depth moves it less.  Measured mean error
+    11.2 mm, 0.63 of the 17.7 mm without sensor depth; with the sensor depth only as the seed
+    of the flow (edges from the keyframes alone) 17.0 mm, 0.96."""
+    own, without = _filled_errors(True), _filled_errors(False)
+    assert own.mean() < 0.0168, own
+    assert own.mean() < 0.95 * without.mean(), (own, without)

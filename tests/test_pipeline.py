@@ -115,18 +115,19 @@ def test_rgbd_is_metric_without_scale_alignment(example_runs):
     out = example_runs["rgbd"]
     assert json.loads((out / "report.json").read_text())["scale"] == "metric"
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")
-    assert r.ate_over_path < 0.0012  # measured 0.084 % (unrefined 0.078 %; 0.30 % before filled frames got depth)
+    assert r.ate_over_path < 0.0012  # measured 0.080 % (0.084 % before filled frames were placed with their own depth; 0.30 % before they got depth)
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
-    assert abs(r.scale - 1.0) < 0.0027  # measured 0.0018
+    assert abs(r.scale - 1.0) < 0.0025  # measured 0.0016
     # filled frames start from their sensor depth, so their edges measured both ways agree
     frames = json.loads((out / "report.json").read_text())["per_frame"]
     filled = [f["confidence"] for f in frames if f["status"] == "filled"]
-    assert min(filled) > 0.33  # measured 0.49 (0.018 when they started from depth 1 m)
+    assert min(filled) > 0.35  # measured 0.52 (0.018 when they started from depth 1 m)
 
 
 def test_rgbd_tracks_through_flying_pixels(tmp_path):
     """The room's depth with flying pixels at every depth edge: the robust BA tracks as from the
-    true depth (measured 0.071 % against 0.078 %; masking the edges instead gave 0.18 %)."""
+    true depth (measured 0.055 %, 0.071 % before filled frames were placed with their own depth;
+    masking the edges instead gave 0.18 %)."""
     from lgu_recon import synthetic as syn
 
     scene = syn.render_sequence(n_frames=30, size=(240, 320), seed=0)
@@ -137,7 +138,7 @@ def test_rgbd_tracks_through_flying_pixels(tmp_path):
     assert r.exit_code == 0, r.output
     result = evaluate(read_tum(tmp_path / "out" / "trajectory.txt"),
                       read_tum(tmp_path / "room" / "groundtruth.txt"), "se3")
-    assert result.ate_over_path < 0.00107, result.ate_over_path  # measured 0.071 % of the path
+    assert result.ate_over_path < 0.00082, result.ate_over_path  # measured 0.055 % of the path
 
 
 def test_eval_command(example_runs, tmp_path):
