@@ -232,7 +232,6 @@ class EdgeFreeDepths(collections.abc.Sequence):
 
     def __init__(self, seq, frames: list[int], sensor: SensorOptions):
         self.seq, self.frames = seq, frames
-        self.shape = seq[int(frames[0])].depth.shape
         edges = [depth_edges(seq[int(i)].depth, sensor) for i in frames]
         self.dropped = sum(int(e.sum()) for e in edges)
         self.edges = [np.packbits(e) for e in edges]
@@ -248,8 +247,8 @@ class EdgeFreeDepths(collections.abc.Sequence):
 
 def fusion_frames(result, seq, filtered: np.ndarray, kf_w2c: Tensor, options: MapsOptions,
                   sensor: SensorOptions):
-    """What the TSDF fuses: ``(depths, images, w2c (K, 4, 4), description, edge pixels
-    dropped)``.  The sensor depth of every placed frame without its flying pixels
+    """What the TSDF fuses: ``(depths, images, w2c (K, 4, 4), description, whether the maps are
+    sensor depth, edge pixels dropped)``.  The sensor depth of every placed frame without its flying pixels
     (:class:`EdgeFreeDepths`) where ``tsdf_frames`` asks for it (``auto``:
     wherever the run is metric and has sensor depth), each frame's noisy map averaging the
     others' in the TSDF; else the keyframes' filtered depth (the filter rejects flying pixels)."""
@@ -260,10 +259,10 @@ def fusion_frames(result, seq, filtered: np.ndarray, kf_w2c: Tensor, options: Ma
         w2c = se3.to_matrix(se3.inv(poses)).numpy()
         depths = EdgeFreeDepths(seq, frames, sensor)
         return (depths, [seq[int(i)].image for i in frames], w2c,
-                f"sensor depth of {len(frames)} placed frames", depths.dropped)
+                f"sensor depth of {len(frames)} placed frames", True, depths.dropped)
     images = [seq[int(k)].image for k in result.keyframes]
     return (filtered, images, se3.to_matrix(kf_w2c).cpu().numpy(),
-            f"filtered depth of {len(filtered)} keyframes", 0)
+            f"filtered depth of {len(filtered)} keyframes", False, 0)
 
 
 def _mesh(filtered: np.ndarray, kf_w2c: Tensor, seq, result, valid_values: np.ndarray, source: str,
@@ -276,11 +275,12 @@ def _mesh(filtered: np.ndarray, kf_w2c: Tensor, seq, result, valid_values: np.nd
     o3d_device, note = open3d_device(options.device)
     if note:
         notes.append(note)
-    depths, images, w2c, what, edges = fusion_frames(result, seq, filtered, kf_w2c, options, sensor)
-    if options.tsdf_frames == "all" and what.startswith("filtered"):
+    depths, images, w2c, what, all_frames, edges = fusion_frames(result, seq, filtered, kf_w2c,
+                                                                 options, sensor)
+    if options.tsdf_frames == "all" and not all_frames:
         notes.append("maps.tsdf_frames all needs metric sensor depth; the keyframes were fused")
-    from_sensor = what.startswith("sensor") or source.startswith("sensor")
-    if what.startswith("sensor"):
+    from_sensor = all_frames or source.startswith("sensor")
+    if all_frames:
         valid_values = np.concatenate([d[::TOUCH_STRIDE, ::TOUCH_STRIDE].reshape(-1) for d in depths])
         valid_values = valid_values[valid_values > 0]
     params = tsdf_parameters(valid_values, float(seq.intrinsics[0]), bool(result.metric), options,

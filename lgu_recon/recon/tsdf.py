@@ -70,7 +70,6 @@ def tsdf_parameters(depth_values: np.ndarray, fx: float, metric: bool, options: 
     """Voxel, truncation and depth range from the valid depth values ``(n,)`` (non-empty);
     ``sensor`` is the noise model of sensor depth (None: estimated depth, fused to its largest)."""
     k = options.tsdf_noise_sigmas
-    z_ref = None
     if options.tsdf_voxel is not None:
         voxel, rule = float(options.tsdf_voxel), "given"
     elif metric and sensor is not None:
