@@ -462,6 +462,12 @@ class BAOptions:
     sensor_weight: float = 0.05  # weight of the inverse-depth prior where disps_sens > 0
     motion_only: bool = False  # optimise poses only, depths fixed
     chunk: int = 1 << 24  # max elements of the E blocks in one batched Schur product
+    # the point-to-plane term between sensor depth maps (ops.point_to_plane): weight of a
+    # residual of one sensor deviation relative to a flow residual of one grid pixel at full
+    # confidence (0: off), the association gate as a fraction of depth, the noise model
+    depth_weight: float = 0.0
+    depth_gate: float = 0.05
+    sensor: SensorOptions = field(default_factory=SensorOptions)
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ import torch
 
 from ..config.options import BAOptions
 from ..geometry import projective, se3
-from . import ba_ext, build
+from . import ba_ext, build, point_to_plane
 
 LOG = logging.getLogger("lgu_recon.ba")
 
@@ -148,11 +148,12 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
     E = len(ii)
     ii = ii.to(device=disps.device, dtype=torch.long)
     jj = jj.to(device=disps.device, dtype=torch.long)
+    surf = _depth_surfaces(disps_sens, intrinsics, options) if F > 0 else None
     if (nk == 0 or disps.device.type == "cpu") and build.use(
             "ba_schur", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
         return _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
-                            options, disps_sens, nk)
+                            options, disps_sens, nk, surf)
     graph = _Graph(ii, jj, t0, F, h * w, options.chunk)
     # the observations as planar (E, 2, hw) copies, in graph order
     order = graph.perm if graph.perm is not None else torch.arange(E, device=disps.device)
@@ -166,13 +167,18 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
     for _ in range(options.iters):
         lin = _linearize(poses, disps, intrinsics, targets, weights, graph.ii, graph.jj,
                          options, not options.motion_only, ws, nk)
+        geo = None if surf is None else _depth_system(poses, surf, intrinsics, ii, jj, t0, F,
+                                                      options)
         if options.motion_only:
             if F > 0:
                 H, v = _pose_system(lin, graph)
-                dx = _solve(_dense(H, F), v, options.lm, options.ep).view(F, 6)
+                S = _dense(H, F)
+                if geo is not None:
+                    S, v = S + geo[0], v + geo[1]
+                dx = _solve(S, v, options.lm, options.ep).view(F, 6)
                 poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
             continue
-        dx, dz, dk, fit = _schur_step(lin, graph, disps, eta, disps_sens, options)
+        dx, dz, dk, fit = _schur_step(lin, graph, disps, eta, disps_sens, options, geo)
         if dx is not None:
             poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
         if dk is not None:  # (1, 4) like the input
@@ -183,11 +189,12 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
 
 
 def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F, options,
-                 disps_sens, nk: int) -> tuple[Tensor, Tensor, Tensor, FocalFit | None]:
+                 disps_sens, nk: int,
+                 surf) -> tuple[Tensor, Tensor, Tensor, FocalFit | None]:
     """The iterations of :func:`_iterate` with the compiled system and back-substitution
     (``ba_ext.ba_assemble``/``ba_backsub``: the function of ``_linearize`` and ``_schur_step``,
-    in the edges' own order); inputs already copied and checked by the caller, returns as
-    :func:`_iterate`."""
+    in the edges' own order), plus the point-to-plane term of ``surf`` (None: off) in torch;
+    inputs already copied and checked by the caller, returns as :func:`_iterate`."""
     P, h, w = disps.shape
     kx, kidx, pi, pj, pk = _frame_index(ii, jj, t0, F)
     depth = not options.motion_only
@@ -201,6 +208,10 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
         S, rhs, Ad, Eij, Q, bz, *focal = ba_ext.ba_assemble(
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
             pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij, nk=nk)
+        if surf is not None:
+            Sg, rg = _depth_system(poses, surf, intrinsics, ii, jj, t0, F, options)
+            S[:6 * F, :6 * F] += Sg.to(S.dtype)
+            rhs[:6 * F] += rg.to(rhs.dtype)
         if nk:
             Ef, chi2, nobs = focal
             x, fit = _solve_bordered(S, rhs, float(chi2), float(nobs), options, nk)
@@ -267,14 +278,8 @@ class _Graph:
             ii, jj, kidx, pi, pj = ii[perm], jj[perm], kidx[perm], pi[perm], pj[perm]
         self.ii, self.jj, self.kx, self.kidx, self.K = ii, jj, kx, kidx, K
         self.pi, self.pj, self.pk = pi, pj, pk
-        # pose Hessian blocks [H_ii, H_ij, H_ji, H_jj] of every edge into (F*F + 1) blocks
-        fi, fj = pi < F, pj < F
-        dump = F * F
-        self.h_idx = torch.cat([torch.where(fi, pi * F + pi, dump),
-                                torch.where(fi & fj, pi * F + pj, dump),
-                                torch.where(fi & fj, pj * F + pi, dump),
-                                torch.where(fj, pj * F + pj, dump)])
-        self.g_idx = torch.cat([pi, pj])
+        self.h_idx, self.g_idx = _pose_index(pi, pj, F)
+        fj = pj < F
         # Schur groups: runs of frames (in frame_order) with the same edge count m, skipping
         # frames whose pose and targets are all fixed; chunked to ``chunk`` elements
         counts_sorted = counts[frame_order]
@@ -438,22 +443,61 @@ def _jacobians(pl, J: Tensor, jz: Tensor, nk: int, R: Tensor, rays: Tensor) -> N
 
 def _pose_system(lin: _Linearization, graph: _Graph) -> tuple[Tensor, Tensor]:
     """Pose Hessian as ``(F*F + 1, 6, 6)`` blocks (the last one the dump) and gradient
-    ``(6F,)``, in float64 (depth not eliminated); see :func:`_dense`.
+    ``(6F,)``, in float64 (depth not eliminated); see :func:`_dense` and :func:`_pose_blocks`."""
+    return _pose_blocks(lin.Ad, lin.Hjj, lin.gj, graph.h_idx, graph.g_idx, graph.F)
+
+
+def _pose_index(pi: Tensor, pj: Tensor, F: int) -> tuple[Tensor, Tensor]:
+    """Where the blocks ``[H_ii, H_ij, H_ji, H_jj]`` of edges with window indices ``pi -> pj``
+    (``F`` = fixed) go among ``F*F + 1`` blocks (``(4E,)``, the last block the dump), and their
+    gradients ``[g_i, g_j]`` among ``F + 1`` (``(2E,)``)."""
+    fi, fj = pi < F, pj < F
+    dump = F * F
+    h_idx = torch.cat([torch.where(fi, pi * F + pi, dump),
+                       torch.where(fi & fj, pi * F + pj, dump),
+                       torch.where(fi & fj, pj * F + pi, dump),
+                       torch.where(fj, pj * F + pj, dump)])
+    return h_idx, torch.cat([pi, pj])
+
+
+def _pose_blocks(Ad: Tensor, Hjj: Tensor, gj: Tensor, h_idx: Tensor, g_idx: Tensor,
+                 F: int) -> tuple[Tensor, Tensor]:
+    """The pose system of per-edge pieces ``Ad, Hjj (E, 6, 6)``, ``gj (E, 6)`` (float64), placed
+    by :func:`_pose_index`: ``(F*F + 1, 6, 6)`` blocks and ``(6F,)``.
 
     With ``J_i = -J_j A`` (``A = Ad(G_ij)``): ``H_ii = A^T H_jj A``, ``H_ij = -A^T H_jj``,
     ``H_ji = H_ij^T``, ``g_i = -A^T g_j``.  Blocks of fixed poses go to the dump slot.
     """
-    F, dev = graph.F, lin.Hjj.device
-    AT = lin.Ad.transpose(1, 2)
-    Hij = -(AT @ lin.Hjj)
-    Hii = -(Hij @ lin.Ad)
-    blocks = torch.cat([Hii, Hij, Hij.transpose(1, 2), lin.Hjj])
-    H = torch.zeros(F * F + 1, 6, 6, dtype=torch.float64, device=dev)
-    H.index_add_(0, graph.h_idx, blocks)
-    gi = -(AT @ lin.gj[..., None])[..., 0]
-    v = torch.zeros(F + 1, 6, dtype=torch.float64, device=dev)
-    v.index_add_(0, graph.g_idx, torch.cat([gi, lin.gj]))
+    AT = Ad.transpose(1, 2)
+    Hij = -(AT @ Hjj)
+    Hii = -(Hij @ Ad)
+    blocks = torch.cat([Hii, Hij, Hij.transpose(1, 2), Hjj])
+    H = torch.zeros(F * F + 1, 6, 6, dtype=torch.float64, device=Hjj.device)
+    H.index_add_(0, h_idx, blocks)
+    gi = -(AT @ gj[..., None])[..., 0]
+    v = torch.zeros(F + 1, 6, dtype=torch.float64, device=Hjj.device)
+    v.index_add_(0, g_idx, torch.cat([gi, gj]))
     return H, v[:-1].reshape(-1)
+
+
+def _depth_surfaces(disps_sens: Tensor | None, intrinsics: Tensor,
+                    options: BAOptions) -> point_to_plane.Surfaces | None:
+    """The sensor surfaces of the point-to-plane term, or None where it is off: no weight, no
+    sensor depth, or intrinsics per edge."""
+    if options.depth_weight <= 0 or disps_sens is None or intrinsics.numel() != 4:
+        return None
+    return point_to_plane.surfaces(disps_sens, intrinsics, options.sensor)
+
+
+def _depth_system(poses: Tensor, surf: point_to_plane.Surfaces, intrinsics: Tensor, ii: Tensor,
+                  jj: Tensor, t0: int, F: int, options: BAOptions) -> tuple[Tensor, Tensor]:
+    """The point-to-plane term's pose system ``(6F, 6F)``, ``(6F,)`` (float64) for the edges
+    ``ii -> jj`` with the window ``[t0, t0 + F)`` free."""
+    pp = point_to_plane.linearize(poses, surf, intrinsics, ii, jj,
+                                  options.depth_weight * WEIGHT_SCALE, options.depth_gate)
+    H, v = _pose_blocks(pp.Ad, pp.Hjj, pp.gj,
+                        *_pose_index(_free_index(ii - t0, F), _free_index(jj - t0, F), F), F)
+    return _dense(H, F), v
 
 
 def _dense(blocks: Tensor, F: int) -> Tensor:
@@ -461,10 +505,12 @@ def _dense(blocks: Tensor, F: int) -> Tensor:
     return blocks[:-1].view(F, F, 6, 6).permute(0, 2, 1, 3).reshape(6 * F, 6 * F)
 
 
-def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
-                options) -> tuple[Tensor | None, Tensor, Tensor | None, FocalFit | None]:
+def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens, options,
+                geo: tuple[Tensor, Tensor] | None = None
+                ) -> tuple[Tensor | None, Tensor, Tensor | None, FocalFit | None]:
     """One Schur-complement step; returns ``(dx (F, 6) or None, dz (K, h, w), df (n,) or None,
-    fit or None)``, the last two with ``n`` free log-focals (``lin.Hff`` set).
+    fit or None)``, the last two with ``n`` free log-focals (``lin.Hff`` set).  ``geo``: a
+    pose-only term ``(6F, 6F)``, ``(6F,)`` added to the reduced system (the point-to-plane one).
 
     The pose-depth coupling of edge ``e = (k -> j)`` is ``E_e = J_j^T W J_z`` for pose ``j``
     and ``-A_e^T E_e`` for pose ``k`` (``A_e = Ad(G_kj)``).  For each depth frame ``k`` the
@@ -535,6 +581,8 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens,
     u = torch.zeros(F + 1, 6, dtype=torch.float64, device=dev)
     u.index_add_(0, torch.cat([pj, graph.pi]), torch.cat([ue, -(AT @ ue[..., None])[..., 0]]))
     rhs = v - u[:-1].reshape(-1)
+    if geo is not None:
+        S, rhs = S + geo[0], rhs + geo[1]
     fit = df = None
     if nk:
         S, rhs = _focal_border(lin, graph, S, rhs, Eij, EfK, QEf, Qb)

@@ -1,0 +1,110 @@
+"""The point-to-plane term: poses placed by sensor depth alone, surfaces and their normals."""
+
+import pytest
+import torch
+
+from lgu_recon.config.options import BAOptions, SensorOptions
+from lgu_recon.geometry import projective, se3
+from lgu_recon.ops import point_to_plane
+from lgu_recon.ops.ba import dense_ba
+
+H, W = 24, 32
+INTR = torch.tensor([26.0, 26.0, 15.5, 11.5], dtype=torch.float64)
+# a room's corner: floor y = 0.5, back wall z = 3, side wall x = 0.8 (world frame), each plane
+# as (normal, offset) with n . X = offset
+PLANES = [((0.0, 1.0, 0.0), 0.5), ((0.0, 0.0, 1.0), 3.0), ((1.0, 0.0, 0.0), 0.8)]
+
+
+def corner_depth(pose: torch.Tensor) -> torch.Tensor:
+    """Inverse depth ``(H, W)`` of the corner seen from world-to-camera ``pose``: the nearest
+    plane hit along each grid ray."""
+    rays = projective.planar_rays(INTR, H, W, dtype=torch.float64, device=None)[0]  # (3, hw)
+    R = se3.quat_to_matrix(pose[3:])
+    centre = -(R.T @ pose[:3])
+    dirs = R.T @ rays  # world directions, camera z = 1
+    depth = torch.full((H * W,), float("inf"), dtype=torch.float64)
+    for n, off in PLANES:
+        n = torch.tensor(n, dtype=torch.float64)
+        t = (off - n @ centre) / (n @ dirs)
+        depth = torch.where((t > 0) & (t < depth), t, depth)
+    return (1.0 / depth).view(H, W)
+
+
+def two_views(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    poses = se3.exp(torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                                  [-0.12, 0.03, 0.05, 0.02, -0.06, 0.01]], dtype=torch.float64))
+    sens = torch.stack([corner_depth(p) for p in poses])
+    return poses, sens, g
+
+
+@pytest.mark.parametrize("motion_only", [True, False])
+def test_depth_alone_places_a_frame(motion_only):
+    """With no flow weight at all, the sensor depth of two views of a corner (three planes: every
+    degree of freedom observed) brings the second pose back from 3 cm and 2 degrees off."""
+    poses, sens, g = two_views()
+    start = poses.clone()
+    start[1] = se3.retr(torch.tensor([0.02, -0.015, 0.02, 0.02, -0.025, 0.015],
+                                     dtype=torch.float64), poses[1])
+    ii, jj = torch.tensor([0, 1]), torch.tensor([1, 0])
+    targets = torch.zeros(2, H, W, 2, dtype=torch.float64)
+    weights = torch.zeros_like(targets)
+    opts = BAOptions(iters=1, depth_weight=1.0, motion_only=motion_only)
+    p, d = start, sens.clone()
+    steps = []
+    for _ in range(8):
+        p, d = dense_ba(p, d, INTR, targets, weights, 1e-4, ii, jj, 1, 2, opts, disps_sens=sens)
+        steps.append(float(se3.log(se3.compose(p[1], se3.inv(poses[1]))).norm()))
+    # measured 9.3e-4 after the first step, then down about 170x a step to 1.5e-16 (float64):
+    # the Jacobians are right (a wrong sign or term diverges or stalls)
+    assert steps[-1] < 1e-12
+    assert all(b < a / 50 for a, b in zip(steps[:4], steps[1:5]))
+    off = dense_ba(start, sens, INTR, targets, weights, 1e-4, ii, jj, 1, 2,
+                   BAOptions(iters=8, motion_only=motion_only), disps_sens=sens)[0]
+    assert torch.equal(off, start)  # without the term nothing observes the pose
+
+
+def test_far_pairs_are_not_one_surface():
+    """A pose 40 cm off along each plane's normal (beyond the gate of 5 % of the depth, at most
+    3 m here) pairs nothing: no pull from surfaces that are not the same."""
+    poses, sens, _ = two_views()
+    surf = point_to_plane.surfaces(sens, INTR, SensorOptions())
+    far = torch.stack([poses[0], se3.retr(torch.tensor([0.4, 0.4, 0.4, 0, 0, 0],
+                                                       dtype=torch.float64), poses[1])])
+    pp = point_to_plane.linearize(far, surf, INTR, torch.tensor([0]), torch.tensor([1]), 1.0, 0.05)
+    assert int(pp.pairs) == 0
+    assert torch.count_nonzero(pp.Hjj) == 0
+
+
+def test_normals_face_the_camera_and_skip_depth_edges():
+    poses, sens, _ = two_views()
+    surf = point_to_plane.surfaces(sens, INTR, SensorOptions())
+    n, X = surf.normals[0], surf.points[0]
+    ok = surf.has_normal[0]
+    assert ((n * X).sum(0)[ok] < 0).all()
+    # the floor's normal in camera 0 (the identity) is -y: points up, towards the camera above it
+    floor = ok & (X[1] > 0.499) & (X[1] < 0.501)
+    assert floor.sum() > 100  # measured 158
+    angle = torch.acos((-n[1, floor]).clamp(max=1.0))
+    # measured: all but one exact; that one, next to the crease with the back wall, 0.0105 rad
+    # (the crease bends its stencil less than the sensor's noise)
+    assert int((angle > 1e-6).sum()) <= 1 and float(angle.max()) < 0.016
+    assert ok.sum() > 0.6 * H * W  # measured 573 of 768
+    holed = sens.clone()
+    holed[0, 10, 10] = 0.0
+    lost = ok.view(H, W) & ~point_to_plane.surfaces(holed, INTR, SensorOptions()).has_normal[0].view(H, W)
+    # the hole and its four neighbours, whose central differences need it
+    assert lost.nonzero().tolist() == [[9, 10], [10, 9], [10, 10], [10, 11], [11, 10]]
+    # a normal where the stencil lies on one plane, none where it straddles two (a crease)
+    plane = torch.zeros(H * W, dtype=torch.long)
+    for k, (nrm, off) in enumerate(PLANES, start=1):
+        plane[((X.T @ torch.tensor(nrm, dtype=torch.float64)) - off).abs() < 1e-9] = k
+    plane = plane.view(H, W)
+    c = plane[1:-1, 1:-1]
+    one = ((plane[1:-1, 2:] == c) & (plane[1:-1, :-2] == c) & (plane[2:, 1:-1] == c)
+           & (plane[:-2, 1:-1] == c))
+    inner = ok.view(H, W)[1:-1, 1:-1]
+    assert int((~one).sum()) > 60  # measured 89 stencils on a crease
+    # measured 2, both with a normal where the crease bends the stencil less than the noise
+    # (the floor pixel above is one)
+    assert int((inner != one).sum()) <= 3 and not (~inner & one).any()
