@@ -49,6 +49,8 @@ tracking:                 # motion filter and frontend (local BA over a sliding 
   iters2: 2               # further updates when the keyframe is kept
   motion_model: constant_velocity   # initial pose of a new keyframe: constant_velocity | static
   huber: 1.0              # Huber threshold on BA residuals (grid px); null = plain least squares
+  depth_weight: 3.0       # RGB-D: weight of point-to-plane residuals between sensor depth maps, relative to the flow's (a residual of one sensor deviation vs one grid pixel at full confidence); 0 = off
+  depth_gate: 0.05        # RGB-D: depth pairs further apart along the normal than this fraction of the depth are not one surface
   init_radius: 3          # warm-up: every pair of keyframes at most this far apart is an edge
   init_proximity_radius: 2   # warm-up proximity edges: temporal neighbours always connected
   init_proximity_nms: 2   # warm-up proximity edges: non-maximum suppression radius
@@ -109,6 +111,7 @@ maps:                     # dense depth, multi-view filter, point cloud, TSDF me
 sparse:                   # the COLMAP model OUT/sparse/N: tracks measured in the images, refined with pycolmap
   refine: true            # bundle-adjust poses and points (else points only); the refined poses replace the SLAM's everywhere
   prior_steps: 0.1        # the SLAM's camera centres as priors of the adjustment, std in median frame-to-frame distances
+  prior_steps_depth: 0.01 # the same for a run tracked with sensor depth (metric centres the depth placed too)
   export_size: full       # full (the input's resolution) | working | a long side in pixels (--export-size)
   max_error: 2.0          # px: observations beyond are outliers (RANSAC triangulation, filter after each adjustment)
   min_angle: 1.5          # degrees of triangulation angle a point needs

@@ -115,9 +115,11 @@ def test_rgbd_is_metric_without_scale_alignment(example_runs):
     out = example_runs["rgbd"]
     assert json.loads((out / "report.json").read_text())["scale"] == "metric"
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")
-    assert r.ate_over_path < 0.0012  # measured 0.080 % (0.084 % before filled frames were placed with their own depth; 0.30 % before they got depth)
+    # measured 0.0133 % (0.063 % without the prior for depth-tracked centres; 0.080 % without
+    # the point-to-plane term; 0.30 % before filled frames got depth)
+    assert r.ate_over_path < 0.0002
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
-    assert abs(r.scale - 1.0) < 0.0025  # measured 0.0016
+    assert abs(r.scale - 1.0) < 0.0002  # measured 0.00013 (0.0016 without the point-to-plane term)
     # filled frames start from their sensor depth, so their edges measured both ways agree
     frames = json.loads((out / "report.json").read_text())["per_frame"]
     filled = [f["confidence"] for f in frames if f["status"] == "filled"]
@@ -126,8 +128,8 @@ def test_rgbd_is_metric_without_scale_alignment(example_runs):
 
 def test_rgbd_tracks_through_flying_pixels(tmp_path):
     """The room's depth with flying pixels at every depth edge: the robust BA tracks as from the
-    true depth (measured 0.055 %, 0.071 % before filled frames were placed with their own depth;
-    masking the edges instead gave 0.18 %)."""
+    true depth (measured 0.0177 %; 0.055 % without the point-to-plane term, whose planarity test
+    leaves the flying pixels out; masking the edges instead gave 0.18 %)."""
     from lgu_recon import synthetic as syn
 
     scene = syn.render_sequence(n_frames=30, size=(240, 320), seed=0)
@@ -138,7 +140,7 @@ def test_rgbd_tracks_through_flying_pixels(tmp_path):
     assert r.exit_code == 0, r.output
     result = evaluate(read_tum(tmp_path / "out" / "trajectory.txt"),
                       read_tum(tmp_path / "room" / "groundtruth.txt"), "se3")
-    assert result.ate_over_path < 0.00082, result.ate_over_path  # measured 0.055 % of the path
+    assert result.ate_over_path < 0.00027, result.ate_over_path  # measured 0.0177 % of the path
 
 
 def test_eval_command(example_runs, tmp_path):

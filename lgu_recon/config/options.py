@@ -254,7 +254,10 @@ class SparseOptions:
     ``loss_scale``: of the Cauchy loss, px; ``max_iterations`` / ``function_tolerance``: Ceres's, per adjustment (it stops when an
     iteration lowers the cost by less than that fraction);
     ``prior_steps``: standard deviation of the SLAM's camera centres as priors, in median
-    distances between consecutive frames; ``export_size``: ``full`` (the input's), ``working``
+    distances between consecutive frames; ``prior_steps_depth``: the same where the tracking had
+    sensor depth (metric centres placed by the depth too: on the synthetic rooms 0.1 moved them
+    from 0.5 to 1.7 mm metric ATE with true depth and from 1.4 to 1.6 mm with Kinect-class noise,
+    0.01 gave 0.4 and 0.9 mm at the same reprojection error, 0.13 px); ``export_size``: ``full`` (the input's), ``working``
     or a long side in pixels (:mod:`lgu_recon.io.export`); ``tracks``: :class:`TrackOptions`.
     Whether the adjustment refines the focal is the run's calibration mode
     (:class:`CalibrationConfig`), passed to :func:`~lgu_recon.recon.sparse_model.build_sparse`.
@@ -262,6 +265,7 @@ class SparseOptions:
 
     refine: bool = True
     prior_steps: float = 0.1
+    prior_steps_depth: float = 0.01
     export_size: str = "full"
     max_error: float = 2.0
     min_angle: float = 1.5
@@ -353,6 +357,15 @@ class TrackingConfig:
     iters2: int = 2
     motion_model: str = "constant_velocity"
     huber: float | None = 1.0
+    depth_weight: float = 3.0
+    """RGB-D: weight of the point-to-plane residuals between the sensor depth maps
+    (:mod:`lgu_recon.ops.point_to_plane`) in every BA, relative to the flow's; 0: off.
+    Measured (metric ATE, trajectory only, synthetic rooms): 0 / 1 / 3 / 10 gave 4.75 / 1.95 /
+    1.36 / 1.62 mm with Kinect-class noise, 1.81 / 0.64 / 0.47 / 0.56 mm with true depth, and
+    5.48 / 2.95 / 2.33 / 1.80 mm on a 250-frame walk."""
+    depth_gate: float = 0.05
+    """RGB-D: depth pairs further apart along the normal than this fraction of the depth are not
+    one surface."""
     init_radius: int = 3
     """Warm-up: every pair of keyframes at most this far apart is an edge."""
     init_proximity_radius: int = 2

@@ -148,7 +148,7 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
     E = len(ii)
     ii = ii.to(device=disps.device, dtype=torch.long)
     jj = jj.to(device=disps.device, dtype=torch.long)
-    surf = _depth_surfaces(disps_sens, intrinsics, options) if F > 0 else None
+    surf = _depth_surfaces(disps_sens, intrinsics, ii, jj, options) if F > 0 else None
     if (nk == 0 or disps.device.type == "cpu") and build.use(
             "ba_schur", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
@@ -480,13 +480,14 @@ def _pose_blocks(Ad: Tensor, Hjj: Tensor, gj: Tensor, h_idx: Tensor, g_idx: Tens
     return H, v[:-1].reshape(-1)
 
 
-def _depth_surfaces(disps_sens: Tensor | None, intrinsics: Tensor,
+def _depth_surfaces(disps_sens: Tensor | None, intrinsics: Tensor, ii: Tensor, jj: Tensor,
                     options: BAOptions) -> point_to_plane.Surfaces | None:
-    """The sensor surfaces of the point-to-plane term, or None where it is off: no weight, no
-    sensor depth, or intrinsics per edge."""
+    """The sensor surfaces of the edges' frames for the point-to-plane term, or None where it is
+    off: no weight, no sensor depth, or intrinsics per edge."""
     if options.depth_weight <= 0 or disps_sens is None or intrinsics.numel() != 4:
         return None
-    return point_to_plane.surfaces(disps_sens, intrinsics, options.sensor)
+    return point_to_plane.surfaces(disps_sens, intrinsics, options.sensor,
+                                   torch.unique(torch.cat([ii, jj])))
 
 
 def _depth_system(poses: Tensor, surf: point_to_plane.Surfaces, intrinsics: Tensor, ii: Tensor,

@@ -40,6 +40,11 @@ PLANE_SIGMAS = 3.0
 of the sensor's deviations (in inverse depth, ``sigma(z) / z^2``) of a plane's, zero: across a
 crease or a depth edge the central differences would mix two surfaces."""
 
+SAMPLE_STRIDE = 2
+"""Source pixels are taken every this many grid pixels along each axis: neighbouring grid
+depths are averages over neighbouring boxes, so the skipped residuals carry little more, and
+the term costs a quarter."""
+
 NORMAL_COS = 0.866
 """A pair is one surface only where the two normals agree within 30 degrees (as KinectFusion's
 ICP): at a crease the nearest target pixel may lie on the other plane."""
@@ -47,35 +52,56 @@ ICP): at a crease the nearest target pixel may lie on the other plane."""
 
 @dataclass
 class Surfaces:
-    """Each frame's sensor depth on the grid as points with normals."""
+    """Each frame's sensor depth on the grid as points with normals, packed for the term: a
+    source block per frame, and the target channels flattened over frames and pixels, so that
+    one gather fetches the four bilinear taps of every pixel of every edge."""
 
-    points: Tensor  # (P, 3, hw) sensor points in the frame's camera (0 where none)
-    normals: Tensor  # (P, 3, hw) unit normals facing the camera (0 where none)
-    sigma: Tensor  # (P, hw) the depth's deviation, metres (sigma0 where none)
-    has_depth: Tensor  # (P, hw) bool: a point
-    has_normal: Tensor  # (P, hw) bool: a point with a normal
-    disp: Tensor  # (P, hw) the inverse depth (0 where none)
+    source: Tensor  # (P, 8, hw): the point in the frame's camera (3), its unit normal facing the
+    #                 camera (3), the depth's deviation in metres, 1 where there is a normal
+    sample: Tensor  # (P, 8, m): the source pixels of the residuals (every SAMPLE_STRIDE-th)
+    target: Tensor  # (P * hw, 6): inverse depth, normal (3), deviation, 1 where a normal
     shape: tuple[int, int]  # the grid's (h, w)
+    row: Tensor  # (frames,) long: each frame's row in ``source`` (-1: not there)
+
+    @property
+    def points(self) -> Tensor:
+        """``(P, 3, hw)`` sensor points (0 where none)."""
+        return self.source[:, :3]
+
+    @property
+    def normals(self) -> Tensor:
+        """``(P, 3, hw)`` unit normals facing the camera (0 where none)."""
+        return self.source[:, 3:6]
+
+    @property
+    def has_normal(self) -> Tensor:
+        """``(P, hw)`` bool."""
+        return self.source[:, 7] > 0
 
 
-def surfaces(disps_sens: Tensor, intrinsics: Tensor, sensor: SensorOptions) -> Surfaces:
-    """:class:`Surfaces` of sensor inverse depth ``(P, h, w)`` (0 = none) on the grid of
-    ``intrinsics (4,)``.  The normal at a pixel is the cross product of its central differences;
-    it exists where the pixel and its four neighbours have depth and the surface there is a
-    plane within the sensor's noise (:data:`PLANE_SIGMAS`)."""
-    P, h, w = disps_sens.shape
-    dtype, dev = disps_sens.dtype, disps_sens.device
-    has = disps_sens > 0
-    z = torch.where(has, 1.0 / disps_sens.clamp(min=1e-12), torch.zeros_like(disps_sens))
+def surfaces(disps_sens: Tensor, intrinsics: Tensor, sensor: SensorOptions,
+             frames: Tensor | None = None) -> Surfaces:
+    """:class:`Surfaces` of the frames ``frames`` (``(P,)`` long; None: all) of sensor inverse
+    depth ``(frames, h, w)`` (0 = none) on the grid of ``intrinsics (4,)``.  The normal at a
+    pixel is the cross product of its central differences; it exists where the pixel and its
+    four neighbours have depth and the surface there is a plane within the sensor's noise
+    (:data:`PLANE_SIGMAS`)."""
+    row = torch.full((len(disps_sens),), -1, dtype=torch.long, device=disps_sens.device)
+    if frames is None:
+        frames = torch.arange(len(disps_sens), device=disps_sens.device)
+    row[frames] = torch.arange(len(frames), device=disps_sens.device)
+    d = disps_sens[frames]
+    P, h, w = d.shape
+    dtype, dev = d.dtype, d.device
+    has = d > 0
+    z = torch.where(has, 1.0 / d.clamp(min=1e-12), torch.zeros_like(d))
     rays = projective.planar_rays(intrinsics.reshape(4), h, w, dtype=dtype, device=dev)[0]
-    points = z.reshape(P, 1, h * w) * rays  # (P, 3, hw)
-    grid = points.view(P, 3, h, w)
+    grid = (z.reshape(P, 1, h * w) * rays).view(P, 3, h, w)
     du = grid[..., 1:-1, 2:] - grid[..., 1:-1, :-2]
     dv = grid[..., 2:, 1:-1] - grid[..., :-2, 1:-1]
     n = torch.linalg.cross(du, dv, dim=1)  # (P, 3, h-2, w-2)
     # a plane's inverse depth is affine in the pixel: its second differences vanish, a depth
-    # edge's do not
-    d = disps_sens
+    # edge's or a crease's do not
     dc = d[:, 1:-1, 1:-1]
     zc = z[:, 1:-1, 1:-1]
     flat = PLANE_SIGMAS * sensor.sigma(zc) / zc.clamp(min=1e-12) ** 2  # inverse depth deviation
@@ -87,13 +113,15 @@ def surfaces(disps_sens: Tensor, intrinsics: Tensor, sensor: SensorOptions) -> S
     n = n / norm.clamp(min=1e-30)[:, None]
     facing = (n * grid[..., 1:-1, 1:-1]).sum(1, keepdim=True) > 0
     n = torch.where(facing, -n, n) * near[:, None]
-    normals = torch.zeros_like(grid)
-    normals[..., 1:-1, 1:-1] = n
-    has_normal = torch.zeros_like(has)
-    has_normal[:, 1:-1, 1:-1] = near
-    sigma = sensor.sigma(z).reshape(P, h * w)
-    return Surfaces(points, normals.view(P, 3, h * w), sigma, has.reshape(P, h * w),
-                    has_normal.reshape(P, h * w), disps_sens.reshape(P, h * w), (h, w))
+    source = torch.zeros(P, 8, h, w, dtype=dtype, device=dev)
+    source[:, :3] = grid
+    source[:, 3:6, 1:-1, 1:-1] = n
+    source[:, 6] = sensor.sigma(z)
+    source[:, 7, 1:-1, 1:-1] = near.to(dtype)
+    sample = source[..., ::SAMPLE_STRIDE, ::SAMPLE_STRIDE].reshape(P, 8, -1)
+    source = source.view(P, 8, h * w)
+    target = torch.cat([d.reshape(P, 1, h * w), source[:, 3:]], 1)  # (P, 6, hw)
+    return Surfaces(source, sample, target.transpose(1, 2).reshape(P * h * w, 6), (h, w), row)
 
 
 @dataclass
@@ -110,44 +138,50 @@ def linearize(poses: Tensor, surf: Surfaces, intrinsics: Tensor, ii: Tensor, jj:
               weight: float, gate: float) -> PointToPlane:
     """The term's pieces for edges ``ii -> jj`` (``(E,)``) at world-to-camera ``poses (P, 7)``;
     ``intrinsics (4,)`` of the grid, ``weight`` the information of a residual of one deviation
-    (the flow term's is its confidence times ``ops.ba.WEIGHT_SCALE`` per grid pixel squared)."""
+    (the flow term's is its confidence times ``ops.ba.WEIGHT_SCALE`` per grid pixel squared);
+    every frame of an edge must have its row in ``surf``."""
     k = intrinsics.reshape(4)
     h, w = surf.shape
+    hw = h * w
+    E, m = len(ii), surf.sample.shape[2]
     Gij = se3.compose(poses[jj], se3.inv(poses[ii]))
-    R = se3.quat_to_matrix(Gij[:, 3:]).to(surf.points.dtype)
-    X = torch.baddbmm(Gij[:, :3, None].to(R.dtype), R, surf.points[ii])  # (E, 3, hw)
+    src = surf.sample[surf.row[ii]]  # (E, 8, m)
+    R = se3.quat_to_matrix(Gij[:, 3:]).to(src.dtype)
+    X = torch.baddbmm(Gij[:, :3, None].to(R.dtype), R, src[:, :3])  # (E, 3, m)
     Z = X[:, 2]
     front = Z > 1e-6
     Zs = torch.where(front, Z, torch.ones_like(Z))
     u = k[0] * X[:, 0] / Zs + k[2]
     v = k[1] * X[:, 1] / Zs + k[3]
     u0, v0 = u.floor(), v.floor()
-    inside = (front & (u0 >= 0) & (u0 <= w - 2) & (v0 >= 0) & (v0 <= h - 2)
-              & surf.has_normal[ii])
+    inside = front & (u0 >= 0) & (u0 <= w - 2) & (v0 >= 0) & (v0 <= h - 2) & (src[:, 7] > 0)
     fu, fv = u - u0, v - v0
-    base = torch.where(inside, v0 * w + u0, torch.zeros_like(u0)).long()
-    disp, nrm, sig = torch.zeros_like(Z), torch.zeros_like(X), torch.zeros_like(Z)
-    planar = inside.clone()
-    for off, tap in ((0, (1 - fu) * (1 - fv)), (1, fu * (1 - fv)), (w, (1 - fu) * fv),
-                     (w + 1, fu * fv)):
-        idx = base + off
-        disp += tap * surf.disp[jj].gather(1, idx)
-        nrm += tap[:, None] * surf.normals[jj].gather(2, idx[:, None].expand(-1, 3, -1))
-        sig += tap * surf.sigma[jj].gather(1, idx)
-        planar &= surf.has_normal[jj].gather(1, idx)
-    N = nrm / nrm.norm(dim=1, keepdim=True).clamp(min=1e-30)
-    # the target's point on the ray through X': X' scaled to the interpolated depth
-    D = X * (1.0 / (Zs * disp).clamp(min=1e-12) - 1.0)[:, None]
-    r = (N * D).sum(1)
-    Ni = torch.bmm(R, surf.normals[ii])  # the source's normals in frame j
-    keep = planar & (r.abs() < gate * Zs) & ((Ni * N).sum(1) > NORMAL_COS)
-    s2 = surf.sigma[ii] ** 2 + sig ** 2
-    a = r.abs() / s2.sqrt()
+    base = (torch.where(inside, v0 * w + u0, torch.zeros_like(u0)).long()
+            + surf.row[jj][:, None] * hw)
+    idx = torch.stack([base, base + 1, base + w, base + w + 1])  # (4, E, hw)
+    taps = surf.target.index_select(0, idx.view(-1)).view(4, E * m, 6)
+    bil = torch.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])
+    t = torch.einsum("tqc,tq->cq", taps, bil.view(4, E * m)).view(6, E, m)  # interpolated
+    planar = inside & (taps[..., 5].amin(0).view(E, m) > 0)  # every tap has a normal
+    N = t[1:4] * torch.rsqrt((t[1:4] * t[1:4]).sum(0).clamp(min=1e-30))  # (3, E, m)
+    # the target's point on the ray through X': X' scaled to the interpolated depth; the
+    # residual is its distance along the normal
+    scale = 1.0 / (Zs * t[0]).clamp(min=1e-12) - 1.0
+    Xc = X.transpose(0, 1)  # (3, E, m) view
+    nx = (N * Xc).sum(0)
+    r = nx * scale
+    Ni = torch.bmm(R, src[:, 3:6]).transpose(0, 1)  # the source's normals in frame j
+    keep = planar & (r.abs() < gate * Zs) & ((Ni * N).sum(0) > NORMAL_COS)
+    s2 = src[:, 6] ** 2 + t[4] ** 2
+    a = r.abs() * torch.rsqrt(s2)
     W = weight / s2 * torch.where(a > HUBER_SIGMAS, HUBER_SIGMAS / a.clamp(min=1e-30), 1.0) * keep
-    r = r * keep
-    J = torch.cat([N, torch.linalg.cross(X, N, dim=1)], 1)  # (E, 6, hw) d(n . X') / d xi_j
+    J = torch.empty(E, 6, m, dtype=X.dtype, device=X.device)  # d(n . X') / d xi_j = [n, X' x n]
+    J[:, :3] = N.transpose(0, 1)
+    J[:, 3] = Xc[1] * N[2] - Xc[2] * N[1]
+    J[:, 4] = Xc[2] * N[0] - Xc[0] * N[2]
+    J[:, 5] = Xc[0] * N[1] - Xc[1] * N[0]
     WJ = J * W[:, None]
     Hjj = torch.bmm(WJ, J.transpose(1, 2)).double()
-    gj = torch.bmm(WJ, r[..., None])[..., 0].double()
+    gj = torch.bmm(WJ, (r * keep)[..., None])[..., 0].double()
     return PointToPlane(se3.adjoint(Gij.double()), Hjj, gj, keep.sum(1))
 

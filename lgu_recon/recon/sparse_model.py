@@ -187,11 +187,13 @@ def prior_sigma(poses_c2w: np.ndarray, fraction: float) -> float:
 
 def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
            intrinsics: np.ndarray, size: tuple[int, int], names: list[str],
-           options: SparseOptions, refine_focal: bool = False, lens: str = "none") -> SparseModel:
+           options: SparseOptions, refine_focal: bool = False, lens: str = "none",
+           depth: bool = False) -> SparseModel:
     """Triangulate the tracks ``obs`` (colours ``rgb (M, 3) uint8``) with ``poses_c2w (N, 7)``,
     then, with ``options.refine``, bundle-adjust poses and points twice (outliers filtered after
     each), the SLAM's camera centres as priors (:func:`position_priors`, standard deviation
-    :func:`prior_sigma`); else only filter the triangulated points.  Where the focal lengths are
+    :func:`prior_sigma` of ``options.prior_steps``, or of ``prior_steps_depth`` where the tracking
+    had sensor depth, ``depth``); else only filter the triangulated points.  Where the focal lengths are
     refined (``refine_focal``) and ``intrinsics`` has square pixels (fx = fy), one focal length is
     refined (:func:`colmap.single_focal`), and with it the radial distortion ``lens`` (a key of
     :data:`colmap.LENS_MODELS`; the images are taken to be distorted by it, the tracks measured in
@@ -219,7 +221,7 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
     if options.refine and rec.num_points3D() == 0:
         stats["bundle_adjustment"] = {"skipped": "no track could be triangulated"}
     elif options.refine:
-        sigma = prior_sigma(poses_c2w, options.prior_steps)
+        sigma = prior_sigma(poses_c2w, options.prior_steps_depth if depth else options.prior_steps)
         priors = position_priors(rec, poses_c2w, sigma)
         passes = []
         square = math.isclose(intrinsics[0], intrinsics[1], rel_tol=1e-9)
@@ -295,7 +297,8 @@ def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: Spa
         images_dir.mkdir(parents=True, exist_ok=True)
     obs, rgb = measure_tracks(images(), poses, view.intrinsics, lattice, options.tracks,
                               view.valid, progress)
-    model = refine(obs, rgb, poses, view.intrinsics, view.size, names, options, refine_focal, lens)
+    model = refine(obs, rgb, poses, view.intrinsics, view.size, names, options, refine_focal, lens,
+                   depth=result.metric)
     model.view = dataclasses.replace(view, intrinsics=model.intrinsics)
     model.working_intrinsics = to_working_intrinsics(view, working, model.intrinsics)
     return model

@@ -90,7 +90,8 @@ class Slam:
     def __init__(self, cfg: Config, matcher: Matcher, *, device: str = "cpu"):
         self.cfg, self.matcher, self.device = cfg, matcher, torch.device(device)
         tr = cfg.tracking
-        self.ba = BAOptions(huber=tr.huber)
+        self.ba = BAOptions(huber=tr.huber, depth_weight=tr.depth_weight,
+                            depth_gate=tr.depth_gate, sensor=cfg.sensor)
 
     def run(self, seq, progress: Progress | None = None,
             meter: StageMeter | None = None) -> list[SlamResult]:
