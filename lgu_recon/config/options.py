@@ -255,7 +255,7 @@ class SparseOptions:
     iteration lowers the cost by less than that fraction);
     ``prior_steps``: standard deviation of the SLAM's camera centres as priors, in median
     distances between consecutive frames; ``prior_steps_depth``: the same where the tracking had
-    sensor depth (metric centres placed by the depth too: on the synthetic rooms 0.1 moved them
+    sensor depth and a focal length that is not refined (metric centres placed by the depth too: on the synthetic rooms 0.1 moved them
     from 0.5 to 1.7 mm metric ATE with true depth and from 1.4 to 1.6 mm with Kinect-class noise,
     0.01 gave 0.4 and 0.9 mm at the same reprojection error, 0.13 px); ``export_size``: ``full`` (the input's), ``working``
     or a long side in pixels (:mod:`lgu_recon.io.export`); ``tracks``: :class:`TrackOptions`.

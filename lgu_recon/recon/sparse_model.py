@@ -193,7 +193,8 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
     then, with ``options.refine``, bundle-adjust poses and points twice (outliers filtered after
     each), the SLAM's camera centres as priors (:func:`position_priors`, standard deviation
     :func:`prior_sigma` of ``options.prior_steps``, or of ``prior_steps_depth`` where the tracking
-    had sensor depth, ``depth``); else only filter the triangulated points.  Where the focal lengths are
+    had sensor depth, ``depth``, and the focal is not refined: tracked through a wrong focal, the
+    depth does not place the centres to millimetres); else only filter the triangulated points.  Where the focal lengths are
     refined (``refine_focal``) and ``intrinsics`` has square pixels (fx = fy), one focal length is
     refined (:func:`colmap.single_focal`), and with it the radial distortion ``lens`` (a key of
     :data:`colmap.LENS_MODELS`; the images are taken to be distorted by it, the tracks measured in
@@ -221,7 +222,8 @@ def refine(obs: colmap.Observations, rgb: np.ndarray, poses_c2w: np.ndarray,
     if options.refine and rec.num_points3D() == 0:
         stats["bundle_adjustment"] = {"skipped": "no track could be triangulated"}
     elif options.refine:
-        sigma = prior_sigma(poses_c2w, options.prior_steps_depth if depth else options.prior_steps)
+        tight = depth and not refine_focal  # the depth placed them, through the right camera
+        sigma = prior_sigma(poses_c2w, options.prior_steps_depth if tight else options.prior_steps)
         priors = position_priors(rec, poses_c2w, sigma)
         passes = []
         square = math.isclose(intrinsics[0], intrinsics[1], rel_tol=1e-9)
