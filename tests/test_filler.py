@@ -50,10 +50,10 @@ def test_filled_depth_is_the_sensors_else_the_nearer_keyframes():
     assert float(buf.disps[1].min()) == 0.75
 
 
-def _filled_errors(with_depth: bool) -> np.ndarray:
+def _filled_errors(with_depth: bool, depth_weight: float = 0.0) -> np.ndarray:
     """Translation errors (m) of frames 1-5 of the room filled between keyframes 0 and 6 whose
     depth is 15 % too near (a keyframe map the BA got wrong), the filled frames carrying their
-    true sensor depth or none."""
+    true sensor depth or none; ``depth_weight`` that of the point-to-plane term."""
     from lgu_recon import synthetic
     from lgu_recon.config.options import BAOptions
     from lgu_recon.geometry import se3
@@ -71,7 +71,8 @@ def _filled_errors(with_depth: bool) -> np.ndarray:
         buf.poses[slot] = w2c[k]
         buf.disps[slot] = sens[k] * 1.15
     frames = [(k, float(seq.timestamps[k]), images[k], sens[k] if with_depth else None) for k in range(7)]
-    out, _ = fill_trajectory(buf, matcher, frames, iters=6, ba=BAOptions(), chunk=8)
+    out, _ = fill_trajectory(buf, matcher, frames, iters=6, ba=BAOptions(depth_weight=depth_weight),
+                             chunk=8)
     centres = se3.inv(out)[:, :3].numpy()
     return np.linalg.norm(centres - seq.poses_c2w[:, :3], axis=1)[1:6]
 
@@ -84,3 +85,12 @@ def test_filled_frames_are_placed_with_their_own_depth():
     own, without = _filled_errors(True), _filled_errors(False)
     assert own.mean() < 0.0168, own
     assert own.mean() < 0.95 * without.mean(), (own, without)
+
+
+def test_filled_frames_meet_their_keyframes_surfaces():
+    """With the point-to-plane term, the filled frames' sensor depth is also aligned with the
+    keyframes' sensor depth, which the keyframes' wrong maps do not enter: measured mean error
+    7.5 mm, 0.67 of the 11.2 mm of the flow alone."""
+    own = _filled_errors(True, depth_weight=3.0)
+    assert own.mean() < 0.0113, own
+    assert own.mean() < 0.8 * _filled_errors(True).mean()
