@@ -143,6 +143,30 @@ def test_rgbd_tracks_through_flying_pixels(tmp_path):
     assert result.ate_over_path < 0.00027, result.ate_over_path  # measured 0.0177 % of the path
 
 
+def test_rgbd_tolerates_depth_misregistered_against_colour(tmp_path):
+    """The room's Kinect-class depth 3 px right of the colour (a wrong depth-to-colour
+    registration): the point-to-plane term aligns depth with depth, which the shift does not
+    bias, so the flow's error through the shifted keyframe depth moves the poses less.  Measured
+    metric ATE 2.91 mm (4.25 mm without the term; 1.36 mm registered).  Tolerated, not detected:
+    nothing reports the shift."""
+    import cv2
+
+    from lgu_recon import synthetic as syn
+
+    scene = syn.render_sequence(n_frames=30, size=(240, 320), seed=0)
+    rng = np.random.default_rng(0)
+    shift = np.float32([[1, 0, 3], [0, 1, 0]])
+    depths = np.stack([cv2.warpAffine(syn.sensor_depth(d, scene.intrinsics, rng, syn.DepthNoise()).astype(np.float32),
+                                      shift, (320, 240), flags=cv2.INTER_NEAREST, borderValue=0)
+                       for d in scene.depths])
+    syn.write_tum_folder(dataclasses.replace(scene, depths=depths), tmp_path / "room")
+    r = run_cli(tmp_path / "room", "--out", tmp_path / "out", "--quiet", "--no-maps")
+    assert r.exit_code == 0, r.output
+    result = evaluate(read_tum(tmp_path / "out" / "trajectory.txt"),
+                      read_tum(tmp_path / "room" / "groundtruth.txt"), "se3")
+    assert result.ate_rmse < 0.0044, result.ate_rmse  # m; measured 2.91 mm
+
+
 def test_eval_command(example_runs, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(example_runs["rgbd"], out)
