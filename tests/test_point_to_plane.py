@@ -38,10 +38,14 @@ def two_views(seed=0):
     return poses, sens, g
 
 
+@pytest.mark.parametrize("reference", [False, True])
 @pytest.mark.parametrize("motion_only", [True, False])
-def test_depth_alone_places_a_frame(motion_only):
+def test_depth_alone_places_a_frame(motion_only, reference, monkeypatch):
     """With no flow weight at all, the sensor depth of two views of a corner (three planes: every
-    degree of freedom observed) brings the second pose back from 3 cm and 2 degrees off."""
+    degree of freedom observed) brings the second pose back from 3 cm and 2 degrees off, in the
+    compiled BA (where built) and in the torch reference alike."""
+    if reference:
+        monkeypatch.setenv("LGU_RECON_EXT", "0")
     poses, sens, g = two_views()
     start = poses.clone()
     start[1] = se3.retr(torch.tensor([0.02, -0.015, 0.02, 0.02, -0.025, 0.015],

@@ -18,7 +18,9 @@ solved in float64.
 
 :func:`calibrating_ba` adds a global intrinsics block (one log-focal, or log fx and log fy) to
 the same system: it borders the pose system, couples to every depth, and its marginal variance
-comes from the solved system.  The compiled CPU twins take it too; on CUDA it runs this
+comes from the solved system.  With sensor depth and ``options.depth_weight``, :func:`dense_ba`
+adds the point-to-plane term between the depth maps (:mod:`.point_to_plane`) to the pose
+system; :func:`calibrating_ba` does not (the term has no focal Jacobian).  The compiled CPU twins take it too; on CUDA it runs this
 module's torch (the CUDA linearisation keeps the focal fixed).
 
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
@@ -148,7 +150,10 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
     E = len(ii)
     ii = ii.to(device=disps.device, dtype=torch.long)
     jj = jj.to(device=disps.device, dtype=torch.long)
-    surf = _depth_surfaces(disps_sens, intrinsics, ii, jj, options) if F > 0 else None
+    # the point-to-plane term has no focal Jacobian: with the focal free it would hold the poses
+    # to the geometry of the current focal (on the room, RGB-D, --intrinsics refine: focal +1.64 %
+    # and 7.1 mm ATE with it, +0.82 % and 3.4 mm without)
+    surf = _depth_surfaces(disps_sens, intrinsics, ii, jj, options) if F > 0 and nk == 0 else None
     if (nk == 0 or disps.device.type == "cpu") and build.use(
             "ba_schur", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
@@ -210,8 +215,8 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
             pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij, nk=nk)
         if surf is not None:
             Sg, rg = _depth_system(poses, surf, intrinsics, ii, jj, t0, F, options)
-            S[:6 * F, :6 * F] += Sg.to(S.dtype)
-            rhs[:6 * F] += rg.to(rhs.dtype)
+            S += Sg.to(S.dtype)
+            rhs += rg.to(rhs.dtype)
         if nk:
             Ef, chi2, nobs = focal
             x, fit = _solve_bordered(S, rhs, float(chi2), float(nobs), options, nk)
