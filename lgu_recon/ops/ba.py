@@ -18,10 +18,12 @@ solved in float64.
 
 :func:`calibrating_ba` adds a global intrinsics block (one log-focal, or log fx and log fy) to
 the same system: it borders the pose system, couples to every depth, and its marginal variance
-comes from the solved system.  With sensor depth and ``options.depth_weight``, :func:`dense_ba`
-adds the point-to-plane term between the depth maps (:mod:`.point_to_plane`) to the pose
-system; :func:`calibrating_ba` does not (the term has no focal Jacobian).  The compiled CPU twins take it too; on CUDA it runs this
+comes from the solved system.  The compiled CPU twins take it too; on CUDA it runs this
 module's torch (the CUDA linearisation keeps the focal fixed).
+
+With sensor depth and ``options.depth_weight``, :func:`dense_ba` adds the point-to-plane term
+between the depth maps (:mod:`.point_to_plane`, torch) to the reduced pose system, in either
+path; :func:`calibrating_ba` does not (the term has no focal Jacobian).
 
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
 (``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
@@ -194,8 +196,8 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
 
 
 def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F, options,
-                 disps_sens, nk: int,
-                 surf) -> tuple[Tensor, Tensor, Tensor, FocalFit | None]:
+                 disps_sens, nk: int, surf: point_to_plane.Surfaces | None
+                 ) -> tuple[Tensor, Tensor, Tensor, FocalFit | None]:
     """The iterations of :func:`_iterate` with the compiled system and back-substitution
     (``ba_ext.ba_assemble``/``ba_backsub``: the function of ``_linearize`` and ``_schur_step``,
     in the edges' own order), plus the point-to-plane term of ``surf`` (None: off) in torch;

@@ -1,7 +1,8 @@
 """Point-to-plane residuals between sensor depth maps: the geometry a depth camera measures
 between two frames, as a pose-only term of the dense BA.
 
-For an edge ``i -> j`` every grid pixel of frame ``i`` with a normal is back-projected,
+For an edge ``i -> j`` every :data:`SAMPLE_STRIDE`-th grid pixel of frame ``i`` with a normal
+(along each axis) is back-projected,
 ``X_i = z_i ray``, and moved into frame ``j`` (``X' = G_ij X_i``, ``G_ij = T_j T_i^-1``).  Its
 partner ``Y`` is frame ``j``'s sensor surface on the ray through ``X'``, at the inverse depth
 and normal ``n`` interpolated bilinearly there (projective association, as KinectFusion's ICP;
@@ -11,8 +12,8 @@ the normal, ``r = n . (Y - X')``, weighted by the sensor's noise, ``sigma_r^2 = 
 sigma(z_j)^2`` with ``sigma(z) = sigma0 + sigma2 z^2``
 (:class:`~lgu_recon.config.options.SensorOptions`): far depth counts less.  A pair is dropped
 where it is no one surface: a tap without a normal (a depth edge, a crease, a hole), the points
-further apart along it than ``gate * Z'`` (an occlusion, a wrong start) or the normals more than 30
-degrees apart; the rest are Huber-weighted at :data:`HUBER_SIGMAS` deviations.  The depths are
+further apart along the normal than ``gate * Z'`` (an occlusion, a wrong start) or the normals
+more than 30 degrees apart; the rest are Huber-weighted at :data:`HUBER_SIGMAS` deviations.  The depths are
 the sensor's and stay fixed, so only the poses move: the term adds to the pose system and leaves
 the depths' Schur complement alone.
 
@@ -158,7 +159,7 @@ def linearize(poses: Tensor, surf: Surfaces, intrinsics: Tensor, ii: Tensor, jj:
     fu, fv = u - u0, v - v0
     base = (torch.where(inside, v0 * w + u0, torch.zeros_like(u0)).long()
             + surf.row[jj][:, None] * hw)
-    idx = torch.stack([base, base + 1, base + w, base + w + 1])  # (4, E, hw)
+    idx = torch.stack([base, base + 1, base + w, base + w + 1])  # (4, E, m)
     taps = surf.target.index_select(0, idx.view(-1)).view(4, E * m, 6)
     bil = torch.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])
     t = torch.einsum("tqc,tq->cq", taps, bil.view(4, E * m)).view(6, E, m)  # interpolated
