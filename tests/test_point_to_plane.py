@@ -112,3 +112,21 @@ def test_normals_face_the_camera_and_skip_depth_edges():
     # measured 2, both with a normal where the crease bends the stencil less than the noise
     # (the floor pixel above is one)
     assert int((inner != one).sum()) <= 3 and not (~inner & one).any()
+
+
+def test_chunked_system_is_the_whole(monkeypatch):
+    """The BA linearises the term in chunks of edges (memory of a global BA): one edge a chunk
+    gives the system of all at once, to rounding."""
+    from lgu_recon.ops import ba
+
+    poses, sens, _ = two_views()
+    poses[1] = se3.retr(torch.tensor([0.01, 0, 0, 0, 0.01, 0], dtype=torch.float64), poses[1])
+    ii, jj = torch.tensor([0, 1, 0, 1]), torch.tensor([1, 0, 1, 0])
+    opts = BAOptions(depth_weight=3.0)
+    surf = point_to_plane.surfaces(sens, INTR, SensorOptions(), torch.tensor([0, 1]))
+    whole = ba._depth_system(poses, surf, INTR, ii, jj, 1, 1, opts)
+    monkeypatch.setattr(ba, "_DEPTH_CHUNK_PAIRS", 1)
+    chunked = ba._depth_system(poses, surf, INTR, ii, jj, 1, 1, opts)
+    assert torch.count_nonzero(whole[0]) > 0
+    for a, b in zip(whole, chunked):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=0)

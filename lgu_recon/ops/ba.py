@@ -497,13 +497,21 @@ def _depth_surfaces(disps_sens: Tensor | None, intrinsics: Tensor, ii: Tensor, j
                                    torch.unique(torch.cat([ii, jj])))
 
 
+_DEPTH_CHUNK_PAIRS = 1 << 18
+"""Pixel pairs of the point-to-plane term linearised at once (its taps: 96 bytes a pair)."""
+
+
 def _depth_system(poses: Tensor, surf: point_to_plane.Surfaces, intrinsics: Tensor, ii: Tensor,
                   jj: Tensor, t0: int, F: int, options: BAOptions) -> tuple[Tensor, Tensor]:
     """The point-to-plane term's pose system ``(6F, 6F)``, ``(6F,)`` (float64) for the edges
-    ``ii -> jj`` with the window ``[t0, t0 + F)`` free."""
-    pp = point_to_plane.linearize(poses, surf, intrinsics, ii, jj,
-                                  options.depth_weight * WEIGHT_SCALE, options.depth_gate)
-    H, v = _pose_blocks(pp.Ad, pp.Hjj, pp.gj,
+    ``ii -> jj`` with the window ``[t0, t0 + F)`` free; linearised in chunks of edges with at
+    most :data:`_DEPTH_CHUNK_PAIRS` pixel pairs (a global BA has thousands of edges)."""
+    step = max(1, _DEPTH_CHUNK_PAIRS // surf.sample.shape[2])
+    parts = [point_to_plane.linearize(poses, surf, intrinsics, ii[s:s + step], jj[s:s + step],
+                                      options.depth_weight * WEIGHT_SCALE, options.depth_gate)
+             for s in range(0, len(ii), step)]
+    H, v = _pose_blocks(torch.cat([p.Ad for p in parts]), torch.cat([p.Hjj for p in parts]),
+                        torch.cat([p.gj for p in parts]),
                         *_pose_index(_free_index(ii - t0, F), _free_index(jj - t0, F), F), F)
     return _dense(H, F), v
 
