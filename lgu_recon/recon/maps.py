@@ -65,9 +65,9 @@ def mesh_file(segment: int) -> str:
 
 
 def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
-                    upsample_masks: Tensor | None = None) -> tuple[Tensor, str]:
-    """Keyframe inverse depth ``(K, H, W)`` at the working resolution (0 = invalid) and a
-    description of where it came from."""
+                    upsample_masks: Tensor | None = None) -> tuple[Tensor, str, bool]:
+    """Keyframe inverse depth ``(K, H, W)`` at the working resolution (0 = invalid), a
+    description of where it came from, and whether the sensor's depth is in it."""
     disps = result.keyframe_disps.to(device=device, dtype=torch.float32)
     if upsample_masks is not None:
         masks = upsample_masks.to(device, torch.float32)
@@ -89,8 +89,8 @@ def dense_disparity(result, seq, options: MapsOptions, device: torch.device,
         blank = np.zeros(up.shape[1:], np.float32)
         depth = np.stack([blank if d is None else d.astype(np.float32) for d in sensor])
         merged = dense_depth.merge_sensor_depth(up, torch.from_numpy(depth).to(device))
-        return merged, f"sensor depth, estimate ({how}) in its holes"
-    return up, f"estimate ({how})"
+        return merged, f"sensor depth, estimate ({how}) in its holes", True
+    return up, f"estimate ({how})", False
 
 
 def _voxel_from_px(px: float, depth_values: np.ndarray, fx: float) -> float:
@@ -127,7 +127,7 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
     kf_w2c = se3.inv(kf_c2w)
 
     t = time.perf_counter()
-    disps, source = dense_disparity(result, seq, options, device, upsample_masks)
+    disps, source, with_sensor = dense_disparity(result, seq, options, device, upsample_masks)
     _sync(device)
     timings["depth"] = time.perf_counter() - t
 
@@ -193,7 +193,7 @@ def build_maps(result, seq, options: MapsOptions, out_dir: Path, log: logging.Lo
         if options.mesh:
             t = time.perf_counter()
             report["mesh"] = _mesh(filtered.cpu().numpy(), kf_w2c, seq, result, valid_values,
-                                   source, options, sensor, out_dir, report["notes"])
+                                   with_sensor, options, sensor, out_dir, report["notes"])
             timings["mesh"] = time.perf_counter() - t
             if "skipped" in report["mesh"]:
                 log.warning("maps: mesh skipped: %s", report["mesh"]["skipped"])
@@ -265,8 +265,9 @@ def fusion_frames(result, seq, filtered: np.ndarray, kf_w2c: Tensor, options: Ma
             f"filtered depth of {len(filtered)} keyframes", False, 0)
 
 
-def _mesh(filtered: np.ndarray, kf_w2c: Tensor, seq, result, valid_values: np.ndarray, source: str,
-          options: MapsOptions, sensor: SensorOptions, out_dir: Path, notes: list) -> dict:
+def _mesh(filtered: np.ndarray, kf_w2c: Tensor, seq, result, valid_values: np.ndarray,
+          with_sensor: bool, options: MapsOptions, sensor: SensorOptions, out_dir: Path,
+          notes: list) -> dict:
     """TSDF fusion (:func:`fusion_frames`) and ``mesh.ply``; the report's mesh section: the grid's
     parameters and the rules that chose them, the maps fused and the fraction of their pixels
     whose depth went into the TSDF, and the mesh's vertices, triangles, ``area`` (in the scene's
@@ -279,7 +280,7 @@ def _mesh(filtered: np.ndarray, kf_w2c: Tensor, seq, result, valid_values: np.nd
                                                                  options, sensor)
     if options.tsdf_frames == "all" and not all_frames:
         notes.append("maps.tsdf_frames all needs metric sensor depth; the keyframes were fused")
-    from_sensor = all_frames or source.startswith("sensor")
+    from_sensor = all_frames or with_sensor
     if all_frames:
         valid_values = np.concatenate([d[::TOUCH_STRIDE, ::TOUCH_STRIDE].reshape(-1) for d in depths])
         valid_values = valid_values[valid_values > 0]
