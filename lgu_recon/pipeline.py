@@ -35,7 +35,7 @@ from .io.frames import Sequence, open_sequence
 from .io import colmap
 from .io.atomic import write_text_atomic
 from .io.export import check_export_size
-from .io.sensor_depth import drop_beyond_range
+from .io.sensor_depth import sensor_report
 from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
@@ -421,8 +421,9 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                                     depth_scale=cfg.input.depth_scale, use_depth=not cfg.input.mono,
                                     start=cfg.input.start, end=cfg.input.end, stride=cfg.input.stride,
                                     working_size=size, target_area=cfg.input.target_area,
+                                    depth_max=cfg.sensor.range_max,
                                     progress=lambda d, n: progress("loading", d, n))
-                sensor_depth = drop_beyond_range(seq, cfg.sensor)
+                sensor_depth = sensor_report(seq.depth_stats, cfg.sensor)
                 loading.frames += len(seq)
             if sensor_depth:
                 LOG.info("sensor depth: %.1f%% of pixels valid, %.1f%% beyond the range (dropped)",

@@ -240,7 +240,7 @@ from pathlib import Path
 sys.path.insert(0, sys.argv[1])
 from lgu_recon import synthetic
 from lgu_recon.config import load_config
-from lgu_recon.io.frames import Frame, Sequence
+from lgu_recon.io.frames import Frame, sequence_from_frames
 from lgu_recon.slam.system import Slam
 from lgu_recon.matchers.network import NetworkMatcher, load_network_matcher
 from lgu_recon.model.network import build_network
@@ -248,8 +248,8 @@ from lgu_recon.config.model import NetworkOptions
 n, weights = int(sys.argv[2]), sys.argv[3]
 syn = synthetic.render_sequence(n_frames=n, size=(384, 512))
 frames = [Frame(i, float(t), syn.images[i], None) for i, t in enumerate(syn.timestamps)]
-seq = Sequence("synthetic", Path("synthetic"), frames, syn.intrinsics, None, (384, 512), [None] * n,
-               "synthetic", [], False)
+seq = sequence_from_frames(frames, name="synthetic", source=Path("synthetic"),
+                           intrinsics=syn.intrinsics, calibration=None, original_size=(384, 512))
 over = {"device": "cuda", "backend": {"enabled": False}}
 if not weights:  # random features: make every frame a keyframe (the frontend's worst case)
     over["tracking"] = {"filter_thresh": -1.0, "min_confidence": 0.0}  # and none is checked

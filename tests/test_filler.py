@@ -70,9 +70,9 @@ def _filled_errors(with_depth: bool, depth_weight: float = 0.0) -> np.ndarray:
         slot = buf.append(k, float(seq.timestamps[k]), images[k], matcher.features(images[k]), sens[k])
         buf.poses[slot] = w2c[k]
         buf.disps[slot] = sens[k] * 1.15
-    frames = [(k, float(seq.timestamps[k]), images[k], sens[k] if with_depth else None) for k in range(7)]
-    out, _ = fill_trajectory(buf, matcher, frames, iters=6, ba=BAOptions(depth_weight=depth_weight),
-                             chunk=8)
+    frames = [(k, float(seq.timestamps[k])) for k in range(7)]
+    out, _ = fill_trajectory(buf, matcher, frames, lambda k: (images[k], sens[k] if with_depth else None),
+                             iters=6, ba=BAOptions(depth_weight=depth_weight), chunk=8)
     centres = se3.inv(out)[:, :3].numpy()
     return np.linalg.norm(centres - seq.poses_c2w[:, :3], axis=1)[1:6]
 

@@ -1,6 +1,7 @@
 """Input loading into a Sequence (lgu_recon.io.frames): layouts, timestamps, selection, decoding,
 calibration lookup, undistortion, working resolution, depth and the InputError of each bad input."""
 
+import tracemalloc
 from pathlib import Path
 
 import cv2
@@ -92,7 +93,7 @@ def test_image_folder_natural_order_index_timestamps(tmp_path):
     assert seq.timestamp_source == "frame index"
     np.testing.assert_array_equal(seq.timestamps, [0, 1, 2])
     assert seq.name == "shots" and seq.source == tmp_path / "shots"
-    assert [f.index for f in seq] == [0, 1, 2] and len(seq) == 3 and seq[1] is seq.frames[1]
+    assert [f.index for f in seq] == [0, 1, 2] and len(seq) == 3 and seq[-1].index == 2
 
 
 def test_timestamps_from_rgb_txt(tmp_path):
@@ -149,6 +150,41 @@ def test_start_end_stride_decodes_only_selected(tmp_path):
     assert [f.index for f in seq] == [0, 1, 2]
     assert [int(f.image[0, 0, 0]) for f in seq] == [25, 55, 85]
     assert done == [(1, 3), (2, 3), (3, 3)]
+
+
+def test_frames_are_read_when_used_not_held(tmp_path):
+    """Opening and reading a folder of 40 frames holds a few frames, not all 40: the traced
+    peak of a pass over them stays under 11 frames' images (CACHED_FRAMES = 4 kept, and the
+    decoding's copies of one; measured 7.3 frames)."""
+    write_images(tmp_path, [f"f{i:02d}.png" for i in range(40)], size=(240, 320), value=lambda i: 5 * i)
+    frame_bytes = 240 * 320 * 3
+    tracemalloc.start()
+    try:
+        seq = open_sequence(tmp_path)
+        means = [float(f.image.mean()) for f in seq]
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert means == [5.0 * i for i in range(40)]
+    assert peak < 11 * frame_bytes, peak / frame_bytes
+
+
+def test_depth_median_comes_from_the_histogram_within_its_bin(tmp_path):
+    """The median depth that checks --depth-scale is counted as the frames load (a histogram,
+    not every depth held): within half a bin (0.12 %) of numpy's median of all the depth."""
+    rng = np.random.default_rng(0)
+    metres = [rng.uniform(0.4, 9.0, (48, 64)) * (rng.random((48, 64)) > 0.2) for _ in range(3)]
+    root = write_tum(tmp_path / "tum", [0.0, 0.1, 0.2])
+    lines = []
+    for i, m in enumerate(metres):
+        write_depth(root / "depth" / f"{i}.png", m)
+        lines.append(f"{i / 10:.1f} depth/{i}.png")
+    (root / "depth.txt").write_text("\n".join(lines) + "\n")
+    seq = open_sequence(root)
+    depth = np.stack([f.depth for f in seq])
+    exact = np.median(depth[depth > 0])
+    assert seq.depth_stats.median() == pytest.approx(exact, rel=1.2e-3)
+    assert seq.depth_stats.valid == int((depth > 0).sum()) and seq.depth_stats.frames == 3
 
 
 @pytest.mark.parametrize(
@@ -432,6 +468,11 @@ def test_video_timestamps_from_fps_and_stride(tmp_path):
     np.testing.assert_allclose([f.image.mean() for f in seq], [0, 60, 120, 180], atol=2.0)
     assert len(open_sequence(path, start=1, end=4)) == 3
     assert "drive.avi" in input_error(path=path, start=7)
+    # read again by position, backwards too (the video is opened again): the same frames
+    again = open_sequence(path, stride=2, start=1)
+    means = [again[i].image.mean() for i in (2, 0, 1)]
+    np.testing.assert_allclose(means, [150, 30, 90], atol=2.0)
+    assert [again[i].timestamp for i in (2, 0)] == pytest.approx([0.5, 0.1])
 
 
 def test_unreadable_video(tmp_path):

@@ -12,7 +12,7 @@ from lgu_recon.eval.camera import Camera, chain_rays, ray_error_px, rays
 from lgu_recon.geometry.grid import Grid
 from lgu_recon.io import colmap
 from lgu_recon.io.calib import Calibration
-from lgu_recon.io.frames import Frame, Sequence
+from lgu_recon.io.frames import Frame, sequence_from_frames
 from lgu_recon.recon.lens import largest_shift_px, undistort_segment, undistort_sequence
 from lgu_recon.synthetic import camera_path, intrinsics_for, make_scene
 from lgu_recon.synthetic.render import distorted_rays, render, render_distorted
@@ -44,9 +44,9 @@ def test_distorted_rays_are_the_lens_inverted():
 
 def sequence(image, depth, K, valid=None):
     calib = Calibration(float(K[0]), float(K[1]), float(K[2]), float(K[3]), source="test")
-    return Sequence(name="t", source=None, frames=[Frame(0, 0.0, image, depth)], intrinsics=K,
-                    calibration=calib, original_size=SIZE, image_paths=[None],
-                    timestamp_source="frame index", warnings=[], has_depth=True, valid=valid)
+    return sequence_from_frames([Frame(0, 0.0, image, depth)], name="t", intrinsics=K,
+                                calibration=calib, original_size=SIZE,
+                                timestamp_source="frame index", valid=valid)
 
 
 def test_undistorting_the_lens_gives_the_pinhole_frame(frames):

@@ -8,8 +8,8 @@ import pytest
 
 from lgu_recon import synthetic as syn
 from lgu_recon.config.options import SensorOptions
-from lgu_recon.io.frames import Frame
-from lgu_recon.io.sensor_depth import depth_edges, drop_beyond_range
+from lgu_recon.io.frames import open_sequence
+from lgu_recon.io.sensor_depth import depth_edges, sensor_report
 
 
 @pytest.fixture(scope="module")
@@ -49,20 +49,19 @@ def test_noise_and_holes_are_not_edges():
     assert not depth_edges(holed, sensor).any()
 
 
-def test_depth_beyond_the_range_is_dropped_and_counted(room):
-    class Seq:
-        frames = [Frame(i, 0.0, room.images[i], room.depths[i].astype(np.float32)) for i in range(2)]
-        frames.append(Frame(2, 0.0, room.images[2], None))
-
-    seq = Seq()
-    beyond = [f.depth > 5.0 for f in seq.frames[:2]]
-    kept = [f.depth[~b] for f, b in zip(seq.frames, beyond)]
-    report = drop_beyond_range(seq, SensorOptions(range_max=5.0))
-    assert report["frames"] == 2 and report["valid_fraction"] == 1.0 and report["range_max"] == 5.0
+def test_depth_beyond_the_range_is_dropped_and_counted(room, tmp_path):
+    """Depth beyond the sensor's range is 0 in every read of a frame, the rest untouched, and the
+    report counts the pixels of both from the loading pass."""
+    syn.write_tum_folder(room, tmp_path)
+    whole, cut = open_sequence(tmp_path), open_sequence(tmp_path, depth_max=5.0)
+    beyond = [f.depth > 5.0 for f in whole]
     far = sum(int(b.sum()) for b in beyond)
-    assert far > 0 and report["beyond_range_dropped"] == pytest.approx(far / (2 * 240 * 320), abs=1e-4)
-    for frame, b, k in zip(seq.frames, beyond, kept):
-        assert (frame.depth[b] == 0).all() and np.array_equal(frame.depth[~b], k)
-    assert seq.frames[2].depth is None
-    Seq.frames = [Frame(0, 0.0, room.images[0], None)]
-    assert drop_beyond_range(Seq(), SensorOptions()) is None
+    for frame, kept, b in zip(cut, whole, beyond):
+        assert (frame.depth[b] == 0).all() and np.array_equal(frame.depth[~b], kept.depth[~b])
+    report = sensor_report(cut.depth_stats, SensorOptions(range_max=5.0))
+    pixels = sum(f.depth.size for f in whole)
+    valid = sum(int((f.depth > 0).sum()) for f in whole)
+    assert report["frames"] == len(room.images) and report["range_max"] == 5.0
+    assert far > 0 and report["beyond_range_dropped"] == pytest.approx(far / pixels, abs=1e-4)
+    assert report["valid_fraction"] == pytest.approx(valid / pixels, abs=1e-4)
+    assert sensor_report(open_sequence(tmp_path, use_depth=False).depth_stats, SensorOptions()) is None

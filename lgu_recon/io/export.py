@@ -18,9 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from lgu_recon.errors import InputError
 from lgu_recon.io.decode import decode_image, undistort, undistortion_maps
-from lgu_recon.io.sources import iter_video_frames, open_video
+from lgu_recon.io.sources import VideoReader
 
 EXPORT_SIZES = ("full", "working")
 """``export_size`` is one of these or a long side in pixels (``"1600"``)."""
@@ -108,18 +107,6 @@ def _originals(seq, frames: np.ndarray) -> Iterator[np.ndarray]:
         for i in frames:
             yield decode_image(seq.image_paths[int(i)])
         return
-    wanted = iter(int(i) for i in frames)
-    want = next(wanted, None)
-    capture = open_video(seq.source)
-    try:
-        for n, raw in enumerate(iter_video_frames(capture, seq.source, seq.video_selection, 0.0)):
-            if n == want:
-                yield raw.image
-                want = next(wanted, None)
-            if want is None:
-                return
-    finally:
-        capture.release()
-    if want is not None:
-        raise InputError(f"video {seq.source} ended before its frame {want} of the selection while "
-                         "it was read again for the export: it changed during the run; run again")
+    reader = VideoReader(seq.source, seq.video_selection, 0.0)
+    for i in frames:
+        yield reader.read(int(i)).image

@@ -11,8 +11,9 @@ everywhere in the package):
   pixels on both sides of the edge: the noise term keeps far, noisy depth from reading as edges.
 - **beyond the range**: depth past ``range_max`` (the sensor's own cutoff, where it is known).
 
-Depth beyond the range is dropped as the frames load (:func:`drop_beyond_range`), for tracking
-and maps alike.  Flying pixels (:func:`depth_edges`) are dropped from the depth the TSDF fuses
+Depth beyond the range is dropped as the frames load (``depth_max`` of
+:func:`lgu_recon.io.frames.open_sequence`, counted in :func:`sensor_report`), for tracking and maps
+alike.  Flying pixels (:func:`depth_edges`) are dropped from the depth the TSDF fuses
 only (:class:`lgu_recon.recon.maps.EdgeFreeDepths`): tracking keeps them, as its robust BA outweighs them and the grid's
 sensor prior needs the pixels beside the edges (measured on the synthetic room with flying
 pixels at every edge, RGB-D ATE over the path: 0.071 % keeping them, 0.178 % dropping them).
@@ -24,6 +25,7 @@ import cv2
 import numpy as np
 
 from lgu_recon.config.options import SensorOptions
+from lgu_recon.io.frames import DepthStats
 
 _KERNEL = np.ones((3, 3), np.uint8)
 _NONE = 1e6  # metres: a missing neighbour never sets the nearest depth
@@ -43,20 +45,13 @@ def depth_edges(depth: np.ndarray, options: SensorOptions) -> np.ndarray:
     return valid & (hi - lo > jump)
 
 
-def drop_beyond_range(seq, options: SensorOptions) -> dict | None:
-    """Set every frame's sensor depth of ``seq`` beyond ``range_max`` to 0, in place; the report's
-    ``sensor_depth`` section (fractions of all depth frames' pixels), or None without depth."""
-    frames = [f for f in seq.frames if f.depth is not None]
-    if not frames:
+def sensor_report(stats: DepthStats | None, options: SensorOptions) -> dict | None:
+    """The report's ``sensor_depth`` section from the depth as it loaded (``open_sequence`` with
+    ``depth_max=options.range_max``): fractions of all depth frames' pixels, valid and dropped
+    beyond the range; None without depth."""
+    if stats is None:
         return None
-    valid = beyond = 0
-    for frame in frames:
-        valid += int((frame.depth > 0).sum())
-        if options.range_max is not None:
-            far = frame.depth > options.range_max
-            beyond += int(far.sum())
-            frame.depth = np.where(far, np.zeros_like(frame.depth), frame.depth)
-    pixels = sum(f.depth.size for f in frames)
-    return {"frames": len(frames), "valid_fraction": round(valid / pixels, 4),
-            "range_max": options.range_max, "beyond_range_dropped": round(beyond / pixels, 4),
+    return {"frames": stats.frames, "valid_fraction": round(stats.valid / stats.pixels, 4),
+            "range_max": options.range_max,
+            "beyond_range_dropped": round(stats.beyond / stats.pixels, 4),
             "noise": {"sigma0": options.sigma0, "sigma2": options.sigma2}}

@@ -1,7 +1,8 @@
 """Input sources and their timestamps: the files of image folders and TUM-style folders, listed
 and ordered, their timestamp and list files, the selection ``frames[start:end:stride]``, and the
 iteration over the selected frames of a folder or a video as decoded :class:`RawFrame` s (before
-preprocessing, :mod:`lgu_recon.io.decode`)."""
+preprocessing, :mod:`lgu_recon.io.decode`), and the reading of one of them again by its position
+(:func:`read_folder_frame`, :class:`VideoReader`)."""
 
 from __future__ import annotations
 
@@ -345,22 +346,27 @@ def check_depth_associated(folder: FolderInput, indices: list[int]) -> None:
             )
 
 
+def read_folder_frame(folder: FolderInput, i: int, depth_scale: float) -> RawFrame:
+    """Decode image ``i`` of ``folder`` (and its depth image)."""
+    image = decode_image(folder.images[i])
+    depth = None
+    depth_path = folder.depth_paths[i] if folder.depth_paths is not None else None
+    if depth_path is not None:
+        depth = decode_depth(depth_path, depth_scale)
+        if depth.shape != image.shape[:2]:
+            raise InputError(
+                f"depth image {depth_path} is {image_size_text(depth)} but its image "
+                f"{folder.images[i]} is {image_size_text(image)}; depth must match its image"
+            )
+    return RawFrame(float(folder.timestamps[i]), image, folder.images[i], depth)
+
+
 def iter_folder_frames(
     folder: FolderInput, indices: list[int], depth_scale: float
 ) -> Iterator[RawFrame]:
     """Decode the selected images of ``folder`` (and their depth images) one at a time."""
     for i in indices:
-        image = decode_image(folder.images[i])
-        depth = None
-        depth_path = folder.depth_paths[i] if folder.depth_paths is not None else None
-        if depth_path is not None:
-            depth = decode_depth(depth_path, depth_scale)
-            if depth.shape != image.shape[:2]:
-                raise InputError(
-                    f"depth image {depth_path} is {image_size_text(depth)} but its image "
-                    f"{folder.images[i]} is {image_size_text(image)}; depth must match its image"
-                )
-        yield RawFrame(float(folder.timestamps[i]), image, folder.images[i], depth)
+        yield read_folder_frame(folder, i, depth_scale)
 
 
 # --- video inputs ----------------------------------------------------------------------------
@@ -403,3 +409,32 @@ def iter_video_frames(
         )
     if index <= selection.start:
         raise empty_selection_error(path, selection, index)
+
+
+class VideoReader:
+    """The selected frames of a video read again after loading, by their position ``i`` in the
+    selection.  Reading forward goes on with the open capture, grabbing the frames between;
+    reading back opens the video again (seeking by frame number is not exact in every codec).
+    Every pass over the frames (tracking, filling, the maps) walks them forward."""
+
+    def __init__(self, path: Path, selection: slice, fps: float):
+        self.path, self.selection, self.fps = path, selection, fps
+        self._capture: cv2.VideoCapture | None = None
+        self._next = 0  # the video index the capture reads next
+
+    def read(self, i: int) -> RawFrame:
+        index = self.selection.start + i * self.selection.step
+        if self._capture is None or self._next > index:
+            if self._capture is not None:
+                self._capture.release()
+            self._capture, self._next = open_video(self.path), 0
+        while self._next <= index:
+            if not self._capture.grab():
+                raise InputError(f"video {self.path} ended before its frame {index} while it was "
+                                 "read again: it changed during the run; run again")
+            self._next += 1
+        ok, bgr = self._capture.retrieve()
+        if not ok:
+            raise InputError(f"cannot decode frame {index} of video {self.path}; re-encode the video")
+        timestamp = index / self.fps if self.fps > 0 else float(index)
+        return RawFrame(timestamp, to_rgb8(bgr), None, None)

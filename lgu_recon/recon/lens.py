@@ -10,6 +10,7 @@ one's camera matrix (as :mod:`lgu_recon.io.decode` undistorts a given calibratio
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import cv2
 import numpy as np
@@ -63,12 +64,16 @@ def undistort_sequence(seq, dist: tuple[float, ...], calibration: Calibration | 
     valid = inside if seq.valid is None else inside & (
         undistort(seq.valid.astype(np.float32), maps) > 0.999)
     valid = None if valid.all() else valid  # barrel distortion: the undistorted view is a crop
-    frames = [dataclasses.replace(
-        f, image=undistort(f.image, maps),
-        depth=None if f.depth is None else undistort(f.depth, maps, cv2.INTER_NEAREST))
-        for f in seq.frames]
-    return dataclasses.replace(seq, frames=frames, valid=valid, intrinsics=intrinsics,
-                               calibration=calibration or seq.calibration)
+    return seq.with_transform(functools.partial(_undistort_frame, maps=maps), valid=valid,
+                              intrinsics=intrinsics, calibration=calibration or seq.calibration)
+
+
+def _undistort_frame(frame, maps):
+    """``frame`` (:class:`~lgu_recon.io.frames.Frame`) remapped by ``maps``: its image bilinearly,
+    its depth from the nearest pixel."""
+    return dataclasses.replace(
+        frame, image=undistort(frame.image, maps),
+        depth=None if frame.depth is None else undistort(frame.depth, maps, cv2.INTER_NEAREST))
 
 
 def undistort_segment(result, seq, dist: tuple[float, ...]):

@@ -253,15 +253,14 @@ def fusion_frames(result, seq, filtered: np.ndarray, kf_w2c: Tensor, options: Ma
     wherever the run is metric and has sensor depth), each frame's noisy map averaging the
     others' in the TSDF; else the keyframes' filtered depth (the filter rejects flying pixels)."""
     placed = result.placed & np.isfinite(result.poses_c2w).all(axis=1)
-    frames = [i for i in np.flatnonzero(placed) if seq[int(i)].depth is not None]
+    frames = np.flatnonzero(placed & seq.depth_frames).tolist()
     if options.tsdf_frames != "keyframes" and result.metric and frames:
         poses = torch.as_tensor(result.poses_c2w[frames], dtype=torch.float64)
         w2c = se3.to_matrix(se3.inv(poses)).numpy()
         depths = EdgeFreeDepths(seq, frames, sensor)
-        return (depths, [seq[int(i)].image for i in frames], w2c,
+        return (depths, seq.images(frames), w2c,
                 f"sensor depth of {len(frames)} placed frames", True, depths.dropped)
-    images = [seq[int(k)].image for k in result.keyframes]
-    return (filtered, images, se3.to_matrix(kf_w2c).cpu().numpy(),
+    return (filtered, seq.images(result.keyframes), se3.to_matrix(kf_w2c).cpu().numpy(),
             f"filtered depth of {len(filtered)} keyframes", False, 0)
 
 

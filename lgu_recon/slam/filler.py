@@ -70,14 +70,16 @@ def _confirmed(registrar: SparseRegistrar, buffer: KeyframeBuffer, i: int, k: in
 
 
 def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher,
-                    frames: Sequence[tuple[int, float, Tensor, Tensor | None]],
+                    frames: Sequence[tuple[int, float]],
+                    load: Callable[[int], tuple[Tensor, Tensor | None]],
                     *, iters: int, ba: BAOptions, chunk: int, skip: set[int] = frozenset(),
                     trusted: Callable[[float | None], bool] = lambda c: True,
                     registrar: SparseRegistrar | None = None, min_agreement: float = 0.8,
                     progress: Callable[[int, int], None] | None = None) -> tuple[Tensor, dict[int, FrameQuality]]:
-    """World-to-camera poses ``(len(frames), 7)`` for ``frames`` = (frame_id, timestamp, image,
-    sensor inverse depth on the grid or None),
-    and the quality of each frame by its index in ``frames``.
+    """World-to-camera poses ``(len(frames), 7)`` for ``frames`` = (frame_id, timestamp), and the
+    quality of each frame by its index in ``frames``.  ``load(frame_id)`` gives a frame's image
+    ``(3, H, W) uint8`` and sensor inverse depth on the grid (or None), read only for the frames
+    it places, a chunk at a time.
 
     Keyframes take their optimised pose directly; frames in ``skip`` (already lost) get NaN.  A
     filled frame whose edge confidence is not ``trusted`` is kept if its pose explains
@@ -92,7 +94,7 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher,
     out = torch.zeros(len(frames), 7, dtype=buffer.dtype, device=buffer.device)
     quality: dict[int, FrameQuality] = {}
     todo = []
-    for idx, (fid, t, *_) in enumerate(frames):
+    for idx, (fid, t) in enumerate(frames):
         if fid in by_id:
             out[idx] = buffer.poses[by_id[fid]]
         elif fid in skip:
@@ -103,7 +105,8 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher,
         part = todo[s:s + chunk]
         ii, jj, refs = [], [], []
         for m, idx in enumerate(part):
-            fid, t, image, sens = frames[idx]
+            fid, t = frames[idx]
+            image, sens = load(fid)
             k0, k1 = bracket(kf_times, t)
             slot = buffer.append(fid, t, image, matcher.features(image), sens)
             buffer.poses[slot] = interpolate_pose(buffer.poses[k0], buffer.poses[k1],

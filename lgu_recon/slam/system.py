@@ -117,12 +117,8 @@ class Slam:
                      else "frames 0.5 s or more apart")
         registrar = (SparseRegistrar(self.matcher.grid, valid=seq.valid)
                      if tr.sparse_fallback else None)
-        images: list[Tensor] = []
-
-        def image(k: int) -> Tensor:
-            while len(images) <= k:
-                images.append(torch.from_numpy(np.ascontiguousarray(seq[len(images)].image)).permute(2, 0, 1))
-            return images[k]
+        def image(k: int) -> Tensor:  # read again at each use: the frames are not all held
+            return torch.from_numpy(np.ascontiguousarray(seq[k].image)).permute(2, 0, 1)
 
         quality: list[FrameQuality] = [FrameQuality("lost", None)] * n_frames
         meter = StageMeter() if meter is None else meter
@@ -217,11 +213,10 @@ class Slam:
                 calibrator.log_std = float(fit.log_std.max())
 
         with meter.stage("filling", frames=end - start - buffer.n):
-            frames = [(k, float(seq[k].timestamp), image(k),
-                       sensor_disparity(seq[k].depth, buffer.grid, self.device, dtype))
-                      for k in range(start, end)]
             w2c, filled = fill_trajectory(
-                buffer, self.matcher, frames, iters=self.cfg.filler.iters, ba=self.ba, chunk=FILL_CHUNK,
+                buffer, self.matcher, [(k, float(seq.timestamps[k])) for k in range(start, end)],
+                lambda k: (image(k), sensor_disparity(seq[k].depth, buffer.grid, self.device, dtype)),
+                iters=self.cfg.filler.iters, ba=self.ba, chunk=FILL_CHUNK,
                 skip=set(frontend.lost), trusted=frontend.trusted, registrar=registrar,
                 min_agreement=tr.min_agreement,
                 progress=(lambda d, n: progress("filling", d, n)) if progress else None)

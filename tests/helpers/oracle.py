@@ -17,7 +17,7 @@ import torch
 from lgu_recon.geometry import se3
 from lgu_recon.geometry.grid import BLOCKS, Grid
 from lgu_recon.io.calib import Calibration
-from lgu_recon.io.frames import Frame, Sequence
+from lgu_recon.io.frames import Frame, Sequence, sequence_from_frames
 from lgu_recon.slam.quality import FrameQuality
 from lgu_recon.slam.system import SlamResult, sensor_disparity
 
@@ -65,8 +65,8 @@ def ground_truth_inputs(syn, keyframes: np.ndarray, metric: bool,
                         keyframe_disps=disps, grid=grid, metric=metric, quality=quality)
     frames = [Frame(i, float(syn.timestamps[i]), syn.images[i], syn.depths[i] if metric else None)
               for i in range(n)]
-    seq = Sequence(name=name, source=Path(name), frames=frames, intrinsics=intrinsics,
-                   calibration=Calibration(*intrinsics, source="synthetic"), original_size=(H, W),
-                   image_paths=[Path(name) / "rgb" / f"{i:06d}.png" for i in range(n)],
-                   timestamp_source="synthetic", warnings=[], has_depth=metric)
+    seq = sequence_from_frames(frames, name=name, source=Path(name), intrinsics=intrinsics,
+                               calibration=Calibration(*intrinsics, source="synthetic"),
+                               original_size=(H, W),
+                               image_paths=[Path(name) / "rgb" / f"{i:06d}.png" for i in range(n)])
     return result, seq
