@@ -7,8 +7,9 @@ confidence, and pools flow and confidence over the 8x8 blocks of the SLAM grid.
 Like the network, it refines around the current estimate: frame ``j`` is first warped by the
 flow the current poses and depths induce, so DIS only has to find the (small) remaining
 displacement, which keeps wide-baseline edges accurate.  A measurement is cached under the
-frames' input indices (so keyframe removal and the global BA reuse it) and redone only when the
-estimate has moved by more than ``remeasure`` grid pixels since.
+frames' input indices (so keyframe removal and the global BA reuse it), dropped when either frame
+leaves the buffer, and redone only when the estimate has moved by more than ``remeasure`` grid
+pixels since.
 """
 
 from __future__ import annotations
@@ -227,6 +228,9 @@ class ClassicalMatcher(Matcher):
 
     def match(self, buffer, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:
         ids = buffer.frame_ids[: buffer.n].tolist()
+        live = set(ids)  # frames gone from the buffer (removed keyframes, filled frames) never
+        for key in [k for k in self._cache if not (k[0] in live and k[1] in live)]:  # come back
+            del self._cache[key]
         edges = list(zip(ii.tolist(), jj.tolist()))
         keys = [(ids[i], ids[j]) for i, j in edges]
         given = {e: coords[k].cpu() for k, e in enumerate(edges)}
@@ -242,8 +246,9 @@ class ClassicalMatcher(Matcher):
             ab, ba = self._measure(buffer.features_of(i), buffer.features_of(j),
                                    upsample_flow(c[(i, j)].numpy(), self.stride),
                                    upsample_flow(c[(j, i)].numpy(), self.stride))
-            self._cache[(ids[i], ids[j])] = (*ab, c[(i, j)])
-            self._cache[(ids[j], ids[i])] = (*ba, c[(j, i)])
+            # copies: a view of the batch of coordinates would keep the whole batch alive
+            self._cache[(ids[i], ids[j])] = (*ab, c[(i, j)].clone())
+            self._cache[(ids[j], ids[i])] = (*ba, c[(j, i)].clone())
         targets = torch.stack([self._cache[k][0] for k in keys]).to(coords)
         conf = torch.stack([self._cache[k][1] for k in keys]).to(coords)
         weights = conf[..., None].expand(*conf.shape, 2).contiguous()

@@ -17,6 +17,7 @@ checks an estimated relative pose against the matches, independently of the dens
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
@@ -29,6 +30,12 @@ from ..matchers import sparse
 from .buffer import KeyframeBuffer
 
 Tensor = torch.Tensor
+
+CACHED_FRAMES = 32
+"""Frames whose SIFT keypoints (and matches) the registrar keeps, the most recently used: it
+registers against the latest keyframes and the filler's chunk, and a long recording's keypoints
+would otherwise all be held (0.9 MB a frame at 240x320); older ones are detected again if asked
+for."""
 
 BORDER_MARGIN_PX = 8
 
@@ -79,8 +86,18 @@ def camera_matrix(intrinsics) -> np.ndarray:
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
 
 
+def _recent(cache: OrderedDict, key, limit: int):
+    """``cache[key]``, marked the most recently used; the least recently used entries beyond
+    ``limit`` are dropped."""
+    cache.move_to_end(key)
+    while len(cache) > limit:
+        cache.popitem(last=False)
+    return cache[key]
+
+
 class SparseRegistrar:
-    """SIFT keypoints of buffer slots (cached by frame index) and the placements they give."""
+    """SIFT keypoints of buffer slots (the latest :data:`CACHED_FRAMES` kept by frame index) and
+    the placements they give."""
 
     def __init__(self, grid: Grid, options: sparse.SparseOptions = sparse.SparseOptions(),
                  valid: np.ndarray | None = None):
@@ -91,8 +108,8 @@ class SparseRegistrar:
         if valid is not None:
             self.mask = inset(torch.from_numpy(valid), BORDER_MARGIN_PX).numpy().astype(np.uint8)
         self.grid, self.options = grid, options
-        self._keypoints: dict[int, sparse.Keypoints] = {}
-        self._pairs: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._keypoints: OrderedDict[int, sparse.Keypoints] = OrderedDict()
+        self._pairs: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
     def keypoints(self, buffer: KeyframeBuffer, k: int) -> sparse.Keypoints:
         fid = int(buffer.frame_ids[k])
@@ -100,7 +117,7 @@ class SparseRegistrar:
             rgb = buffer.images[k].permute(1, 2, 0).contiguous().cpu().numpy()
             gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
             self._keypoints[fid] = sparse.detect(gray, self.options.max_keypoints, self.mask)
-        return self._keypoints[fid]
+        return _recent(self._keypoints, fid, CACHED_FRAMES)
 
     def _matches(self, buffer: KeyframeBuffer, i: int, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Matched pixels ``(M, 2)`` in slot ``i`` and slot ``k`` (cached by frame index: a
@@ -110,7 +127,7 @@ class SparseRegistrar:
             a, b = self.keypoints(buffer, i), self.keypoints(buffer, k)
             pairs = sparse.match(a, b, self.options.ratio)
             self._pairs[key] = a.xy[pairs[:, 0]], b.xy[pairs[:, 1]]
-        return self._pairs[key]
+        return _recent(self._pairs, key, 2 * CACHED_FRAMES)
 
     def _grid_uv(self, xy: np.ndarray) -> np.ndarray:
         return self.grid.to_grid(torch.from_numpy(xy.astype(np.float64))).numpy()
