@@ -5,6 +5,7 @@ import torch
 
 from lgu_recon.geometry import se3
 from lgu_recon.geometry.grid import BLOCKS
+from lgu_recon.matchers.base import Correspondences
 from lgu_recon.slam.buffer import KeyframeBuffer
 from lgu_recon.slam.graph import FactorGraph
 
@@ -33,3 +34,33 @@ def test_residual_is_zero_at_the_reprojection_and_measures_a_shift_in_working_pi
     graph.weight[0] = 3.0  # the exact edge counts three times as much
     assert abs(graph.residual(1) - 0.125 * BLOCKS.stride) < 1e-4
     assert graph.residual(3) is None
+
+
+def test_the_buffer_grows_past_its_capacity_keeping_its_slots_and_the_graphs_damping():
+    """Slots beyond the initial capacity double it; the slots in use keep their poses, depths
+    and timestamps, and a graph made before the growth runs its BA over the new slots (a matcher
+    that measures the exact reprojection: the poses stay where they are)."""
+
+    class Exact:
+        def match(self, buffer, ii, jj, coords):
+            return Correspondences(coords.clone(), torch.ones_like(coords),
+                                   torch.full(coords.shape[:-1], 1e-4))
+
+    buf = _graph().buffer
+    graph = FactorGraph(buf, Exact())
+    graph.add_factors([0, 1], [1, 2])
+    before = buf.poses[:3].clone(), buf.disps[:3].clone()
+    for k in range(3, 9):
+        slot = buf.append(k, float(k), torch.zeros(3, H, W, dtype=torch.uint8), {})
+        buf.poses[slot] = se3.exp(torch.tensor([-0.05 * k, 0.01 * k, 0, 0, 0.02 * k, 0.0]))
+        buf.disps[slot] = 0.5
+    assert buf.capacity == 16 and buf.n == 9
+    assert torch.equal(buf.poses[:3], before[0]) and torch.equal(buf.disps[:3], before[1])
+    assert buf.frame_ids[:9].tolist() == list(range(9)) and buf.tstamps[8] == 8.0
+    graph.add_factors(list(range(2, 8)), list(range(3, 9)))
+    poses = buf.poses[:9].clone()
+    graph.update(1, 9)
+    assert (buf.poses[:9] - poses).abs().max() < 1e-4 and graph.residual(8) < 1e-3
+    buf.remove(4)
+    graph.remove_keyframe(4)
+    assert buf.frame_ids[:8].tolist() == [0, 1, 2, 3, 5, 6, 7, 8]

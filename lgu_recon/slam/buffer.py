@@ -2,9 +2,10 @@
 
 Poses are world-to-camera ``[t, qxyzw]``; inverse depths live on the matcher's 1/8 grid
 (:mod:`lgu_recon.geometry.grid`), whose intrinsics the buffer keeps.  Slots
-``0 .. n-1`` are in use.  The capacity is sized from the input by the caller, so it never
-overflows; removing a keyframe shifts the whole tail, timestamps included (DROID-2022 keeps the
-removed frame's timestamp in the slot, which skews the trajectory filler).
+``0 .. n-1`` are in use.  The capacity doubles when the slots run out, so that the state grows
+with the keyframes rather than with the input's frames; removing a keyframe shifts the whole
+tail, timestamps included (DROID-2022 keeps the removed frame's timestamp in the slot, which skews
+the trajectory filler).
 """
 
 from __future__ import annotations
@@ -17,6 +18,10 @@ from ..geometry.grid import Grid
 from ..ops import projective_ext
 
 Tensor = torch.Tensor
+
+
+SLOT_TENSORS = ("tstamps", "frame_ids", "poses", "disps", "disps_sens")
+"""The buffer's tensors with one row per slot."""
 
 
 def prefer_sensor(sens: Tensor, disp: Tensor) -> Tensor:
@@ -55,7 +60,7 @@ class KeyframeBuffer:
                disp_sens: Tensor | None = None) -> int:
         """Add a keyframe (pose and depth are initialised by the caller); returns its slot."""
         if self.n >= self.capacity:
-            raise RuntimeError(f"keyframe buffer full ({self.capacity} slots)")
+            self._grow(2 * self.capacity)
         k = self.n
         self.tstamps[k] = tstamp
         self.frame_ids[k] = frame_id
@@ -66,6 +71,16 @@ class KeyframeBuffer:
         self.features.append(features)
         self.n += 1
         return k
+
+    def _grow(self, capacity: int) -> None:
+        """Room for ``capacity`` slots, the slots in use copied (the others are set by
+        :meth:`append`)."""
+        for name in SLOT_TENSORS:
+            old = getattr(self, name)
+            new = old.new_empty((capacity, *old.shape[1:]))
+            new[:len(old)] = old
+            setattr(self, name, new)
+        self.capacity = capacity
 
     def seed_disps(self, k: int | slice, estimate: Tensor) -> None:
         """Set the inverse depth of slots ``k`` to ``estimate``, the sensor's where it has one."""
@@ -82,7 +97,8 @@ class KeyframeBuffer:
     def remove(self, k: int) -> None:
         """Delete slot ``k``, shifting slots ``k+1 .. n-1`` down by one."""
         n = self.n
-        for t in (self.tstamps, self.frame_ids, self.poses, self.disps, self.disps_sens):
+        for name in SLOT_TENSORS:
+            t = getattr(self, name)
             t[k:n - 1] = t[k + 1:n].clone()
         del self.images[k]
         del self.features[k]

@@ -60,6 +60,13 @@ class FactorGraph:
     def __len__(self) -> int:
         return len(self.ii)
 
+    def _damping(self) -> Tensor:
+        """The damping per slot ``(capacity, h, w)``, grown with the buffer."""
+        grow = self.buffer.capacity - len(self.damping)
+        if grow > 0:
+            self.damping = torch.cat([self.damping, self.damping.new_zeros(grow, *self.damping.shape[1:])])
+        return self.damping
+
     def snapshot(self) -> dict[str, Tensor]:
         """A copy of the edges and their measurements, for :meth:`restore`."""
         return {name: getattr(self, name).clone() for name in _STATE}
@@ -144,7 +151,8 @@ class FactorGraph:
                 idx = getattr(self, name + suffix)
                 setattr(self, name + suffix, idx - (idx > k).long())
         n = self.buffer.n
-        self.damping[k:n - 1] = self.damping[k + 1:n].clone()
+        damping = self._damping()
+        damping[k:n - 1] = damping[k + 1:n].clone()
 
     def add_neighborhood_factors(self, t0: int, t1: int, r: int) -> None:
         """All pairs ``0 < |i - j| <= r`` of slots in ``[t0, t1)``."""
@@ -221,7 +229,7 @@ class FactorGraph:
         sums = torch.zeros(len(kx), *corr.damping.shape[1:], dtype=buf.dtype, device=buf.device)
         sums.index_add_(0, kidx, corr.damping)
         counts = torch.bincount(kidx, minlength=len(kx)).to(buf.dtype)
-        self.damping[kx] = sums / counts[:, None, None]
+        self._damping()[kx] = sums / counts[:, None, None]
 
         if t0 is None:
             t0 = max(1, int(self.ii.min()) + 1)

@@ -31,6 +31,7 @@ Tensor = torch.Tensor
 Progress = Callable[[str, int, int], None]
 
 FILL_CHUNK = 16
+INITIAL_SLOTS = 64  # keyframe buffer slots to start with; it grows by doubling
 UNORDERED_SHARE = 0.2
 """Where this share of a segment's placed frames (and at least 3) are keyframes whose features
 match an earlier keyframe better than the one just before them, or in-between frames far from
@@ -183,7 +184,7 @@ class Slam:
         n_frames = len(seq)
         metric = bool(seq.has_depth)
         dtype = torch.float32
-        buffer = KeyframeBuffer(n_frames - start + FILL_CHUNK, seq.size, torch.as_tensor(seq.intrinsics),
+        buffer = KeyframeBuffer(INITIAL_SLOTS, seq.size, torch.as_tensor(seq.intrinsics),
                                 self.matcher.grid, device=self.device, dtype=dtype, valid=seq.valid)
         graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
         calibrator = (FocalCalibrator(self.cfg.calibration, buffer, photos=kind == "photos")
