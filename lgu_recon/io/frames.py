@@ -152,9 +152,7 @@ class FrameField(collections.abc.Sequence):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, k):
-        if isinstance(k, slice):
-            return [getattr(self.seq[i], self.name) for i in self.indices[k]]
+    def __getitem__(self, k: int) -> np.ndarray:
         return getattr(self.seq[self.indices[k]], self.name)
 
 

@@ -232,9 +232,11 @@ class EdgeFreeDepths(collections.abc.Sequence):
 
     def __init__(self, seq, frames: list[int], sensor: SensorOptions):
         self.seq, self.frames = seq, frames
-        edges = [depth_edges(seq[int(i)].depth, sensor) for i in frames]
-        self.dropped = sum(int(e.sum()) for e in edges)
-        self.edges = [np.packbits(e) for e in edges]
+        self.edges, self.dropped = [], 0
+        for i in frames:  # packed one at a time: a long recording's masks would not fit unpacked
+            edges = depth_edges(seq[int(i)].depth, sensor)
+            self.dropped += int(edges.sum())
+            self.edges.append(np.packbits(edges))
 
     def __len__(self) -> int:
         return len(self.frames)
