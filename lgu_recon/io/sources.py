@@ -383,6 +383,15 @@ def open_video(path: Path) -> cv2.VideoCapture:
     return capture
 
 
+def retrieve_video_frame(capture: cv2.VideoCapture, path: Path, index: int, fps: float) -> RawFrame:
+    """The frame ``index`` that ``capture`` has just grabbed, timestamped ``index / fps`` (the
+    index when ``fps`` is 0)."""
+    ok, bgr = capture.retrieve()
+    if not ok:
+        raise InputError(f"cannot decode frame {index} of video {path}; re-encode the video")
+    return RawFrame(index / fps if fps > 0 else float(index), to_rgb8(bgr), None, None)
+
+
 def iter_video_frames(
     capture: cv2.VideoCapture, path: Path, selection: slice, fps: float
 ) -> Iterator[RawFrame]:
@@ -395,13 +404,7 @@ def iter_video_frames(
         if not capture.grab():
             break
         if is_selected(index, selection):
-            ok, bgr = capture.retrieve()
-            if not ok:
-                raise InputError(
-                    f"cannot decode frame {index} of video {path}; re-encode the video"
-                )
-            timestamp = index / fps if fps > 0 else float(index)
-            yield RawFrame(timestamp, to_rgb8(bgr), None, None)
+            yield retrieve_video_frame(capture, path, index, fps)
         index += 1
     if index == 0:
         raise InputError(
@@ -433,8 +436,4 @@ class VideoReader:
                 raise InputError(f"video {self.path} ended before its frame {index} while it was "
                                  "read again: it changed during the run; run again")
             self._next += 1
-        ok, bgr = self._capture.retrieve()
-        if not ok:
-            raise InputError(f"cannot decode frame {index} of video {self.path}; re-encode the video")
-        timestamp = index / self.fps if self.fps > 0 else float(index)
-        return RawFrame(timestamp, to_rgb8(bgr), None, None)
+        return retrieve_video_frame(self._capture, self.path, index, self.fps)
