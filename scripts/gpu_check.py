@@ -304,7 +304,7 @@ def autocast_error(dev, variant: str, weights: str | None, dtype: torch.dtype = 
                              device=dev)
         with torch.no_grad(), torch.autocast(torch.device(dev).type, dtype=dtype, enabled=mode != "float32"):
             for k in range(3):
-                buf.append(k, float(k), images[k].to(dev), matcher.features(images[k].to(dev)))
+                buf.append(k, float(k), matcher.features(images[k].to(dev)))
                 buf.disps[k] = 0.5
             for _ in range(iters):
                 c = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)

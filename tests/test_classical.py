@@ -39,7 +39,7 @@ def _match(seq, image_i, image_j, options=ClassicalOptions()):
     for k, image in enumerate((image_i, image_j)):
         img = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous()
         feats.append(matcher.features(img))
-        buf.append(k, float(k), img, feats[-1])
+        buf.append(k, float(k), feats[-1])
     ii, jj = torch.tensor([0]), torch.tensor([1])
     out = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
     return out.targets[0].numpy(), out.weights[0, ..., 0].numpy(), matcher.motion(*feats)

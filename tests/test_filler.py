@@ -35,7 +35,7 @@ def test_bracket_finds_the_keyframes_around_a_time():
 def test_filled_depth_is_the_sensors_else_the_nearer_keyframes():
     buf = KeyframeBuffer(3, (H, W), torch.tensor([80.0, 80.0, 47.5, 31.5]), BLOCKS)
     for k, t in enumerate((0.0, 1.0)):
-        buf.append(k, t, torch.zeros(3, H, W, dtype=torch.uint8), {})
+        buf.append(k, t, {})
     h, w = buf.grid_size
     buf.disps[0] = torch.linspace(0.2, 0.4, w).expand(h, w)
     buf.disps[1] = 0.75
@@ -67,7 +67,7 @@ def _filled_errors(with_depth: bool, depth_weight: float = 0.0) -> np.ndarray:
     images = [torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).contiguous() for im in seq.images]
     sens = [sensor_disparity(d, buf.grid, "cpu", torch.float32) for d in seq.depths]
     for k in (0, 6):
-        slot = buf.append(k, float(seq.timestamps[k]), images[k], matcher.features(images[k]), sens[k])
+        slot = buf.append(k, float(seq.timestamps[k]), matcher.features(images[k]), sens[k])
         buf.poses[slot] = w2c[k]
         buf.disps[slot] = sens[k] * 1.15
     frames = [(k, float(seq.timestamps[k])) for k in range(7)]

@@ -15,7 +15,7 @@ H, W = 64, 96
 def _graph():
     buf = KeyframeBuffer(4, (H, W), torch.tensor([80.0, 80.0, 47.5, 31.5]), BLOCKS)
     for k in range(3):
-        slot = buf.append(k, float(k), torch.zeros(3, H, W, dtype=torch.uint8), {})
+        slot = buf.append(k, float(k), {})
         buf.poses[slot] = se3.exp(torch.tensor([-0.05 * k, 0.01 * k, 0, 0, 0.02 * k, 0.0]))
     buf.disps[:3] = 0.5
     graph = FactorGraph(buf, matcher=None)
@@ -51,7 +51,7 @@ def test_the_buffer_grows_past_its_capacity_keeping_its_slots_and_the_graphs_dam
     graph.add_factors([0, 1], [1, 2])
     before = buf.poses[:3].clone(), buf.disps[:3].clone()
     for k in range(3, 9):
-        slot = buf.append(k, float(k), torch.zeros(3, H, W, dtype=torch.uint8), {})
+        slot = buf.append(k, float(k), {})
         buf.poses[slot] = se3.exp(torch.tensor([-0.05 * k, 0.01 * k, 0, 0, 0.02 * k, 0.0]))
         buf.disps[slot] = 0.5
     assert buf.capacity == 16 and buf.n == 9

@@ -128,7 +128,7 @@ def test_training_unroll_and_runtime_matcher_agree(variant):
     matcher = NetworkMatcher(net)
     buf = KeyframeBuffer(4, (Hc, Wc), intr, matcher.grid)
     for k in range(2):
-        buf.append(k, float(k), images[k], matcher.features(images[k]))
+        buf.append(k, float(k), matcher.features(images[k]))
         buf.poses[k], buf.disps[k] = poses[k], disps[k]
     coords = buf.reproject(ii, jj).coords
     torch.testing.assert_close(coords, start, atol=1e-5, rtol=0)

@@ -25,7 +25,7 @@ def images(n, seed=0):
 def fill_buffer(matcher, n=3):
     buf = KeyframeBuffer(8, (H, W), INTR, matcher.grid)
     for k, img in enumerate(images(n)):
-        slot = buf.append(10 + k, float(k), img, matcher.features(img))
+        slot = buf.append(10 + k, float(k), matcher.features(img))
         buf.poses[slot] = se3.exp(torch.tensor([-0.05 * k, 0, 0, 0, 0, 0.0]))
     return buf
 

@@ -25,6 +25,10 @@ def seq():
     return synthetic.render_sequence(J + 1, size=SIZE, seed=0)
 
 
+def _image(rgb: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(rgb).permute(2, 0, 1).contiguous()
+
+
 def _K(seq):
     fx, fy, cx, cy = seq.intrinsics
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
@@ -91,11 +95,10 @@ def test_registration_by_pnp_against_the_map_depth(seq):
     places it at the true position, in the map's scale, and initialises its depth."""
     buf = KeyframeBuffer(2, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32), BLOCKS)
     for k in (0, J):
-        image = torch.from_numpy(seq.images[k]).permute(2, 0, 1).contiguous()
-        buf.append(k, float(k), image, {})
+        buf.append(k, float(k), {})
     buf.poses[0] = se3.inv(torch.as_tensor(seq.poses_c2w[0], dtype=torch.float32))
     buf.disps[0] = sensor_disparity(seq.depths[0], BLOCKS, "cpu", torch.float32)
-    placed = SparseRegistrar(BLOCKS).register(buf, 1, [0])
+    placed = SparseRegistrar(BLOCKS, lambda k: _image(seq.images[k])).register(buf, 1, [0])
     assert placed is not None and placed.reference == 0
     assert placed.inliers >= 165  # measured 249
     position = se3.inv(buf.poses[1].double())[:3].numpy()
@@ -107,11 +110,12 @@ def test_registration_by_pnp_against_the_map_depth(seq):
 def test_no_registration_without_matches(seq):
     """A blank frame has no keypoints: no pose is made up for it."""
     buf = KeyframeBuffer(2, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32), BLOCKS)
-    buf.append(0, 0.0, torch.from_numpy(seq.images[0]).permute(2, 0, 1).contiguous(), {})
-    buf.append(1, 1.0, torch.full((3, *SIZE), 128, dtype=torch.uint8), {})
+    buf.append(0, 0.0, {})
+    buf.append(1, 1.0, {})
     buf.disps[0] = sensor_disparity(seq.depths[0], BLOCKS, "cpu", torch.float32)
     before = buf.poses[1].clone()
-    registrar = SparseRegistrar(BLOCKS)
+    blank = torch.full((3, *SIZE), 128, dtype=torch.uint8)
+    registrar = SparseRegistrar(BLOCKS, lambda k: _image(seq.images[0]) if k == 0 else blank)
     assert registrar.register(buf, 1, [0]) is None
     assert registrar.bootstrap(buf, 0, 1) is None
     assert torch.equal(buf.poses[1], before)

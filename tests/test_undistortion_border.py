@@ -74,9 +74,10 @@ def test_border_cells_and_correspondences_landing_there_are_dropped():
 def test_no_keypoint_in_the_border(tmp_path):
     seq = open_sequence(distorted_room(tmp_path))
     buf = KeyframeBuffer(2, seq.size, torch.as_tensor(seq.intrinsics), BLOCKS, valid=seq.valid)
-    buf.append(0, 0.0, torch.from_numpy(seq[0].image).permute(2, 0, 1), {})
+    buf.append(0, 0.0, {})
+    image = lambda k: torch.from_numpy(seq[k].image).permute(2, 0, 1)
     for valid, expect_border in ((None, True), (seq.valid, False)):
-        xy = SparseRegistrar(BLOCKS, valid=valid).keypoints(buf, 0).xy
+        xy = SparseRegistrar(BLOCKS, image, valid=valid).keypoints(buf, 0).xy
         near = cv2.dilate((~seq.valid).astype(np.uint8), np.ones((5, 5), np.uint8))
         on_border = near[np.rint(xy[:, 1]).astype(int), np.rint(xy[:, 0]).astype(int)].sum()
         # measured: 46 of 1798 keypoints within 2 px of the border unmasked, 0 of 1634 masked

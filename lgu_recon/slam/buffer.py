@@ -1,4 +1,4 @@
-"""The keyframe buffer: the SLAM state (poses, inverse depths, images, matcher features).
+"""The keyframe buffer: the SLAM state (poses, inverse depths, matcher features).
 
 Poses are world-to-camera ``[t, qxyzw]``; inverse depths live on the matcher's 1/8 grid
 (:mod:`lgu_recon.geometry.grid`), whose intrinsics the buffer keeps.  Slots
@@ -50,13 +50,12 @@ class KeyframeBuffer:
         self.poses = se3.identity((capacity,), **kw)
         self.disps = torch.ones(capacity, h, w, **kw)
         self.disps_sens = torch.zeros(capacity, h, w, **kw)
-        self.images: list[Tensor] = []
         self.features: list[dict[str, Tensor]] = []
         # (h, w) bool: grid pixels clear of undistortion's black border (``valid``, working
         # resolution), the only ones whose correspondences count; None: all
         self.valid = None if valid is None else grid.cells_inside(torch.from_numpy(valid), grid.stride).to(device)
 
-    def append(self, frame_id: int, tstamp: float, image: Tensor, features: dict[str, Tensor],
+    def append(self, frame_id: int, tstamp: float, features: dict[str, Tensor],
                disp_sens: Tensor | None = None) -> int:
         """Add a keyframe (pose and depth are initialised by the caller); returns its slot."""
         if self.n >= self.capacity:
@@ -67,7 +66,6 @@ class KeyframeBuffer:
         self.poses[k] = se3.identity((), dtype=self.dtype, device=self.device)
         self.disps[k] = 1.0
         self.disps_sens[k] = 0.0 if disp_sens is None else disp_sens
-        self.images.append(image)
         self.features.append(features)
         self.n += 1
         return k
@@ -100,13 +98,11 @@ class KeyframeBuffer:
         for name in SLOT_TENSORS:
             t = getattr(self, name)
             t[k:n - 1] = t[k + 1:n].clone()
-        del self.images[k]
         del self.features[k]
         self.n -= 1
 
     def truncate(self, n: int) -> None:
         """Drop slots ``n .. self.n - 1`` (temporary frames of the trajectory filler)."""
-        del self.images[n:]
         del self.features[n:]
         self.n = n
 

@@ -108,7 +108,7 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher,
             fid, t = frames[idx]
             image, sens = load(fid)
             k0, k1 = bracket(kf_times, t)
-            slot = buffer.append(fid, t, image, matcher.features(image), sens)
+            slot = buffer.append(fid, t, matcher.features(image), sens)
             buffer.poses[slot] = interpolate_pose(buffer.poses[k0], buffer.poses[k1],
                                                   float(kf_times[k0]), float(kf_times[k1]), t)
             buffer.disps[slot] = initial_disparity(buffer, k0, k1, t, sens)

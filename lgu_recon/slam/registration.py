@@ -18,6 +18,7 @@ checks an estimated relative pose against the matches, independently of the dens
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -99,22 +100,25 @@ class SparseRegistrar:
     """SIFT keypoints of buffer slots (the latest :data:`CACHED_FRAMES` kept by frame index) and
     the placements they give."""
 
-    def __init__(self, grid: Grid, options: sparse.SparseOptions = sparse.SparseOptions(),
+    def __init__(self, grid: Grid, image: Callable[[int], torch.Tensor],
+                 options: sparse.SparseOptions = sparse.SparseOptions(),
                  valid: np.ndarray | None = None):
-        """``valid (H, W) bool``: where keypoints may be (outside undistortion's black border,
-        by a margin of ``BORDER_MARGIN_PX`` for the descriptor's support); None: anywhere.
-        The camera is the buffer's at each call (its focal may be under estimation)."""
+        """``image(frame_id)``: the ``(3, H, W) uint8`` working image of an input frame (the
+        buffer's frame ids), read again whenever its keypoints are not cached (the buffer holds
+        no images).  ``valid (H, W) bool``: where keypoints may be (outside undistortion's black
+        border, by a margin of ``BORDER_MARGIN_PX`` for the descriptor's support); None:
+        anywhere.  The camera is the buffer's at each call (its focal may be under estimation)."""
         self.mask = None
         if valid is not None:
             self.mask = inset(torch.from_numpy(valid), BORDER_MARGIN_PX).numpy().astype(np.uint8)
-        self.grid, self.options = grid, options
+        self.grid, self.image, self.options = grid, image, options
         self._keypoints: OrderedDict[int, sparse.Keypoints] = OrderedDict()
         self._pairs: OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
     def keypoints(self, buffer: KeyframeBuffer, k: int) -> sparse.Keypoints:
         fid = int(buffer.frame_ids[k])
         if fid not in self._keypoints:
-            rgb = buffer.images[k].permute(1, 2, 0).contiguous().cpu().numpy()
+            rgb = self.image(fid).permute(1, 2, 0).contiguous().cpu().numpy()
             gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
             self._keypoints[fid] = sparse.detect(gray, self.options.max_keypoints, self.mask)
         return _recent(self._keypoints, fid, CACHED_FRAMES)

@@ -116,10 +116,11 @@ class Slam:
             LOG.info("the %d images are photos (%s): every one is a keyframe candidate", n_frames,
                      "no capture times" if seq.timestamp_source == "frame index"
                      else "frames 0.5 s or more apart")
-        registrar = (SparseRegistrar(self.matcher.grid, valid=seq.valid)
-                     if tr.sparse_fallback else None)
         def image(k: int) -> Tensor:  # read again at each use: the frames are not all held
             return torch.from_numpy(np.ascontiguousarray(seq[k].image)).permute(2, 0, 1)
+
+        registrar = (SparseRegistrar(self.matcher.grid, image, valid=seq.valid)
+                     if tr.sparse_fallback else None)
 
         quality: list[FrameQuality] = [FrameQuality("lost", None)] * n_frames
         meter = StageMeter() if meter is None else meter
@@ -156,7 +157,7 @@ class Slam:
             feats = self.matcher.features(image(k))
             if motion(feats):
                 sens = sensor_disparity(frame.depth, buffer.grid, self.device, buffer.dtype)
-                slot = buffer.append(k, float(frame.timestamp), image(k), feats, sens)
+                slot = buffer.append(k, float(frame.timestamp), feats, sens)
                 frontend.init_new_keyframe(slot)
                 if frontend() == "lost":  # the next frames move from the last placed keyframe
                     motion.reset(buffer.features_of(buffer.n - 1))
