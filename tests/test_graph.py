@@ -1,15 +1,24 @@
-"""FactorGraph's per-slot figures: the residual reported for each frame is the BA's own, in
-working pixels, weighted by the edges' confidence."""
+"""FactorGraph's per-slot figures (the residual reported for each frame is the BA's own, in
+working pixels, weighted by the edges' confidence), its growth with the buffer, and what the
+frontend lets it forget."""
 
+from pathlib import Path
+
+import numpy as np
 import torch
 
+from lgu_recon.config import load_config
 from lgu_recon.geometry import se3
 from lgu_recon.geometry.grid import BLOCKS
+from lgu_recon.io.frames import open_sequence
 from lgu_recon.matchers.base import Correspondences
+from lgu_recon.pipeline import make_matcher
 from lgu_recon.slam.buffer import KeyframeBuffer
 from lgu_recon.slam.graph import FactorGraph
+from lgu_recon.slam.system import Slam
 
 H, W = 64, 96
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "room"
 
 
 def _graph():
@@ -64,3 +73,30 @@ def test_the_buffer_grows_past_its_capacity_keeping_its_slots_and_the_graphs_dam
     buf.remove(4)
     graph.remove_keyframe(4)
     assert buf.frame_ids[:8].tolist() == [0, 1, 2, 3, 5, 6, 7, 8]
+
+
+def test_forgetting_the_edges_behind_the_frontend_changes_no_pose_and_bounds_the_graph(monkeypatch):
+    """The frontend drops inactive edges behind its horizon (``Frontend.horizon``): a run that
+    forgets them gives bitwise the poses of one that keeps every edge, while it holds only the
+    edges of its last keyframes.  A short window and dense keyframes make the horizon pass many
+    edges in the example's 30 frames; a horizon two slots later moves the poses (by 5e-4)."""
+    seq = open_sequence(EXAMPLE)
+    cfg = load_config(None, None, {"backend": {"enabled": False}, "tracking": {
+        "frontend_window": 3, "frontend_sources": 2, "frontend_radius": 1, "max_age": 4,
+        "filter_thresh": 0.8, "keyframe_thresh": 1.0, "warmup": 6}})
+    held, kept = [], []
+    forget = FactorGraph.forget_inactive
+
+    def counting(graph, before):
+        forget(graph, before)
+        held.append(len(graph.ii_inac))
+
+    monkeypatch.setattr(FactorGraph, "forget_inactive", counting)
+    forgetting = Slam(cfg, make_matcher(cfg)).run(seq)[0]
+    monkeypatch.setattr(FactorGraph, "forget_inactive",
+                        lambda graph, before: kept.append(len(graph.ii_inac)))
+    keeping = Slam(cfg, make_matcher(cfg)).run(seq)[0]
+    assert len(forgetting.keyframes) >= 12  # measured 15
+    assert np.array_equal(forgetting.keyframes, keeping.keyframes)
+    assert np.array_equal(forgetting.poses_c2w, keeping.poses_c2w)
+    assert max(held[-5:]) <= 0.5 * kept[-1], (held, kept)  # measured 14 held, 58 kept

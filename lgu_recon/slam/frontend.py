@@ -215,6 +215,21 @@ class Frontend:
         self.lost.append(self._frame(k))
         self.buffer.remove(k)
 
+    def horizon(self) -> int:
+        """The slot before which no later frontend step looks at an inactive edge, so that the
+        graph can forget those with an end before it (:meth:`FactorGraph.forget_inactive`).
+
+        Every later update's window starts after the oldest source of its active edges
+        (:meth:`FactorGraph.update`), and takes inactive edges down to ``inactive_margin``
+        slots before that; new edges join only slots among the newest ``frontend_window`` (and
+        the temporal neighbours of the newest ``frontend_sources``), and the edge search
+        suppresses candidates at most ``frontend_nms`` slots from an edge already there.
+        """
+        cfg, g, t1 = self.cfg, self.graph, self.buffer.n
+        reach = t1 - max(cfg.frontend_window, cfg.frontend_sources + cfg.frontend_radius + 1)
+        oldest = min(reach, int(g.ii.min())) if len(g) else reach
+        return min(oldest + 1 - cfg.inactive_margin, reach - cfg.frontend_nms)
+
     def _track(self) -> float | None:
         """The frontend's first pass for the newest slot; returns its edge confidence."""
         g, cfg, buf = self.graph, self.cfg, self.buffer
@@ -224,6 +239,7 @@ class Frontend:
                                 rad=cfg.frontend_radius, nms=cfg.frontend_nms, beta=cfg.beta,
                                 thresh=cfg.frontend_thresh, max_flow=cfg.proximity_max_flow,
                                 remove=True)
+        g.forget_inactive(self.horizon())
         for _ in range(cfg.iters1):
             g.update(None, None, inactive_margin=cfg.inactive_margin)
         return g.confidence(t1 - 1)

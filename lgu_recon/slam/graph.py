@@ -138,6 +138,17 @@ class FactorGraph:
         self.ii, self.jj, self.age = self.ii[keep], self.jj[keep], self.age[keep]
         self.target, self.weight = self.target[keep], self.weight[keep]
 
+    def forget_inactive(self, before: int) -> None:
+        """Drop the inactive edges with an end before slot ``before``: the caller guarantees
+        that no later update's window and no later edge search reaches them (the frontend: see
+        :meth:`~lgu_recon.slam.frontend.Frontend.horizon`), so the map's old measurements are not
+        held and copied at every retirement."""
+        keep = (self.ii_inac >= before) & (self.jj_inac >= before)
+        if bool(keep.all()):
+            return
+        for name in ("ii_inac", "jj_inac", "target_inac", "weight_inac"):
+            setattr(self, name, getattr(self, name)[keep])
+
     def remove_keyframe(self, k: int) -> None:
         """Drop every edge touching slot ``k`` and renumber the slots above it (the buffer is
         shifted by the caller)."""
