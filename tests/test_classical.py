@@ -103,3 +103,24 @@ def test_occluded_cells_lose_confidence(seq, truth):
 def test_scale_must_divide_the_grid():
     with pytest.raises(ValueError, match="scale"):
         ClassicalOptions(scale=0.3)
+
+
+def test_measurements_are_reused_until_a_frame_leaves_the_buffer(seq):
+    """A pair measured once is not measured again while the estimate stays put; a frame removed
+    from the buffer takes its pairs' measurements with it (they are never asked for again), and
+    the pairs of the frames left keep theirs."""
+    matcher = ClassicalMatcher()
+    buf = KeyframeBuffer(4, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32), matcher.grid)
+    for k in range(3):
+        img = torch.from_numpy(np.ascontiguousarray(seq.images[k])).permute(2, 0, 1).contiguous()
+        buf.append(10 + k, float(k), matcher.features(img))
+    ii, jj = torch.tensor([0, 1, 0]), torch.tensor([1, 2, 2])
+    first = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
+    assert set(matcher._cache) == {(10, 11), (11, 10), (11, 12), (12, 11), (10, 12), (12, 10)}
+    again = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
+    assert torch.equal(first.targets, again.targets)
+    buf.remove(1)  # frame 11 leaves; slots 0, 1 are frames 10, 12
+    ii, jj = torch.tensor([0]), torch.tensor([1])
+    kept = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
+    assert set(matcher._cache) == {(10, 12), (12, 10)} and set(matcher._keys_of) == {10, 12}
+    assert torch.equal(kept.targets[0], first.targets[2])

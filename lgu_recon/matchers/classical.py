@@ -172,6 +172,7 @@ class ClassicalMatcher(Matcher):
         self._dis = cv2.DISOpticalFlow_create(PRESETS[options.preset])
         # (id_i, id_j) -> (target (h, w, 2), weight (h, w), reprojection used (h, w, 2))
         self._cache: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor]] = {}
+        self._keys_of: dict[int, set[tuple[int, int]]] = {}  # frame id -> its keys in the cache
 
     @property
     def stride(self) -> int:
@@ -226,11 +227,19 @@ class ClassicalMatcher(Matcher):
         moved = torch.hypot(d[..., 0], d[..., 1]).mean()
         return bool(moved > self.options.remeasure)
 
+    def _forget(self, gone: set[int]) -> None:
+        """Drop the measurements of frames ``gone`` from the buffer (removed keyframes, filled
+        frames): they never come back."""
+        for f in gone:
+            for key in self._keys_of.pop(f):
+                self._cache.pop(key, None)
+                other = key[1] if key[0] == f else key[0]
+                if other in self._keys_of:
+                    self._keys_of[other].discard(key)
+
     def match(self, buffer, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:
         ids = buffer.frame_ids[: buffer.n].tolist()
-        live = set(ids)  # frames gone from the buffer (removed keyframes, filled frames) never
-        for key in [k for k in self._cache if not (k[0] in live and k[1] in live)]:  # come back
-            del self._cache[key]
+        self._forget(set(self._keys_of) - set(ids))
         edges = list(zip(ii.tolist(), jj.tolist()))
         keys = [(ids[i], ids[j]) for i, j in edges]
         given = {e: coords[k].cpu() for k, e in enumerate(edges)}
@@ -249,6 +258,8 @@ class ClassicalMatcher(Matcher):
             # copies: a view of the batch of coordinates would keep the whole batch alive
             self._cache[(ids[i], ids[j])] = (*ab, c[(i, j)].clone())
             self._cache[(ids[j], ids[i])] = (*ba, c[(j, i)].clone())
+            for f in (ids[i], ids[j]):
+                self._keys_of.setdefault(f, set()).update({(ids[i], ids[j]), (ids[j], ids[i])})
         targets = torch.stack([self._cache[k][0] for k in keys]).to(coords)
         conf = torch.stack([self._cache[k][1] for k in keys]).to(coords)
         weights = conf[..., None].expand(*conf.shape, 2).contiguous()
