@@ -35,7 +35,7 @@ from .io.frames import Sequence, open_sequence
 from .io import colmap
 from .io.atomic import write_text_atomic
 from .io.export import check_export_size
-from .io.sensor_depth import sensor_report
+from .io.sensor_depth import colour_offset, depth_sample, offset_warning, sensor_report
 from .io.trajectory import Trajectory, write_tum
 from .matchers.base import Matcher
 from .matchers.classical import ClassicalMatcher
@@ -423,12 +423,16 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                                     working_size=size, target_area=cfg.input.target_area,
                                     depth_max=cfg.sensor.range_max,
                                     progress=lambda d, n: progress("loading", d, n))
-                sensor_depth = sensor_report(seq.depth_stats, cfg.sensor)
+                offset = colour_offset(depth_sample(seq), cfg.sensor) if seq.has_depth else None
+                sensor_depth = sensor_report(seq.depth_stats, cfg.sensor, offset)
                 loading.frames += len(seq)
             if sensor_depth:
-                LOG.info("sensor depth: %.1f%% of pixels valid, %.1f%% beyond the range (dropped)",
-                         100 * sensor_depth["valid_fraction"], 100 * sensor_depth["beyond_range_dropped"])
-            for w in seq.warnings:
+                LOG.info("sensor depth: %.1f%% of pixels valid, %.1f%% beyond the range (dropped)%s",
+                         100 * sensor_depth["valid_fraction"], 100 * sensor_depth["beyond_range_dropped"],
+                         "" if offset is None else f"; against the colour {offset.dx:+.1f}, "
+                                                   f"{offset.dy:+.1f} px (x, y)")
+            load_warnings = list(seq.warnings) + [w for w in [offset_warning(offset, seq.source)] if w]
+            for w in load_warnings:
                 LOG.warning(w)
             LOG.info("%d frames at %dx%d, intrinsics %s (%s)", len(seq), seq.size[1], seq.size[0],
                      np.round(seq.intrinsics, 3).tolist(), seq.calibration.source)
@@ -475,7 +479,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "focal_guessed": bool(given.calibration.guessed),
                 "timestamps_from": seq.timestamp_source,
                 "scale": "metric" if res.metric else "arbitrary",
-                "warnings": list(seq.warnings) + ([first_pass["message"]] if first_pass else []),
+                "warnings": load_warnings + ([first_pass["message"]] if first_pass else []),
                 "wall_time_s": {},  # filled at the end, with "profile"
                 "config": cfg.to_dict(),
                 "per_frame": [{"frame": i, "timestamp": float(seq.timestamps[i]), **q.to_dict()}

@@ -113,7 +113,10 @@ def test_mono_ate_on_synthetic(example_runs):
 
 def test_rgbd_is_metric_without_scale_alignment(example_runs):
     out = example_runs["rgbd"]
-    assert json.loads((out / "report.json").read_text())["scale"] == "metric"
+    report = json.loads((out / "report.json").read_text())
+    assert report["scale"] == "metric"
+    offset = report["sensor_depth"]["colour_offset"]  # the example's depth is registered
+    assert not offset["misregistered"] and abs(offset["dx_px"]) < 0.5 and abs(offset["dy_px"]) < 0.5, offset
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")
     # measured 0.0133 % (0.063 % without the prior for depth-tracked centres; 0.080 % without
     # the point-to-plane term; 0.30 % before filled frames got depth)
@@ -147,8 +150,8 @@ def test_rgbd_tolerates_depth_misregistered_against_colour(tmp_path):
     """The room's Kinect-class depth 3 px right of the colour (a wrong depth-to-colour
     registration): the point-to-plane term aligns depth with depth, which the shift does not
     bias, so the flow's error through the shifted keyframe depth moves the poses less.  Measured
-    metric ATE 2.91 mm (4.25 mm without the term; 1.36 mm registered).  Tolerated, not detected:
-    nothing reports the shift."""
+    metric ATE 2.91 mm (4.25 mm without the term; 1.36 mm registered).  Tolerated, and reported:
+    the depth edges against the colour's gradients measure the shift, and the run warns."""
     import cv2
 
     from lgu_recon import synthetic as syn
@@ -165,6 +168,10 @@ def test_rgbd_tolerates_depth_misregistered_against_colour(tmp_path):
     result = evaluate(read_tum(tmp_path / "out" / "trajectory.txt"),
                       read_tum(tmp_path / "room" / "groundtruth.txt"), "se3")
     assert result.ate_rmse < 0.0044, result.ate_rmse  # m; measured 2.91 mm
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    offset = report["sensor_depth"]["colour_offset"]
+    assert offset["misregistered"] and abs(offset["dx_px"] - 3) < 0.5 and abs(offset["dy_px"]) < 0.5, offset
+    assert any("off the colour" in w and "align-depth-to-colour" in w for w in report["warnings"])
 
 
 def test_eval_command(example_runs, tmp_path):

@@ -1,15 +1,17 @@
 """Sensor depth that misleads (lgu_recon.io.sensor_depth): flying pixels at depth edges and
-depth beyond the sensor's range are dropped and counted; noise and holes are not edges."""
+depth beyond the sensor's range are dropped and counted; noise and holes are not edges; depth
+shifted against the colour is measured and reported."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from lgu_recon import synthetic as syn
 from lgu_recon.config.options import SensorOptions
 from lgu_recon.io.frames import open_sequence
-from lgu_recon.io.sensor_depth import depth_edges, sensor_report
+from lgu_recon.io.sensor_depth import colour_offset, depth_edges, offset_warning, sensor_report
 
 
 @pytest.fixture(scope="module")
@@ -65,3 +67,28 @@ def test_depth_beyond_the_range_is_dropped_and_counted(room, tmp_path):
     assert far > 0 and report["beyond_range_dropped"] == pytest.approx(far / pixels, abs=1e-4)
     assert report["valid_fraction"] == pytest.approx(valid / pixels, abs=1e-4)
     assert sensor_report(open_sequence(tmp_path, use_depth=False).depth_stats, SensorOptions()) is None
+
+
+@pytest.mark.parametrize("noise", [False, True])
+@pytest.mark.parametrize("shift", [(0, 0), (3, 0), (0, -2), (-4, 3)])
+def test_depth_shifted_against_the_colour_is_measured(room, shift, noise):
+    """The room's depth moved by ``shift`` px against its colour (a depth camera not registered
+    to the colour one), exact or with Kinect-class noise and holes along the edges: the check
+    finds the shift to a fraction of a pixel and calls it misregistered; registered depth is not."""
+    rng = np.random.default_rng(0)
+    move = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    frames = []
+    for image, depth in zip(room.images, room.depths):
+        if noise:
+            depth = syn.sensor_depth(depth, room.intrinsics, rng, syn.DepthNoise())
+        frames.append((image, cv2.warpAffine(depth.astype(np.float32), move, depth.shape[::-1],
+                                             flags=cv2.INTER_NEAREST, borderValue=0)))
+    offset = colour_offset(frames, SensorOptions())
+    assert offset.frames == len(frames)
+    # measured: within 0.05 px exact, 0.26 px noisy (the holes' fill)
+    assert abs(offset.dx - shift[0]) < 0.39 and abs(offset.dy - shift[1]) < 0.39, offset
+    assert offset.misregistered == (shift != (0, 0)), offset
+    warning = offset_warning(offset, "room")
+    assert (warning is None) == (shift == (0, 0))
+    if warning:
+        assert warning.startswith("room: the depth lies") and "align-depth-to-colour" in warning
