@@ -6,7 +6,7 @@ import torch
 from lgu_recon.config.options import BAOptions, SensorOptions
 from lgu_recon.geometry import projective, se3
 from lgu_recon.ops import point_to_plane
-from lgu_recon.ops.ba import dense_ba
+from lgu_recon.ops.ba import calibrating_ba, dense_ba
 
 H, W = 24, 32
 INTR = torch.tensor([26.0, 26.0, 15.5, 11.5], dtype=torch.float64)
@@ -130,3 +130,37 @@ def test_chunked_system_is_the_whole(monkeypatch):
     assert torch.count_nonzero(whole[0]) > 0
     for a, b in zip(whole, chunked):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("free", ["focal", "fxfy"])
+@pytest.mark.parametrize("reference", [False, True])
+def test_depth_alone_finds_the_focal(free, reference, monkeypatch):
+    """With no flow weight, the two views' sensor depth back-projected through a focal 3 % off
+    (fx and fy 3 % and 2 % off with ``fxfy``) are two differently bent corners: the calibrating
+    BA brings the focal and the second pose back, quadratically (the focal blocks are right:
+    undamped, so that the damping's linear rate does not hide them), in the compiled BA and in
+    the torch reference."""
+    if reference:
+        monkeypatch.setenv("LGU_RECON_EXT", "0")
+    poses, sens, _ = two_views()
+    start = poses.clone()
+    start[1] = se3.retr(torch.tensor([0.01, -0.01, 0.01, 0.01, -0.01, 0.01],
+                                     dtype=torch.float64), poses[1])
+    intr = INTR.clone()
+    intr[:2] *= torch.tensor([1.03, 1.03 if free == "focal" else 1.02], dtype=torch.float64)
+    ii, jj = torch.tensor([0, 1]), torch.tensor([1, 0])
+    targets = torch.zeros(2, H, W, 2, dtype=torch.float64)
+    weights = torch.zeros_like(targets)
+    opts = BAOptions(iters=1, depth_weight=1.0, lm=1e-9, ep=1e-9)
+    p, d, k = start, sens.clone(), intr
+    errors = []
+    for _ in range(4):
+        p, d, k, _ = calibrating_ba(p, d, k, targets, weights, 1e-4, ii, jj, 1, 2, opts,
+                                    disps_sens=sens, free=free)
+        errors.append(float((k[:2] / INTR[:2] - 1).abs().max()))
+    # measured 2.9e-3, 8.5e-6, 5.0e-11, 1.3e-15 (focal; fxfy alike): the error squares each step
+    assert errors[1] < errors[0] / 100 and errors[2] < errors[1] / 1e4 and errors[3] < 1e-13, errors
+    assert float(se3.log(se3.compose(p[1], se3.inv(poses[1]))).norm()) < 1e-13  # measured 5e-16
+    no_depth = calibrating_ba(start, sens, intr, targets, weights, 1e-4, ii, jj, 1, 2,
+                              BAOptions(iters=4), disps_sens=sens, free=free)[2]
+    assert torch.equal(no_depth, intr)  # without the term nothing observes the focal

@@ -21,9 +21,10 @@ the same system: it borders the pose system, couples to every depth, and its mar
 comes from the solved system.  The compiled CPU twins take it too; on CUDA it runs this
 module's torch (the CUDA linearisation keeps the focal fixed).
 
-With sensor depth and ``options.depth_weight``, :func:`dense_ba` adds the point-to-plane term
-between the depth maps (:mod:`.point_to_plane`, torch) to the reduced pose system, in either
-path; :func:`calibrating_ba` does not (the term has no focal Jacobian).
+With sensor depth and ``options.depth_weight``, both add the point-to-plane term between the
+depth maps (:mod:`.point_to_plane`, torch) to the reduced pose system, in either path, with its
+focal blocks in :func:`calibrating_ba` (the focal's marginal deviation keeps the flow's residual
+variance: the term's residuals are in metres, not pixels).
 
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
 (``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
@@ -152,10 +153,7 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
     E = len(ii)
     ii = ii.to(device=disps.device, dtype=torch.long)
     jj = jj.to(device=disps.device, dtype=torch.long)
-    # the point-to-plane term has no focal Jacobian: with the focal free it would hold the poses
-    # to the geometry of the current focal (on the room, RGB-D, --intrinsics refine: focal +1.64 %
-    # and 7.1 mm ATE with it, +0.82 % and 3.4 mm without)
-    surf = _depth_surfaces(disps_sens, intrinsics, ii, jj, options) if F > 0 and nk == 0 else None
+    surf = _depth_surfaces(disps_sens, intrinsics, ii, jj, options) if F > 0 else None
     if (nk == 0 or disps.device.type == "cpu") and build.use(
             "ba_schur", disps, poses, targets, weights) and (
             options.huber is None or options.huber >= 0):
@@ -174,8 +172,8 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
     for _ in range(options.iters):
         lin = _linearize(poses, disps, intrinsics, targets, weights, graph.ii, graph.jj,
                          options, not options.motion_only, ws, nk)
-        geo = None if surf is None else _depth_system(poses, surf, intrinsics, ii, jj, t0, F,
-                                                      options)
+        geo = None if surf is None else _depth_system(poses, surf, intrinsics.reshape(4), ii, jj,
+                                                      t0, F, options, nk)
         if options.motion_only:
             if F > 0:
                 H, v = _pose_system(lin, graph)
@@ -190,6 +188,8 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
             poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
         if dk is not None:  # (1, 4) like the input
             intrinsics = projective.scale_focal(intrinsics.reshape(4), dk)[None]
+            if surf is not None:  # the depth maps are back-projected through the focal
+                surf = _depth_surfaces(disps_sens, intrinsics.reshape(4), ii, jj, options)
         kx = graph.kx
         disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
     return poses, disps, intrinsics.reshape(-1)[:4] if nk else intrinsics, fit
@@ -216,7 +216,7 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
             pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij, nk=nk)
         if surf is not None:
-            Sg, rg = _depth_system(poses, surf, intrinsics, ii, jj, t0, F, options)
+            Sg, rg = _depth_system(poses, surf, intrinsics.reshape(4), ii, jj, t0, F, options, nk)
             S += Sg.to(S.dtype)
             rhs += rg.to(rhs.dtype)
         if nk:
@@ -224,6 +224,8 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
             x, fit = _solve_bordered(S, rhs, float(chi2), float(nobs), options, nk)
             dx, df = x[:6 * F].view(F, 6), x[6 * F:]
             intrinsics = projective.scale_focal(intrinsics.reshape(4), df)[None]
+            if surf is not None:  # the depth maps are back-projected through the focal
+                surf = _depth_surfaces(disps_sens, intrinsics.reshape(4), ii, jj, options)
         elif F > 0:
             dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
         else:
@@ -502,18 +504,38 @@ _DEPTH_CHUNK_PAIRS = 1 << 18
 
 
 def _depth_system(poses: Tensor, surf: point_to_plane.Surfaces, intrinsics: Tensor, ii: Tensor,
-                  jj: Tensor, t0: int, F: int, options: BAOptions) -> tuple[Tensor, Tensor]:
-    """The point-to-plane term's pose system ``(6F, 6F)``, ``(6F,)`` (float64) for the edges
-    ``ii -> jj`` with the window ``[t0, t0 + F)`` free; linearised in chunks of edges with at
-    most :data:`_DEPTH_CHUNK_PAIRS` pixel pairs (a global BA has thousands of edges)."""
+                  jj: Tensor, t0: int, F: int, options: BAOptions,
+                  nk: int = 0) -> tuple[Tensor, Tensor]:
+    """The point-to-plane term's pose system ``(6F + nk, 6F + nk)``, ``(6F + nk,)`` (float64)
+    for the edges ``ii -> jj`` with the window ``[t0, t0 + F)`` free and ``nk`` free log-focals
+    bordering it as in :func:`_focal_border`; linearised in chunks of edges with at most
+    :data:`_DEPTH_CHUNK_PAIRS` pixel pairs (a global BA has thousands of edges)."""
     step = max(1, _DEPTH_CHUNK_PAIRS // surf.sample.shape[2])
     parts = [point_to_plane.linearize(poses, surf, intrinsics, ii[s:s + step], jj[s:s + step],
-                                      options.depth_weight * WEIGHT_SCALE, options.depth_gate)
+                                      options.depth_weight * WEIGHT_SCALE, options.depth_gate, nk)
              for s in range(0, len(ii), step)]
-    H, v = _pose_blocks(torch.cat([p.Ad for p in parts]), torch.cat([p.Hjj for p in parts]),
-                        torch.cat([p.gj for p in parts]),
-                        *_pose_index(_free_index(ii - t0, F), _free_index(jj - t0, F), F), F)
-    return _dense(H, F), v
+    Ad = torch.cat([p.Ad for p in parts])
+    pi, pj = _free_index(ii - t0, F), _free_index(jj - t0, F)
+    H, v = _pose_blocks(Ad, torch.cat([p.Hjj for p in parts]), torch.cat([p.gj for p in parts]),
+                        *_pose_index(pi, pj, F), F)
+    S = _dense(H, F)
+    if not nk:
+        return S, v
+    return _bordered(S, v, torch.cat([p.Hjf for p in parts]), Ad, pi, pj,
+                     torch.cat([p.Hff for p in parts]).sum(0), torch.cat([p.gf for p in parts]).sum(0))
+
+
+def _bordered(S: Tensor, rhs: Tensor, Bj: Tensor, A: Tensor, pi: Tensor, pj: Tensor, Sff: Tensor,
+              rf: Tensor) -> tuple[Tensor, Tensor]:
+    """The pose system ``S (6F, 6F)``, ``rhs (6F,)`` bordered by ``n`` focals: ``(6F + n,
+    6F + n)``, ``(6F + n,)`` with the focal-pose blocks ``Bj (E, 6, n)`` of each edge's pose
+    ``pj`` and ``-A^T Bj`` of its pose ``pi`` (window indices, ``F``: fixed), the focal block
+    ``Sff (n, n)`` and gradient ``rf (n,)``."""
+    F, n = S.shape[0] // 6, Bj.shape[2]
+    Spf = torch.zeros(F + 1, 6, n, dtype=torch.float64, device=S.device)
+    Spf.index_add_(0, torch.cat([pj, pi]), torch.cat([Bj, -(A.transpose(1, 2) @ Bj)]))
+    Spf = Spf[:-1].reshape(6 * F, n)
+    return torch.cat([torch.cat([S, Spf], 1), torch.cat([Spf.T, Sff], 1)]), torch.cat([rhs, rf])
 
 
 def _dense(blocks: Tensor, F: int) -> Tensor:
@@ -526,7 +548,8 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens, opti
                 ) -> tuple[Tensor | None, Tensor, Tensor | None, FocalFit | None]:
     """One Schur-complement step; returns ``(dx (F, 6) or None, dz (K, h, w), df (n,) or None,
     fit or None)``, the last two with ``n`` free log-focals (``lin.Hff`` set).  ``geo``: a
-    pose-only term ``(6F, 6F)``, ``(6F,)`` added to the reduced system (the point-to-plane one).
+    term without depths, ``(6F + n, 6F + n)``, ``(6F + n,)``, added to the reduced system (the
+    point-to-plane one, :func:`_depth_system`).
 
     The pose-depth coupling of edge ``e = (k -> j)`` is ``E_e = J_j^T W J_z`` for pose ``j``
     and ``-A_e^T E_e`` for pose ``k`` (``A_e = Ad(G_kj)``).  For each depth frame ``k`` the
@@ -597,11 +620,12 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens, opti
     u = torch.zeros(F + 1, 6, dtype=torch.float64, device=dev)
     u.index_add_(0, torch.cat([pj, graph.pi]), torch.cat([ue, -(AT @ ue[..., None])[..., 0]]))
     rhs = v - u[:-1].reshape(-1)
-    if geo is not None:
-        S, rhs = S + geo[0], rhs + geo[1]
     fit = df = None
     if nk:
         S, rhs = _focal_border(lin, graph, S, rhs, Eij, EfK, QEf, Qb)
+    if geo is not None:  # bordered too where the focal is free
+        S, rhs = S + geo[0], rhs + geo[1]
+    if nk:
         x, fit = _solve_bordered(S, rhs, float(lin.chi2.sum()), float(lin.nobs.sum()), options,
                                  nk)
         dx, df = x[:6 * F].view(F, 6), x[6 * F:]
@@ -631,18 +655,10 @@ def _focal_border(lin: _Linearization, graph: _Graph, S: Tensor, rhs: Tensor, Ei
     :func:`_schur_step` scaled them; ``EfK (K, n, hw)`` the depth frames' focal couplings
     (scaled like ``Eij``), ``QEf`` the same times ``C^-1`` where they are not scaled.
     """
-    F, kidx, dtype = graph.F, graph.kidx, Eij.dtype
-    n = lin.Hff.shape[1]
-    AT = lin.Ad.transpose(1, 2)
-    X = torch.bmm(Eij, QEf.index_select(0, kidx).transpose(1, 2)).double()  # (E, 6, n)
-    Bj = lin.Hjf - X
-    Spf = torch.zeros(F + 1, 6, n, dtype=torch.float64, device=S.device)
-    Spf.index_add_(0, torch.cat([graph.pj, graph.pi]), torch.cat([Bj, -(AT @ Bj)]))
+    X = torch.bmm(Eij, QEf.index_select(0, graph.kidx).transpose(1, 2)).double()  # (E, 6, n)
     Sff = lin.Hff.sum(0) - torch.einsum("kah,kbh->ab", QEf, EfK).double()
     rf = lin.gf.sum(0) - torch.einsum("kah,kh->a", EfK, Qb).double()
-    Spf = Spf[:-1].reshape(6 * F, n)
-    top = torch.cat([S, Spf], 1)
-    return torch.cat([top, torch.cat([Spf.T, Sff], 1)]), torch.cat([rhs, rf])
+    return _bordered(S, rhs, lin.Hjf - X, lin.Ad, graph.pi, graph.pj, Sff, rf)
 
 
 def _solve_bordered(S: Tensor, rhs: Tensor, chi2: float, nobs: float, options,

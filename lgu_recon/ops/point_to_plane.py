@@ -19,7 +19,11 @@ the depths' Schur complement alone.
 
 Jacobians with the BA's left retraction ``T <- Exp(xi) T``, ``xi = (v, w)``: ``d r / d xi_j =
 -[n, X' x n]`` (``Y`` held: on a plane it moves along the plane, which ``n`` does not see);
-pose ``i``'s follows as in the flow term, ``J_i = -J_j Ad(G_ij)``.
+pose ``i``'s follows as in the flow term, ``J_i = -J_j Ad(G_ij)``.  With free log-focals
+(:func:`~lgu_recon.ops.ba.calibrating_ba`) both depth maps are back-projected through the focal,
+so ``d X / d log fx = (-X_x, 0, 0)`` for ``X_i`` and ``Y`` alike: ``d r / d log fx = n_x Y_x -
+(n . R e_x) X_{i,x}`` (``log fy`` likewise along ``y``; one log-focal: their sum); the normals'
+own change is of second order at a small residual.
 """
 
 from __future__ import annotations
@@ -133,14 +137,19 @@ class PointToPlane:
     Hjj: Tensor  # (E, 6, 6) float64 sum of J_j^T W J_j
     gj: Tensor  # (E, 6) float64 J_j^T W r
     pairs: Tensor  # (E,) associated pixel pairs that carry weight
+    Hjf: Tensor | None = None  # (E, 6, n) float64 sum of J_j^T W J_f, with n free log-focals
+    Hff: Tensor | None = None  # (E, n, n) float64 sum of J_f^T W J_f
+    gf: Tensor | None = None  # (E, n) float64 J_f^T W r
 
 
 def linearize(poses: Tensor, surf: Surfaces, intrinsics: Tensor, ii: Tensor, jj: Tensor,
-              weight: float, gate: float) -> PointToPlane:
+              weight: float, gate: float, nk: int = 0) -> PointToPlane:
     """The term's pieces for edges ``ii -> jj`` (``(E,)``) at world-to-camera ``poses (P, 7)``;
-    ``intrinsics (4,)`` of the grid, ``weight`` the information of a residual of one deviation
-    (the flow term's is its confidence times ``ops.ba.WEIGHT_SCALE`` per grid pixel squared);
-    every frame of an edge must have its row in ``surf``."""
+    ``intrinsics (4,)`` of the grid (``surf`` made with the same), ``weight`` the information of
+    a residual of one deviation (the flow term's is its confidence times ``ops.ba.WEIGHT_SCALE``
+    per grid pixel squared); every frame of an edge must have its row in ``surf``.  ``nk``: free
+    log-focals (:data:`~lgu_recon.geometry.projective.FOCAL_PARAMS`: 1 one focal, 2 fx and fy),
+    whose blocks are then set."""
     k = intrinsics.reshape(4)
     h, w = surf.shape
     hw = h * w
@@ -183,6 +192,19 @@ def linearize(poses: Tensor, surf: Surfaces, intrinsics: Tensor, ii: Tensor, jj:
     J[:, 5] = Xc[0] * N[1] - Xc[1] * N[0]
     WJ = J * W[:, None]
     Hjj = torch.bmm(WJ, J.transpose(1, 2)).double()
-    gj = torch.bmm(WJ, (r * keep)[..., None])[..., 0].double()
-    return PointToPlane(se3.adjoint(Gij.double()), Hjj, gj, keep.sum(1))
+    rk = (r * keep)[..., None]
+    gj = torch.bmm(WJ, rk)[..., 0].double()
+    out = PointToPlane(se3.adjoint(Gij.double()), Hjj, gj, keep.sum(1))
+    if nk:
+        # d(n . X' - n . Y) / d log f per axis: X_i and Y both scale with 1 / f
+        Y = Xc * (scale + 1.0)
+        nR = torch.einsum("cem,ecd->dem", N, R)  # (2.., E, m): n . R e_d
+        Jf = torch.stack([N[a] * Y[a] - nR[a] * src[:, a] for a in (0, 1)], 1)  # (E, 2, m)
+        if nk == 1:
+            Jf = Jf.sum(1, keepdim=True)
+        WJf = Jf * W[:, None]
+        out.Hjf = torch.bmm(WJ, Jf.transpose(1, 2)).double()
+        out.Hff = torch.bmm(WJf, Jf.transpose(1, 2)).double()
+        out.gf = torch.bmm(WJf, rk)[..., 0].double()
+    return out
 
