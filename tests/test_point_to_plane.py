@@ -38,6 +38,16 @@ def two_views(seed=0):
     return poses, sens, g
 
 
+def depth_only(offset: list[float]):
+    """The two views, the second pose moved by ``offset`` (a twist), both edges between them,
+    and flow that weighs nothing: ``(poses, sens, start, ii, jj, targets, weights)``."""
+    poses, sens, _ = two_views()
+    start = poses.clone()
+    start[1] = se3.retr(torch.tensor(offset, dtype=torch.float64), poses[1])
+    targets = torch.zeros(2, H, W, 2, dtype=torch.float64)
+    return poses, sens, start, torch.tensor([0, 1]), torch.tensor([1, 0]), targets, torch.zeros_like(targets)
+
+
 @pytest.mark.parametrize("reference", [False, True])
 @pytest.mark.parametrize("motion_only", [True, False])
 def test_depth_alone_places_a_frame(motion_only, reference, monkeypatch):
@@ -46,13 +56,7 @@ def test_depth_alone_places_a_frame(motion_only, reference, monkeypatch):
     compiled BA (where built) and in the torch reference alike."""
     if reference:
         monkeypatch.setenv("LGU_RECON_EXT", "0")
-    poses, sens, g = two_views()
-    start = poses.clone()
-    start[1] = se3.retr(torch.tensor([0.02, -0.015, 0.02, 0.02, -0.025, 0.015],
-                                     dtype=torch.float64), poses[1])
-    ii, jj = torch.tensor([0, 1]), torch.tensor([1, 0])
-    targets = torch.zeros(2, H, W, 2, dtype=torch.float64)
-    weights = torch.zeros_like(targets)
+    poses, sens, start, ii, jj, targets, weights = depth_only([0.02, -0.015, 0.02, 0.02, -0.025, 0.015])
     opts = BAOptions(iters=1, depth_weight=1.0, motion_only=motion_only)
     p, d = start, sens.clone()
     steps = []
@@ -142,15 +146,9 @@ def test_depth_alone_finds_the_focal(free, reference, monkeypatch):
     the torch reference."""
     if reference:
         monkeypatch.setenv("LGU_RECON_EXT", "0")
-    poses, sens, _ = two_views()
-    start = poses.clone()
-    start[1] = se3.retr(torch.tensor([0.01, -0.01, 0.01, 0.01, -0.01, 0.01],
-                                     dtype=torch.float64), poses[1])
+    poses, sens, start, ii, jj, targets, weights = depth_only([0.01, -0.01, 0.01, 0.01, -0.01, 0.01])
     intr = INTR.clone()
     intr[:2] *= torch.tensor([1.03, 1.03 if free == "focal" else 1.02], dtype=torch.float64)
-    ii, jj = torch.tensor([0, 1]), torch.tensor([1, 0])
-    targets = torch.zeros(2, H, W, 2, dtype=torch.float64)
-    weights = torch.zeros_like(targets)
     opts = BAOptions(iters=1, depth_weight=1.0, lm=1e-9, ep=1e-9)
     p, d, k = start, sens.clone(), intr
     errors = []
