@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import shutil
 import time
 
 import pytest
@@ -715,3 +716,24 @@ def test_a_killed_build_does_not_lock_the_cache_forever(tmp_path):
     (tmp_path / "lock").touch()
     with build._build_lock(tmp_path):
         assert not (tmp_path / "lock").exists()
+
+
+def test_another_checkout_of_the_same_sources_loads_the_build(tmp_path, monkeypatch):
+    """Two checkouts of the same ``csrc/`` (a CI clone and a working tree) share the cache: the
+    second loads the first one's build instead of compiling again (the build names copies of the
+    sources inside its folder; with the checkouts' own paths, torch's build.ninja changed and
+    everything was rebuilt at each switch)."""
+    try:
+        build.module("cpu")
+    except build.ExtensionUnavailable as e:
+        pytest.skip(f"the CPU ops are not built here: {e}")
+    root = build.csrc_dir()
+    srcs, headers = build._sources("cpu", root)
+    digest = build._digest("cpu", srcs + headers)
+    ran = build.cache_dir() / f"ext-cpu-{digest}" / ".ninja_log"  # a line per command ninja ran
+    before = ran.read_text()
+    other = tmp_path / "checkout" / "csrc"
+    shutil.copytree(root, other)
+    monkeypatch.setattr(build, "csrc_dir", lambda: other)
+    assert build._build("cpu") is not None
+    assert ran.read_text() == before

@@ -6,7 +6,8 @@ the same function and are used when they are built and the tensors' device match
 reference runs.  Nothing is compiled at import: the first call of an op that could use an
 extension builds it with :func:`torch.utils.cpp_extension.load` into a cache folder
 (``$LGU_RECON_EXT_DIR`` or ``~/.cache/lgu_recon``, one folder per source hash, reused by later
-processes).  When there is no compiler or the build fails, the reference runs and one warning
+processes and by other checkouts of the same sources: the build compiles copies of them kept in
+the folder).  When there is no compiler or the build fails, the reference runs and one warning
 per process says so.
 
 Environment:
@@ -203,6 +204,21 @@ def _build_lock(build_dir: Path):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+def _staged(files: list[Path], root: Path, dest: Path) -> list[Path]:
+    """Copies under ``dest`` of ``files`` (below ``root``), written where missing: a build from
+    them names the same paths from whichever checkout it came, so torch's ``build.ninja``, which
+    lists the source paths, does not change (and rebuild everything) between two checkouts of the
+    same sources sharing the cache."""
+    out = []
+    for f in files:
+        target = dest / f.relative_to(root)
+        if not target.is_file() or target.read_bytes() != f.read_bytes():
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(f, target)
+        out.append(target)
+    return out
+
+
 def _build(kind: str):
     if not enabled():
         raise ExtensionUnavailable("disabled by LGU_RECON_EXT=0")
@@ -238,10 +254,14 @@ def _build(kind: str):
     t0 = time.perf_counter()
     try:
         with _build_lock(build_dir):
+            staged = _staged(srcs + headers, root, build_dir / "src")[:len(srcs)]
             mod = cpp_extension.load(
-                name=name, sources=[str(p) for p in srcs],
-                extra_include_paths=[str(root / "include")], extra_cflags=_CFLAGS,
-                extra_ldflags=_LDFLAGS, extra_cuda_cflags=_CUDA_CFLAGS,
+                name=name, sources=[str(p) for p in staged],
+                # copies: torch appends its libraries to extra_ldflags in place, which changed
+                # the digest (and flags) of any later build in the process
+                extra_include_paths=[str(build_dir / "src" / "include")],
+                extra_cflags=list(_CFLAGS), extra_ldflags=list(_LDFLAGS),
+                extra_cuda_cflags=list(_CUDA_CFLAGS),
                 build_directory=str(build_dir), verbose=verbose, with_cuda=(kind == "cuda"))
     except Exception as e:  # compiler errors come as RuntimeError / CalledProcessError
         log = build_dir / "build-error.log"
