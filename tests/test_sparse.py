@@ -77,6 +77,13 @@ def test_relative_pose_of_a_wide_baseline(seq, matched):
     assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 2.7  # measured 1.79 degrees
 
 
+def test_no_relative_pose_from_matches_that_do_not_move(seq, matched):
+    """A camera that stood still gives matches on the same pixels: no epipolar geometry, and
+    OpenCV's five-point solver raises on it; the answer is "cannot be estimated"."""
+    xa = matched[0]
+    assert sparse.relative_pose(xa, xa.copy(), _K(seq), ransac_px=1.0) is None
+
+
 def test_agreement_tells_a_right_pose_from_one_two_degrees_off(seq, matched):
     R_true, t_true = _relative(seq)
     _, _, inliers = sparse.relative_pose(*matched, _K(seq), ransac_px=1.0)

@@ -72,10 +72,15 @@ def relative_pose(xa: np.ndarray, xb: np.ndarray, K: np.ndarray,
                   ransac_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Pose of camera ``b`` relative to camera ``a`` from matched pixels ``xa, xb (M, 2)``:
     ``(R, t, inliers)`` with ``x_b = R x_a + t``, ``|t| = 1`` and ``inliers (M,) bool`` (the
-    essential-matrix RANSAC inliers in front of both cameras); None if it cannot be estimated."""
+    essential-matrix RANSAC inliers in front of both cameras); None if it cannot be estimated
+    (under 8 matches, or samples OpenCV's five-point solver fails on: matches that do not move
+    between the views, or all on one pixel)."""
     if len(xa) < 8:
         return None
-    E, mask = cv2.findEssentialMat(xa, xb, K, cv2.RANSAC, 0.999, ransac_px)
+    try:
+        E, mask = cv2.findEssentialMat(xa, xb, K, cv2.RANSAC, 0.999, ransac_px)
+    except cv2.error:  # its polynomial solver asserts on degenerate samples instead of failing
+        return None
     if E is None or E.shape != (3, 3):
         return None
     _, R, t, mask = cv2.recoverPose(E, xa, xb, K, mask=mask)
