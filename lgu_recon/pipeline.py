@@ -60,10 +60,13 @@ class RunPaths:
     depth: Path | None = None
 
 
-def make_matcher(cfg: Config) -> Matcher:
-    """The matcher named by ``cfg.matcher.name``."""
+def make_matcher(cfg: Config, kind: str | None = None) -> Matcher:
+    """The matcher named by ``cfg.matcher.name``; the classical one needs the ``kind`` of its
+    input (``video`` | ``photos``), which settles its ``auto`` settings."""
     if cfg.matcher.name == "classical":
-        return ClassicalMatcher(cfg.matcher.classical)
+        if kind is None:
+            raise ValueError("the classical matcher is made for a kind of input (video or photos)")
+        return ClassicalMatcher(cfg.matcher.classical.for_input(kind))
     if cfg.matcher.name in ("droid", "lgu"):
         from .matchers.network import load_network_matcher
 
@@ -413,7 +416,9 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
         with _file_log(tmp / "log.txt", quiet) as events:
             LOG.info("lgu-recon %s on %s -> %s", __version__, paths.input, out)
             LOG.info("config: %s", json.dumps(cfg.to_dict()))
-            matcher = make_matcher(cfg)
+            # a network and its weights are checked before the frames are read; the classical
+            # matcher is made once they are, for their kind
+            matcher = None if cfg.matcher.name == "classical" else make_matcher(cfg)
             meter = StageMeter()
             size = tuple(cfg.input.image_size) if cfg.input.image_size else None
             with meter.stage("loading") as loading:
@@ -437,6 +442,12 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
             LOG.info("%d frames at %dx%d, intrinsics %s (%s)", len(seq), seq.size[1], seq.size[0],
                      np.round(seq.intrinsics, 3).tolist(), seq.calibration.source)
             given = seq
+            kind = cfg.input.kind_of(seq.kind)
+            if matcher is None:
+                matcher = make_matcher(cfg, kind)
+            if cfg.matcher.name == "classical" and cfg.matcher.classical.remeasure == "auto":
+                LOG.info("matcher.classical.remeasure auto: %.1f grid px for %s",
+                         matcher.options.remeasure, kind)
             segments = track(paths.input, seq, cfg, matcher, progress, meter)
             # each segment's sequence, with its camera (estimated by tracking, refined by the model)
             cameras = [segment_camera(seq, r) for r in segments]
@@ -451,7 +462,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                     for folder in (IMAGES_DIR, "sparse"):
                         shutil.rmtree(tmp / folder, ignore_errors=True)
                     seq = undistort_sequence(given, lens.dist, lens, cameras[0].intrinsics)
-                    matcher = make_matcher(cfg)
+                    matcher = make_matcher(cfg, kind)
                     segments = track(paths.input, seq, cfg, matcher, progress, meter)
                     cameras = [segment_camera(seq, r) for r in segments]
                     segments, cameras, sections, dense = model_segments(segments, cameras, cfg,
@@ -469,6 +480,10 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                 "segments": [segment_entry(r) for r in segments],
                 "backend_edges": res.backend_edges,
                 "matcher": matcher.name,
+                # what the matcher ran with, its ``auto`` settings settled for the input's kind
+                "matcher_options": (dataclasses.asdict(matcher.options)
+                                    if isinstance(matcher, ClassicalMatcher) else None),
+                "input_kind": kind,
                 "device": str(cfg.device),
                 "torch": torch.__version__,
                 "host": platform.node(),

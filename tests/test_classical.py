@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from lgu_recon import synthetic
-from lgu_recon.config.options import ClassicalOptions
+from lgu_recon.config.options import REMEASURE_BY_KIND, ClassicalOptions
 from lgu_recon.matchers.classical import ClassicalMatcher
 from lgu_recon.slam.buffer import KeyframeBuffer
 
@@ -30,7 +30,7 @@ def truth(seq):
     return (np.stack([cx, cy], -1) + 0.5 + flow[cy, cx] - 3.5) / 8.0, valid[cy, cx]
 
 
-def _match(seq, image_i, image_j, options=ClassicalOptions()):
+def _match(seq, image_i, image_j, options=ClassicalOptions(remeasure=1.0)):
     """Targets ``(h, w, 2)`` and confidence ``(h, w)`` of the edge ``i -> j`` started at zero
     motion, and the matcher's motion value."""
     matcher = ClassicalMatcher(options)
@@ -54,7 +54,7 @@ def _error(truth, targets, weights):
 
 def test_targets_match_ground_truth_flow_at_full_and_half_resolution(seq, truth):
     t_full, w_full, motion_full = _match(seq, seq.images[0], seq.images[2])
-    t_half, w_half, motion_half = _match(seq, seq.images[0], seq.images[2], ClassicalOptions(scale=0.5))
+    t_half, w_half, motion_half = _match(seq, seq.images[0], seq.images[2], ClassicalOptions(scale=0.5, remeasure=1.0))
     full, kept_full = _error(truth, t_full, w_full)
     half, kept_half = _error(truth, t_half, w_half)
     assert kept_full > 0.57 and kept_half > 0.57  # measured 0.86, 0.855
@@ -103,6 +103,21 @@ def test_occluded_cells_lose_confidence(seq, truth):
 def test_scale_must_divide_the_grid():
     with pytest.raises(ValueError, match="scale"):
         ClassicalOptions(scale=0.3)
+
+
+def test_remeasure_auto_is_settled_by_the_kind_of_input():
+    """``auto`` re-measures video after 2 grid px of drift and photos after 1; a number stays as
+    given; the matcher refuses options that are not settled, and a bad value names the key."""
+    auto = ClassicalOptions()
+    assert auto.remeasure == "auto"
+    assert auto.for_input("video").remeasure == REMEASURE_BY_KIND["video"] == 2.0
+    assert auto.for_input("photos").remeasure == REMEASURE_BY_KIND["photos"] == 1.0
+    assert ClassicalOptions(remeasure=3.0).for_input("photos").remeasure == 3.0
+    with pytest.raises(ValueError, match="settled"):
+        ClassicalMatcher(auto)
+    for bad in ("sometimes", 0.0):
+        with pytest.raises(ValueError, match="remeasure"):
+            ClassicalOptions(remeasure=bad)
 
 
 def test_measurements_are_reused_until_a_frame_leaves_the_buffer(seq):

@@ -56,3 +56,8 @@ def test_nested_dataclass_merge():
     cfg = merge(Config(), {"matcher": {"classical": {"preset": "fast"}}}, "test")
     assert cfg.matcher.classical.preset == "fast"
     assert Config().matcher.classical.preset == "medium"
+
+
+def test_the_input_kind_is_the_one_found_unless_set():
+    assert Config().input.kind_of("photos") == "photos"
+    assert merge(Config(), {"input": {"kind": "video"}}, "test").input.kind_of("photos") == "video"

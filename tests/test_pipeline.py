@@ -51,6 +51,8 @@ def test_outputs_written(example_runs):
     assert report["frames"] == 30 and 2 <= report["keyframes"] <= 30
     assert report["scale"] == "arbitrary"
     assert report["matcher"] == "classical"
+    assert report["config"]["matcher"]["classical"]["remeasure"] == "auto"  # as asked
+    assert report["input_kind"] == "video" and report["matcher_options"]["remeasure"] == 2.0  # as run
     assert report["working_resolution"] == {"height": 240, "width": 320}
     assert report["intrinsics_source"].startswith("calib.txt")
     assert report["calibration"] == {  # a given calibration stays as it is (--intrinsics auto)
@@ -76,6 +78,17 @@ def test_outputs_written(example_runs):
 
 @pytest.mark.skipif(shutil.which("colmap") is None, reason="COLMAP CLI not installed "
                     "(apt-get install colmap); skipping stereo_fusion on OUT/dense")
+def test_photos_are_measured_again_after_each_grid_pixel(tmp_path):
+    """``remeasure: auto`` is settled by the kind of input: the example's frames taken as photos
+    are re-measured after 1 grid px (video after 2: test_outputs_written)."""
+    out = tmp_path / "photos"
+    r = run_cli(EXAMPLE, "--out", out, "--quiet", "--no-maps", "--mono", "--kind", "photos",
+                "--end", "8")
+    assert r.exit_code == 0, r.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["input_kind"] == "photos" and report["matcher_options"]["remeasure"] == 1.0
+
+
 def test_colmap_stereo_fusion_continues_from_the_dense_workspace(example_runs, tmp_path):
     """COLMAP's own fusion reads OUT/dense (our keyframe depth and normals as its geometric
     maps) and its cloud lies on the room's true surfaces, placed by the run's metric poses."""
@@ -199,22 +212,23 @@ def test_refined_intrinsics_replace_a_wrong_calibration(tmp_path):
     assert r.exit_code == 0, r.output
     report = json.loads((out / "report.json").read_text())
     tracked = report["calibration"]["estimate"]["fx"] / true[0] - 1
-    assert report["calibration"]["estimated"] and 0 < tracked < 0.03  # tracking: measured +2.0 %
+    assert report["calibration"]["estimated"] and 0 < tracked < 0.03  # tracking: measured +2.26 %
     section = report["sparse"]["intrinsics"]
     assert section["refined"] and section["mode"] == "refine"
-    # measured +0.745 % (started 3 % off; +0.054 % where the model refined the focal alone: k1
+    # measured +0.729 % (started 3 % off; +0.054 % where the model refined the focal alone: k1
     # costs precision where the lens is a pinhole, as in COLMAP)
-    assert abs(section["fx"] / true[0] - 1) < 0.0112
+    assert abs(section["fx"] / true[0] - 1) < 0.0109
     camera = pycolmap.Reconstruction(str(out / "sparse/0")).cameras[1]
     assert camera.model.name == section["model"] == "SIMPLE_RADIAL"
     np.testing.assert_allclose([camera.focal_length_x, camera.focal_length_y],
                                [section["fx"], section["fy"]], rtol=1e-12)
-    assert abs(section["distortion"]["k1"]) < 0.005  # the example is a pinhole: measured +0.0033
+    assert abs(section["distortion"]["k1"]) < 0.005  # the example is a pinhole: measured +0.0035
     dense = pycolmap.Reconstruction(str(out / "dense/sparse")).cameras[1]
     assert dense.model.name == report["maps"]["dense"]["camera"] == "PINHOLE"
     log = (out / "log.txt").read_text()
-    assert "focal length estimated by tracking: 282.7 px" in log  # the two steps, logged
-    assert f"focal length refined by {100 * section['focal_change']:+.2f} %" in log  # -1.93 %
+    tracked_px = report["calibration"]["estimate"]["fx"]
+    assert f"focal length estimated by tracking: {tracked_px:.1f} px" in log  # the two steps, logged
+    assert f"focal length refined by {100 * section['focal_change']:+.2f} %" in log  # -1.50 %
 
 
 def test_overwrite_replaces_and_refuses(example_runs, tmp_path):

@@ -28,6 +28,17 @@ TSDF_FRAMES = ("auto", "keyframes", "all")
 DEPTH_FORMATS = ("png", "npy")
 INPUT_KINDS = ("auto", "video", "photos")
 
+REMEASURE_BY_KIND = {"video": 2.0, "photos": 1.0}
+"""``matcher.classical.remeasure: auto`` by the input's kind (grid px).  Video: a keyframe's pose
+moves in many small frontend steps, and re-measuring after every grid pixel costs time for no
+accuracy.  Measured with 2 against 1 (``--no-maps``, ATE after Sim(3), wall time, 2-core VM):
+KITTI 07's first 160 frames 0.258 / 0.255 m, 64.5 / 98.2 s; three 300-frame stretches of a
+rendered room walk 8.9 / 14.8, 5.4 / 5.6 and (RGB-D) 2.3 / 2.5 mm, 61 / 76, 71 / 77, 74 / 85 s;
+four 30-frame rooms within 0.5 mm.  Photos: a pose starts far from its optimum, and
+re-measuring more often pays (Strecha castle 0.087 / 0.073 m, fountain 5.4 / 4.5 mm).  Flow at
+half the working resolution (``scale: 0.5``, with 2) is no default: 0.85-2.6x the ATE of 1 on
+the walks and rooms, 20x on the room at 90 degrees; KITTI 0.275 m in 29.4 s."""
+
 
 # -- matchers -------------------------------------------------------------------------------
 
@@ -40,13 +51,30 @@ class ClassicalOptions:
     photo_sigma: float = 0.1  # intensity difference (fraction of 255) at which it falls to 1/e
     texture_sigma: float = 4.0  # gradient magnitude (grey levels/px) below which it fades
     damping: float = 1e-3  # depth damping (eta) passed to the BA
-    remeasure: float = 1.0  # re-measure an edge once its reprojection moved this far (grid px)
+    remeasure: float | str = "auto"
+    """Re-measure an edge once its reprojection moved this far (grid px); ``auto``: by the
+    input's kind (:data:`REMEASURE_BY_KIND`, settled by :meth:`for_input`)."""
     scale: float = 1.0  # resolution of the flow relative to the working size: 1, 0.5 or 0.25
 
     def __post_init__(self):
+        if isinstance(self.remeasure, str) and self.remeasure != "auto":
+            raise ValueError(f"classical remeasure must be 'auto' or grid pixels; got {self.remeasure!r}")
+        if not isinstance(self.remeasure, str) and not self.remeasure > 0:
+            raise ValueError(f"classical remeasure must be positive grid pixels; got {self.remeasure}")
         if self.scale not in (1.0, 0.5, 0.25):
             raise ValueError(f"classical scale must be 1, 0.5 or 0.25 (a whole number of flow pixels "
                              f"per grid cell); got {self.scale}")
+
+    def for_input(self, kind: str) -> ClassicalOptions:
+        """These options with ``auto`` settled for input of ``kind`` (``video`` | ``photos``)."""
+        if self.remeasure != "auto":
+            return self
+        return dataclasses.replace(self, remeasure=REMEASURE_BY_KIND[kind])
+
+    @property
+    def settled(self) -> bool:
+        """Whether no setting is ``auto`` any more."""
+        return self.remeasure != "auto"
 
 
 @dataclass(frozen=True)
@@ -330,6 +358,11 @@ class InputConfig:
     def __post_init__(self):
         if self.kind not in INPUT_KINDS:
             raise ValueError(f"unknown input kind {self.kind!r}; use one of {', '.join(INPUT_KINDS)}")
+
+    def kind_of(self, found: str) -> str:
+        """The kind a run takes its input for: ``kind``, or with ``auto`` the kind ``found`` in
+        the input (:attr:`lgu_recon.io.frames.Sequence.kind`)."""
+        return found if self.kind == "auto" else self.kind
 
 
 @dataclass

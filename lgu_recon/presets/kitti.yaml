@@ -8,4 +8,3 @@ tracking:
 matcher:
   classical:
     scale: 0.5            # flow at 400x120: 3x faster; ATE 0.32 m vs 0.30 m at full resolution (KITTI 07, 160 frames)
-    remeasure: 2.0        # large forward motion: re-measuring every grid pixel of drift only costs time

@@ -111,7 +111,7 @@ class Slam:
             raise InputError(f"{seq.source}: {n_frames} frames selected but the warm-up needs "
                              f"{tr.warmup}; select more frames (--start/--end/--stride) or lower "
                              "tracking.warmup")
-        kind = seq.kind if self.cfg.input.kind == "auto" else self.cfg.input.kind
+        kind = self.cfg.input.kind_of(seq.kind)
         if kind == "photos":
             LOG.info("the %d images are photos (%s): every one is a keyframe candidate", n_frames,
                      "no capture times" if seq.timestamp_source == "frame index"
