@@ -43,6 +43,10 @@ def test_unknown_key_and_bad_type_name_the_file(tmp_path):
     with pytest.raises(InputError, match=r"bad.yaml.*calibration.intrinsics = 'sometimes'; use one "
                                          r"of auto, fixed, refine"):
         load_config(None, bad)
+    bad.write_text("matcher:\n  classical:\n    remeasure: sometimes\n")
+    with pytest.raises(InputError, match=r"bad.yaml: matcher.classical: classical remeasure must "
+                                         r"be 'auto' or grid pixels; got 'sometimes'"):
+        load_config(None, bad)
     bad.write_text("calibration:\n  fov_range: [60, 200]\n")
     with pytest.raises(InputError, match=r"bad.yaml.*fov_range = \[60.0, 200.0\]: two fields"):
         load_config(None, bad)

@@ -66,7 +66,10 @@ def merge(obj: Any, updates: dict[str, Any], source: str, prefix: str = "") -> A
             changes[key] = merge(current, value, source, f"{prefix}{key}.")
         else:
             changes[key] = _check_value(value, hints[key], where)
-    return dataclasses.replace(obj, **changes)
+    try:
+        return dataclasses.replace(obj, **changes)
+    except ValueError as e:  # a dataclass's own check of its values (``__post_init__``)
+        raise InputError(f"{source}: {prefix.rstrip('.') or 'top level'}: {e}") from None
 
 
 def read_yaml(path: Path) -> dict[str, Any]:
