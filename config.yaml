@@ -21,7 +21,7 @@ matcher:
     photo_sigma: 0.1      # intensity difference (fraction of 255) at which confidence falls to 1/e
     texture_sigma: 4.0    # image gradient (grey levels / px) below which confidence fades (sky, blank walls)
     damping: 0.001        # depth damping (DROID's eta) in the bundle adjustment
-    remeasure: auto       # re-measure an edge once the estimate moved its reprojection this far (grid px); auto: 2 for video, 1 for photos (config/options.py REMEASURE_BY_KIND says why)
+    remeasure: auto       # re-measure an edge once the estimate moved its reprojection this far (grid px); auto: 2 for monocular video, 1 for RGB-D video and photos (config/options.py REMEASURE_AUTO says why)
     scale: 1.0            # flow resolution relative to the working size: 1 | 0.5 | 0.25 (faster, coarser)
   network:                # the droid / lgu matchers
     corr_impl: auto       # volume (all-pairs pyramid per edge) | on_the_fly (memory linear in pixels) | auto (volumes within volume_budget_mb)

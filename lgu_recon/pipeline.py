@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from . import __version__
 from .config import Config
+from .config.options import auto_kind
 from .errors import InputError, TrackingError
 from .eval.plots import plot_tracking, plot_trajectory
 from .eval.profile import StageMeter
@@ -60,13 +61,14 @@ class RunPaths:
     depth: Path | None = None
 
 
-def make_matcher(cfg: Config, kind: str | None = None) -> Matcher:
+def make_matcher(cfg: Config, kind: str | None = None, depth: bool = False) -> Matcher:
     """The matcher named by ``cfg.matcher.name``; the classical one needs the ``kind`` of its
-    input (``video`` | ``photos``), which settles its ``auto`` settings."""
+    input (``video`` | ``photos``) and whether it has sensor ``depth``, which settle its
+    ``auto`` settings."""
     if cfg.matcher.name == "classical":
         if kind is None:
             raise ValueError("the classical matcher is made for a kind of input (video or photos)")
-        return ClassicalMatcher(cfg.matcher.classical.for_input(kind))
+        return ClassicalMatcher(cfg.matcher.classical.for_input(kind, depth))
     if cfg.matcher.name in ("droid", "lgu"):
         from .matchers.network import load_network_matcher
 
@@ -444,10 +446,10 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
             given = seq
             kind = cfg.input.kind_of(seq.kind)
             if matcher is None:
-                matcher = make_matcher(cfg, kind)
+                matcher = make_matcher(cfg, kind, seq.has_depth)
             if cfg.matcher.name == "classical" and cfg.matcher.classical.remeasure == "auto":
                 LOG.info("matcher.classical.remeasure auto: %.1f grid px for %s",
-                         matcher.options.remeasure, kind)
+                         matcher.options.remeasure, auto_kind(kind, seq.has_depth))
             segments = track(paths.input, seq, cfg, matcher, progress, meter)
             # each segment's sequence, with its camera (estimated by tracking, refined by the model)
             cameras = [segment_camera(seq, r) for r in segments]
@@ -462,7 +464,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                     for folder in (IMAGES_DIR, "sparse"):
                         shutil.rmtree(tmp / folder, ignore_errors=True)
                     seq = undistort_sequence(given, lens.dist, lens, cameras[0].intrinsics)
-                    matcher = make_matcher(cfg, kind)
+                    matcher = make_matcher(cfg, kind, seq.has_depth)
                     segments = track(paths.input, seq, cfg, matcher, progress, meter)
                     cameras = [segment_camera(seq, r) for r in segments]
                     segments, cameras, sections, dense = model_segments(segments, cameras, cfg,

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from lgu_recon import synthetic
-from lgu_recon.config.options import REMEASURE_BY_KIND, ClassicalOptions
+from lgu_recon.config.options import REMEASURE_AUTO, ClassicalOptions
 from lgu_recon.matchers.classical import ClassicalMatcher
 from lgu_recon.slam.buffer import KeyframeBuffer
 
@@ -106,13 +106,16 @@ def test_scale_must_divide_the_grid():
 
 
 def test_remeasure_auto_is_settled_by_the_kind_of_input():
-    """``auto`` re-measures video after 2 grid px of drift and photos after 1; a number stays as
-    given; the matcher refuses options that are not settled, and a bad value names the key."""
+    """``auto`` re-measures monocular video after 2 grid px of drift, RGB-D video and photos
+    after 1; a number stays as given; the matcher refuses options that are not settled, and a
+    bad value names the key."""
     auto = ClassicalOptions()
     assert auto.remeasure == "auto"
-    assert auto.for_input("video").remeasure == REMEASURE_BY_KIND["video"] == 2.0
-    assert auto.for_input("photos").remeasure == REMEASURE_BY_KIND["photos"] == 1.0
-    assert ClassicalOptions(remeasure=3.0).for_input("photos").remeasure == 3.0
+    assert auto.for_input("video", depth=False).remeasure == REMEASURE_AUTO["mono video"] == 2.0
+    assert auto.for_input("video", depth=True).remeasure == REMEASURE_AUTO["rgbd video"] == 1.0
+    for depth in (False, True):
+        assert auto.for_input("photos", depth).remeasure == REMEASURE_AUTO["photos"] == 1.0
+    assert ClassicalOptions(remeasure=3.0).for_input("video", False).remeasure == 3.0
     with pytest.raises(ValueError, match="settled"):
         ClassicalMatcher(auto)
     for bad in ("sometimes", 0.0):

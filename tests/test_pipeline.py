@@ -52,7 +52,7 @@ def test_outputs_written(example_runs):
     assert report["scale"] == "arbitrary"
     assert report["matcher"] == "classical"
     assert report["config"]["matcher"]["classical"]["remeasure"] == "auto"  # as asked
-    assert report["input_kind"] == "video" and report["matcher_options"]["remeasure"] == 2.0  # as run
+    assert report["input_kind"] == "video" and report["matcher_options"]["remeasure"] == 2.0  # mono
     assert report["working_resolution"] == {"height": 240, "width": 320}
     assert report["intrinsics_source"].startswith("calib.txt")
     assert report["calibration"] == {  # a given calibration stays as it is (--intrinsics auto)
@@ -80,7 +80,7 @@ def test_outputs_written(example_runs):
                     "(apt-get install colmap); skipping stereo_fusion on OUT/dense")
 def test_photos_are_measured_again_after_each_grid_pixel(tmp_path):
     """``remeasure: auto`` is settled by the kind of input: the example's frames taken as photos
-    are re-measured after 1 grid px (video after 2: test_outputs_written)."""
+    are re-measured after 1 grid px (monocular video after 2: test_outputs_written)."""
     out = tmp_path / "photos"
     r = run_cli(EXAMPLE, "--out", out, "--quiet", "--no-maps", "--mono", "--kind", "photos",
                 "--end", "8")
@@ -128,6 +128,7 @@ def test_rgbd_is_metric_without_scale_alignment(example_runs):
     out = example_runs["rgbd"]
     report = json.loads((out / "report.json").read_text())
     assert report["scale"] == "metric"
+    assert report["matcher_options"]["remeasure"] == 1.0  # auto, for RGB-D video
     offset = report["sensor_depth"]["colour_offset"]  # the example's depth is registered
     assert not offset["misregistered"] and abs(offset["dx_px"]) < 0.5 and abs(offset["dy_px"]) < 0.5, offset
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")

@@ -28,17 +28,26 @@ TSDF_FRAMES = ("auto", "keyframes", "all")
 DEPTH_FORMATS = ("png", "npy")
 INPUT_KINDS = ("auto", "video", "photos")
 
-REMEASURE_BY_KIND = {"video": 2.0, "photos": 1.0}
-"""``matcher.classical.remeasure: auto`` by the input's kind (grid px).  Video: a keyframe's pose
-moves in many small frontend steps, and re-measuring after every grid pixel costs time for no
-accuracy.  Measured with 2 against 1 (``--no-maps``, ATE after Sim(3), wall time, 2-core VM):
-KITTI 07's first 160 frames 0.258 / 0.255 m, 64.5 / 98.2 s; three 300-frame stretches of a
-rendered room walk 8.9 / 14.8, 5.4 / 5.6 and (RGB-D) 2.3 / 2.5 mm, 61 / 76, 71 / 77, 74 / 85 s;
-four 30-frame rooms within 0.5 mm.  Photos: a pose starts far from its optimum, and
-re-measuring more often pays (Strecha castle 0.087 / 0.073 m, fountain 5.4 / 4.5 mm).  Flow at
-half the working resolution (``scale: 0.5``, with 2) is no default: 0.85-2.6x the ATE of 1 on
-the walks and rooms, 20x on the room at 90 degrees; KITTI 0.275 m in 29.4 s."""
+REMEASURE_AUTO = {"mono video": 2.0, "rgbd video": 1.0, "photos": 1.0}
+"""``matcher.classical.remeasure: auto`` by the kind of input (grid px; :meth:`ClassicalOptions.for_input`).
+Monocular video: a keyframe's pose moves in many small frontend steps, and re-measuring after
+every grid pixel costs time for no accuracy.  Measured with 2 against 1 (``--no-maps``, ATE after
+Sim(3), wall time, 2-core VM): KITTI 07's first 160 frames 0.258 / 0.255 m, 64.5 / 98.2 s; two
+300-frame stretches of a rendered room walk 8.9 / 14.8 and 5.4 / 5.6 mm, 61 / 76 and 71 / 77 s;
+three 30-frame rooms within 0.5 mm.  RGB-D video keeps 1: with 2 the metric ATE of the 30-frame
+rooms grew 0.37 -> 0.46 mm (exact depth) and 0.86 -> 1.94 mm (Kinect-class noise), while a
+300-frame RGB-D stretch of the walk gained little (2.5 -> 2.3 mm, 85 -> 74 s).  Photos keep 1: a
+pose starts far from its optimum, and re-measuring more often pays (Strecha castle 0.087 / 0.073
+m, fountain 5.4 / 4.5 mm).  Flow at half the working resolution (``scale: 0.5``, with 2) is no
+default: 0.85-2.6x the ATE of 1 on the walks and rooms, 20x on the room at 90 degrees; KITTI
+0.275 m in 29.4 s."""
 
+
+
+def auto_kind(kind: str, depth: bool) -> str:
+    """The key of :data:`REMEASURE_AUTO` for input of ``kind`` (``video`` | ``photos``) with
+    sensor ``depth`` or without."""
+    return "photos" if kind == "photos" else ("rgbd video" if depth else "mono video")
 
 # -- matchers -------------------------------------------------------------------------------
 
@@ -53,7 +62,7 @@ class ClassicalOptions:
     damping: float = 1e-3  # depth damping (eta) passed to the BA
     remeasure: float | str = "auto"
     """Re-measure an edge once its reprojection moved this far (grid px); ``auto``: by the
-    input's kind (:data:`REMEASURE_BY_KIND`, settled by :meth:`for_input`)."""
+    kind of input (:data:`REMEASURE_AUTO`, settled by :meth:`for_input`)."""
     scale: float = 1.0  # resolution of the flow relative to the working size: 1, 0.5 or 0.25
 
     def __post_init__(self):
@@ -65,11 +74,12 @@ class ClassicalOptions:
             raise ValueError(f"classical scale must be 1, 0.5 or 0.25 (a whole number of flow pixels "
                              f"per grid cell); got {self.scale}")
 
-    def for_input(self, kind: str) -> ClassicalOptions:
-        """These options with ``auto`` settled for input of ``kind`` (``video`` | ``photos``)."""
+    def for_input(self, kind: str, depth: bool) -> ClassicalOptions:
+        """These options with ``auto`` settled for input of ``kind`` (``video`` | ``photos``),
+        with sensor ``depth`` or without."""
         if self.remeasure != "auto":
             return self
-        return dataclasses.replace(self, remeasure=REMEASURE_BY_KIND[kind])
+        return dataclasses.replace(self, remeasure=REMEASURE_AUTO[auto_kind(kind, depth)])
 
     @property
     def settled(self) -> bool:

@@ -168,7 +168,7 @@ class ClassicalMatcher(Matcher):
     def __init__(self, options: ClassicalOptions = ClassicalOptions(remeasure=1.0)):
         if not options.settled:
             raise ValueError("the classical matcher needs settled options: "
-                             "options.for_input(kind) settles 'auto'")
+                             "options.for_input(kind, depth) settles 'auto'")
         if options.preset not in PRESETS:
             raise ValueError(f"unknown DIS preset {options.preset!r}; use one of {sorted(PRESETS)}")
         self.options = options
