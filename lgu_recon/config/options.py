@@ -43,11 +43,11 @@ default: 0.85-2.6x the ATE of 1 on the walks and rooms, 20x on the room at 90 de
 0.275 m in 29.4 s."""
 
 
-
 def auto_kind(kind: str, depth: bool) -> str:
     """The key of :data:`REMEASURE_AUTO` for input of ``kind`` (``video`` | ``photos``) with
     sensor ``depth`` or without."""
     return "photos" if kind == "photos" else ("rgbd video" if depth else "mono video")
+
 
 # -- matchers -------------------------------------------------------------------------------
 
@@ -77,7 +77,7 @@ class ClassicalOptions:
     def for_input(self, kind: str, depth: bool) -> ClassicalOptions:
         """These options with ``auto`` settled for input of ``kind`` (``video`` | ``photos``),
         with sensor ``depth`` or without."""
-        if self.remeasure != "auto":
+        if self.settled:
             return self
         return dataclasses.replace(self, remeasure=REMEASURE_AUTO[auto_kind(kind, depth)])
 
