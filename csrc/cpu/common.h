@@ -2,7 +2,7 @@
 // module (ops.cpp holds the pybind11 module).
 #pragma once
 
-#include <torch/extension.h>
+#include <ATen/ATen.h>
 
 #include <cstdint>
 #include <vector>

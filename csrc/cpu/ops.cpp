@@ -7,6 +7,7 @@
 // ops, ba.cpp the dense bundle adjustment.  The maths is in csrc/include/lgu/kernels.h, shared
 // with the CUDA kernels.
 #include <ATen/Parallel.h>
+#include <torch/csrc/utils/pybind.h>
 
 #include <cstdint>
 #include <vector>
