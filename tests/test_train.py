@@ -124,14 +124,15 @@ def deterministic_torch():
 
 
 def test_short_run_improves_held_out_clips(tmp_path, deterministic_torch):
-    """Proof of training: 120 CPU steps from a random network (examples/train-cpu.yaml) lower
+    """Proof of training: 60 CPU steps from a random network (examples/train-cpu.yaml) lower
     the flow loss and the flow end-point error on 8 held-out clips (scenes and camera paths
     never trained on), and raise the share of flow under 1 px.
 
     Measured on 1 thread with deterministic algorithms, for the test's seed 0 and for seed 1:
-    flow loss -14.5 % and -17.6 %, EPE -14.4 % and -16.6 %, share under 1 px 0.139 -> 0.164 and
-    0.138 -> 0.159.  The bounds keep 2/3 of seed 0's figures.  The total loss is not a proof at
-    this length: it rose for seed 0 (+2.3 %) and fell for seed 1 (-17.1 %).
+    flow loss -10.3 % and -12.5 %, EPE -10.1 % and -11.7 %, share under 1 px 0.139 -> 0.152 and
+    0.138 -> 0.153.  The bounds keep 2/3 of seed 0's figures.  (120 steps gave -14.5 % and -17.6 %
+    flow loss at twice the time; a peak rate of 8e-4 instead of 4e-4 gave -5.5 % and -25.4 %:
+    too uneven across seeds to be a proof.)
     """
     cfg = load_train_config(CPU_CONFIG)
     held = SyntheticSource(tuple(cfg.stream.augment.size), [100, 101, 102, 103])
@@ -141,12 +142,12 @@ def test_short_run_improves_held_out_clips(tmp_path, deterministic_torch):
     torch.manual_seed(cfg.seed)
     before = evaluate(build_model(cfg, None), clips, cfg)
     out = tmp_path / "ckpt"
-    r = _train(out, "--steps", "120")
+    r = _train(out, "--steps", "60")
     assert r.exit_code == 0, r.output
-    semantics = resolve_semantics(out / "lgu_000120.pth", "lgu")  # the trainer's own rules, from lgu_000120.json
+    semantics = resolve_semantics(out / "lgu_000060.pth", "lgu")  # the trainer's own rules, from lgu_000060.json
     assert semantics.kind == "lgu-recon" and semantics.lgu == LGUOptions() and "lgu-recon train" in semantics.reason
-    after = evaluate(load_network(out / "lgu_000120.pth", NetworkOptions(variant="lgu", lgu=semantics.lgu)),
+    after = evaluate(load_network(out / "lgu_000060.pth", NetworkOptions(variant="lgu", lgu=semantics.lgu)),
                      clips, cfg)
-    assert after["flow"] < 0.903 * before["flow"], (before, after)
-    assert after["epe"] < 0.904 * before["epe"], (before, after)
-    assert after["1px"] > 1.123 * before["1px"], (before, after)
+    assert after["flow"] < 0.932 * before["flow"], (before, after)
+    assert after["epe"] < 0.933 * before["epe"], (before, after)
+    assert after["1px"] > 1.061 * before["1px"], (before, after)
