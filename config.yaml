@@ -129,6 +129,7 @@ sparse:                   # the COLMAP model OUT/sparse/N: tracks measured in th
     fb_thresh: 0.5        # px of forward-backward disagreement allowed (in the anchor's pixels)
     back: 20              # frames before its first that a new track is searched in
     min_length: 3         # frames a track must be seen in (two-view tracks dropped, as COLMAP's triangulator does)
+    workers: 0            # threads measuring tracks at once (0: as many as torch's, OMP_NUM_THREADS); same tracks for any
 
 sensor:                   # the depth camera of RGB-D input (lgu_recon/io/sensor_depth.py)
   sigma0: 0.001           # random error sigma0 + sigma2 z^2 (metres) of a depth z (metres); Kinect-class defaults (4 cm at 5 m)

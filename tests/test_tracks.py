@@ -173,6 +173,24 @@ def test_new_tracks_are_searched_back(scene):
     assert starts_on.mean() < mean_off, (starts_on.mean(), mean_off)
 
 
+def test_tracks_do_not_depend_on_the_threads(scene):
+    """Measured on one thread and on three (more threads than this VM's cores, so that searches
+    back and the next frames' groups really overlap): the same observations, in the same order."""
+    prior, intr = _true_prior(scene, 8), np.asarray(scene.intrinsics)
+    one, rgb1 = tracks.measure_tracks(iter(scene.images), scene.poses_c2w, intr, prior,
+                                      TrackOptions(workers=1), None)
+    three, rgb3 = tracks.measure_tracks(iter(scene.images), scene.poses_c2w, intr, prior,
+                                        TrackOptions(workers=3), None)
+    assert len(one) > 1000
+    for a, b in ((one.point, three.point), (one.image, three.image), (one.uv, three.uv), (rgb1, rgb3)):
+        assert np.array_equal(a, b)
+
+
+def test_negative_workers_are_refused():
+    with pytest.raises(ValueError, match="workers"):
+        TrackOptions(workers=-1)
+
+
 @pytest.mark.parametrize("frames,kept", [(2, True), (8, False)])
 def test_two_view_tracks_are_dropped_unless_two_views_is_all(scene, frames, kept):
     obs, _ = tracks.measure_tracks(iter(scene.images[:frames]), scene.poses_c2w[:frames],

@@ -206,7 +206,9 @@ class TrackOptions:
     strongest corner; ``window`` / ``levels``: Lucas-Kanade's window side (px) and pyramid levels;
     ``fb_thresh``: forward-backward disagreement allowed (px); ``back``: frames before its
     first a new track is searched in; ``min_length``: frames a track must be seen in (3: two-view
-    tracks are dropped, as COLMAP's triangulator does by default).
+    tracks are dropped, as COLMAP's triangulator does by default); ``workers``: threads measuring
+    at once (0: torch's intra-op thread count, which follows ``OMP_NUM_THREADS``); the tracks do
+    not depend on it.
     """
 
     max_features: int = 2000
@@ -218,6 +220,11 @@ class TrackOptions:
     fb_thresh: float = 0.5
     back: int = 20
     min_length: int = 3
+    workers: int = 0
+
+    def __post_init__(self):
+        if self.workers < 0:
+            raise ValueError(f"workers must be 0 (as many as torch's threads) or more, not {self.workers}")
 
 
 INTRINSICS_MODES = ("auto", "fixed", "refine")

@@ -35,7 +35,10 @@ grid points it is interpolated bilinearly (:class:`DepthPrior`).
 
 from __future__ import annotations
 
+import contextlib
+from collections import deque
 from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -257,6 +260,22 @@ def measure_in(anchor: np.ndarray, field: np.ndarray, target: np.ndarray, pa: np
     return sample_map(field, q), ok
 
 
+@contextlib.contextmanager
+def opencv_threads(count: int | None):
+    """OpenCV's own thread count set to ``count`` within the block (None: left alone), restored
+    after.  Calls already spread over threads gain nothing from OpenCV's pool but its overhead:
+    KITTI 07's sparse stage (2 cores, 2 workers) took 30.2 s with one OpenCV thread, 33.3 s with two."""
+    if count is None:
+        yield
+        return
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(count)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
 def measure_tracks(images: Iterable[np.ndarray], poses_c2w: np.ndarray, intrinsics: np.ndarray,
                    prior: DepthPrior, options: TrackOptions, valid: np.ndarray | None = None,
                    progress: Callable[[int, int], None] | None = None) -> tuple[Observations, np.ndarray]:
@@ -290,60 +309,88 @@ def measure_tracks(images: Iterable[np.ndarray], poses_c2w: np.ndarray, intrinsi
         found_image.append(np.full(len(ids), n, np.int64))
         found_uv.append(uv)
 
-    def measure(a: int, t: int, pa: np.ndarray, s: int, us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Points ``pa`` anchored in frame ``a``, last seen at ``us`` in frame ``s``, in frame ``t``:
-        the warp and Lucas-Kanade run on the box around them that the pyramid's windows reach."""
-        H, W = gray[t].shape
+    def measure(a: int, t: int, pa: np.ndarray, s: int, us: np.ndarray,
+                images: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Points ``pa`` anchored in frame ``a``, last seen at ``us`` in frame ``s``, in frame ``t``
+        (gray ``images[a]`` and ``images[t]``): the warp and Lucas-Kanade run on the box around
+        them that the pyramid's windows reach."""
+        H, W = images[t].shape
         pred, ahead = predict(us, prior.at(s, us), intrinsics, w2c[t] @ c2w[s])
         reach = (options.window // 2 + 1) * 2 ** options.levels
         (x0, y0), (x1, y1) = np.maximum(np.floor(pa.min(0)).astype(int) - reach, 0), \
             np.minimum(np.ceil(pa.max(0)).astype(int) + reach + 1, [W, H])
         field = warp_map(prior, a, intrinsics, w2c[t] @ c2w[a], pixels[:, y0:y1, x0:x1])
         corner = np.array([x0, y0], np.float64)
-        uv, ok = measure_in(gray[a][y0:y1, x0:x1], field, gray[t], pa - corner, pred, options)
+        uv, ok = measure_in(images[a][y0:y1, x0:x1], field, images[t], pa - corner, pred, options)
         ok &= ahead & inside(uv, (H, W)) & (np.linalg.norm(uv - pred, axis=1) <= options.gate * max(H, W))
         ok[ok] &= area[np.rint(uv[ok, 1]).astype(int), np.rint(uv[ok, 0]).astype(int)] > 0
         return uv, ok
 
-    for n, image in enumerate(images):
-        H, W = image.shape[:2]
-        spacing = max(round(options.spacing * max(H, W)), 2)
-        if area is None:
-            area = np.full((H, W), 255, np.uint8) if valid is None else (valid * 255).astype(np.uint8)
-            area = cv2.erode(area, np.ones((3, 3), np.uint8), iterations=max(options.window // 2, 1))
-            pixels = pixel_grid(prior, (H, W))
-        gray[n] = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-        if len(live_uv):
-            kept, uv = np.zeros(len(live_uv), bool), live_uv.copy()
-            for a in np.unique(anchor):
-                sel = np.flatnonzero(anchor == a)
-                uv[sel], kept[sel] = measure(int(a), n, anchor_uv[sel], n - 1, live_uv[sel])
-            live_uv, live_id, anchor, anchor_uv = uv[kept], live_id[kept], anchor[kept], anchor_uv[kept]
-            observe(n, live_id, live_uv)
-        mask = area.copy()
-        for x, y in np.rint(live_uv).astype(int):
-            cv2.circle(mask, (int(x), int(y)), spacing, 0, -1)
-        new = corners(gray[n], mask, options.max_features - len(live_uv), spacing, options)
-        ids = np.arange(next_id, next_id + len(new))
-        next_id += len(new)
-        px = np.rint(new).astype(int)
-        colours.append(image[px[:, 1], px[:, 0]] if len(new) else np.zeros((0, 3), np.uint8))
-        observe(n, ids, new)
-        last, back_ids = new, ids
+    def search_back(n: int, new: np.ndarray, ids: np.ndarray,
+                    images: dict[int, np.ndarray]) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """The new corners ``new`` of frame ``n`` searched in the frames before it, each from its
+        position in the frame after, until lost: ``(frame, ids, uv)`` per frame searched."""
+        seen, last, back_ids = [], new, ids
         for k in range(n - 1, max(n - 1 - options.back, -1), -1):
             if not len(back_ids):
                 break
             sel = np.isin(ids, back_ids)
-            uv, ok = measure(n, k, new[sel], k + 1, last)
-            observe(k, back_ids[ok], uv[ok])
+            uv, ok = measure(n, k, new[sel], k + 1, last, images)
+            seen.append((k, back_ids[ok], uv[ok]))
             last, back_ids = uv[ok], back_ids[ok]
-        live_uv, live_id = np.concatenate([live_uv, new]), np.concatenate([live_id, ids])
-        anchor, anchor_uv = np.concatenate([anchor, np.full(len(new), n)]), np.concatenate([anchor_uv, new])
-        anchors = set(anchor.tolist())
-        for old in [f for f in gray if f <= n - options.back and f not in anchors]:
-            del gray[old]
-        if progress is not None:
-            progress(n + 1, len(poses))
+        return seen
+
+    # The anchors' groups of a frame are measured at once, on ``workers`` threads (OpenCV and
+    # torch release the GIL); a frame's search back only adds observations to the frames before
+    # it, so it runs beside the frames after.  The observations are gathered in the order of a
+    # single thread: the result does not depend on ``workers``.
+    workers = options.workers or torch.get_num_threads()
+    searches: deque[Future] = deque()
+
+    def gather_search() -> None:
+        for k, ids, uv in searches.popleft().result():
+            observe(k, ids, uv)
+
+    with ThreadPoolExecutor(max_workers=workers) as pool, opencv_threads(1 if workers > 1 else None):
+        for n, image in enumerate(images):
+            H, W = image.shape[:2]
+            spacing = max(round(options.spacing * max(H, W)), 2)
+            if area is None:
+                area = np.full((H, W), 255, np.uint8) if valid is None else (valid * 255).astype(np.uint8)
+                area = cv2.erode(area, np.ones((3, 3), np.uint8), iterations=max(options.window // 2, 1))
+                pixels = pixel_grid(prior, (H, W))
+            gray[n] = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+            if len(live_uv):
+                kept, uv = np.zeros(len(live_uv), bool), live_uv.copy()
+                groups = [np.flatnonzero(anchor == a) for a in np.unique(anchor)]
+                jobs = [pool.submit(measure, int(anchor[sel[0]]), n, anchor_uv[sel], n - 1,
+                                    live_uv[sel], gray) for sel in groups]
+                for sel, job in zip(groups, jobs):
+                    uv[sel], kept[sel] = job.result()
+                live_uv, live_id, anchor, anchor_uv = uv[kept], live_id[kept], anchor[kept], anchor_uv[kept]
+                observe(n, live_id, live_uv)
+            mask = area.copy()
+            for x, y in np.rint(live_uv).astype(int):
+                cv2.circle(mask, (int(x), int(y)), spacing, 0, -1)
+            new = corners(gray[n], mask, options.max_features - len(live_uv), spacing, options)
+            ids = np.arange(next_id, next_id + len(new))
+            next_id += len(new)
+            px = np.rint(new).astype(int)
+            colours.append(image[px[:, 1], px[:, 0]] if len(new) else np.zeros((0, 3), np.uint8))
+            observe(n, ids, new)
+            window = {k: gray[k] for k in range(max(n - options.back, 0), n + 1)}
+            searches.append(pool.submit(search_back, n, new, ids, window))
+            while searches and (searches[0].done() or len(searches) > workers):
+                gather_search()
+            live_uv, live_id = np.concatenate([live_uv, new]), np.concatenate([live_id, ids])
+            anchor, anchor_uv = np.concatenate([anchor, np.full(len(new), n)]), np.concatenate([anchor_uv, new])
+            anchors = set(anchor.tolist())
+            for old in [f for f in gray if f <= n - options.back and f not in anchors]:
+                del gray[old]
+            if progress is not None:
+                progress(n + 1, len(poses))
+        while searches:
+            gather_search()
     point = np.concatenate(found_point)
     image_of = np.concatenate(found_image)
     order = np.argsort(image_of, kind="stable")
