@@ -100,6 +100,21 @@ def test_occluded_cells_lose_confidence(seq, truth):
     assert weights[~hidden].mean() > 0.49  # measured 0.73
 
 
+def test_both_directions_on_two_threads_measure_what_one_thread_does(seq):
+    """The two directions of a pair run side by side when torch may use two threads: the same
+    targets and confidences, bit for bit, as one after the other."""
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = _match(seq, seq.images[0], seq.images[2])
+        torch.set_num_threads(2)
+        two = _match(seq, seq.images[0], seq.images[2])
+    finally:
+        torch.set_num_threads(threads)
+    assert np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1])
+    assert (one[1] > 0.1).mean() > 0.5  # a real measurement: most cells confident
+
+
 def test_scale_must_divide_the_grid():
     with pytest.raises(ValueError, match="scale"):
         ClassicalOptions(scale=0.3)

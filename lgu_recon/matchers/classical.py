@@ -15,6 +15,7 @@ pixels since.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
 import cv2
@@ -173,6 +174,8 @@ class ClassicalMatcher(Matcher):
             raise ValueError(f"unknown DIS preset {options.preset!r}; use one of {sorted(PRESETS)}")
         self.options = options
         self._dis = cv2.DISOpticalFlow_create(PRESETS[options.preset])
+        self._dis_back = cv2.DISOpticalFlow_create(PRESETS[options.preset])  # the other direction's
+        self._pool: ThreadPoolExecutor | None = None  # made on first use
         # (id_i, id_j) -> (target (h, w, 2), weight (h, w), reprojection used (h, w, 2))
         self._cache: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor]] = {}
         self._keys_of: dict[int, set[tuple[int, int]]] = {}  # frame id -> its keys in the cache
@@ -208,19 +211,32 @@ class ClassicalMatcher(Matcher):
         mag = np.linalg.norm(flow, axis=-1)
         return float((mag * w).sum() / max(w.sum(), 1e-6)) * shrink / self.stride
 
+    def _both(self, first, second):
+        """``first()`` and ``second()``, on two threads when torch may use more than one (OpenCV
+        and numpy release the GIL; each direction has its own DIS instance)."""
+        if torch.get_num_threads() < 2:
+            return first(), second()
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1)
+        later = self._pool.submit(second)
+        return first(), later.result()
+
     def _measure(self, fa, fb, init_ab: np.ndarray, init_ba: np.ndarray):
         """Both directions of one frame pair, seeded with the predicted flows ``(H, W, 2)``:
-        ``((target_ab, weight_ab), (target_ba, weight_ba))``."""
+        ``((target_ab, weight_ab), (target_ba, weight_ba))``; the two directions run side by
+        side (:meth:`_both`)."""
         a = fa["gray"].numpy()
         b = match_exposure(a, fb["gray"].numpy(), init_ab)
-        fwd = guided_flow(self._dis, a, b, init_ab)
-        bwd = guided_flow(self._dis, b, a, init_ba)
-        out = []
-        for f, r, x, y, tex in ((fwd, bwd, a, b, fa["texture"]), (bwd, fwd, b, a, fb["texture"])):
+        fwd, bwd = self._both(lambda: guided_flow(self._dis, a, b, init_ab),
+                              lambda: guided_flow(self._dis_back, b, a, init_ba))
+
+        def pooled(f, r, x, y, tex):
             conf = flow_confidence(f, r, x, y, tex.numpy(), self.options)
             target, weight = pool_to_grid(f, conf, self.stride)
-            out.append((torch.from_numpy(target), torch.from_numpy(weight)))
-        return out
+            return torch.from_numpy(target), torch.from_numpy(weight)
+
+        return self._both(lambda: pooled(fwd, bwd, a, b, fa["texture"]),
+                          lambda: pooled(bwd, fwd, b, a, fb["texture"]))
 
     def _stale(self, key: tuple[int, int], coords: Tensor) -> bool:
         entry = self._cache.get(key)
