@@ -231,10 +231,11 @@ INTRINSICS_MODES = ("auto", "fixed", "refine")
 """``calibration.intrinsics`` (``--intrinsics``)."""
 
 FOCAL_FREE = ("focal", "fxfy")
+"""``calibration.free``: one focal (square pixels) or fx and fy."""
+
 LENSES = ("none", "k1", "k1k2")
 """Radial distortion the sparse model may estimate: none, k1 (COLMAP's SIMPLE_RADIAL), k1 and k2
 (RADIAL)."""
-"""``calibration.free``: one focal (square pixels) or fx and fy."""
 
 
 @dataclass
