@@ -1,7 +1,8 @@
 // Torch glue of the CUDA ops: checks the tensors, passes raw pointers and the current stream
 // to the launchers of kernels.cu.  Same functions and arguments as the CPU module
 // (csrc/cpu/), so lgu_recon/ops/*_ext.py call either the same way.
-#include <torch/extension.h>
+#include <ATen/ATen.h>
+#include <torch/csrc/utils/pybind.h>
 
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
