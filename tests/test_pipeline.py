@@ -76,8 +76,6 @@ def test_outputs_written(example_runs):
     assert not list(out.parent.glob(".*partial*"))
 
 
-@pytest.mark.skipif(shutil.which("colmap") is None, reason="COLMAP CLI not installed "
-                    "(apt-get install colmap); skipping stereo_fusion on OUT/dense")
 def test_photos_are_measured_again_after_each_grid_pixel(tmp_path):
     """``remeasure: auto`` is settled by the kind of input: the example's frames taken as photos
     are re-measured after 1 grid px (monocular video after 2: test_outputs_written)."""
@@ -89,6 +87,8 @@ def test_photos_are_measured_again_after_each_grid_pixel(tmp_path):
     assert report["input_kind"] == "photos" and report["matcher_options"]["remeasure"] == 1.0
 
 
+@pytest.mark.skipif(shutil.which("colmap") is None, reason="COLMAP CLI not installed "
+                    "(apt-get install colmap); skipping stereo_fusion on OUT/dense")
 def test_colmap_stereo_fusion_continues_from_the_dense_workspace(example_runs, tmp_path):
     """COLMAP's own fusion reads OUT/dense (our keyframe depth and normals as its geometric
     maps) and its cloud lies on the room's true surfaces, placed by the run's metric poses."""
