@@ -447,7 +447,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
             kind = cfg.input.kind_of(seq.kind)
             if matcher is None:
                 matcher = make_matcher(cfg, kind, seq.has_depth)
-            if cfg.matcher.name == "classical" and cfg.matcher.classical.remeasure == "auto":
+            if cfg.matcher.name == "classical" and not cfg.matcher.classical.settled:
                 LOG.info("matcher.classical.remeasure auto: %.1f grid px for %s",
                          matcher.options.remeasure, auto_kind(kind, seq.has_depth))
             segments = track(paths.input, seq, cfg, matcher, progress, meter)
