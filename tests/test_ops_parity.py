@@ -22,7 +22,9 @@ import pytest
 import torch
 
 from lgu_recon.geometry import projective, se3
-from lgu_recon.ops import ba, ba_ext, build, correlation_ext, depth_filter_ext, projective_ext
+from lgu_recon.config.options import SensorOptions
+from lgu_recon.ops import ba, ba_ext, build, correlation_ext, depth_filter_ext, point_to_plane
+from lgu_recon.ops import point_to_plane_ext, projective_ext
 from lgu_recon.ops import correlation as C
 from lgu_recon.ops import depth_filter as F
 
@@ -708,6 +710,68 @@ def test_ba_schur_depth_only(ext, dtype):
         p, d = ba.dense_ba(**pb)
     assert torch.equal(p, pb["poses"]) and torch.equal(p_ref, pb["poses"])
     assert rel_err(d, d_ref) < TOL[dtype] and not torch.equal(d, pb["disps"])
+
+
+# -- the point-to-plane term ------------------------------------------------------------------
+
+def p2p_scene(dtype, seed: int, P: int = 5, h: int = 20, w: int = 24):
+    """Sensor surfaces of ``P`` views of a box room (floor, back and side walls: planes, creases
+    and a depth edge), with sensor noise and holes (a depth-less block and random missing
+    pixels: taps without normals), poses a little apart, and every edge between them:
+    ``(poses, surfaces, intrinsics, ii, jj)`` in ``dtype``."""
+    poses, _, intr, g = random_scene(P, h, w, torch.float64, seed=seed, step=0.05)
+    planes = [((0.0, 1.0, 0.0), 0.6), ((0.0, 0.0, 1.0), 3.0), ((1.0, 0.0, 0.0), 1.0),
+              ((-1.0, 0.0, 0.0), 1.2)]
+    rays = projective.planar_rays(intr, h, w, dtype=torch.float64, device=None)[0]  # (3, hw)
+    sens = []
+    for pose in poses:
+        R = se3.quat_to_matrix(pose[3:])
+        centre, dirs = -(R.T @ pose[:3]), R.T @ rays
+        depth = torch.full((h * w,), float("inf"), dtype=torch.float64)
+        for n, off in planes:
+            n = torch.tensor(n, dtype=torch.float64)
+            t = (off - n @ centre) / (n @ dirs)
+            depth = torch.where((t > 0) & (t < depth), t, depth)
+        sens.append((1.0 / depth).view(h, w))
+    sens = torch.stack(sens) * (1 + 0.002 * torch.randn(P, h, w, generator=g, dtype=torch.float64))
+    sens[:, 3:6, 4:8] = 0.0
+    sens[torch.rand(P, h, w, generator=g, dtype=torch.float64) < 0.01] = 0.0
+    intr = intr.to(dtype)
+    frames = torch.arange(P)
+    surf = point_to_plane.surfaces(sens.to(dtype), intr, SensorOptions(), frames)
+    ii, jj = torch.meshgrid(frames, frames, indexing="ij")
+    keep = ii != jj
+    return poses.to(dtype), surf, intr, ii[keep], jj[keep]
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("nk", [0, 1, 2])
+def test_point_to_plane_linearize(ext, dtype, nk):
+    """The compiled term's pieces are the reference's: the same pixel pairs kept on every edge
+    (several hundred, some dropped at the holes, the border and the gate), the sums in float64
+    (the reference's in the input dtype: float32 held to as accurate as it)."""
+    poses, surf, intr, ii, jj = p2p_scene(dtype, seed=11)
+    args = (poses, surf, intr, ii, jj, 3e-3, 0.05, nk)
+    with build.reference_only():
+        ref = point_to_plane.linearize(*args)
+    with poisoned():
+        out = point_to_plane_ext.linearize(*args)
+    exact = point_to_plane.linearize(poses.double(), point_to_plane.Surfaces(
+        surf.source.double(), surf.sample.double(), surf.target.double(), surf.shape, surf.row),
+        intr.double(), ii, jj, 3e-3, 0.05, nk)
+    assert torch.equal(out.pairs, ref.pairs) and int(ref.pairs.min()) > 0
+    assert int(ref.pairs.max()) < surf.sample.shape[2]  # some of each edge's pairs are dropped
+    assert rel_err(out.Ad, ref.Ad) < 1e-12
+    names = ("Hjj", "gj") + (("Hjf", "Hff", "gf") if nk else ())
+    for name in names:
+        a, b = getattr(out, name), getattr(ref, name)
+        assert a.dtype == torch.float64 and a.shape == b.shape, name
+        if dtype == torch.float32:
+            assert_as_accurate(name, a, b, getattr(exact, name), SUM_FLOOR)
+        else:
+            assert rel_err(a, b, SUM_FLOOR) < TOL[dtype], name
+    if not nk:
+        assert out.Hjf is None and out.Hff is None and out.gf is None
 
 
 def test_a_killed_build_does_not_lock_the_cache_forever(tmp_path):

@@ -68,4 +68,12 @@ at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tens
                       const at::Tensor& pi, const at::Tensor& pj, const at::Tensor& pk,
                       int64_t F, const at::Tensor& Ef, const at::Tensor& df);
 
+// point_to_plane.cpp
+std::vector<at::Tensor> p2p_linearize(const at::Tensor& G, const at::Tensor& sample,
+                                      const at::Tensor& target, const at::Tensor& row,
+                                      const at::Tensor& ii, const at::Tensor& jj,
+                                      const at::Tensor& intr, int64_t h, int64_t w,
+                                      double weight, double gate, double huber,
+                                      double normal_cos, int64_t nk);
+
 }  // namespace lgu_cpu

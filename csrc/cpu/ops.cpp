@@ -4,8 +4,9 @@
 // (lgu_recon/ops/*_ext.py) keeps the reference signatures and passes the small per-edge inputs
 // (G_ij, adjoints) computed with the reference se3 functions, so that only the per-pixel loops
 // live here.  This file holds the geometry ops and the module; correlation.cpp the correlation
-// ops, ba.cpp the dense bundle adjustment.  The maths is in csrc/include/lgu/kernels.h, shared
-// with the CUDA kernels.
+// ops, ba.cpp the dense bundle adjustment, point_to_plane.cpp the RGB-D depth term.  The
+// per-pixel maths of the first three is in csrc/include/lgu/kernels.h, shared with the CUDA
+// kernels.
 #include <ATen/Parallel.h>
 #include <torch/csrc/utils/pybind.h>
 
@@ -133,4 +134,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("ba_assemble", &lgu_cpu::ba_assemble,
         "dense-BA pose system with the depths eliminated (ops.ba._linearize and _schur_step)");
   m.def("ba_backsub", &lgu_cpu::ba_backsub, "dense-BA depth back-substitution");
+  m.def("p2p_linearize", &lgu_cpu::p2p_linearize,
+        "point-to-plane term's pieces (ops.point_to_plane.linearize)");
 }

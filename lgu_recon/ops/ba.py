@@ -22,9 +22,10 @@ comes from the solved system.  The compiled CPU twins take it too; on CUDA it ru
 module's torch (the CUDA linearisation keeps the focal fixed).
 
 With sensor depth and ``options.depth_weight``, both add the point-to-plane term between the
-depth maps (:mod:`.point_to_plane`, torch) to the reduced pose system, in either path, with its
-focal blocks in :func:`calibrating_ba` (the focal's marginal deviation keeps the flow's residual
-variance: the term's residuals are in metres, not pixels).
+depth maps (:mod:`.point_to_plane`; its linearisation compiled on the CPU where built) to the
+reduced pose system, in either path, with its focal blocks in :func:`calibrating_ba` (the
+focal's marginal deviation keeps the flow's residual variance: the term's residuals are in
+metres, not pixels).
 
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
 (``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
@@ -42,7 +43,7 @@ import torch
 
 from ..config.options import BAOptions
 from ..geometry import projective, se3
-from . import ba_ext, build, point_to_plane
+from . import ba_ext, build, point_to_plane, point_to_plane_ext
 
 LOG = logging.getLogger("lgu_recon.ba")
 
@@ -511,7 +512,7 @@ def _depth_system(poses: Tensor, surf: point_to_plane.Surfaces, intrinsics: Tens
     bordering it as in :func:`_focal_border`; linearised in chunks of edges with at most
     :data:`_DEPTH_CHUNK_PAIRS` pixel pairs (a global BA has thousands of edges)."""
     step = max(1, _DEPTH_CHUNK_PAIRS // surf.sample.shape[2])
-    parts = [point_to_plane.linearize(poses, surf, intrinsics, ii[s:s + step], jj[s:s + step],
+    parts = [point_to_plane_ext.linearize(poses, surf, intrinsics, ii[s:s + step], jj[s:s + step],
                                       options.depth_weight * WEIGHT_SCALE, options.depth_gate, nk)
              for s in range(0, len(ii), step)]
     Ad = torch.cat([p.Ad for p in parts])
