@@ -73,10 +73,12 @@ def _solve(S: Tensor, rhs: Tensor, lm: float, ep: float) -> Tensor:
 def _damped_cholesky(S: Tensor, lm: float, ep: float) -> Tensor | None:
     """Cholesky factor of ``S`` with ``ep + lm * diag`` added to its diagonal (float64, ``S``
     may be overwritten); None, with a log line, where it is not positive definite."""
-    S = S.double()
+    S = S.double().contiguous()
     diag = torch.diagonal(S)
     diag.add_(ep + lm * diag)
-    L, info = torch.linalg.cholesky_ex(S)
+    # factored in place: torch's own copy would be one more matrix of the system's size (70 MB
+    # at 500 keyframes)
+    L, info = torch.linalg.cholesky_ex(S, out=(S, torch.empty((), dtype=torch.int32, device=S.device)))
     if int(info) != 0 or not _all_finite(L):
         LOG.info("BA: the damped pose system of %d unknowns is not positive definite (Cholesky "
                  "failed); the step is skipped", len(S), extra={"event": "ba_solve_failed"})
@@ -216,10 +218,10 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
         S, rhs, Ad, Eij, Q, bz, *focal = ba_ext.ba_assemble(
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
             pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij, nk=nk)
-        if surf is not None:
-            Sg, rg = _depth_system(poses, surf, intrinsics.reshape(4), ii, jj, t0, F, options, nk)
-            S += Sg.to(S.dtype)
-            rhs += rg.to(rhs.dtype)
+        if surf is not None:  # in place, the term's own system freed before the solve
+            for total, part in zip((S, rhs), _depth_system(poses, surf, intrinsics.reshape(4), ii,
+                                                           jj, t0, F, options, nk)):
+                total += part.to(total.dtype)
         if nk:
             Ef, chi2, nobs = focal
             x, fit = _solve_bordered(S, rhs, float(chi2), float(nobs), options, nk)
@@ -231,6 +233,7 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
             dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
         else:
             dx = S.new_zeros(0, 6)
+        S = rhs = None  # solved: the next assembly must not hold two pose systems
         if F > 0:
             poses[t0:t0 + F] = se3.retr(dx.to(poses.dtype), poses[t0:t0 + F])
         if depth:
@@ -490,6 +493,27 @@ def _pose_blocks(Ad: Tensor, Hjj: Tensor, gj: Tensor, h_idx: Tensor, g_idx: Tens
     return H, v[:-1].reshape(-1)
 
 
+def _pose_matrix(Ad: Tensor, Hjj: Tensor, gj: Tensor, pi: Tensor, pj: Tensor,
+                 F: int) -> tuple[Tensor, Tensor]:
+    """The pose system of :func:`_pose_blocks` as the dense ``(6F, 6F)`` matrix and ``(6F,)``
+    directly, for edges with window indices ``pi -> pj`` (``F``: fixed): each edge's blocks are
+    added in place, without :func:`_pose_blocks`' ``F*F`` blocks and their rearranged copy
+    (two more matrices of the system's size: 70 MB each at 500 keyframes)."""
+    AT = Ad.transpose(1, 2)
+    Hij = -(AT @ Hjj)
+    Hii = -(Hij @ Ad)
+    S = torch.zeros(F, 6, F, 6, dtype=torch.float64, device=Hjj.device)
+    r = torch.arange(6, device=Hjj.device)
+    fi, fj = pi < F, pj < F
+    for a, b, blocks, keep in ((pi, pi, Hii, fi), (pi, pj, Hij, fi & fj),
+                               (pj, pi, Hij.transpose(1, 2), fi & fj), (pj, pj, Hjj, fj)):
+        a, b = a[keep][:, None, None], b[keep][:, None, None]
+        S.index_put_((a, r[:, None], b, r[None, :]), blocks[keep], accumulate=True)
+    v = torch.zeros(F + 1, 6, dtype=torch.float64, device=Hjj.device)
+    v.index_add_(0, torch.cat([pi, pj]), torch.cat([-(AT @ gj[..., None])[..., 0], gj]))
+    return S.view(6 * F, 6 * F), v[:-1].reshape(-1)
+
+
 def _depth_surfaces(disps_sens: Tensor | None, intrinsics: Tensor, ii: Tensor, jj: Tensor,
                     options: BAOptions) -> point_to_plane.Surfaces | None:
     """The sensor surfaces of the edges' frames for the point-to-plane term, or None where it is
@@ -517,9 +541,8 @@ def _depth_system(poses: Tensor, surf: point_to_plane.Surfaces, intrinsics: Tens
              for s in range(0, len(ii), step)]
     Ad = torch.cat([p.Ad for p in parts])
     pi, pj = _free_index(ii - t0, F), _free_index(jj - t0, F)
-    H, v = _pose_blocks(Ad, torch.cat([p.Hjj for p in parts]), torch.cat([p.gj for p in parts]),
-                        *_pose_index(pi, pj, F), F)
-    S = _dense(H, F)
+    S, v = _pose_matrix(Ad, torch.cat([p.Hjj for p in parts]), torch.cat([p.gj for p in parts]),
+                        pi, pj, F)
     if not nk:
         return S, v
     return _bordered(S, v, torch.cat([p.Hjf for p in parts]), Ad, pi, pj,
