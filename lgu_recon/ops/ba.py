@@ -537,7 +537,8 @@ def _depth_system(poses: Tensor, surf: point_to_plane.Surfaces, intrinsics: Tens
     :data:`_DEPTH_CHUNK_PAIRS` pixel pairs (a global BA has thousands of edges)."""
     step = max(1, _DEPTH_CHUNK_PAIRS // surf.sample.shape[2])
     parts = [point_to_plane_ext.linearize(poses, surf, intrinsics, ii[s:s + step], jj[s:s + step],
-                                      options.depth_weight * WEIGHT_SCALE, options.depth_gate, nk)
+                                          options.depth_weight * WEIGHT_SCALE, options.depth_gate,
+                                          nk)
              for s in range(0, len(ii), step)]
     Ad = torch.cat([p.Ad for p in parts])
     pi, pj = _free_index(ii - t0, F), _free_index(jj - t0, F)
