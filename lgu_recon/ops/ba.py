@@ -78,7 +78,8 @@ def _damped_cholesky(S: Tensor, lm: float, ep: float) -> Tensor | None:
     diag.add_(ep + lm * diag)
     # factored in place: torch's own copy would be one more matrix of the system's size (70 MB
     # at 500 keyframes)
-    L, info = torch.linalg.cholesky_ex(S, out=(S, torch.empty((), dtype=torch.int32, device=S.device)))
+    info = torch.empty((), dtype=torch.int32, device=S.device)
+    L, info = torch.linalg.cholesky_ex(S, out=(S, info))
     if int(info) != 0 or not _all_finite(L):
         LOG.info("BA: the damped pose system of %d unknowns is not positive definite (Cholesky "
                  "failed); the step is skipped", len(S), extra={"event": "ba_solve_failed"})
@@ -473,21 +474,24 @@ def _pose_index(pi: Tensor, pj: Tensor, F: int) -> tuple[Tensor, Tensor]:
     return h_idx, torch.cat([pi, pj])
 
 
+def _edge_blocks(Ad: Tensor, Hjj: Tensor, gj: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Each edge's blocks of its source pose from the per-edge pieces ``Ad, Hjj (E, 6, 6)``,
+    ``gj (E, 6)`` (float64): ``(H_ii, H_ij, g_i)``.  With ``J_i = -J_j A`` (``A = Ad(G_ij)``):
+    ``H_ii = A^T H_jj A``, ``H_ij = -A^T H_jj`` (``H_ji = H_ij^T``), ``g_i = -A^T g_j``."""
+    AT = Ad.transpose(1, 2)
+    Hij = -(AT @ Hjj)
+    return -(Hij @ Ad), Hij, -(AT @ gj[..., None])[..., 0]
+
+
 def _pose_blocks(Ad: Tensor, Hjj: Tensor, gj: Tensor, h_idx: Tensor, g_idx: Tensor,
                  F: int) -> tuple[Tensor, Tensor]:
     """The pose system of per-edge pieces ``Ad, Hjj (E, 6, 6)``, ``gj (E, 6)`` (float64), placed
-    by :func:`_pose_index`: ``(F*F + 1, 6, 6)`` blocks and ``(6F,)``.
-
-    With ``J_i = -J_j A`` (``A = Ad(G_ij)``): ``H_ii = A^T H_jj A``, ``H_ij = -A^T H_jj``,
-    ``H_ji = H_ij^T``, ``g_i = -A^T g_j``.  Blocks of fixed poses go to the dump slot.
-    """
-    AT = Ad.transpose(1, 2)
-    Hij = -(AT @ Hjj)
-    Hii = -(Hij @ Ad)
+    by :func:`_pose_index`: ``(F*F + 1, 6, 6)`` blocks and ``(6F,)`` (the blocks of
+    :func:`_edge_blocks`; those of fixed poses go to the dump slot)."""
+    Hii, Hij, gi = _edge_blocks(Ad, Hjj, gj)
     blocks = torch.cat([Hii, Hij, Hij.transpose(1, 2), Hjj])
     H = torch.zeros(F * F + 1, 6, 6, dtype=torch.float64, device=Hjj.device)
     H.index_add_(0, h_idx, blocks)
-    gi = -(AT @ gj[..., None])[..., 0]
     v = torch.zeros(F + 1, 6, dtype=torch.float64, device=Hjj.device)
     v.index_add_(0, g_idx, torch.cat([gi, gj]))
     return H, v[:-1].reshape(-1)
@@ -499,9 +503,7 @@ def _pose_matrix(Ad: Tensor, Hjj: Tensor, gj: Tensor, pi: Tensor, pj: Tensor,
     directly, for edges with window indices ``pi -> pj`` (``F``: fixed): each edge's blocks are
     added in place, without :func:`_pose_blocks`' ``F*F`` blocks and their rearranged copy
     (two more matrices of the system's size: 70 MB each at 500 keyframes)."""
-    AT = Ad.transpose(1, 2)
-    Hij = -(AT @ Hjj)
-    Hii = -(Hij @ Ad)
+    Hii, Hij, gi = _edge_blocks(Ad, Hjj, gj)
     S = torch.zeros(F, 6, F, 6, dtype=torch.float64, device=Hjj.device)
     r = torch.arange(6, device=Hjj.device)
     fi, fj = pi < F, pj < F
@@ -510,7 +512,7 @@ def _pose_matrix(Ad: Tensor, Hjj: Tensor, gj: Tensor, pi: Tensor, pj: Tensor,
         a, b = a[keep][:, None, None], b[keep][:, None, None]
         S.index_put_((a, r[:, None], b, r[None, :]), blocks[keep], accumulate=True)
     v = torch.zeros(F + 1, 6, dtype=torch.float64, device=Hjj.device)
-    v.index_add_(0, torch.cat([pi, pj]), torch.cat([-(AT @ gj[..., None])[..., 0], gj]))
+    v.index_add_(0, torch.cat([pi, pj]), torch.cat([gi, gj]))
     return S.view(6 * F, 6 * F), v[:-1].reshape(-1)
 
 
