@@ -28,6 +28,8 @@ from lgu_recon.ops import point_to_plane_ext, projective_ext
 from lgu_recon.ops import correlation as C
 from lgu_recon.ops import depth_filter as F
 
+from helpers.planes import plane_inverse_depth
+
 TOL = {torch.float32: 1e-5, torch.float64: 1e-10}
 FLOOR = 1e-2  # see rel_err
 # Gauss-Newton sums (H, g, E, C, b, S) add thousands of mixed-sign terms; float32 rounding is
@@ -722,18 +724,8 @@ def p2p_scene(dtype, seed: int, P: int = 5, h: int = 20, w: int = 24):
     poses, _, intr, g = random_scene(P, h, w, torch.float64, seed=seed, step=0.05)
     planes = [((0.0, 1.0, 0.0), 0.6), ((0.0, 0.0, 1.0), 3.0), ((1.0, 0.0, 0.0), 1.0),
               ((-1.0, 0.0, 0.0), 1.2)]
-    rays = projective.planar_rays(intr, h, w, dtype=torch.float64, device=None)[0]  # (3, hw)
-    sens = []
-    for pose in poses:
-        R = se3.quat_to_matrix(pose[3:])
-        centre, dirs = -(R.T @ pose[:3]), R.T @ rays
-        depth = torch.full((h * w,), float("inf"), dtype=torch.float64)
-        for n, off in planes:
-            n = torch.tensor(n, dtype=torch.float64)
-            t = (off - n @ centre) / (n @ dirs)
-            depth = torch.where((t > 0) & (t < depth), t, depth)
-        sens.append((1.0 / depth).view(h, w))
-    sens = torch.stack(sens) * (1 + 0.002 * torch.randn(P, h, w, generator=g, dtype=torch.float64))
+    sens = torch.stack([plane_inverse_depth(p, planes, intr, h, w) for p in poses])
+    sens *= 1 + 0.002 * torch.randn(P, h, w, generator=g, dtype=torch.float64)
     sens[:, 3:6, 4:8] = 0.0
     sens[torch.rand(P, h, w, generator=g, dtype=torch.float64) < 0.01] = 0.0
     intr = intr.to(dtype)

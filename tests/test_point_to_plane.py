@@ -4,9 +4,11 @@ import pytest
 import torch
 
 from lgu_recon.config.options import BAOptions, SensorOptions
-from lgu_recon.geometry import projective, se3
+from lgu_recon.geometry import se3
 from lgu_recon.ops import point_to_plane
 from lgu_recon.ops.ba import calibrating_ba, dense_ba
+
+from helpers.planes import plane_inverse_depth
 
 H, W = 24, 32
 INTR = torch.tensor([26.0, 26.0, 15.5, 11.5], dtype=torch.float64)
@@ -15,26 +17,11 @@ INTR = torch.tensor([26.0, 26.0, 15.5, 11.5], dtype=torch.float64)
 PLANES = [((0.0, 1.0, 0.0), 0.5), ((0.0, 0.0, 1.0), 3.0), ((1.0, 0.0, 0.0), 0.8)]
 
 
-def corner_depth(pose: torch.Tensor) -> torch.Tensor:
-    """Inverse depth ``(H, W)`` of the corner seen from world-to-camera ``pose``: the nearest
-    plane hit along each grid ray."""
-    rays = projective.planar_rays(INTR, H, W, dtype=torch.float64, device=None)[0]  # (3, hw)
-    R = se3.quat_to_matrix(pose[3:])
-    centre = -(R.T @ pose[:3])
-    dirs = R.T @ rays  # world directions, camera z = 1
-    depth = torch.full((H * W,), float("inf"), dtype=torch.float64)
-    for n, off in PLANES:
-        n = torch.tensor(n, dtype=torch.float64)
-        t = (off - n @ centre) / (n @ dirs)
-        depth = torch.where((t > 0) & (t < depth), t, depth)
-    return (1.0 / depth).view(H, W)
-
-
 def two_views(seed=0):
     g = torch.Generator().manual_seed(seed)
     poses = se3.exp(torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
                                   [-0.12, 0.03, 0.05, 0.02, -0.06, 0.01]], dtype=torch.float64))
-    sens = torch.stack([corner_depth(p) for p in poses])
+    sens = torch.stack([plane_inverse_depth(p, PLANES, INTR, H, W) for p in poses])
     return poses, sens, g
 
 
