@@ -22,7 +22,7 @@ matcher:
     texture_sigma: 4.0    # image gradient (grey levels / px) below which confidence fades (sky, blank walls)
     damping: 0.001        # depth damping (DROID's eta) in the bundle adjustment
     remeasure: auto       # re-measure an edge once the estimate moved its reprojection this far (grid px); auto: 2 for monocular video, 1 for RGB-D video and photos (config/options.py REMEASURE_AUTO says why)
-    scale: 1.0            # flow resolution relative to the working size: 1 | 0.5 | 0.25 (faster, coarser)
+    scale: auto           # flow resolution relative to the working size: 1 | 0.5 | 0.25 (faster, coarser) | auto: 0.5 for video whose half-resolution flow keeps 40000 px, else 1 (config/options.py SCALE_AUTO_MIN_PX says why)
   network:                # the droid / lgu matchers
     corr_impl: auto       # volume (all-pairs pyramid per edge) | on_the_fly (memory linear in pixels) | auto (volumes within volume_budget_mb)
     volume_budget_mb: 2048.0   # memory for correlation volumes before new edges go on the fly

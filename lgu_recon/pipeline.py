@@ -61,14 +61,15 @@ class RunPaths:
     depth: Path | None = None
 
 
-def make_matcher(cfg: Config, kind: str | None = None, depth: bool = False) -> Matcher:
+def make_matcher(cfg: Config, kind: str | None = None, depth: bool = False,
+                 size: tuple[int, int] | None = None) -> Matcher:
     """The matcher named by ``cfg.matcher.name``; the classical one needs the ``kind`` of its
-    input (``video`` | ``photos``) and whether it has sensor ``depth``, which settle its
-    ``auto`` settings."""
+    input (``video`` | ``photos``), whether it has sensor ``depth`` and its working ``size``
+    ``(H, W)``, which settle its ``auto`` settings."""
     if cfg.matcher.name == "classical":
-        if kind is None:
-            raise ValueError("the classical matcher is made for a kind of input (video or photos)")
-        return ClassicalMatcher(cfg.matcher.classical.for_input(kind, depth))
+        if kind is None or size is None:
+            raise ValueError("the classical matcher is made for a kind and size of input")
+        return ClassicalMatcher(cfg.matcher.classical.for_input(kind, depth, size))
     if cfg.matcher.name in ("droid", "lgu"):
         from .matchers.network import load_network_matcher
 
@@ -446,10 +447,11 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
             given = seq
             kind = cfg.input.kind_of(seq.kind)
             if matcher is None:
-                matcher = make_matcher(cfg, kind, seq.has_depth)
+                matcher = make_matcher(cfg, kind, seq.has_depth, seq.size)
             if cfg.matcher.name == "classical" and not cfg.matcher.classical.settled:
-                LOG.info("matcher.classical.remeasure auto: %.1f grid px for %s",
-                         matcher.options.remeasure, auto_kind(kind, seq.has_depth))
+                LOG.info("matcher.classical auto: remeasure %.1f grid px, flow scale %g for %s at %dx%d",
+                         matcher.options.remeasure, matcher.options.scale,
+                         auto_kind(kind, seq.has_depth), seq.size[1], seq.size[0])
             segments = track(paths.input, seq, cfg, matcher, progress, meter)
             # each segment's sequence, with its camera (estimated by tracking, refined by the model)
             cameras = [segment_camera(seq, r) for r in segments]
@@ -464,7 +466,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                     for folder in (IMAGES_DIR, "sparse"):
                         shutil.rmtree(tmp / folder, ignore_errors=True)
                     seq = undistort_sequence(given, lens.dist, lens, cameras[0].intrinsics)
-                    matcher = make_matcher(cfg, kind, seq.has_depth)
+                    matcher = make_matcher(cfg, kind, seq.has_depth, seq.size)
                     segments = track(paths.input, seq, cfg, matcher, progress, meter)
                     cameras = [segment_camera(seq, r) for r in segments]
                     segments, cameras, sections, dense = model_segments(segments, cameras, cfg,

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from lgu_recon import synthetic
-from lgu_recon.config.options import REMEASURE_AUTO, ClassicalOptions
+from lgu_recon.config.options import REMEASURE_AUTO, SCALE_AUTO_MIN_PX, ClassicalOptions
 from lgu_recon.matchers.classical import ClassicalMatcher
 from lgu_recon.slam.buffer import KeyframeBuffer
 
@@ -30,7 +30,7 @@ def truth(seq):
     return (np.stack([cx, cy], -1) + 0.5 + flow[cy, cx] - 3.5) / 8.0, valid[cy, cx]
 
 
-def _match(seq, image_i, image_j, options=ClassicalOptions(remeasure=1.0)):
+def _match(seq, image_i, image_j, options=ClassicalOptions(remeasure=1.0, scale=1.0)):
     """Targets ``(h, w, 2)`` and confidence ``(h, w)`` of the edge ``i -> j`` started at zero
     motion, and the matcher's motion value."""
     matcher = ClassicalMatcher(options)
@@ -120,22 +120,35 @@ def test_scale_must_divide_the_grid():
         ClassicalOptions(scale=0.3)
 
 
-def test_remeasure_auto_is_settled_by_the_kind_of_input():
+def test_auto_options_are_settled_by_the_kind_and_size_of_input():
     """``auto`` re-measures monocular video after 2 grid px of drift, RGB-D video and photos
-    after 1; a number stays as given; the matcher refuses options that are not settled, and a
-    bad value names the key."""
+    after 1; it takes video's flow at half resolution where that keeps SCALE_AUTO_MIN_PX pixels,
+    photos' always at full; a number stays as given; the matcher refuses options that are not
+    settled, and a bad value names the key."""
     auto = ClassicalOptions()
-    assert auto.remeasure == "auto"
-    assert auto.for_input("video", depth=False).remeasure == REMEASURE_AUTO["mono video"] == 2.0
-    assert auto.for_input("video", depth=True).remeasure == REMEASURE_AUTO["rgbd video"] == 1.0
+    assert auto.remeasure == "auto" and auto.scale == "auto"
+    small, large = (240, 320), (384, 512)
+    assert (240 // 2) * (320 // 2) < SCALE_AUTO_MIN_PX <= (384 // 2) * (512 // 2)
+    assert auto.for_input("video", False, small).remeasure == REMEASURE_AUTO["mono video"] == 2.0
+    assert auto.for_input("video", True, small).remeasure == REMEASURE_AUTO["rgbd video"] == 1.0
     for depth in (False, True):
-        assert auto.for_input("photos", depth).remeasure == REMEASURE_AUTO["photos"] == 1.0
-    assert ClassicalOptions(remeasure=3.0).for_input("video", False).remeasure == 3.0
+        assert auto.for_input("photos", depth, small).remeasure == REMEASURE_AUTO["photos"] == 1.0
+        assert auto.for_input("video", depth, small).scale == 1.0
+        assert auto.for_input("video", depth, large).scale == 0.5
+        assert auto.for_input("photos", depth, large).scale == 1.0
+    assert auto.for_input("video", False, (240, 800)).scale == 0.5  # KITTI's 800x240: 48000 px at half
+    given = ClassicalOptions(remeasure=3.0, scale=0.25).for_input("video", False, large)
+    assert (given.remeasure, given.scale) == (3.0, 0.25)
+    assert auto.for_input("video", False, large).settled and not auto.settled
     with pytest.raises(ValueError, match="settled"):
         ClassicalMatcher(auto)
+    with pytest.raises(ValueError, match="settled"):
+        ClassicalMatcher(ClassicalOptions(remeasure=1.0))  # the scale is still auto
     for bad in ("sometimes", 0.0):
         with pytest.raises(ValueError, match="remeasure"):
             ClassicalOptions(remeasure=bad)
+    with pytest.raises(ValueError, match="scale"):
+        ClassicalOptions(scale="often")
 
 
 def test_measurements_are_reused_until_a_frame_leaves_the_buffer(seq):

@@ -92,10 +92,10 @@ def test_forgetting_the_edges_behind_the_frontend_changes_no_pose_and_bounds_the
         held.append(len(graph.ii_inac))
 
     monkeypatch.setattr(FactorGraph, "forget_inactive", counting)
-    forgetting = Slam(cfg, make_matcher(cfg, "video")).run(seq)[0]
+    forgetting = Slam(cfg, make_matcher(cfg, "video", size=seq.size)).run(seq)[0]
     monkeypatch.setattr(FactorGraph, "forget_inactive",
                         lambda graph, before: kept.append(len(graph.ii_inac)))
-    keeping = Slam(cfg, make_matcher(cfg, "video")).run(seq)[0]
+    keeping = Slam(cfg, make_matcher(cfg, "video", size=seq.size)).run(seq)[0]
     assert len(forgetting.keyframes) >= 12  # measured 15
     assert np.array_equal(forgetting.keyframes, keeping.keyframes)
     assert np.array_equal(forgetting.poses_c2w, keeping.poses_c2w)

@@ -53,7 +53,9 @@ def test_outputs_written(example_runs):
     assert report["matcher"] == "classical"
     assert report["config"]["matcher"]["classical"]["remeasure"] == "auto"  # as asked
     assert report["input_kind"] == "video" and report["matcher_options"]["remeasure"] == 2.0  # mono
-    assert "matcher.classical.remeasure auto: 2.0 grid px for mono video" in (out / "log.txt").read_text()
+    assert report["matcher_options"]["scale"] == 1.0  # 160x120 at half: fewer than SCALE_AUTO_MIN_PX
+    assert ("matcher.classical auto: remeasure 2.0 grid px, flow scale 1 for mono video at 320x240"
+            in (out / "log.txt").read_text())
     assert report["working_resolution"] == {"height": 240, "width": 320}
     assert report["intrinsics_source"].startswith("calib.txt")
     assert report["calibration"] == {  # a given calibration stays as it is (--intrinsics auto)

@@ -38,9 +38,25 @@ three 30-frame rooms within 0.5 mm.  RGB-D video keeps 1: with 2 the metric ATE 
 rooms grew 0.37 -> 0.46 mm (exact depth) and 0.86 -> 1.94 mm (Kinect-class noise), while a
 300-frame RGB-D stretch of the walk gained little (2.5 -> 2.3 mm, 85 -> 74 s).  Photos keep 1: a
 pose starts far from its optimum, and re-measuring more often pays (Strecha castle 0.087 / 0.073
-m, fountain 5.4 / 4.5 mm).  Flow at half the working resolution (``scale: 0.5``, with 2) is no
-default: 0.85-2.6x the ATE of 1 on the walks and rooms, 20x on the room at 90 degrees; KITTI
-0.275 m in 29.4 s."""
+m, fountain 5.4 / 4.5 mm).  Flow at half the working resolution (``scale: 0.5``, with 2) on those
+320x240 walks and rooms: 0.85-2.6x the ATE of 1, 20x on the room at 90 degrees; KITTI 0.275 m in
+29.4 s (:data:`SCALE_AUTO_MIN_PX`)."""
+
+
+SCALE_AUTO_MIN_PX = 40_000
+"""``matcher.classical.scale: auto``: video takes the flow at half the working resolution when
+that still has this many pixels (about 230x170), else at the working resolution; photos always
+at the working resolution (:meth:`ClassicalOptions.for_input`).  The flow's cost is per pixel,
+and so is the information a pose gets from it; below about this many pixels the half-resolution
+flow loses texture the poses need.  Measured (``--no-maps``, ATE, flow at 1 / 0.5):
+KITTI 07's first 160 frames (800x240; 400x120 = 48000 px at half) 0.265 / 0.271 m in 34.8 / 17.4 s
+(idle 2-core VM); rendered room walks at 512x384 (49152 px at half), 200-300 frames: RGB-D
+2.26 / 1.29, 0.54 / 0.54 (90 deg) and 0.16 / 0.24 mm (a pan), monocular 5.0 / 6.4 and 7.1 / 5.5 mm
+(90 deg), every frame placed in both; at 384x288 (27648 px at half) RGB-D 1.15 / 1.48 mm and
+monocular 5.2 / 11.6 mm, and at 320x240 (19200 px) 0.85-2.6x the ATE of full resolution, 20x at
+90 degrees (:data:`REMEASURE_AUTO`).  Photos keep full resolution: their flow spans wide
+baselines, and Strecha castle's 30 photos at half went from 0.072 to 6.41 m with every photo
+passing its checks."""
 
 
 def auto_kind(kind: str, depth: bool) -> str:
@@ -63,28 +79,33 @@ class ClassicalOptions:
     remeasure: float | str = "auto"
     """Re-measure an edge once its reprojection moved this far (grid px); ``auto``: by the
     kind of input (:data:`REMEASURE_AUTO`, settled by :meth:`for_input`)."""
-    scale: float = 1.0  # resolution of the flow relative to the working size: 1, 0.5 or 0.25
+    scale: float | str = "auto"
+    """Resolution of the flow relative to the working size: 1, 0.5 or 0.25; ``auto``: by the
+    input's kind and working size (:data:`SCALE_AUTO_MIN_PX`, settled by :meth:`for_input`)."""
 
     def __post_init__(self):
         if isinstance(self.remeasure, str) and self.remeasure != "auto":
             raise ValueError(f"classical remeasure must be 'auto' or grid pixels; got {self.remeasure!r}")
         if not isinstance(self.remeasure, str) and not self.remeasure > 0:
             raise ValueError(f"classical remeasure must be positive grid pixels; got {self.remeasure}")
-        if self.scale not in (1.0, 0.5, 0.25):
+        if self.scale != "auto" and self.scale not in (1.0, 0.5, 0.25):
             raise ValueError(f"classical scale must be 1, 0.5 or 0.25 (a whole number of flow pixels "
                              f"per grid cell); got {self.scale}")
 
-    def for_input(self, kind: str, depth: bool) -> ClassicalOptions:
+    def for_input(self, kind: str, depth: bool, size: tuple[int, int]) -> ClassicalOptions:
         """These options with ``auto`` settled for input of ``kind`` (``video`` | ``photos``),
-        with sensor ``depth`` or without."""
-        if self.settled:
-            return self
-        return dataclasses.replace(self, remeasure=REMEASURE_AUTO[auto_kind(kind, depth)])
+        with sensor ``depth`` or without, worked at ``size`` ``(H, W)``."""
+        remeasure = REMEASURE_AUTO[auto_kind(kind, depth)] if self.remeasure == "auto" else self.remeasure
+        scale = self.scale
+        if scale == "auto":
+            half = (size[0] // 2) * (size[1] // 2)
+            scale = 0.5 if kind == "video" and half >= SCALE_AUTO_MIN_PX else 1.0
+        return dataclasses.replace(self, remeasure=remeasure, scale=scale)
 
     @property
     def settled(self) -> bool:
         """Whether no setting is ``auto`` any more."""
-        return self.remeasure != "auto"
+        return self.remeasure != "auto" and self.scale != "auto"
 
 
 @dataclass(frozen=True)

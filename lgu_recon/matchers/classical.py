@@ -166,10 +166,10 @@ class ClassicalMatcher(Matcher):
     name = "classical"
     grid = BLOCKS  # flow pooled over 8x8 blocks: grid pixel u is the block centre 8u + 3.5
 
-    def __init__(self, options: ClassicalOptions = ClassicalOptions(remeasure=1.0)):
+    def __init__(self, options: ClassicalOptions = ClassicalOptions(remeasure=1.0, scale=1.0)):
         if not options.settled:
             raise ValueError("the classical matcher needs settled options: "
-                             "options.for_input(kind, depth) settles 'auto'")
+                             "options.for_input(kind, depth, size) settles 'auto'")
         if options.preset not in PRESETS:
             raise ValueError(f"unknown DIS preset {options.preset!r}; use one of {sorted(PRESETS)}")
         self.options = options

@@ -5,6 +5,3 @@ tracking:
   warmup: 8
   filter_thresh: 2.4
   keyframe_thresh: 3.0
-matcher:
-  classical:
-    scale: 0.5            # flow at 400x120: 3x faster; ATE 0.32 m vs 0.30 m at full resolution (KITTI 07, 160 frames)
