@@ -170,3 +170,27 @@ def test_measurements_are_reused_until_a_frame_leaves_the_buffer(seq):
     kept = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
     assert set(matcher._cache) == {(10, 12), (12, 10)} and set(matcher._keys_of) == {10, 12}
     assert torch.equal(kept.targets[0], first.targets[2])
+
+
+def test_pairs_behind_the_horizon_are_forgotten_but_the_global_bas_neighbours(seq):
+    """``forget_pairs(before, keep_within)`` drops the measured pairs with a slot before
+    ``before`` that lie more than ``keep_within`` slots apart, keeps the near ones and every pair
+    inside; a forgotten pair asked for again is measured anew, the same as the first time."""
+    matcher = ClassicalMatcher()
+    buf = KeyframeBuffer(5, SIZE, torch.as_tensor(seq.intrinsics, dtype=torch.float32), matcher.grid)
+    for k in range(4):
+        img = torch.from_numpy(np.ascontiguousarray(seq.images[k])).permute(2, 0, 1).contiguous()
+        buf.append(10 + k, float(k), matcher.features(img))
+    ii, jj = torch.tensor([0, 0, 0, 1, 2]), torch.tensor([1, 2, 3, 3, 3])
+    first = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
+    assert len(matcher._cache) == 10
+    matcher.forget_pairs(buf, before=2, keep_within=1)
+    # (10, 12), (10, 13), (11, 13) reach behind slot 2 and are 2-3 slots apart; (12, 13) is inside
+    assert set(matcher._cache) == {(10, 11), (11, 10), (12, 13), (13, 12)}
+    assert all(key in matcher._cache for f, keys in matcher._keys_of.items() for key in keys)
+    measured = []
+    measure = matcher._measure
+    matcher._measure = lambda *a: measured.append(1) or measure(*a)
+    again = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
+    assert len(measured) == 3 and len(matcher._cache) == 10
+    assert torch.equal(first.targets, again.targets) and torch.equal(first.weights, again.weights)

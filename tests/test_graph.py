@@ -13,6 +13,7 @@ from lgu_recon.geometry.grid import BLOCKS
 from lgu_recon.io.frames import open_sequence
 from lgu_recon.matchers.base import Correspondences
 from lgu_recon.pipeline import make_matcher
+from lgu_recon.slam import system
 from lgu_recon.slam.buffer import KeyframeBuffer
 from lgu_recon.slam.graph import FactorGraph
 from lgu_recon.slam.system import Slam
@@ -100,3 +101,35 @@ def test_forgetting_the_edges_behind_the_frontend_changes_no_pose_and_bounds_the
     assert np.array_equal(forgetting.keyframes, keeping.keyframes)
     assert np.array_equal(forgetting.poses_c2w, keeping.poses_c2w)
     assert max(held[-5:]) <= 0.5 * kept[-1], (held, kept)  # measured 14 held, 58 kept
+
+
+def test_the_matcher_forgets_the_pairs_behind_the_frontend_but_the_global_bas_neighbours(monkeypatch):
+    """When the global BA starts, the classical matcher holds the pairs of the frontend's last
+    keyframes and, behind its horizon, only the temporal neighbours the global BA connects
+    (``backend.radius``): a fraction of the pairs measured.  The short window of the test above
+    makes the horizon pass most of the example's keyframes."""
+    seq = open_sequence(EXAMPLE)
+    cfg = load_config(None, None, {"backend": {"radius": 1}, "tracking": {
+        "frontend_window": 3, "frontend_sources": 2, "frontend_radius": 1, "max_age": 4,
+        "filter_thresh": 0.8, "keyframe_thresh": 1.0, "warmup": 6}})
+    seen = {}
+    run_global_ba = system.global_ba
+
+    def census(buffer, matcher, *args, **kwargs):
+        seen["slots"] = {f: k for k, f in enumerate(buffer.frame_ids[:buffer.n].tolist())}
+        # a keyframe removed last leaves with its pairs at the next match
+        seen["pairs"] = {key for key in matcher._cache if key[0] in seen["slots"] and key[1] in seen["slots"]}
+        return run_global_ba(buffer, matcher, *args, **kwargs)
+
+    monkeypatch.setattr(system, "global_ba", census)
+    forgetting = make_matcher(cfg, "video", size=seq.size)
+    Slam(cfg, forgetting).run(seq)
+    slots, held = seen["slots"], seen["pairs"]
+    n = len(slots)
+    assert n >= 12  # measured 15 keyframes
+    apart = [(slots[a], slots[b]) for a, b in held if abs(slots[a] - slots[b]) > 1]
+    assert all(min(pair) >= n - 6 for pair in apart), (n, apart)  # the window's: measured n - 5
+    assert all((f, g) in held for f, g in zip(list(slots)[:n - 8], list(slots)[1:n - 7]))
+    monkeypatch.setattr(type(forgetting), "forget_pairs", lambda *a: None)
+    Slam(cfg, make_matcher(cfg, "video", size=seq.size)).run(seq)
+    assert len(held) <= 0.7 * len(seen["pairs"]), (len(held), len(seen["pairs"]))  # measured 32 of 56

@@ -65,6 +65,12 @@ class Matcher(ABC):
         """Correspondences for edges ``ii -> jj`` (buffer slots) given the current reprojection
         ``coords (E, h, w, 2)``."""
 
+    def forget_pairs(self, buffer: Keyframes, before: int, keep_within: int) -> None:
+        """The SLAM will ask for no pair of slots with one before ``before`` again, except pairs
+        at most ``keep_within`` slots apart (the global BA's temporal neighbours): a matcher that
+        keeps measurements may drop the others (asked again, it measures anew).  Nothing by
+        default."""
+
     def stats(self) -> dict:
         """Figures for report.json (learned matchers: memory per edge and peaks); none by default."""
         return {}

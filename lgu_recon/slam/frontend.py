@@ -57,8 +57,11 @@ class Frontend:
     """
 
     def __init__(self, graph: FactorGraph, cfg: TrackingConfig, registrar: SparseRegistrar | None = None,
-                 calibrator: FocalCalibrator | None = None):
+                 calibrator: FocalCalibrator | None = None, keep_pairs: int = -1):
         self.graph, self.buffer, self.cfg = graph, graph.buffer, cfg
+        # pairs of slots at most this far apart keep their measurements behind the horizon
+        # (the global BA's temporal neighbours; -1: none, there is no global BA)
+        self.keep_pairs = keep_pairs
         self.registrar = registrar
         self.calibrator = calibrator
         self.initialized = False
@@ -239,7 +242,9 @@ class Frontend:
                                 rad=cfg.frontend_radius, nms=cfg.frontend_nms, beta=cfg.beta,
                                 thresh=cfg.frontend_thresh, max_flow=cfg.proximity_max_flow,
                                 remove=True)
-        g.forget_inactive(self.horizon())
+        horizon = self.horizon()
+        g.forget_inactive(horizon)
+        g.matcher.forget_pairs(buf, horizon, self.keep_pairs)
         for _ in range(cfg.iters1):
             g.update(None, None, inactive_margin=cfg.inactive_margin)
         return g.confidence(t1 - 1)

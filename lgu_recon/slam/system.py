@@ -190,7 +190,8 @@ class Slam:
         graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
         calibrator = (FocalCalibrator(self.cfg.calibration, buffer, photos=kind == "photos")
                       if estimates_focal(self.cfg.calibration, seq.calibration.nominal) else None)
-        frontend = Frontend(graph, tr, registrar, calibrator)
+        frontend = Frontend(graph, tr, registrar, calibrator,
+                            keep_pairs=self.cfg.backend.radius if self.cfg.backend.enabled else -1)
         motion = MotionFilter(self.matcher, -1.0 if kind == "photos" else tr.filter_thresh)
 
         with meter.stage("tracking") as tracking:
