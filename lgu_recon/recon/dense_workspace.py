@@ -93,7 +93,9 @@ def write_dense_workspace(target: DenseTarget, keyframes: np.ndarray, depth: np.
         name = target.names[int(k)]
         full = export_depth(d, working_intrinsics, view)
         valid = full > 0
-        points = backproject_camera(torch.from_numpy(full[None]).double(), intrinsics)
+        # float32, as the maps are written: 2.5x faster than float64 at KITTI's 1226x370 (the
+        # normals differ by 3e-5)
+        points = backproject_camera(torch.from_numpy(full[None]), intrinsics)
         normals = depth_normals(points, torch.from_numpy(valid[None]))[0].numpy()
         normals[~valid] = 0.0
         write_array(dense / "stereo" / "depth_maps" / f"{name}.geometric.bin", full)

@@ -231,8 +231,9 @@ class FactorGraph:
         if len(self.ii) == 0:
             return
         buf = self.buffer
-        coords = buf.reproject(self.ii, self.jj).coords
-        corr = self.matcher.match(buf, self.ii, self.jj, coords)
+        # the reprojection lives only through the match (E x h x w x 2 floats: a global BA's
+        # thousands of edges hold it through the BA otherwise)
+        corr = self.matcher.match(buf, self.ii, self.jj, buf.reproject(self.ii, self.jj).coords)
         self.target, self.weight = corr.targets, corr.weights
         if buf.valid is not None:
             self.weight = self.weight * clear_of_border(buf.valid, corr.targets)[..., None]
