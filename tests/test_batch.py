@@ -131,6 +131,30 @@ def test_killed_batch_resumes(data, tmp_path):
     assert not list(out.glob(".second.*")), "temp folders of the killed run are left"
 
 
+def test_a_final_record_is_written_before_the_worker_takes_its_next_job(tmp_path, monkeypatch):
+    """What the resumed batch above relies on: killed while a later sequence runs, an earlier
+    one never still says ``running``, whichever thread reports it."""
+    from lgu_recon.batch import jobs
+    from lgu_recon.batch.runner import run_local
+
+    layout = jobs.Layout(tmp_path)
+    todo = [jobs.Job(name=n, input=tmp_path / n, out=layout.out(n), args=(), log=layout.log(n),
+                     status=layout.status(n), groundtruth=None, fingerprint="f", threads=1,
+                     timeout=None) for n in ("first", "second")]
+    seen = {}
+
+    def child(command, job, env, children, record):  # no process: exit code 2 at once
+        seen[job.name] = {j.name: status(tmp_path, j.name)["state"] for j in todo if j is not job
+                          and layout.status(j.name).exists()}
+        return 2, False, 1
+
+    monkeypatch.setattr(jobs, "_run_child", child)
+    reported = []
+    run_local(todo, [None], lambda r: reported.append((r.name, status(tmp_path, r.name)["state"])))
+    assert seen == {"first": {}, "second": {"first": "failed"}}
+    assert reported == [("first", "failed"), ("second", "failed")]
+
+
 def test_two_workers_same_outputs(data, tmp_path):
     manifest = tmp_path / "batch.csv"  # the CSV form, with key.sub=value overrides
     manifest.write_text(f"input,name,overrides\n{data / 'a'},a,tracking.warmup=4\n"

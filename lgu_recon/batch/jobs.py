@@ -99,7 +99,7 @@ class Record:
 
 
 Report = Callable[[Record], None]
-"""Where a backend hands each record once its job has finished."""
+"""Where a backend hands each record once its job has finished (and its status file is written)."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -250,9 +250,11 @@ def _child_env(job: Job, env: dict[str, str]) -> dict[str, str]:
 
 def execute(job: Job, env: dict[str, str] | None = None, device: str | None = None,
             children: Children | None = None) -> Record:
-    """Run ``job`` in a child process and return its final record (writes ``running`` first).
+    """Run ``job`` in a child process; writes ``running`` first and the final record last.
 
-    ``env`` is added to the child's environment (e.g. ``CUDA_VISIBLE_DEVICES``); ``device``
+    The final record is on disk before this returns, so before the worker that ran it takes its
+    next job: a batch killed at any moment never has a finished sequence still saying ``running``
+    (a backend's report comes later, from another thread).  ``env`` is added to the child's environment (e.g. ``CUDA_VISIBLE_DEVICES``); ``device``
     becomes its ``--device``.  Never raises for a failing sequence: the record says ``failed``.
     """
     clean_leftovers(job.out)
@@ -269,6 +271,7 @@ def execute(job: Job, env: dict[str, str] | None = None, device: str | None = No
     record = finish(job, record, code, timed_out)
     record.seconds = round(time.monotonic() - t0, 3)
     record.finished = now()
+    write_record(job.status, record)
     return record
 
 

@@ -3,9 +3,9 @@
 Each task runs :func:`lgu_recon.batch.jobs.execute` on whichever node Ray picks, with the
 task's CPU, GPU and memory resources; that starts the same child process as a local batch
 (``python -m lgu_recon.cli ...``), so a crash or out-of-memory still stays in that sequence.
-The driver writes the final status records and the summary; a task that Ray itself loses
-(its worker or node died, Ray's memory monitor killed it) becomes a ``failed`` row naming
-the Ray error.
+Each task writes its own final status record; the driver writes the summary, and the record of
+a task that Ray itself loses (its worker or node died, Ray's memory monitor killed it): a
+``failed`` row naming the Ray error.
 
 Requirements on a real cluster: lgu-recon installed on every node, and the inputs and the
 batch folder on a filesystem every node sees at the same paths.  ``ADDRESS`` is what
@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..errors import InputError
-from .jobs import Job, Record, Report, execute, job_record, now
+from .jobs import Job, Record, Report, execute, job_record, now, write_record
 
 
 @dataclass(frozen=True)
@@ -63,9 +63,12 @@ def _connect(ray: Any, address: str, local_cpus: int | None, quiet: bool) -> boo
 
 
 def _lost(job: Job, error: BaseException) -> Record:
+    """The ``failed`` record, written, of a task Ray lost before it could write its own."""
     first = (str(error).strip().splitlines() or [""])[0]
-    return job_record(job, "failed", reason=f"ray: {type(error).__name__}: {first}".rstrip(": "),
-                      finished=now())
+    record = job_record(job, "failed", reason=f"ray: {type(error).__name__}: {first}".rstrip(": "),
+                        finished=now())
+    write_record(job.status, record)
+    return record
 
 
 def run_ray(jobs: list[Job], address: str, resources: TaskResources, report: Report,

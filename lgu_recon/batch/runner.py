@@ -44,7 +44,7 @@ from tqdm import tqdm
 from ..config.options import BatchOptions
 from ..errors import InputError
 from ..io.atomic import write_text_atomic
-from .jobs import Children, Job, Layout, Record, Report, execute, is_done, read_record, write_record
+from .jobs import Children, Job, Layout, Record, Report, execute, is_done, read_record
 from .manifest import BatchDefaults, ManifestError, load_manifest
 from .plan import output_problems, plan
 
@@ -243,9 +243,7 @@ def _run_jobs(jobs: list[Job], opts: BatchOptions, gpus: list[str | None]) -> li
             todo.append(job)
     with tqdm(total=len(jobs), initial=len(results), unit="seq", desc="batch", disable=opts.quiet,
               file=sys.stderr, dynamic_ncols=True) as bar:
-        def report(record: Record) -> None:
-            job = next(j for j in todo if j.name == record.name)
-            write_record(job.status, record)
+        def report(record: Record) -> None:  # its status file is written already
             results[record.name] = record
             if record.state == "failed" and not opts.quiet:
                 bar.write(f"{record.name}: failed: {record.reason}", file=sys.stderr)
