@@ -29,12 +29,17 @@ def test_precedence(tmp_path):
     assert cfg.tracking.warmup == 6  # CLI beats the file
     assert cfg.tracking.keyframe_thresh == 2.0 and isinstance(cfg.tracking.keyframe_thresh, float)
     assert cfg.input.target_area == 196608
+    user.write_text("sparse:\n  function_tolerance: 1e-5\n")  # a string to PyYAML: no dot
+    assert load_config(None, user).sparse.function_tolerance == 1e-5
 
 
 def test_unknown_key_and_bad_type_name_the_file(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text("tracking:\n  warmpu: 5\n")
     with pytest.raises(InputError, match=r"bad.yaml: tracking.warmpu: unknown setting"):
+        load_config(None, bad)
+    bad.write_text("sparse:\n  function_tolerance: 1e-5x\n")
+    with pytest.raises(InputError, match=r"bad.yaml: sparse.function_tolerance: expected float, got '1e-5x'"):
         load_config(None, bad)
     bad.write_text("tracking:\n  warmup: many\n")
     with pytest.raises(InputError, match=r"bad.yaml: tracking.warmup: expected int"):

@@ -10,6 +10,7 @@ wrongly typed values are errors that name the file and the key.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
 from importlib import resources
@@ -22,8 +23,14 @@ from ..errors import InputError
 from .options import Config
 
 
+NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+"""A float in exponent notation that YAML 1.1 (PyYAML) reads as a string unless it has a dot:
+``1e-4``."""
+
+
 def _check_value(value: Any, tp: Any, where: str) -> Any:
-    """Validate ``value`` against the annotation ``tp``; ints are accepted for floats."""
+    """Validate ``value`` against the annotation ``tp``; ints, and exponent-notation strings
+    (:data:`NUMBER`), are accepted for floats."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(tp)
@@ -44,6 +51,8 @@ def _check_value(value: Any, tp: Any, where: str) -> Any:
             raise InputError(f"{where}: expected a list, got {value!r}")
         return [_check_value(v, item, where) for v in value]
     if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if tp is float and isinstance(value, str) and NUMBER.fullmatch(value.strip()):
         return float(value)
     if tp in (int, float, str, bool) and (not isinstance(value, tp) or (tp is int and isinstance(value, bool))):
         raise InputError(f"{where}: expected {tp.__name__}, got {value!r}")

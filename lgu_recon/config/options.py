@@ -319,7 +319,10 @@ class SparseOptions:
     ``max_error``: reprojection error above which an observation is an outlier (RANSAC and the
     filter after each adjustment); ``min_angle``: degrees of triangulation angle a point needs;
     ``loss_scale``: of the Cauchy loss, px; ``max_iterations`` / ``function_tolerance``: Ceres's, per adjustment (it stops when an
-    iteration lowers the cost by less than that fraction);
+    iteration lowers the cost by less than that fraction; 1e-4 against 1e-6 halved the iterations,
+    21 + 9 to 9 + 4 on KITTI 07's first 160 frames, and moved no ATE by more than 0.1 %: KITTI
+    257.1 / 257.4 mm, Strecha fountain 2.507 / 2.507 mm, castle 29.81 / 29.83 mm, the rendered room
+    RGB-D 0.741 / 0.742 mm and mono 1.693 / 1.695 mm, the mean reprojection errors within 0.001 px);
     ``prior_steps``: standard deviation of the SLAM's camera centres as priors, in median
     distances between consecutive frames; ``prior_steps_depth``: the same where the tracking had
     sensor depth and a focal length that is not refined (metric centres placed by the depth too: on the synthetic rooms 0.1 moved them
@@ -338,7 +341,7 @@ class SparseOptions:
     min_angle: float = 1.5
     loss_scale: float = 1.0
     max_iterations: int = 50
-    function_tolerance: float = 1e-6
+    function_tolerance: float = 1e-4
     seed: int = 0
     tracks: TrackOptions = field(default_factory=TrackOptions)
 
