@@ -303,7 +303,7 @@ def sparse_stage(res: SlamResult, seq: Sequence, cfg: Config, tmp: Path,
              section["mean_track_length"])
     section = {"model": model_dir(res.segment), "images_dir": IMAGES_DIR,
                "format": cfg.maps.colmap_format, "registered": cfg.maps.colmap_images,
-               "refined": cfg.sparse.refine, **section}
+               "refined": cfg.sparse.refine, **section, "warnings": warnings}
     if cfg.sparse.refine:
         res = with_poses(res, frames, model.poses_c2w)
     if section["intrinsics"]["refined"]:
@@ -514,6 +514,7 @@ def run(paths: RunPaths, cfg: Config, *, overwrite: bool = False, quiet: bool = 
                     "not build (--no-maps or maps.colmap off); tracking took it for a pinhole")
             if sections:
                 report["sparse"] = {**sections[0], "segments": sections[1:]}
+                report["warnings"] += [w for section in sections for w in section["warnings"]]
             if cfg.maps.enabled:
                 with meter.stage("maps", frames=sum(len(r.keyframes) for r in segments)):
                     report["maps"] = build_maps(res, cameras[0], cfg.maps, tmp, LOG,

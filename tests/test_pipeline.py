@@ -79,6 +79,19 @@ def test_outputs_written(example_runs):
     assert not list(out.parent.glob(".*partial*"))
 
 
+def test_the_sparse_models_warnings_are_in_the_report(tmp_path, monkeypatch):
+    """What the log warns of the model (images with few observations) is in report.json too."""
+    from lgu_recon.recon import sparse_model
+
+    monkeypatch.setattr(sparse_model, "MIN_OBSERVATIONS", 10**9)  # every image has too few
+    r = run_cli(EXAMPLE, "--out", tmp_path / "out", "--quiet", "--no-mesh", "--mono")
+    assert r.exit_code == 0, r.output
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    few = [w for w in report["warnings"] if "30 images have under 1000000000 measured observations" in w]
+    assert len(few) == 1 and report["sparse"]["warnings"] == few
+    assert few[0] in (tmp_path / "out" / "log.txt").read_text()
+
+
 def test_photos_are_measured_again_after_each_grid_pixel(tmp_path):
     """``remeasure: auto`` is settled by the kind of input: the example's frames taken as photos
     are re-measured after 1 grid px (monocular video after 2: test_outputs_written)."""
