@@ -254,8 +254,9 @@ def execute(job: Job, env: dict[str, str] | None = None, device: str | None = No
 
     The final record is on disk before this returns, so before the worker that ran it takes its
     next job: a batch killed at any moment never has a finished sequence still saying ``running``
-    (a backend's report comes later, from another thread).  ``env`` is added to the child's environment (e.g. ``CUDA_VISIBLE_DEVICES``); ``device``
-    becomes its ``--device``.  Never raises for a failing sequence: the record says ``failed``.
+    (a backend's report comes later, from another thread).  ``env`` is added to the child's
+    environment (e.g. ``CUDA_VISIBLE_DEVICES``); ``device`` becomes its ``--device``.  Never
+    raises for a failing sequence: the record says ``failed``.
     """
     clean_leftovers(job.out)
     job.log.parent.mkdir(parents=True, exist_ok=True)
