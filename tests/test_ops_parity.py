@@ -24,7 +24,7 @@ import torch
 from lgu_recon.geometry import projective, se3
 from lgu_recon.config.options import SensorOptions
 from lgu_recon.ops import ba, ba_ext, build, correlation_ext, depth_filter_ext, point_to_plane
-from lgu_recon.ops import point_to_plane_ext, projective_ext
+from lgu_recon.ops import lattice, lattice_ext, point_to_plane_ext, projective_ext
 from lgu_recon.ops import correlation as C
 from lgu_recon.ops import depth_filter as F
 
@@ -765,6 +765,27 @@ def test_point_to_plane_linearize(ext, dtype, nk):
     if not nk:
         assert out.Hjf is None and out.Hff is None and out.gf is None
 
+
+
+# -- the tracks' warp field -------------------------------------------------------------------
+
+def test_lattice_interp(ext):
+    """A random lattice at columns and rows inside it, on its points, and beyond it on both
+    sides (clamped)."""
+    g = torch.Generator().manual_seed(4)
+    grid = 100 * torch.randn(3, 7, 9, generator=g)
+    cols = torch.cat([torch.rand(40, generator=g) * 12 - 2, torch.arange(9.0)])
+    rows = torch.cat([torch.rand(30, generator=g) * 10 - 2, torch.arange(7.0)])
+    ref = lattice.interpolate(grid, cols, rows)
+    with poisoned():
+        out = lattice_ext.interpolate(grid, cols, rows)
+    assert out.shape == (3, 37, 49)
+    assert rel_err(out, ref) < TOL[torch.float32]
+    # on the lattice's own points, its values; beyond it, the edge's
+    torch.testing.assert_close(out[:, 30:, 40:], grid, rtol=0, atol=1e-4)
+    left = cols[:40] < 0
+    torch.testing.assert_close(out[:, 30:, :40][:, :, left], grid[:, :, :1].expand(-1, -1, int(left.sum())),
+                               rtol=0, atol=1e-4)
 
 def test_a_killed_build_does_not_lock_the_cache_forever(tmp_path):
     """torch's build lock is a plain file: a build killed mid-way leaves it, and every later

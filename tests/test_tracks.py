@@ -82,12 +82,16 @@ def _relative(scene, t, a):
     return np.linalg.inv(T[t]) @ T[a]
 
 
-def test_warp_map_is_the_true_correspondence(scene):
+def _field(prior: tracks.DepthPrior, n: int, intrinsics, t_from_n, size) -> np.ndarray:
+    """The warp field ``(2, H, W)`` of frame ``n``'s pixels into the frame at ``t_from_n``."""
+    warp = tracks.Warp.of(prior, prior.rays(intrinsics), prior.extended()[n], intrinsics, t_from_n)
+    return warp.field(*tracks.Warp.axes(prior, size))
+
+
+def test_warp_field_is_the_true_correspondence(scene):
     """With the true depth on every pixel, the warp of frame 1's pixels into frame 5 is the
     renderer's projection of the surface point each one sees."""
-    prior = _true_prior(scene)
-    field = tracks.warp_map(prior, 1, np.asarray(scene.intrinsics), _relative(scene, 5, 1),
-                            tracks.pixel_grid(prior, SIZE))
+    field = _field(_true_prior(scene), 1, np.asarray(scene.intrinsics), _relative(scene, 5, 1), SIZE)
     rows, cols = np.mgrid[0:SIZE[0]:7, 0:SIZE[1]:7]
     uv = np.stack([cols.ravel(), rows.ravel()], 1).astype(np.float64)
     xyz = _ray_point(uv, scene.depths[1][rows.ravel(), cols.ravel()], scene.intrinsics,
@@ -96,7 +100,7 @@ def test_warp_map_is_the_true_correspondence(scene):
     np.testing.assert_allclose(field[:, rows.ravel(), cols.ravel()].T, want, atol=2e-3)
 
 
-def test_warp_map_extrapolates_beyond_the_lattice():
+def test_warp_field_extrapolates_beyond_the_lattice():
     """A wall facing the camera, the camera sliding along it: the warp is a shift of the same
     amount everywhere, also at the pixels beyond the outermost lattice points (a lattice of
     every 8th pixel ends 7 px before the image's right and bottom edges)."""
@@ -104,20 +108,41 @@ def test_warp_map_extrapolates_beyond_the_lattice():
     prior = tracks.DepthPrior(np.full((1, 5, 8), depth), np.zeros(2), np.full(2, 8.0))
     moved = np.eye(4)
     moved[0, 3] = -0.1  # the camera moved 0.1 to the right
-    field = tracks.warp_map(prior, 0, np.array([fx, fx, 31.5, 19.5]), moved, tracks.pixel_grid(prior, (H, W)))
+    field = _field(prior, 0, np.array([fx, fx, 31.5, 19.5]), moved, (H, W))
     rows, cols = np.mgrid[0:H, 0:W]
     np.testing.assert_allclose(field[0], cols - fx * 0.1 / depth, atol=1e-4)
     np.testing.assert_allclose(field[1], rows, atol=1e-4)
 
 
-def test_invert_map_finds_the_preimage():
-    rows, cols = np.mgrid[0:50, 0:60].astype(np.float32)
+def test_warp_field_is_bilinear_between_lattice_points(scene):
+    """The field at the pixels between lattice points is the bilinear interpolation of the lattice
+    points' own targets, in floating point (:meth:`Warp.at` in float64)."""
+    prior = tracks.DepthPrior(np.asarray(scene.depths)[:, 3::8, 3::8], np.full(2, 3.0), np.full(2, 8.0))
+    intrinsics = np.asarray(scene.intrinsics)
+    warp = tracks.Warp.of(prior, prior.rays(intrinsics), prior.extended()[1], intrinsics,
+                          _relative(scene, 5, 1))
+    field = warp.field(*tracks.Warp.axes(prior, SIZE))
+    rows, cols = np.mgrid[0:SIZE[0], 0:SIZE[1]]
+    uv = np.stack([cols.ravel(), rows.ravel()], 1).astype(np.float64)
+    # float32 field against the float64 interpolation: rounding of pixel coordinates near 200
+    np.testing.assert_allclose(field.reshape(2, -1).T, warp.at(uv), atol=1e-4)
+    corners = np.array([[3.0, 3.0], [11.0, 3.0], [3.0, 11.0], [11.0, 11.0]])
+    middle = warp.at(np.array([[7.0, 7.0]]))[0]
+    np.testing.assert_allclose(middle, warp.at(corners).mean(0), atol=1e-9)
+
+
+def test_warp_inverse_finds_the_preimage_in_one_newton_step():
+    """On an affine warp one Newton step with the exact Jacobian lands on the preimage."""
     A = np.array([[1.1, 0.2], [-0.1, 0.9]])
-    field = np.stack([A[0, 0] * cols + A[0, 1] * rows + 3, A[1, 0] * cols + A[1, 1] * rows - 2])
-    x = np.array([[20.3, 10.7], [41.0, 33.2]])
+    prior = tracks.DepthPrior(np.ones((1, 6, 7)), np.array([2.0, 1.0]), np.array([10.0, 8.0]))
+    h, w = prior.depth.shape[1:]
+    j, i = np.meshgrid(np.arange(w + 2) - 1.0, np.arange(h + 2) - 1.0)
+    uv = prior.origin + prior.step * np.stack([j, i], -1)
+    warp = tracks.Warp(np.moveaxis(uv @ A.T + [3, -2], -1, 0), prior)
+    x = np.array([[20.3, 10.7], [41.0, 33.2], [69.5, 47.0]])  # the last beyond the last lattice point
     target = x @ A.T + [3, -2]
-    got = tracks.invert_map(field.astype(np.float32), target, x + 2.5)
-    np.testing.assert_allclose(got, x, atol=1e-3)
+    np.testing.assert_allclose(warp.at(x), target, atol=1e-9)
+    np.testing.assert_allclose(warp.inverse(target, x - 2.5, iterations=1), x, atol=1e-9)
 
 
 def _track_errors(scene, obs):

@@ -76,4 +76,7 @@ std::vector<at::Tensor> p2p_linearize(const at::Tensor& G, const at::Tensor& sam
                                       double weight, double gate, double huber,
                                       double normal_cos, int64_t nk);
 
+// lattice.cpp
+at::Tensor lattice_interp(const at::Tensor& lattice, const at::Tensor& cols, const at::Tensor& rows);
+
 }  // namespace lgu_cpu

@@ -4,9 +4,9 @@
 // (lgu_recon/ops/*_ext.py) keeps the reference signatures and passes the small per-edge inputs
 // (G_ij, adjoints) computed with the reference se3 functions, so that only the per-pixel loops
 // live here.  This file holds the geometry ops and the module; correlation.cpp the correlation
-// ops, ba.cpp the dense bundle adjustment, point_to_plane.cpp the RGB-D depth term.  The
-// per-pixel maths of the first three is in csrc/include/lgu/kernels.h, shared with the CUDA
-// kernels.
+// ops, ba.cpp the dense bundle adjustment, point_to_plane.cpp the RGB-D depth term, lattice.cpp
+// the tracks' warp field.  The per-pixel maths of the first three is in csrc/include/lgu/kernels.h,
+// shared with the CUDA kernels.
 #include <ATen/Parallel.h>
 #include <torch/csrc/utils/pybind.h>
 
@@ -134,6 +134,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("ba_assemble", &lgu_cpu::ba_assemble,
         "dense-BA pose system with the depths eliminated (ops.ba._linearize and _schur_step)");
   m.def("ba_backsub", &lgu_cpu::ba_backsub, "dense-BA depth back-substitution");
+  // called by the tracks' worker threads, which it must not serialise
+  m.def("lattice_interp", &lgu_cpu::lattice_interp,
+        "a lattice bilinearly at a box's pixels (ops.lattice.interpolate)",
+        py::call_guard<py::gil_scoped_release>());
   m.def("p2p_linearize", &lgu_cpu::p2p_linearize,
         "point-to-plane term's pieces (ops.point_to_plane.linearize)");
 }

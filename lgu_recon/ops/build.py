@@ -39,6 +39,8 @@ next to it:
                   in torch); both twins in :mod:`lgu_recon.ops.ba_ext`
 ``point_to_plane``  :func:`lgu_recon.ops.point_to_plane.linearize` (the RGB-D depth term's
                   pieces; CPU only); twin in :mod:`lgu_recon.ops.point_to_plane_ext`
+``lattice_interp``  :func:`lgu_recon.ops.lattice.interpolate` (the tracks' warp field; CPU
+                  only); twin in :mod:`lgu_recon.ops.lattice_ext`
 ================  =================================================================
 """
 
@@ -64,15 +66,16 @@ from ..geometry import se3
 Tensor = torch.Tensor
 
 OPS = ("induced_flow", "depth_filter", "corr_lookup", "corr_features", "gaussian_mask",
-       "ba_linearize", "ba_schur", "point_to_plane")
+       "ba_linearize", "ba_schur", "point_to_plane", "lattice_interp")
 KINDS = ("cpu", "cuda")
 _ENTRY = {"induced_flow": "induced_flow", "depth_filter": "depth_filter",
           "corr_lookup": "corr_lookup_forward", "corr_features": "corr_features_forward",
           "gaussian_mask": "gaussian_mask_forward", "ba_linearize": "ba_linearize",
-          "ba_schur": "ba_assemble", "point_to_plane": "p2p_linearize"}
+          "ba_schur": "ba_assemble", "point_to_plane": "p2p_linearize",
+          "lattice_interp": "lattice_interp"}
 """The function of each op in a built module: a kind whose module lacks it runs the reference
-(the CUDA build has no ``ba_schur`` nor ``point_to_plane``: on a GPU the reference's batched
-products are the kernels)."""
+(the CUDA build has no ``ba_schur``, ``point_to_plane`` nor ``lattice_interp``: on a GPU the
+reference's batched products are the kernels, and the tracks that use the last run on the CPU)."""
 _FLOAT = (torch.float32, torch.float64)
 
 _log = logging.getLogger("lgu_recon.ext")

@@ -48,6 +48,7 @@ import torch
 from lgu_recon.config.options import TrackOptions
 from lgu_recon.geometry import projective, se3
 from lgu_recon.geometry.grid import Grid
+from lgu_recon.ops import lattice_ext
 from lgu_recon.io.colmap import Observations
 
 Tensor = torch.Tensor
@@ -109,103 +110,136 @@ class DepthPrior:
         """Depth ``(P,)`` of frame ``n`` at image pixels ``uv (P, 2)`` (clamped to the lattice)."""
         return bilinear(self.depth[n][None], self.coords(np.asarray(uv, np.float64)))[:, 0]
 
+    def extended(self) -> np.ndarray:
+        """``(N, h + 2, w + 2)``: the depth on the lattice extended by one point on each side, at
+        the edge's depth (:class:`Warp`)."""
+        return np.pad(self.depth, ((0, 0), (1, 1), (1, 1)), mode="edge")
+
+    def rays(self, intrinsics: np.ndarray) -> np.ndarray:
+        """``(h + 2, w + 2, 3)``: the rays (z = 1) of the extended lattice's points through the
+        pinhole ``intrinsics (4,)``."""
+        h, w = self.depth.shape[1:]
+        j, i = np.meshgrid(np.arange(w + 2) - 1.0, np.arange(h + 2) - 1.0)
+        uv = self.origin + self.step * np.stack([j, i], axis=-1)
+        fx, fy, cx, cy = intrinsics
+        return np.stack([(uv[..., 0] - cx) / fx, (uv[..., 1] - cy) / fy, np.ones((h + 2, w + 2))], -1)
+
 
 def bilinear(values: np.ndarray, coords: np.ndarray) -> np.ndarray:
     """``values (C, h, w)`` at lattice coordinates ``coords (P, 2)`` (x, y), bilinear in float64,
     clamped to the lattice -> ``(P, C)``."""
+    a, b, c, d, fx, fy, _ = _cells(values, coords)
+    top = a + fx * (b - a)
+    return top + fy * (c + fx * (d - c) - top)
+
+
+def bilinear_with_jacobian(values: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`bilinear`, and its derivatives by the coordinates ``(P, C, 2)`` (x, y); zero along
+    an axis where the coordinate was clamped."""
+    a, b, c, d, fx, fy, (free_x, free_y) = _cells(values, coords)
+    top, bottom = a + fx * (b - a), c + fx * (d - c)
+    jac = np.stack([free_x * ((1 - fy) * (b - a) + fy * (d - c)), free_y * (bottom - top)], -1)
+    return top + fy * (bottom - top), jac
+
+
+def _cells(values: np.ndarray, coords: np.ndarray):
+    """The lattice cell of each point of :func:`bilinear`: its corners' values ``(P, C)`` (top
+    left, top right, bottom left, bottom right), the weights ``(P, 1)`` of its right and bottom
+    corners, and ``(P, 1)`` 1 where the coordinate x (y) was not clamped, else 0."""
     h, w = values.shape[1:]
-    x = np.clip(coords[:, 0], 0, w - 1)
-    y = np.clip(coords[:, 1], 0, h - 1)
-    x0 = np.minimum(np.floor(x).astype(np.int64), max(w - 2, 0))
-    y0 = np.minimum(np.floor(y).astype(np.int64), max(h - 2, 0))
+    x = np.minimum(np.maximum(coords[:, 0], 0), w - 1)
+    y = np.minimum(np.maximum(coords[:, 1], 0), h - 1)
+    x0 = np.minimum(x.astype(np.int64), max(w - 2, 0))
+    y0 = np.minimum(y.astype(np.int64), max(h - 2, 0))
     x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    fx, fy = x - x0, y - y0
     flat = values.reshape(len(values), -1)
-
-    def at(r, c):
-        return flat[:, r * w + c].astype(np.float64)
-
-    return (((at(y0, x0) * (1 - fx) + at(y0, x1) * fx) * (1 - fy)
-             + (at(y1, x0) * (1 - fx) + at(y1, x1) * fx) * fy)).T
+    corners = [flat[:, r * w + col].T for r, col in ((y0, x0), (y0, x1), (y1, x0), (y1, x1))]
+    free = ((coords[:, 0] == x)[:, None].astype(np.float64), (coords[:, 1] == y)[:, None].astype(np.float64))
+    return (*corners, (x - x0)[:, None], (y - y0)[:, None], free)
 
 
-def warp_map(prior: DepthPrior, n: int, intrinsics: np.ndarray, t_from_n: np.ndarray,
-             pixels: Tensor) -> np.ndarray:
-    """``(2, H, W) float32`` (x, y): for each pixel of frame ``n``, its pixel in frame ``t`` through the
-    depth prior of ``n``; ``t_from_n (4, 4)`` the relative pose, ``pixels`` the image's pixels on
-    the lattice extended by one point on each side (its edge depth), so that pixels beyond the
-    outermost lattice points are extrapolated, not clamped (:func:`pixel_grid`).
-
-    The map is interpolated bilinearly between lattice points in floating point (torch's
-    ``grid_sample``): OpenCV's ``remap`` rounds coordinates to 1/32 of a cell, 0.7 px on the 23-px
-    cells of Strecha's fountain at its input resolution, which raised the tracks' mean error
-    there from 0.20 to 0.23 px.
-    """
-    depth = np.pad(prior.depth[n], 1, mode="edge")
-    h, w = depth.shape
-    j, i = np.meshgrid(np.arange(w) - 1.0, np.arange(h) - 1.0)
-    uv = prior.origin + prior.step * np.stack([j, i], axis=-1)
-    cam = transfer(uv, depth, intrinsics, t_from_n)
-    z = cam[..., 2]
-    lattice = projective.pinhole(cam, torch.where(z > 1e-9, z, torch.full_like(z, 1e-9)),
-                                 torch.as_tensor(np.asarray(intrinsics, np.float64)))
-    lattice = lattice.permute(2, 0, 1).to(torch.float32)
-    field = torch.nn.functional.grid_sample(lattice[None], pixels.contiguous(), mode="bilinear",
-                                            padding_mode="border", align_corners=True)
-    return field[0].numpy()
-
-
-def pixel_grid(prior: DepthPrior, size: tuple[int, int]) -> Tensor:
-    """``(1, H, W, 2) float32``: the pixels of an image ``(H, W)`` on :func:`warp_map`'s extended
-    lattice, in ``grid_sample``'s coordinates (-1 and 1 the outermost lattice points)."""
-    H, W = size
-    h, w = prior.depth.shape[1:]
-    rows, cols = np.mgrid[0:H, 0:W]
-    coords = prior.coords(np.stack([cols, rows], -1).astype(np.float64)) + 1
-    scale = np.array([max(w + 1, 1), max(h + 1, 1)], np.float64)
-    return torch.from_numpy((2 * coords / scale - 1).astype(np.float32))[None]
-
-
-def sample_map(field: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """``field (2, H, W)`` at pixels ``uv (P, 2)``, bilinear -> ``(P, 2)``."""
-    return bilinear(field, np.asarray(uv, np.float64))
-
-
-def invert_map(field: np.ndarray, target: np.ndarray, start: np.ndarray,
-               iterations: int = 2) -> np.ndarray:
-    """Pixels ``x (P, 2)`` near ``start`` with ``field(x) = target (P, 2)`` (``field (2, H, W)``):
-    Newton steps on the map's finite-difference Jacobian; where it is singular the point stays."""
-    x = np.asarray(start, np.float64).copy()
-    offsets = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-    for _ in range(iterations):
-        at, right, left, down, up = sample_map(field, (x[None] + offsets[:, None]).reshape(-1, 2)).reshape(5, -1, 2)
-        J = np.stack([(right - left) / 2, (down - up) / 2], axis=-1)
-        good = np.abs(np.linalg.det(J)) > 1e-6
-        step = np.zeros_like(x)
-        step[good] = np.linalg.solve(J[good], (target - at)[good][..., None])[..., 0]
-        x += step
-    return x
-
-
-def transfer(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
-             to_from: np.ndarray) -> Tensor:
-    """Pixels ``uv (..., 2)`` at ``depth (...)`` in one view, lifted with ``intrinsics (4,)`` and
-    moved by ``to_from (4, 4)`` (the first view's pose in the second's camera frame) ->
-    ``(..., 3) float64`` points in the second view's camera frame."""
+def pinhole(cam: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Camera points ``(..., 3)`` -> pixels ``(..., 2)`` (z floored at 1e-9 in magnitude, sign
+    kept: points behind the camera project somewhere, and the callers test z themselves)."""
     fx, fy, cx, cy = intrinsics
-    rays = np.stack([(uv[..., 0] - cx) / fx, (uv[..., 1] - cy) / fy, np.ones(uv.shape[:-1])], -1)
-    return torch.from_numpy((rays * depth[..., None]) @ to_from[:3, :3].T + to_from[:3, 3])
+    z = cam[..., 2]
+    z = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    return np.stack([fx * cam[..., 0] / z + cx, fy * cam[..., 1] / z + cy], -1)
+
+
+@dataclass
+class Warp:
+    """Frame ``a``'s pixels in frame ``t`` through ``a``'s depth prior: ``points (2, h + 2, w + 2)``
+    the target pixels (x, y) of the anchor's lattice points, the lattice extended by one point on
+    each side at its edge depth (so that pixels beyond the outermost lattice points are
+    extrapolated, not clamped); bilinear between lattice points, in floating point.  (OpenCV's
+    ``remap`` would round the lattice coordinates to 1/32 of a cell, 0.7 px on the 23-px cells of
+    Strecha's fountain at its input resolution, which raised the tracks' mean error there from
+    0.20 to 0.23 px.)  ``prior``: the lattice's place in the image."""
+
+    points: np.ndarray
+    prior: DepthPrior
+
+    @classmethod
+    def of(cls, prior: DepthPrior, rays: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
+           t_from_a: np.ndarray) -> "Warp":
+        """The warp through ``depth (h + 2, w + 2)`` (the anchor's :meth:`DepthPrior.extended`)
+        along ``rays`` (:meth:`DepthPrior.rays`), ``t_from_a (4, 4)`` the anchor's pose in the
+        target's camera frame."""
+        cam = (rays * depth[..., None]) @ t_from_a[:3, :3].T + t_from_a[:3, 3]
+        cam[..., 2] = np.maximum(cam[..., 2], 1e-9)
+        return cls(np.moveaxis(pinhole(cam, intrinsics), -1, 0), prior)
+
+    def coords(self, uv: np.ndarray) -> np.ndarray:
+        """Image pixels ``(..., 2)`` -> coordinates ``(..., 2)`` on the extended lattice."""
+        return self.prior.coords(uv) + 1
+
+    def at(self, uv: np.ndarray) -> np.ndarray:
+        """The target pixels ``(P, 2)`` of anchor pixels ``uv (P, 2)``."""
+        return bilinear(self.points, self.coords(np.asarray(uv, np.float64)))
+
+    @staticmethod
+    def axes(prior: DepthPrior, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """``(W,)`` and ``(H,)`` float32: the extended lattice's coordinates of the columns and
+        rows of an image ``(H, W)``, for :meth:`field`."""
+        H, W = size
+        (ox, oy), (sx, sy) = prior.origin, prior.step
+        return (torch.from_numpy(((np.arange(W) - ox) / sx + 1).astype(np.float32)),
+                torch.from_numpy(((np.arange(H) - oy) / sy + 1).astype(np.float32)))
+
+    def field(self, cols: Tensor, rows: Tensor) -> np.ndarray:
+        """``(2, len(rows), len(cols)) float32``: the target pixel of each anchor pixel of a box,
+        whose columns and rows are at ``cols`` and ``rows`` (slices of :meth:`axes`) on the
+        lattice (op ``lattice_interp``)."""
+        return lattice_ext.interpolate(torch.from_numpy(self.points.astype(np.float32)), cols, rows).numpy()
+
+    def inverse(self, target: np.ndarray, start: np.ndarray, iterations: int = 2) -> np.ndarray:
+        """Anchor pixels ``x (P, 2)`` near ``start`` whose target pixels are ``target (P, 2)``:
+        Newton steps on the warp's own Jacobian; where it is singular the point stays."""
+        x = np.asarray(start, np.float64).copy()
+        for _ in range(iterations):
+            at, jac = bilinear_with_jacobian(self.points, self.coords(x))
+            J = jac / self.prior.step  # by image pixels
+            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+            good = np.abs(det) > 1e-6
+            r = target - at
+            safe = np.where(good, det, 1.0)
+            step = np.stack([J[:, 1, 1] * r[:, 0] - J[:, 0, 1] * r[:, 1],
+                             J[:, 0, 0] * r[:, 1] - J[:, 1, 0] * r[:, 0]], -1) / safe[:, None]
+            x += np.where(good[:, None], step, 0.0)
+        return x
 
 
 def predict(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
             to_from: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels ``uv (P, 2)`` at ``depth (P,)`` in one view -> pixels ``(P, 2)`` in another and
-    whether they are in front of it ``(P,) bool`` (:func:`transfer`, then the pinhole)."""
-    cam = transfer(uv, depth, intrinsics, to_from)
-    z = cam[:, 2]
-    uv = projective.pinhole(cam, torch.where(z.abs() < 1e-9, torch.full_like(z, 1e-9), z),
-                            torch.as_tensor(np.asarray(intrinsics, np.float64)))
-    return uv.numpy(), (z > 0).numpy()
+    """Pixels ``uv (P, 2)`` at ``depth (P,)`` in one view, lifted with ``intrinsics (4,)`` and
+    moved by ``to_from (4, 4)`` (the first view's pose in the second's camera frame) -> pixels
+    ``(P, 2)`` in the second and whether they are in front of it ``(P,) bool``."""
+    fx, fy, cx, cy = intrinsics
+    rays = np.stack([(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy, np.ones(len(uv))], -1)
+    cam = (rays * depth[:, None]) @ to_from[:3, :3].T + to_from[:3, 3]
+    return pinhole(cam, intrinsics), cam[:, 2] > 0
+
 
 
 def inside(uv: np.ndarray, size: tuple[int, int], margin: float = 0.0) -> np.ndarray:
@@ -246,18 +280,23 @@ def corners(gray: np.ndarray, mask: np.ndarray, count: int, spacing: int,
     return np.zeros((0, 2)) if found is None else found.reshape(-1, 2).astype(np.float64)
 
 
-def measure_in(anchor: np.ndarray, field: np.ndarray, target: np.ndarray, pa: np.ndarray,
-               pred: np.ndarray, options: TrackOptions) -> tuple[np.ndarray, np.ndarray]:
+def measure_in(anchor: np.ndarray, warp: Warp, box: tuple[int, int, int, int],
+               axes: tuple[Tensor, Tensor], target: np.ndarray, pa: np.ndarray, pred: np.ndarray,
+               options: TrackOptions) -> tuple[np.ndarray, np.ndarray]:
     """Anchored points ``pa (P, 2)`` of gray image ``anchor`` measured in gray image ``target``
-    (see the module docstring): ``field (2, H, W)`` the anchor's pixels in the target
-    (:func:`warp_map`), ``pred (P, 2)`` the predictions in the target.  Returns the measurements
-    ``(P, 2)`` in the target and ``(P,) bool`` where Lucas-Kanade converged both ways and agreed
-    within ``options.fb_thresh`` px (in the anchor's pixels)."""
+    (see the module docstring), on the anchor's ``box`` ``(x0, y0, x1, y1)``: ``warp`` the
+    anchor's pixels in the target, ``axes`` the image's :meth:`Warp.axes`, ``pred (P, 2)`` the
+    predictions in the target.  Returns the measurements ``(P, 2)`` in the target and ``(P,)
+    bool`` where Lucas-Kanade converged both ways and agreed within ``options.fb_thresh`` px (in
+    the anchor's pixels)."""
+    x0, y0, x1, y1 = box
+    field = warp.field(axes[0][x0:x1], axes[1][y0:y1])
     warped = cv2.remap(target, field[0], field[1], cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    start = invert_map(field, pred, pa)
-    q, ok = lucas_kanade(anchor, warped, pa, start, options)
-    return sample_map(field, q), ok
+    corner = np.array([x0, y0], np.float64)
+    start = warp.inverse(pred, pa) - corner
+    q, ok = lucas_kanade(anchor[y0:y1, x0:x1], warped, pa - corner, start, options)
+    return warp.at(q + corner), ok
 
 
 @contextlib.contextmanager
@@ -302,7 +341,8 @@ def measure_tracks(images: Iterable[np.ndarray], poses_c2w: np.ndarray, intrinsi
     live_uv, live_id = np.zeros((0, 2)), np.zeros(0, np.int64)
     anchor, anchor_uv = np.zeros(0, np.int64), np.zeros((0, 2))
     colours: list[np.ndarray] = []
-    next_id, area, pixels = 0, None, None
+    next_id, area, axes = 0, None, None
+    rays, padded = prior.rays(np.asarray(intrinsics, np.float64)), prior.extended()
 
     def observe(n: int, ids: np.ndarray, uv: np.ndarray) -> None:
         found_point.append(ids)
@@ -319,9 +359,8 @@ def measure_tracks(images: Iterable[np.ndarray], poses_c2w: np.ndarray, intrinsi
         reach = (options.window // 2 + 1) * 2 ** options.levels
         (x0, y0), (x1, y1) = np.maximum(np.floor(pa.min(0)).astype(int) - reach, 0), \
             np.minimum(np.ceil(pa.max(0)).astype(int) + reach + 1, [W, H])
-        field = warp_map(prior, a, intrinsics, w2c[t] @ c2w[a], pixels[:, y0:y1, x0:x1])
-        corner = np.array([x0, y0], np.float64)
-        uv, ok = measure_in(images[a][y0:y1, x0:x1], field, images[t], pa - corner, pred, options)
+        warp = Warp.of(prior, rays, padded[a], intrinsics, w2c[t] @ c2w[a])
+        uv, ok = measure_in(images[a], warp, (x0, y0, x1, y1), axes, images[t], pa, pred, options)
         ok &= ahead & inside(uv, (H, W)) & (np.linalg.norm(uv - pred, axis=1) <= options.gate * max(H, W))
         ok[ok] &= area[np.rint(uv[ok, 1]).astype(int), np.rint(uv[ok, 0]).astype(int)] > 0
         return uv, ok
@@ -358,7 +397,7 @@ def measure_tracks(images: Iterable[np.ndarray], poses_c2w: np.ndarray, intrinsi
             if area is None:
                 area = np.full((H, W), 255, np.uint8) if valid is None else (valid * 255).astype(np.uint8)
                 area = cv2.erode(area, np.ones((3, 3), np.uint8), iterations=max(options.window // 2, 1))
-                pixels = pixel_grid(prior, (H, W))
+                axes = Warp.axes(prior, (H, W))
             gray[n] = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
             if len(live_uv):
                 kept, uv = np.zeros(len(live_uv), bool), live_uv.copy()
