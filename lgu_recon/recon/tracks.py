@@ -241,7 +241,6 @@ def predict(uv: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray,
     return pinhole(cam, intrinsics), cam[:, 2] > 0
 
 
-
 def inside(uv: np.ndarray, size: tuple[int, int], margin: float = 0.0) -> np.ndarray:
     """``(P,) bool``: pixels at least ``margin`` inside the image ``(H, W)``."""
     H, W = size
