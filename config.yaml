@@ -118,6 +118,7 @@ sparse:                   # the COLMAP model OUT/sparse/N: tracks measured in th
   loss_scale: 1.0         # px, of the Cauchy loss
   max_iterations: 50      # Ceres iterations per adjustment (two adjustments)
   function_tolerance: 1.0e-4   # Ceres stops when an iteration lowers the cost by less than this fraction
+  intrinsics_tolerance: 1.0e-6 # the same where the focal (and lens) are refined: the cost is shallow along them
   seed: 0                 # RANSAC's
   tracks:
     max_features: 2000    # keypoints kept alive per frame

@@ -232,9 +232,10 @@ def test_refined_intrinsics_replace_a_wrong_calibration(tmp_path):
     assert report["calibration"]["estimated"] and 0 < tracked < 0.03  # tracking: measured +2.26 %
     section = report["sparse"]["intrinsics"]
     assert section["refined"] and section["mode"] == "refine"
-    # measured +0.729 % (started 3 % off; +0.054 % where the model refined the focal alone: k1
-    # costs precision where the lens is a pinhole, as in COLMAP)
-    assert abs(section["fx"] / true[0] - 1) < 0.0109
+    # measured +0.747 % (started 3 % off; +0.054 % where the model refined the focal alone: k1
+    # costs precision where the lens is a pinhole, as in COLMAP; +1.146 % when its adjustment
+    # stopped at a relative cost change of 1e-4, the poses' tolerance)
+    assert abs(section["fx"] / true[0] - 1) < 0.0112
     camera = pycolmap.Reconstruction(str(out / "sparse/0")).cameras[1]
     assert camera.model.name == section["model"] == "SIMPLE_RADIAL"
     np.testing.assert_allclose([camera.focal_length_x, camera.focal_length_y],

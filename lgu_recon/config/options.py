@@ -323,6 +323,10 @@ class SparseOptions:
     21 + 9 to 9 + 4 on KITTI 07's first 160 frames, and moved no ATE by more than 0.1 %: KITTI
     257.1 / 257.4 mm, Strecha fountain 2.507 / 2.507 mm, castle 29.81 / 29.83 mm, the rendered room
     RGB-D 0.741 / 0.742 mm and mono 1.693 / 1.695 mm, the mean reprojection errors within 0.001 px);
+    ``intrinsics_tolerance``: Ceres's function tolerance instead where the adjustment refines the
+    focal (and radial distortion): the cost is shallow along them and a loose stop leaves them
+    short (``examples/room``'s first 12 frames, ``--intrinsics refine`` from a focal 3 % too long:
+    refined focal +1.146 % off at 1e-4, 10 + 3 iterations, +0.747 % at 1e-6, 17 + 7);
     ``prior_steps``: standard deviation of the SLAM's camera centres as priors, in median
     distances between consecutive frames; ``prior_steps_depth``: the same where the tracking had
     sensor depth and a focal length that is not refined (metric centres placed by the depth too: on the synthetic rooms 0.1 moved them
@@ -342,6 +346,7 @@ class SparseOptions:
     loss_scale: float = 1.0
     max_iterations: int = 50
     function_tolerance: float = 1e-4
+    intrinsics_tolerance: float = 1e-6
     seed: int = 0
     tracks: TrackOptions = field(default_factory=TrackOptions)
 

@@ -152,7 +152,8 @@ def bundle_adjust(rec, priors: list, options: SparseOptions, refine_focal: bool 
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     opts.ceres.loss_function_scale = options.loss_scale
     opts.ceres.solver_options.max_num_iterations = options.max_iterations
-    opts.ceres.solver_options.function_tolerance = options.function_tolerance
+    opts.ceres.solver_options.function_tolerance = (options.intrinsics_tolerance if refine_intrinsics
+                                                    else options.function_tolerance)
     opts.ceres.solver_options.num_threads = torch.get_num_threads()
     config = pycolmap.BundleAdjustmentConfig()
     for image_id in rec.reg_image_ids():
