@@ -75,7 +75,7 @@ backend:                  # global BA over all keyframes at the end
   lm: 1.0e-05             # relative (Levenberg-Marquardt) damping of the pose system
   ep: 0.01                # absolute damping of the pose system
 
-filler:
+filler:                   # non-keyframes against their two keyframes (classical matcher: flow at half matcher.classical.scale, a quarter at least)
   iters: 6                # motion-only BA updates for each non-keyframe
 
 maps:                     # dense depth, multi-view filter, point cloud, TSDF mesh, COLMAP model (lgu_recon/recon/maps.py)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 
@@ -57,8 +57,12 @@ class Matcher(ABC):
         """Per-frame features stored with a keyframe; ``image`` is ``(3, H, W)`` uint8 RGB."""
 
     @abstractmethod
-    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
-        """Mean motion in grid pixels from frame ``ref`` to frame ``new`` (motion filter)."""
+    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor],
+               state: Any = None) -> tuple[float, Any]:
+        """Mean motion in grid pixels from frame ``ref`` to frame ``new`` (motion filter), and
+        the matcher's state for the next frame against the same ``ref``: the motion filter
+        passes it back (None for the first frame after ``ref``), so that a matcher may seed
+        each frame's measurement with the previous one's."""
 
     @abstractmethod
     def match(self, buffer: Keyframes, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:
@@ -79,6 +83,12 @@ class Matcher(ABC):
         """The weights the matcher runs, for report.json (learned matchers: the file, its layout
         and the rules it runs under); none by default."""
         return {}
+
+    def for_filling(self) -> Matcher:
+        """The matcher that measures the frames between keyframes against them (the trajectory
+        filler, :mod:`lgu_recon.slam.filler`); where it is another one, the keyframes' features
+        are made again with it.  This one by default."""
+        return self
 
     def upsample_mask(self, frame_id: int) -> Tensor | None:
         """Convex-upsampling logits ``(576, h, w)`` of a frame's depth, for learned matchers;

@@ -216,8 +216,11 @@ class Slam:
                 calibrator.log_std = float(fit.log_std.max())
 
         with meter.stage("filling", frames=end - start - buffer.n):
+            fill = self.matcher.for_filling()
+            if fill is not self.matcher:  # the keyframes' features as the filler measures them
+                buffer.features = [fill.features(image(f)) for f in buffer.frame_ids[:buffer.n].tolist()]
             w2c, filled = fill_trajectory(
-                buffer, self.matcher, [(k, float(seq.timestamps[k])) for k in range(start, end)],
+                buffer, fill, [(k, float(seq.timestamps[k])) for k in range(start, end)],
                 lambda k: (image(k), sensor_disparity(seq[k].depth, buffer.grid, self.device, dtype)),
                 iters=self.cfg.filler.iters, ba=self.ba, chunk=FILL_CHUNK,
                 skip=set(frontend.lost), trusted=frontend.trusted, registrar=registrar,
