@@ -76,7 +76,8 @@ backend:                  # global BA over all keyframes at the end
   ep: 0.01                # absolute damping of the pose system
 
 filler:                   # non-keyframes against their two keyframes (classical matcher: flow at half matcher.classical.scale, a quarter at least)
-  iters: 6                # motion-only BA updates for each non-keyframe
+  iters: 6                # motion-only BA updates for each non-keyframe, at most
+  tolerance: 0.001        # fewer once an update moves no edge's reprojection by this much (grid px, mean over its cells)
 
 maps:                     # dense depth, multi-view filter, point cloud, TSDF mesh, COLMAP model (lgu_recon/recon/maps.py)
   enabled: true           # false (--no-maps): trajectory only

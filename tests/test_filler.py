@@ -50,11 +50,13 @@ def test_filled_depth_is_the_sensors_else_the_nearer_keyframes():
     assert float(buf.disps[1].min()) == 0.75
 
 
-def _filled_errors(with_depth: bool, depth_weight: float = 0.0, coarse: bool = False) -> np.ndarray:
+def _filled_errors(with_depth: bool, depth_weight: float = 0.0, coarse: bool = False,
+                   tolerance: float = 0.0) -> np.ndarray:
     """Translation errors (m) of frames 1-5 of the room filled between keyframes 0 and 6 whose
     depth is 15 % too near (a keyframe map the BA got wrong), the filled frames carrying their
     true sensor depth or none; ``depth_weight`` that of the point-to-plane term; ``coarse``: by
-    the matcher's filling matcher (:meth:`ClassicalMatcher.for_filling`), as the SLAM fills."""
+    the matcher's filling matcher (:meth:`ClassicalMatcher.for_filling`), as the SLAM fills;
+    ``tolerance`` the filler's (0: all six updates)."""
     from lgu_recon import synthetic
     from lgu_recon.config.options import BAOptions
     from lgu_recon.geometry import se3
@@ -73,7 +75,8 @@ def _filled_errors(with_depth: bool, depth_weight: float = 0.0, coarse: bool = F
         buf.disps[slot] = sens[k] * 1.15
     frames = [(k, float(seq.timestamps[k])) for k in range(7)]
     out, _ = fill_trajectory(buf, matcher, frames, lambda k: (images[k], sens[k] if with_depth else None),
-                             iters=6, ba=BAOptions(depth_weight=depth_weight), chunk=8)
+                             iters=6, ba=BAOptions(depth_weight=depth_weight), chunk=8,
+                             tolerance=tolerance)
     centres = se3.inv(out)[:, :3].numpy()
     return np.linalg.norm(centres - seq.poses_c2w[:, :3], axis=1)[1:6]
 
@@ -96,6 +99,24 @@ def test_the_filling_matchers_half_resolution_flow_places_frames_as_well():
     from lgu_recon.matchers.classical import ClassicalMatcher
     for scale, filling in ((1.0, 0.5), (0.5, 0.25), (0.25, 0.25)):
         assert ClassicalMatcher(ClassicalOptions(remeasure=1.0, scale=scale)).for_filling().options.scale == filling
+
+
+def test_filling_stops_once_an_update_moves_nothing(monkeypatch):
+    """With a tolerance of 1e-3 grid px the chunk takes 2 of its 6 updates here (measured; 2-3
+    on the room's 400-frame walk and KITTI 07, where the first moves the reprojection 0.5-1.5
+    grid px, the second ~0.01, the third under 1e-4) and places the frames where all six do
+    (measured 2.3e-8 m apart: round-off)."""
+    from lgu_recon.slam.graph import FactorGraph
+
+    calls = []
+    update = FactorGraph.update
+    monkeypatch.setattr(FactorGraph, "update", lambda self, *a, **k: calls.append(1) or update(self, *a, **k))
+    early = _filled_errors(True, tolerance=1e-3)
+    stopped = len(calls)
+    calls.clear()
+    full = _filled_errors(True)
+    assert len(calls) == 6 and stopped <= 3, stopped
+    assert np.abs(early - full).max() < 1e-6, (early, full)
 
 
 def test_filled_frames_meet_their_keyframes_surfaces():

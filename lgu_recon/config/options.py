@@ -495,7 +495,12 @@ class BackendConfig:
 
 @dataclass
 class FillerConfig:
+    """The trajectory filler (:mod:`lgu_recon.slam.filler`): at most ``iters`` motion-only
+    updates of each chunk of frames, fewer once an update moves no edge's reprojection by
+    ``tolerance`` grid px (mean over its cells)."""
+
     iters: int = 6
+    tolerance: float = 1e-3
 
 
 @dataclass

@@ -280,8 +280,11 @@ def induced_flow(poses: Tensor, disps: Tensor, intrinsics: Tensor, ii: Tensor, j
     Xt[..., :3] = Xi[..., :3] + Gij[:, None, None, :3] * Xi[..., 3:]
     trans = proj(Xt, intrinsics)
     valid = full.valid * (Xt[..., 2] > MIN_DEPTH).to(disps.dtype)
-    mag_full = (full.coords - grid).norm(dim=-1)
-    mag_trans = (trans - grid).norm(dim=-1)
+    # hypot, not norm(dim=-1): the coordinates are planar, and torch's norm over a strided
+    # dimension is ~100x slower
+    d_full, d_trans = full.coords - grid, trans - grid
+    mag_full = torch.hypot(d_full[..., 0], d_full[..., 1])
+    mag_trans = torch.hypot(d_trans[..., 0], d_trans[..., 1])
     mag = beta * mag_full + (1 - beta) * mag_trans
     n_valid = valid.sum(dim=(1, 2))
     dist = (mag * valid).sum(dim=(1, 2)) / n_valid.clamp(min=1)

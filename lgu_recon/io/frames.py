@@ -22,6 +22,7 @@ from __future__ import annotations
 import collections.abc
 import dataclasses
 import math
+import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -187,22 +188,26 @@ class Sequence:
     transforms: tuple[Callable[[Frame], Frame], ...] = ()
     depth_stats: DepthStats | None = None
     _cache: OrderedDict = field(init=False, repr=False, default_factory=OrderedDict)
+    _lock: threading.Lock = field(init=False, repr=False, default_factory=threading.Lock)
 
     def __len__(self) -> int:
         return len(self.timestamps)
 
     def __getitem__(self, i: int) -> Frame:
+        """Frame ``i``; one read at a time (a video's decoder and the cache are not
+        thread-safe; the trajectory filler reads ahead on a thread of its own)."""
         i = range(len(self))[i]
-        frame = self._cache.get(i)
-        if frame is None:
-            frame = self.frames[i]
-            for transform in self.transforms:
-                frame = transform(frame)
-            self._cache[i] = frame
-            if len(self._cache) > CACHED_FRAMES:
-                self._cache.popitem(last=False)
-        else:
-            self._cache.move_to_end(i)
+        with self._lock:
+            frame = self._cache.get(i)
+            if frame is None:
+                frame = self.frames[i]
+                for transform in self.transforms:
+                    frame = transform(frame)
+                self._cache[i] = frame
+                if len(self._cache) > CACHED_FRAMES:
+                    self._cache.popitem(last=False)
+            else:
+                self._cache.move_to_end(i)
         return frame
 
     def __iter__(self) -> Iterator[Frame]:

@@ -113,7 +113,7 @@ def surfaces(disps_sens: Tensor, intrinsics: Tensor, sensor: SensorOptions,
     near = has[:, 1:-1, 1:-1] & has[:, 1:-1, 2:] & has[:, 1:-1, :-2] & has[:, 2:, 1:-1] & has[:, :-2, 1:-1]
     near &= (d[:, 1:-1, 2:] + d[:, 1:-1, :-2] - 2 * dc).abs() < flat
     near &= (d[:, 2:, 1:-1] + d[:, :-2, 1:-1] - 2 * dc).abs() < flat
-    norm = n.norm(dim=1)
+    norm = (n * n).sum(1).sqrt()  # torch's norm over this strided dim is ~80x slower
     near &= norm > 0
     n = n / norm.clamp(min=1e-30)[:, None]
     facing = (n * grid[..., 1:-1, 1:-1]).sum(1, keepdim=True) > 0

@@ -15,6 +15,7 @@ keyframes, or marked lost.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable, Sequence
 
 import torch
@@ -69,17 +70,32 @@ def _confirmed(registrar: SparseRegistrar, buffer: KeyframeBuffer, i: int, k: in
     return ok
 
 
+def converge(graph: FactorGraph, t0: int, t1: int, iters: int, tolerance: float) -> int:
+    """Motion-only updates of slots ``[t0, t1)`` until one moves no edge's reprojection by
+    ``tolerance`` grid px (mean over its cells), at most ``iters``; returns how many ran."""
+    coords = graph.buffer.reproject(graph.ii, graph.jj).coords
+    for k in range(iters):
+        graph.update(t0, t1, motion_only=True)
+        moved, coords = coords, graph.buffer.reproject(graph.ii, graph.jj).coords
+        d = coords - moved  # planar: hypot, not the slow strided norm(dim=-1)
+        if float(torch.hypot(d[..., 0], d[..., 1]).mean(dim=(1, 2)).max()) < tolerance:
+            return k + 1
+    return iters
+
+
 def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher,
                     frames: Sequence[tuple[int, float]],
                     load: Callable[[int], tuple[Tensor, Tensor | None]],
-                    *, iters: int, ba: BAOptions, chunk: int, skip: set[int] = frozenset(),
+                    *, iters: int, ba: BAOptions, chunk: int, tolerance: float = 0.0,
+                    skip: set[int] = frozenset(),
                     trusted: Callable[[float | None], bool] = lambda c: True,
                     registrar: SparseRegistrar | None = None, min_agreement: float = 0.8,
                     progress: Callable[[int, int], None] | None = None) -> tuple[Tensor, dict[int, FrameQuality]]:
     """World-to-camera poses ``(len(frames), 7)`` for ``frames`` = (frame_id, timestamp), and the
     quality of each frame by its index in ``frames``.  ``load(frame_id)`` gives a frame's image
     ``(3, H, W) uint8`` and sensor inverse depth on the grid (or None), read only for the frames
-    it places, a chunk at a time.
+    it places, a chunk at a time; each chunk gets at most ``iters`` updates (:func:`converge`
+    with ``tolerance``; 0: all of them).
 
     Keyframes take their optimised pose directly; frames in ``skip`` (already lost) get NaN.  A
     filled frame whose edge confidence is not ``trusted`` is kept if its pose explains
@@ -101,61 +117,79 @@ def fill_trajectory(buffer: KeyframeBuffer, matcher: Matcher,
             out[idx] = float("nan")
         else:
             todo.append(idx)
-    for s in range(0, len(todo), chunk):
-        part = todo[s:s + chunk]
-        ii, jj, refs = [], [], []
-        for m, idx in enumerate(part):
-            fid, t = frames[idx]
-            image, sens = load(fid)
-            k0, k1 = bracket(kf_times, t)
-            slot = buffer.append(fid, t, matcher.features(image), sens)
-            buffer.poses[slot] = interpolate_pose(buffer.poses[k0], buffer.poses[k1],
-                                                  float(kf_times[k0]), float(kf_times[k1]), t)
-            buffer.disps[slot] = initial_disparity(buffer, k0, k1, t, sens)
-            refs.append(sorted({k0, k1}))
-            for k in refs[-1]:
-                ii.append(k)
-                jj.append(slot)
-                if sens is not None:  # its own depth against the keyframe too
-                    ii.append(slot)
-                    jj.append(k)
-        graph = FactorGraph(buffer, matcher, ba=ba)
-        graph.add_factors(ii, jj)
-        for _ in range(iters):
-            graph.update(n, n + len(part), motion_only=True)
-        conf = [graph.confidence(n + m) for m in range(len(part))]
-        failed = [m for m, c in enumerate(conf) if not trusted(c)]
-        if registrar is not None:  # low overlap rather than a wrong pose: it explains its matches
-            failed = [m for m in failed if not _confirmed(registrar, buffer, refs[m][0], n + m,
-                                                           conf[m], frames[part[m]][0], min_agreement)]
-        placed = {}
-        if failed and registrar is not None:
-            for m in failed:
-                found = registrar.register(buffer, n + m, refs[m])
-                if found is not None:
-                    placed[m] = found
-            if placed:
-                for _ in range(iters):
-                    graph.update(n, n + len(part), motion_only=True)
-                conf = [graph.confidence(n + m) for m in range(len(part))]
-        for m, idx in enumerate(part):
-            found = placed.get(m)
-            inliers = found.inliers if found else 0
-            if m in failed and (found is None or registrar.agreement(buffer, found.reference, n + m)[0]
-                                < min_agreement):
-                LOG.info("frame %d lost: its filled pose fails its check (edge confidence %s) and "
-                         "features do not place it", frames[idx][0],
-                         "none" if conf[m] is None else f"{conf[m]:.3f}", extra={"event": "filled_lost"})
-                quality[idx] = FrameQuality("lost", conf[m], inliers)
-                out[idx] = float("nan")
-            else:
-                if found:
-                    LOG.info("frame %d placed by %d SIFT matches (its filled pose failed its check)",
-                             frames[idx][0], inliers, extra={"event": "filled_placed_by_features"})
-                quality[idx] = FrameQuality("registered" if found else "filled", conf[m], inliers,
-                                            residual=graph.residual(n + m))
-                out[idx] = buffer.poses[n + m]
-        buffer.truncate(n)
-        if progress:
-            progress(min(s + chunk, len(todo)), len(todo))
+    parts = [todo[s:s + chunk] for s in range(0, len(todo), chunk)]
+    with ThreadPoolExecutor(max_workers=1) as reader:  # the next chunk read while this one runs
+        ahead = reader.submit(_load_all, load, frames, parts[0]) if parts else None
+        for c, part in enumerate(parts):
+            loaded, ahead = ahead.result(), (reader.submit(_load_all, load, frames, parts[c + 1])
+                                             if c + 1 < len(parts) else None)
+            _fill_chunk(buffer, matcher, frames, part, loaded, kf_times, out, quality, iters=iters,
+                        ba=ba, tolerance=tolerance, trusted=trusted, registrar=registrar,
+                        min_agreement=min_agreement)
+            if progress:
+                progress(min((c + 1) * chunk, len(todo)), len(todo))
     return out, quality
+
+
+def _load_all(load: Callable[[int], tuple[Tensor, Tensor | None]],
+              frames: Sequence[tuple[int, float]], part: list[int]) -> list[tuple[Tensor, Tensor | None]]:
+    """``load`` of the frames ``part`` (indices into ``frames``)."""
+    return [load(frames[idx][0]) for idx in part]
+
+
+def _fill_chunk(buffer, matcher, frames, part, loaded, kf_times, out, quality, *, iters, ba,
+                tolerance, trusted, registrar, min_agreement) -> None:
+    """Place the frames ``part`` (indices into ``frames``, their image and sensor depth
+    ``loaded``) into ``out`` and ``quality``, as :func:`fill_trajectory` describes."""
+    n = buffer.n
+    ii, jj, refs = [], [], []
+    for m, idx in enumerate(part):
+        fid, t = frames[idx]
+        image, sens = loaded[m]
+        k0, k1 = bracket(kf_times, t)
+        slot = buffer.append(fid, t, matcher.features(image), sens)
+        buffer.poses[slot] = interpolate_pose(buffer.poses[k0], buffer.poses[k1],
+                                              float(kf_times[k0]), float(kf_times[k1]), t)
+        buffer.disps[slot] = initial_disparity(buffer, k0, k1, t, sens)
+        refs.append(sorted({k0, k1}))
+        for k in refs[-1]:
+            ii.append(k)
+            jj.append(slot)
+            if sens is not None:  # its own depth against the keyframe too
+                ii.append(slot)
+                jj.append(k)
+    graph = FactorGraph(buffer, matcher, ba=ba)
+    graph.add_factors(ii, jj)
+    converge(graph, n, n + len(part), iters, tolerance)
+    conf = [graph.confidence(n + m) for m in range(len(part))]
+    failed = [m for m, c in enumerate(conf) if not trusted(c)]
+    if registrar is not None:  # low overlap rather than a wrong pose: it explains its matches
+        failed = [m for m in failed if not _confirmed(registrar, buffer, refs[m][0], n + m,
+                                                       conf[m], frames[part[m]][0], min_agreement)]
+    placed = {}
+    if failed and registrar is not None:
+        for m in failed:
+            found = registrar.register(buffer, n + m, refs[m])
+            if found is not None:
+                placed[m] = found
+        if placed:
+            converge(graph, n, n + len(part), iters, tolerance)
+            conf = [graph.confidence(n + m) for m in range(len(part))]
+    for m, idx in enumerate(part):
+        found = placed.get(m)
+        inliers = found.inliers if found else 0
+        if m in failed and (found is None or registrar.agreement(buffer, found.reference, n + m)[0]
+                            < min_agreement):
+            LOG.info("frame %d lost: its filled pose fails its check (edge confidence %s) and "
+                     "features do not place it", frames[idx][0],
+                     "none" if conf[m] is None else f"{conf[m]:.3f}", extra={"event": "filled_lost"})
+            quality[idx] = FrameQuality("lost", conf[m], inliers)
+            out[idx] = float("nan")
+        else:
+            if found:
+                LOG.info("frame %d placed by %d SIFT matches (its filled pose failed its check)",
+                         frames[idx][0], inliers, extra={"event": "filled_placed_by_features"})
+            quality[idx] = FrameQuality("registered" if found else "filled", conf[m], inliers,
+                                        residual=graph.residual(n + m))
+            out[idx] = buffer.poses[n + m]
+    buffer.truncate(n)

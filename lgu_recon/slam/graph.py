@@ -93,7 +93,8 @@ class FactorGraph:
             return None
         coords = self.buffer.reproject(self.ii[touching], self.jj[touching]).coords
         w = self.weight[touching].mean(-1)
-        r = (self.target[touching] - coords).norm(dim=-1)
+        d = self.target[touching] - coords
+        r = torch.hypot(d[..., 0], d[..., 1])  # norm(dim=-1) over planar coordinates is slow
         return float((w * r).sum() / w.sum().clamp(min=1e-12)) * self.buffer.grid.stride
 
     def _existing(self) -> set[tuple[int, int]]:

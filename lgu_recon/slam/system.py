@@ -222,7 +222,7 @@ class Slam:
             w2c, filled = fill_trajectory(
                 buffer, fill, [(k, float(seq.timestamps[k])) for k in range(start, end)],
                 lambda k: (image(k), sensor_disparity(seq[k].depth, buffer.grid, self.device, dtype)),
-                iters=self.cfg.filler.iters, ba=self.ba, chunk=FILL_CHUNK,
+                iters=self.cfg.filler.iters, tolerance=self.cfg.filler.tolerance, ba=self.ba, chunk=FILL_CHUNK,
                 skip=set(frontend.lost), trusted=frontend.trusted, registrar=registrar,
                 min_agreement=tr.min_agreement,
                 progress=(lambda d, n: progress("filling", d, n)) if progress else None)
