@@ -75,9 +75,10 @@ backend:                  # global BA over all keyframes at the end
   lm: 1.0e-05             # relative (Levenberg-Marquardt) damping of the pose system
   ep: 0.01                # absolute damping of the pose system
 
-filler:                   # non-keyframes against their two keyframes (classical matcher: flow at half matcher.classical.scale, a quarter at least)
+filler:                   # non-keyframes against their two keyframes
   iters: 6                # motion-only BA updates for each non-keyframe, at most
   tolerance: 0.001        # fewer once an update moves no edge's reprojection by this much (grid px, mean over its cells)
+  flow_scale: 1.0         # a video's filled frames: the classical flow at this times tracking's resolution (1 | 0.5: half the filling time, some accuracy)
 
 maps:                     # dense depth, multi-view filter, point cloud, TSDF mesh, COLMAP model (lgu_recon/recon/maps.py)
   enabled: true           # false (--no-maps): trajectory only

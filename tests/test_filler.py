@@ -55,7 +55,7 @@ def _filled_errors(with_depth: bool, depth_weight: float = 0.0, coarse: bool = F
     """Translation errors (m) of frames 1-5 of the room filled between keyframes 0 and 6 whose
     depth is 15 % too near (a keyframe map the BA got wrong), the filled frames carrying their
     true sensor depth or none; ``depth_weight`` that of the point-to-plane term; ``coarse``: by
-    the matcher's filling matcher (:meth:`ClassicalMatcher.for_filling`), as the SLAM fills;
+    the flow at half resolution (:meth:`ClassicalMatcher.for_filling`, ``filler.flow_scale``);
     ``tolerance`` the filler's (0: all six updates)."""
     from lgu_recon import synthetic
     from lgu_recon.config.options import BAOptions
@@ -64,7 +64,7 @@ def _filled_errors(with_depth: bool, depth_weight: float = 0.0, coarse: bool = F
     from lgu_recon.slam.system import sensor_disparity
 
     seq = synthetic.render_sequence(n_frames=7, size=(240, 320), seed=0)
-    matcher = ClassicalMatcher().for_filling() if coarse else ClassicalMatcher()
+    matcher = ClassicalMatcher().for_filling(0.5 if coarse else 1.0)
     buf = KeyframeBuffer(16, (240, 320), torch.as_tensor(seq.intrinsics, dtype=torch.float32), matcher.grid)
     w2c = se3.inv(torch.as_tensor(seq.poses_c2w, dtype=torch.float32))
     images = [torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).contiguous() for im in seq.images]
@@ -92,13 +92,16 @@ def test_filled_frames_are_placed_with_their_own_depth():
 
 
 def test_the_filling_matchers_half_resolution_flow_places_frames_as_well():
-    """The SLAM fills with the flow at half the tracking resolution (a quarter of the pixels):
-    measured mean error 7.9 mm, against 11.2 mm at full resolution."""
+    """``filler.flow_scale: 0.5``, the flow at half the tracking resolution (a quarter of the
+    pixels), places these frames as well: measured mean error 7.9 mm, against 11.2 mm at full
+    resolution (on examples/room end to end it costs accuracy, see FillerConfig)."""
     assert _filled_errors(True, coarse=True).mean() < 0.0118
     from lgu_recon.config.options import ClassicalOptions
     from lgu_recon.matchers.classical import ClassicalMatcher
     for scale, filling in ((1.0, 0.5), (0.5, 0.25), (0.25, 0.25)):
-        assert ClassicalMatcher(ClassicalOptions(remeasure=1.0, scale=scale)).for_filling().options.scale == filling
+        assert ClassicalMatcher(ClassicalOptions(remeasure=1.0, scale=scale)).for_filling(0.5).options.scale == filling
+    same = ClassicalMatcher()
+    assert same.for_filling(1.0) is same
 
 
 def test_filling_stops_once_an_update_moves_nothing(monkeypatch):

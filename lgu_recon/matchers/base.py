@@ -84,10 +84,11 @@ class Matcher(ABC):
         and the rules it runs under); none by default."""
         return {}
 
-    def for_filling(self) -> Matcher:
-        """The matcher that measures the frames between keyframes against them (the trajectory
-        filler, :mod:`lgu_recon.slam.filler`); where it is another one, the keyframes' features
-        are made again with it.  This one by default."""
+    def for_filling(self, scale: float) -> Matcher:
+        """The matcher that measures a video's frames between keyframes against them (the
+        trajectory filler, :mod:`lgu_recon.slam.filler`), its flow at ``scale`` times this
+        one's resolution (``filler.flow_scale``); where it is another one, the keyframes'
+        features are made again with it.  This one by default (a matcher without that choice)."""
         return self
 
     def upsample_mask(self, frame_id: int) -> Tensor | None:

@@ -181,12 +181,13 @@ class ClassicalMatcher(Matcher):
         self._cache: dict[tuple[int, int], tuple[Tensor, Tensor, Tensor]] = {}
         self._keys_of: dict[int, set[tuple[int, int]]] = {}  # frame id -> its keys in the cache
 
-    def for_filling(self) -> ClassicalMatcher:
-        """This matcher at half its flow resolution (a quarter of the working size at least):
-        a frame between keyframes needs only its six pose parameters against two keyframes
-        whose poses and depths are fixed, not the depth of every cell that tracking needs the
-        full flow for."""
-        return ClassicalMatcher(dataclasses.replace(self.options, scale=max(self.options.scale / 2, 0.25)))
+    def for_filling(self, scale: float) -> ClassicalMatcher:
+        """This matcher, or one at ``scale`` times its flow resolution (a quarter of the working
+        size at least): a frame between keyframes needs only its six pose parameters against
+        two keyframes whose poses and depths are fixed."""
+        if scale == 1.0:
+            return self
+        return ClassicalMatcher(dataclasses.replace(self.options, scale=max(self.options.scale * scale, 0.25)))
 
     @property
     def stride(self) -> int:

@@ -216,7 +216,8 @@ class Slam:
                 calibrator.log_std = float(fit.log_std.max())
 
         with meter.stage("filling", frames=end - start - buffer.n):
-            fill = self.matcher.for_filling()
+            # photos keep the tracking matcher: their flow spans wide baselines
+            fill = self.matcher.for_filling(self.cfg.filler.flow_scale) if kind == "video" else self.matcher
             if fill is not self.matcher:  # the keyframes' features as the filler measures them
                 buffer.features = [fill.features(image(f)) for f in buffer.frame_ids[:buffer.n].tolist()]
             w2c, filled = fill_trajectory(
