@@ -5,7 +5,8 @@ timestamp) and is refined by motion-only BA against those keyframes, whose poses
 stay fixed; a frame with sensor depth is measured both ways, so that its own depth places it
 too (the keyframes' depth is an estimate, its own a measurement: on the room's 250-frame walk,
 RGB-D, trajectory only, ATE 11.1 -> 5.5 mm).  Frames are processed in chunks appended
-temporarily to the keyframe buffer.
+temporarily to the keyframe buffer, each updated until an update moves nothing, the next
+chunk's frames read on a thread meanwhile.
 Interpolation in time is only valid for a video at a steady rate, so each filled frame is
 checked by its edges' confidence and, where that is low, by its SIFT matches with the keyframe
 before it; photos and frames that fail both are placed by sparse features against their
@@ -15,8 +16,8 @@ keyframes, or marked lost.
 from __future__ import annotations
 
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 
 import torch
 
