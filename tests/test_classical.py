@@ -11,7 +11,6 @@ from lgu_recon import synthetic
 from lgu_recon.config.options import REMEASURE_AUTO, SCALE_AUTO_MIN_PX, ClassicalOptions
 from lgu_recon.matchers.classical import ClassicalMatcher
 from lgu_recon.slam.buffer import KeyframeBuffer
-from lgu_recon.slam.motion_filter import MotionFilter
 
 SIZE = (240, 320)
 
@@ -43,7 +42,7 @@ def _match(seq, image_i, image_j, options=ClassicalOptions(remeasure=1.0, scale=
         buf.append(k, float(k), feats[-1])
     ii, jj = torch.tensor([0]), torch.tensor([1])
     out = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
-    return out.targets[0].numpy(), out.weights[0, ..., 0].numpy(), matcher.motion(*feats)[0]
+    return out.targets[0].numpy(), out.weights[0, ..., 0].numpy(), matcher.motion(*feats)
 
 
 def _error(truth, targets, weights):
@@ -114,52 +113,6 @@ def test_both_directions_on_two_threads_measure_what_one_thread_does(seq):
         torch.set_num_threads(threads)
     assert np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1])
     assert (one[1] > 0.1).mean() > 0.5  # a real measurement: most cells confident
-
-
-@pytest.fixture(scope="module")
-def slowing():
-    """Frames 55-71 of the room's walk (seed 0), where the image moves 0.1-0.7 grid px a frame,
-    each with the true texture-weighted mean flow (grid px) from frame 55 (the motion filter's
-    value with exact flow)."""
-    scene, c2w = synthetic.make_scene(0), synthetic.camera_path(72, "walk", 0)
-    K = synthetic.intrinsics_for(SIZE, 60.0)
-    frames = {k: synthetic.render(scene, c2w[k], K, SIZE, 2) for k in range(55, 72)}
-    matcher = ClassicalMatcher(ClassicalOptions(remeasure=1.0, scale=1.0))
-    feats = {k: matcher.features(torch.from_numpy(np.ascontiguousarray(f[0])).permute(2, 0, 1).contiguous())
-             for k, f in frames.items()}
-    texture = feats[55]["texture"].numpy()
-    truth = {}
-    for k in range(56, 72):
-        flow, valid = synthetic.ground_truth_flow(frames[55][1], frames[k][1], c2w[55], c2w[k], K)
-        w = texture * valid
-        truth[k] = float((np.linalg.norm(flow, axis=-1) * w).sum() / w.sum()) / 8
-    return matcher, feats, truth
-
-
-def test_seeded_motion_follows_the_true_flow_where_dis_alone_loses_it(slowing):
-    """Each frame's flow from the reference seeded with the previous frame's follows the true
-    motion (measured: within 1.9 %, 0.69-4.73 grid px); DIS alone from the reference stops
-    growing once the displacement outgrows its pyramid (measured 1.58 grid px at frame 65 for a
-    true 2.99), which kept the walk's first loop free of keyframes."""
-    matcher, feats, truth = slowing
-    state = None
-    for k in range(56, 72):
-        seeded, state = matcher.motion(feats[55], feats[k], state)
-        assert seeded == pytest.approx(truth[k], rel=0.03), k
-    alone, _ = matcher.motion(feats[55], feats[65])
-    assert alone < 0.75 * truth[65]  # what the seed is for
-
-
-def test_motion_filter_accepts_the_first_frame_past_its_threshold(slowing):
-    """Fed frames 56-71 one by one, a 2.4 grid px filter accepts frame 61 (true motion 2.47 from
-    frame 55, 2.30 at frame 60), then measures from frame 61 with a fresh seed."""
-    matcher, feats, truth = slowing
-    motion = MotionFilter(matcher, 2.4)
-    assert motion(feats[55])
-    accepted = [k for k in range(56, 72) if motion(feats[k])]
-    assert truth[60] < 2.4 < truth[61]
-    assert accepted[0] == 61
-    assert motion._last is feats[accepted[-1]]  # later frames are measured from the last accepted
 
 
 def test_scale_must_divide_the_grid():

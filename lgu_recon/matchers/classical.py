@@ -205,17 +205,9 @@ class ClassicalMatcher(Matcher):
         tex = texture_confidence(gray, self.options.texture_sigma / self.options.scale)
         return {"gray": torch.from_numpy(gray), "texture": torch.from_numpy(tex)}
 
-    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor],
-               state: np.ndarray | None = None) -> tuple[float, np.ndarray]:
-        """Texture-weighted mean DIS flow from ``ref`` to ``new``, measured at half the working
-        resolution or less (a keyframe decision needs no sub-pixel accuracy), and that flow as
-        the state: given back with the next frame, it seeds that frame's flow
-        (:func:`guided_flow`), so that DIS measures one frame's motion however far the camera
-        has moved since ``ref``.  Unseeded, DIS loses track once the displacement outgrows its
-        pyramid, and the motion seems to stop: on the rendered room's walk the value from a
-        keyframe peaked at 2.3 grid px five frames on and stayed near 2 while the camera went
-        round its whole loop (frames 56-127 without a keyframe); seeded it follows the true
-        flow within 2 %."""
+    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
+        """Texture-weighted mean DIS flow, measured at half the working resolution or less (a
+        keyframe decision needs no sub-pixel accuracy)."""
         shrink = max(self.stride // (BLOCKS.stride // 2), 1)
 
         def small(x):
@@ -223,11 +215,10 @@ class ClassicalMatcher(Matcher):
                 return x
             return cv2.resize(x, (x.shape[1] // shrink, x.shape[0] // shrink), interpolation=cv2.INTER_AREA)
 
-        a, b = small(ref["gray"].numpy()), small(new["gray"].numpy())
-        flow = _flow(self._dis, a, b) if state is None else guided_flow(self._dis, a, b, state)
+        flow = _flow(self._dis, small(ref["gray"].numpy()), small(new["gray"].numpy()))
         w = small(ref["texture"].numpy())
         mag = np.linalg.norm(flow, axis=-1)
-        return float((mag * w).sum() / max(w.sum(), 1e-6)) * shrink / self.stride, flow
+        return float((mag * w).sum() / max(w.sum(), 1e-6)) * shrink / self.stride
 
     def _both(self, first, second):
         """``first()`` and ``second()``, on two threads when torch may use more than one (OpenCV

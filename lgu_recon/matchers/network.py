@@ -85,16 +85,15 @@ class NetworkMatcher(Matcher):
         return feats["net"], feats["inp"]
 
     @torch.no_grad()
-    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor], state=None) -> tuple[float, None]:
-        """Mean ``|delta|`` of one update at zero flow from ``ref`` to ``new`` (DROID's filter;
-        no state)."""
+    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
+        """Mean ``|delta|`` of one update at zero flow from ``ref`` to ``new`` (DROID's filter)."""
         net, inp = self._context(ref)
         state = self.network.correlation(ref["fmap"][None], new["fmap"][None])
         h, w = net.shape[-2:]
         coords = coords_grid(h, w, dtype=self.dtype, device=self.device)[None]
         corr, _ = self.network.lookup(state, coords)
         out = self.network.update(net[None], inp[None], corr)
-        return float(out.delta.norm(dim=-1).mean()), None
+        return float(out.delta.norm(dim=-1).mean())
 
     # -- per edge ----------------------------------------------------------------------------
     def _volume_bytes(self) -> int:

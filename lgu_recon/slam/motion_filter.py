@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 
 from ..matchers.base import Matcher
@@ -13,23 +11,19 @@ Tensor = torch.Tensor
 
 class MotionFilter:
     """Accepts a frame when the matcher's mean motion (grid pixels) from the last accepted
-    frame exceeds ``thresh``; the first frame is always accepted.  The matcher's state of each
-    frame's measurement is handed to the next one's (:meth:`Matcher.motion`)."""
+    frame exceeds ``thresh``; the first frame is always accepted."""
 
     def __init__(self, matcher: Matcher, thresh: float):
         self.matcher, self.thresh = matcher, thresh
         self._last: dict[str, Tensor] | None = None
-        self._state: Any = None
 
     def reset(self, features: dict[str, Tensor]) -> None:
         """Measure the next frames' motion from ``features`` (after the last accepted frame was
         dropped)."""
-        self._last, self._state = features, None
+        self._last = features
 
     def __call__(self, features: dict[str, Tensor]) -> bool:
-        if self._last is not None:
-            moved, self._state = self.matcher.motion(self._last, features, self._state)
-            if moved <= self.thresh:
-                return False
-        self._last, self._state = features, None
-        return True
+        if self._last is None or self.matcher.motion(self._last, features) > self.thresh:
+            self._last = features
+            return True
+        return False
