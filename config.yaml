@@ -21,6 +21,7 @@ matcher:
     photo_sigma: 0.1      # intensity difference (fraction of 255) at which confidence falls to 1/e
     texture_sigma: 4.0    # image gradient (grey levels / px) below which confidence fades (sky, blank walls)
     damping: 0.001        # depth damping (DROID's eta) in the bundle adjustment
+    follow_min: 0.5       # motion filter: a frame whose flow from the last keyframe carries under this share of its texture onto matching intensities has moved past what the flow follows: a keyframe candidate (0: off)
     remeasure: auto       # re-measure an edge once the estimate moved its reprojection this far (grid px); auto: 2 for monocular video, 1 for RGB-D video and photos (config/options.py REMEASURE_AUTO says why)
     scale: auto           # flow resolution relative to the working size: 1 | 0.5 | 0.25 (faster, coarser) | auto: 0.5 for video whose half-resolution flow keeps 40000 px, else 1 (config/options.py SCALE_AUTO_MIN_PX says why)
   network:                # the droid / lgu matchers

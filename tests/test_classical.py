@@ -11,6 +11,7 @@ from lgu_recon import synthetic
 from lgu_recon.config.options import REMEASURE_AUTO, SCALE_AUTO_MIN_PX, ClassicalOptions
 from lgu_recon.matchers.classical import ClassicalMatcher
 from lgu_recon.slam.buffer import KeyframeBuffer
+from lgu_recon.slam.motion_filter import MotionFilter
 
 SIZE = (240, 320)
 
@@ -42,7 +43,7 @@ def _match(seq, image_i, image_j, options=ClassicalOptions(remeasure=1.0, scale=
         buf.append(k, float(k), feats[-1])
     ii, jj = torch.tensor([0]), torch.tensor([1])
     out = matcher.match(buf, ii, jj, buf.reproject(ii, jj).coords)
-    return out.targets[0].numpy(), out.weights[0, ..., 0].numpy(), matcher.motion(*feats)
+    return out.targets[0].numpy(), out.weights[0, ..., 0].numpy(), matcher.motion(*feats)[0]
 
 
 def _error(truth, targets, weights):
@@ -113,6 +114,76 @@ def test_both_directions_on_two_threads_measure_what_one_thread_does(seq):
         torch.set_num_threads(threads)
     assert np.array_equal(one[0], two[0]) and np.array_equal(one[1], two[1])
     assert (one[1] > 0.1).mean() > 0.5  # a real measurement: most cells confident
+
+
+def _features(matcher, image):
+    return matcher.features(torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous())
+
+
+@pytest.fixture(scope="module")
+def slowing():
+    """Frames 55-71 of the room's walk (seed 0), where the image moves 0.1-0.7 grid px a frame,
+    each with the true texture-weighted mean flow (grid px) from frame 55 (the motion filter's
+    value with exact flow), and the first frame of another room (seed 3) seen from the same
+    camera."""
+    scene, c2w = synthetic.make_scene(0), synthetic.camera_path(72, "walk", 0)
+    K = synthetic.intrinsics_for(SIZE, 60.0)
+    frames = {k: synthetic.render(scene, c2w[k], K, SIZE, 2) for k in range(55, 72)}
+    other = synthetic.render(synthetic.make_scene(3), synthetic.camera_path(1, "walk", 3)[0], K, SIZE, 2)[0]
+    matcher = ClassicalMatcher(ClassicalOptions(remeasure=1.0, scale=1.0))
+    feats = {k: _features(matcher, f[0]) for k, f in frames.items()}
+    texture = feats[55]["texture"].numpy()
+    truth = {}
+    for k in range(56, 72):
+        flow, valid = synthetic.ground_truth_flow(frames[55][1], frames[k][1], c2w[55], c2w[k], K)
+        w = texture * valid
+        truth[k] = float((np.linalg.norm(flow, axis=-1) * w).sum() / w.sum()) / 8
+    return matcher, feats, truth, {k: f[0] for k, f in frames.items()}, other
+
+
+def test_seeded_motion_follows_the_true_flow_where_dis_alone_loses_it(slowing):
+    """Each frame's flow from the reference seeded with the previous frame's follows the true
+    motion (measured: within 1.9 %, 0.69-4.73 grid px); DIS alone from the reference stops
+    growing once the displacement outgrows its pyramid (measured 1.58 grid px at frame 65 for a
+    true 2.99), which kept the walk's first loop free of keyframes."""
+    matcher, feats, truth, _, _ = slowing
+    state = None
+    for k in range(56, 72):
+        seeded, state = matcher.motion(feats[55], feats[k], state)
+        assert seeded == pytest.approx(truth[k], rel=0.03), k
+    alone, _ = matcher.motion(feats[55], feats[65])
+    assert alone < 0.75 * truth[65]  # what the seed is for
+
+
+def test_motion_filter_accepts_the_first_frame_past_its_threshold(slowing):
+    """Fed frames 56-71 one by one, a 2.4 grid px filter accepts frame 61 (true motion 2.47 from
+    frame 55, 2.30 at frame 60), then measures from frame 61 with a fresh seed."""
+    matcher, feats, truth, _, _ = slowing
+    motion = MotionFilter(matcher, 2.4)
+    assert motion(feats[55]) == "moved"
+    accepted = [k for k in range(56, 72) if motion(feats[k])]
+    assert truth[60] < 2.4 < truth[61]
+    assert accepted[0] == 61
+    assert motion._last is feats[accepted[-1]]  # later frames are measured from the last accepted
+
+
+def test_a_cut_is_a_candidate_the_flow_lost_track_of(slowing):
+    """After frames 56-60 the seed carries the walk's flow; another room next explains 0.36 of
+    the reference's texture (measured; frame 56: 0.97): however small the flow DIS adds, the
+    frame is a candidate, and one the flow lost track of (``unfollowed``).  Frames with nothing
+    to judge are not: a black one (motion 0.06 measured), one at 0.6 of the exposure (2.25
+    against frame 60's 2.28 seeded)."""
+    matcher, feats, _, images, other = slowing
+    motion = MotionFilter(matcher, 2.4)
+    motion(feats[55])
+    assert [motion(feats[k]) for k in range(56, 61)] == [None] * 5
+    assert motion(_features(matcher, other)) == "unfollowed"
+    assert matcher.motion(feats[55], _features(matcher, other))[0] == float("inf")  # unseeded too
+    black = matcher.motion(feats[55], _features(matcher, np.zeros_like(images[60])))[0]
+    dark = matcher.motion(feats[55], _features(matcher, (images[60] * 0.6).astype(np.uint8)))[0]
+    assert black < 0.09 and 1.5 < dark < 2.4
+    off = ClassicalMatcher(ClassicalOptions(remeasure=1.0, scale=1.0, follow_min=0.0))
+    assert off.motion(feats[55], _features(off, other))[0] < 2.2  # measured 1.45: what the check is for
 
 
 def test_scale_must_divide_the_grid():

@@ -67,7 +67,8 @@ def test_motion_filter_value(network):
     matcher = NetworkMatcher(network)
     a, b = images(2)
     fa, fb = matcher.features(a), matcher.features(b)
-    m = matcher.motion(fa, fb)
+    m, state = matcher.motion(fa, fb)
+    assert state is None  # DROID's filter carries nothing from frame to frame
     assert isinstance(m, float) and m >= 0 and m == m
     assert "net" in fa and "net" not in fb  # the context encoder ran for the reference only
 

@@ -106,8 +106,9 @@ def test_mostly_blank_input_fails_with_exit_3_and_writes_nothing(tmp_path):
 
 def test_shuffled_frames_do_not_claim_wrong_poses(tmp_path):
     """The room's frames in a random order under their original timestamps: dense tracking has
-    no prediction for the jumps, so the frames it cannot follow are placed by features; every
-    frame the run reports as placed must be within 5 % of the path of where it belongs."""
+    no prediction for the jumps, so the frames it cannot follow (their flow from the last
+    keyframe explains little: keyframe candidates) are placed by features; every frame the run
+    reports as placed must be within 5 % of the path of where it belongs."""
     room = _copy(tmp_path)
     files = _frames(room)
     images = [f.read_bytes() for f in files]
@@ -124,13 +125,18 @@ def test_shuffled_frames_do_not_claim_wrong_poses(tmp_path):
     r = _run(room, tmp_path / "out")
     assert r.exit_code == 0, r.output
     report = json.loads((tmp_path / "out" / "report.json").read_text())
-    assert report["frames_placed"] == 30  # measured: 7 keyframes, 12 filled, 11 registered
-    assert report["frame_status"]["registered"] >= 8
-    assert report["events"]["unordered"] == 1  # and the log says so (measured: 11 of the 30):
+    assert report["frames_placed"] == 30  # measured: 19 keyframes, 10 filled, 1 registered
+    # measured: 12 keyframes and 1 filled frame placed by features
+    by_features = report["events"]["keyframe_placed_by_features"] + report["frame_status"]["registered"]
+    assert by_features >= 9
+    # measured: 12 keyframe candidates the motion filter's flow lost track of, 2 of them confirmed
+    # by SIFT as tracked, 10 placed by features
+    assert report["events"]["unfollowed"] + report["events"]["unfollowed_confirmed"] >= 8
+    assert report["events"]["unordered"] == 1  # and the log says so (measured: 12 of the 30):
     said = re.search(r"look out of order: (\d+) of the 30 placed", (tmp_path / "out" / "log.txt").read_text())
     assert said and int(said.group(1)) >= 8
     worst = _worst_error_over_path(tmp_path / "out", room / "groundtruth.txt")
-    assert worst < 0.00046  # measured 0.031 %
+    assert worst < 0.00022  # measured 0.015 %
 
 
 def test_a_cut_starts_a_new_segment(tmp_path):

@@ -76,6 +76,11 @@ class ClassicalOptions:
     photo_sigma: float = 0.1  # intensity difference (fraction of 255) at which it falls to 1/e
     texture_sigma: float = 4.0  # gradient magnitude (grey levels/px) below which it fades
     damping: float = 1e-3  # depth damping (eta) passed to the BA
+    follow_min: float = 0.5
+    """The motion filter's flow must carry at least this share of the reference's texture onto
+    matching intensities (within ``photo_sigma``); below it the frame has moved past what the
+    flow follows (a cut to another scene, a seed gone astray) and is a keyframe candidate
+    (0 turns the check off)."""
     remeasure: float | str = "auto"
     """Re-measure an edge once its reprojection moved this far (grid px); ``auto``: by the
     kind of input (:data:`REMEASURE_AUTO`, settled by :meth:`for_input`)."""
@@ -88,6 +93,8 @@ class ClassicalOptions:
             raise ValueError(f"classical remeasure must be 'auto' or grid pixels; got {self.remeasure!r}")
         if not isinstance(self.remeasure, str) and not self.remeasure > 0:
             raise ValueError(f"classical remeasure must be positive grid pixels; got {self.remeasure}")
+        if not 0.0 <= self.follow_min < 1.0:
+            raise ValueError(f"classical follow_min must be a share in [0, 1); got {self.follow_min}")
         if self.scale != "auto" and self.scale not in (1.0, 0.5, 0.25):
             raise ValueError(f"classical scale must be 1, 0.5 or 0.25 (a whole number of flow pixels "
                              f"per grid cell); got {self.scale}")

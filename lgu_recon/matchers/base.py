@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import torch
 
@@ -57,8 +57,13 @@ class Matcher(ABC):
         """Per-frame features stored with a keyframe; ``image`` is ``(3, H, W)`` uint8 RGB."""
 
     @abstractmethod
-    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
-        """Mean motion in grid pixels from frame ``ref`` to frame ``new`` (motion filter)."""
+    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor],
+               state: Any = None) -> tuple[float, Any]:
+        """Mean motion in grid pixels from frame ``ref`` to frame ``new`` (motion filter;
+        ``inf`` where the matcher sees that ``new`` moved past what it can follow), and the
+        matcher's state for the next frame against the same ``ref``: the motion filter passes it
+        back (None for the first frame after ``ref``), so that a matcher may seed each frame's
+        measurement with the previous one's."""
 
     @abstractmethod
     def match(self, buffer: Keyframes, ii: Tensor, jj: Tensor, coords: Tensor) -> Correspondences:

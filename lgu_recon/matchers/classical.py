@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
@@ -92,6 +93,25 @@ def match_exposure(a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray
     if abs(gain - 1.0) < 0.03:
         return b
     return np.clip(b.astype(np.float32) * gain + 0.5, 0, 255).astype(np.uint8)
+
+
+def explained_share(a: np.ndarray, b: np.ndarray, flow: np.ndarray, texture: np.ndarray,
+                    tol: float) -> float:
+    """Share of the ``texture (H, W)``-weighted pixels of grey image ``a (H, W)`` that ``flow
+    (H, W, 2)`` carries onto a pixel of ``b`` within ``tol`` grey levels (``b``'s exposure matched
+    to ``a`` first, :func:`match_exposure`); pixels carried out of ``b`` are not explained.  An
+    image without texture has nothing the flow fails to explain: 1."""
+    total = float(texture.sum())
+    if total < 1e-6:
+        return 1.0
+    H, W = a.shape
+    xs, ys = pixel_grid(H, W)
+    mx, my = xs + flow[..., 0], ys + flow[..., 1]
+    warped = cv2.remap(match_exposure(a, b, flow), mx, my, cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+    ok = inside & (cv2.absdiff(warped, a) < tol)
+    return float(texture[ok].sum()) / total
 
 
 def upsample_flow(coords: np.ndarray, stride: int = BLOCKS.stride) -> np.ndarray:
@@ -205,9 +225,21 @@ class ClassicalMatcher(Matcher):
         tex = texture_confidence(gray, self.options.texture_sigma / self.options.scale)
         return {"gray": torch.from_numpy(gray), "texture": torch.from_numpy(tex)}
 
-    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
-        """Texture-weighted mean DIS flow, measured at half the working resolution or less (a
-        keyframe decision needs no sub-pixel accuracy)."""
+    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor],
+               state: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+        """Texture-weighted mean DIS flow from ``ref`` to ``new``, measured at half the working
+        resolution or less (a keyframe decision needs no sub-pixel accuracy), and that flow as
+        the state: given back with the next frame, it seeds that frame's flow
+        (:func:`guided_flow`), so that DIS measures one frame's motion however far the camera
+        has moved since ``ref``.  Unseeded, DIS loses track once the displacement outgrows its
+        pyramid, and the motion seems to stop: on the rendered room's walk the value from
+        keyframe 55 read 2.25 grid px at frame 60, then 1.2-2.4 while the true flow grew past
+        4.6 and the camera went round its loop (frames 56-127 got no keyframe); seeded it grows
+        with the motion.
+
+        The motion is ``inf`` where the flow has lost track of ``new`` (:meth:`_lost_track`): a
+        seed carries its flow on across a cut to another scene, where DIS then finds little to
+        add, and the motion would read small."""
         shrink = max(self.stride // (BLOCKS.stride // 2), 1)
 
         def small(x):
@@ -215,10 +247,24 @@ class ClassicalMatcher(Matcher):
                 return x
             return cv2.resize(x, (x.shape[1] // shrink, x.shape[0] // shrink), interpolation=cv2.INTER_AREA)
 
-        flow = _flow(self._dis, small(ref["gray"].numpy()), small(new["gray"].numpy()))
+        a, b = small(ref["gray"].numpy()), small(new["gray"].numpy())
+        flow = _flow(self._dis, a, b) if state is None else guided_flow(self._dis, a, b, state)
         w = small(ref["texture"].numpy())
+        if self._lost_track(a, b, flow, w, new["texture"].numpy()):
+            return math.inf, flow
         mag = np.linalg.norm(flow, axis=-1)
-        return float((mag * w).sum() / max(w.sum(), 1e-6)) * shrink / self.stride
+        return float((mag * w).sum() / max(w.sum(), 1e-6)) * shrink / self.stride, flow
+
+    def _lost_track(self, a: np.ndarray, b: np.ndarray, flow: np.ndarray, texture_a: np.ndarray,
+                    texture_b: np.ndarray) -> bool:
+        """Whether ``flow`` from grey image ``a`` to ``b`` explains less than ``follow_min`` of
+        ``a``'s ``texture_a`` (:func:`explained_share`).  A frame ``b`` that holds less than that
+        share of ``a``'s texture (``texture_b``, at any resolution: blank, dark, blurred) is not
+        judged: nothing in it could explain ``a``, and it is not another scene."""
+        floor = self.options.follow_min
+        if floor <= 0 or texture_b.mean() < floor * texture_a.mean():
+            return False
+        return explained_share(a, b, flow, texture_a, 255 * self.options.photo_sigma) < floor
 
     def _both(self, first, second):
         """``first()`` and ``second()``, on two threads when torch may use more than one (OpenCV

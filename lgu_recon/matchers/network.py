@@ -85,15 +85,16 @@ class NetworkMatcher(Matcher):
         return feats["net"], feats["inp"]
 
     @torch.no_grad()
-    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor]) -> float:
-        """Mean ``|delta|`` of one update at zero flow from ``ref`` to ``new`` (DROID's filter)."""
+    def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor], state=None) -> tuple[float, None]:
+        """Mean ``|delta|`` of one update at zero flow from ``ref`` to ``new`` (DROID's filter;
+        no state)."""
         net, inp = self._context(ref)
         state = self.network.correlation(ref["fmap"][None], new["fmap"][None])
         h, w = net.shape[-2:]
         coords = coords_grid(h, w, dtype=self.dtype, device=self.device)[None]
         corr, _ = self.network.lookup(state, coords)
         out = self.network.update(net[None], inp[None], corr)
-        return float(out.delta.norm(dim=-1).mean())
+        return float(out.delta.norm(dim=-1).mean()), None
 
     # -- per edge ----------------------------------------------------------------------------
     def _volume_bytes(self) -> int:

@@ -79,15 +79,31 @@ class Frontend:
         buf.poses[k] = predict_pose(buf, k, self.cfg.motion_model)
         buf.seed_disps(k, buf.disps[max(k - self.cfg.depth_init_window, 0):k].mean().expand_as(buf.disps[k]))
 
-    def __call__(self) -> str:
+    def __call__(self, confirm: bool = False) -> str:
         """Process the newest keyframe: ``"pending"`` (warm-up not done), ``"kept"``,
         ``"redundant"`` (removed: too close to its neighbour) or ``"lost"`` (removed: it could
-        not be placed)."""
+        not be placed).  With ``confirm`` (the motion filter's flow lost track of it) its
+        tracked pose is checked against its SIFT matches whatever its confidence; in the
+        warm-up, before it has a pose, it must share verified SIFT matches with the keyframe
+        before it."""
         if not self.initialized:
+            if confirm and self._shares_nothing(self.buffer.n - 1):
+                self._lose(self.buffer.n - 1, "the flow from the last keyframe lost track of it "
+                                              "and too few SIFT matches verify a pose between them")
+                return "lost"
             if self.buffer.n >= self.cfg.warmup:
                 self.initialize()
             return "pending"
-        return self._update()
+        return self._update(confirm)
+
+    def _shares_nothing(self, k: int) -> bool:
+        """Whether slot ``k`` has too few verified SIFT matches with the slot before it for any
+        pose (a warm-up slot has none yet to check); False without a registrar to tell."""
+        reg = self.registrar
+        if reg is None or k == 0:
+            return False
+        K = camera_matrix(self.buffer.working_intrinsics())
+        return reg.inliers(self.buffer, k - 1, k, K, reg.options.ransac_px) < reg.options.min_inliers
 
     def _frame(self, k: int) -> int:
         return int(self.buffer.frame_ids[k])
@@ -194,17 +210,20 @@ class Frontend:
             self.registered[self._frame(k)] = placed.inliers
             k += 1
 
-    def _confirmed(self, k: int, confidence: float) -> bool:
-        """Whether slot ``k``'s tracked pose, though its confidence is low, explains the SIFT
-        matches with the keyframe before it (low overlap, not a wrong pose)."""
-        msg = f"frame {self._frame(k)}: edge confidence {confidence:.3f} against the keyframes' {self._reference():.3f}"
+    def _confirmed(self, k: int, confidence: float, unfollowed: bool = False) -> bool:
+        """Whether slot ``k``'s tracked pose, though its confidence is low or the motion
+        filter's flow lost track of it (``unfollowed``), explains the SIFT matches with the
+        keyframe before it (low overlap, not a wrong pose)."""
+        msg = (f"frame {self._frame(k)}: the flow from the last keyframe lost track of it (a cut, a jump?)"
+               if unfollowed else
+               f"frame {self._frame(k)}: edge confidence {confidence:.3f} against the keyframes' {self._reference():.3f}")
         if self.registrar is None:
             LOG.info("%s", msg)
             return False
         ok, share, inliers = self.registrar.confirms(self.buffer, k - 1, k, self.cfg.min_agreement)
         LOG.info("%s; the pose explains %.0f %% of %d verified SIFT matches%s", msg, 100 * share,
                  inliers, "" if ok else ": placing it by features",
-                 extra={"event": "low_confidence_confirmed" if ok else "low_confidence"})
+                 extra={"event": ("unfollowed" if unfollowed else "low_confidence") + ("_confirmed" if ok else "")})
         return ok
 
     def _accept(self, k: int, confidence: float | None) -> None:
@@ -249,12 +268,14 @@ class Frontend:
             g.update(None, None, inactive_margin=cfg.inactive_margin)
         return g.confidence(t1 - 1)
 
-    def _update(self) -> str:
+    def _update(self, confirm: bool) -> str:
         g, cfg, buf = self.graph, self.cfg, self.buffer
         k = buf.n - 1
         state = buf.snapshot(), g.snapshot()
         confidence = self._track()
-        if not self.trusted(confidence) and not self._confirmed(k, confidence):
+        # without SIFT to confirm, an unfollowed frame is judged by its confidence alone
+        unfollowed = confirm and self.registrar is not None
+        if (unfollowed or not self.trusted(confidence)) and not self._confirmed(k, confidence, unfollowed):
             buf.restore(state[0])
             g.restore(state[1])
             placed = None

@@ -155,11 +155,12 @@ class Slam:
             record.frames += 1
             frame = seq[k]
             feats = self.matcher.features(image(k))
-            if motion(feats):
+            candidate = motion(feats)
+            if candidate:
                 sens = sensor_disparity(frame.depth, buffer.grid, self.device, buffer.dtype)
                 slot = buffer.append(k, float(frame.timestamp), feats, sens)
                 frontend.init_new_keyframe(slot)
-                if frontend() == "lost":  # the next frames move from the last placed keyframe
+                if frontend(confirm=candidate == "unfollowed") == "lost":  # the next frames move from the last placed keyframe
                     motion.reset(buffer.features_of(buffer.n - 1))
                     lost_run.append(k)
                 else:
