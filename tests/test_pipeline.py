@@ -148,12 +148,12 @@ def test_rgbd_is_metric_without_scale_alignment(example_runs):
     offset = report["sensor_depth"]["colour_offset"]  # the example's depth is registered
     assert not offset["misregistered"] and abs(offset["dx_px"]) < 0.5 and abs(offset["dy_px"]) < 0.5, offset
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "se3")
-    # measured 0.0131 % on fba704d (0.025 % with filler.flow_scale 0.5 and 3cbe2ee's motion
-    # filter, since reverted; 0.063 % without the prior for depth-tracked centres; 0.080 %
-    # without the point-to-plane term; 0.30 % before filled frames got depth)
+    # measured 0.0155 % on 23d23e2 (0.0131 % on fba704d, its motion filter unseeded; 0.025 %
+    # with filler.flow_scale 0.5 on 3cbe2ee; 0.063 % without the prior for depth-tracked
+    # centres; 0.080 % without the point-to-plane term; 0.30 % before filled frames got depth)
     assert r.ate_over_path < 0.0002
     r = evaluate(read_tum(out / "trajectory.txt"), read_tum(EXAMPLE / "groundtruth.txt"), "sim3")
-    assert abs(r.scale - 1.0) < 0.0002  # measured 0.00013 (0.0016 without the point-to-plane term)
+    assert abs(r.scale - 1.0) < 0.0002  # measured 0.00015 (0.0016 without the point-to-plane term)
     # filled frames start from their sensor depth, so their edges measured both ways agree
     frames = json.loads((out / "report.json").read_text())["per_frame"]
     filled = [f["confidence"] for f in frames if f["status"] == "filled"]

@@ -510,8 +510,8 @@ class FillerConfig:
     tolerance: float = 1e-3
     flow_scale: float = 1.0
     """The classical matcher's flow for a video's filled frames, relative to tracking's: 1 or
-    0.5.  Half is faster and costs some accuracy, measured on 3cbe2ee (whose motion filter,
-    since reverted, seeded its flow): the room's 400-frame walk (RGB-D, 240x320, 340 filled
+    0.5.  Half is faster and costs some accuracy, measured on 3cbe2ee (whose motion filter
+    seeded its flow, as now): the room's 400-frame walk (RGB-D, 240x320, 340 filled
     frames, six updates each, one run after the other) 21 against 53 ms a frame, ATE 3.81
     against 3.70 mm; examples/room's ATE over its path (refined) 0.025 % against 0.016 %;
     KITTI 07's first 160 trajectory-only 0.2764 against 0.2752 m."""
