@@ -53,6 +53,15 @@ def pixel_grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     return xs, ys
 
 
+def flow_ends(flow: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where ``flow (H, W, 2)`` carries each pixel: ``mx, my (H, W)`` float32 (the maps
+    ``cv2.remap`` takes), and whether that lies inside an ``(H, W)`` image."""
+    H, W = flow.shape[:2]
+    xs, ys = pixel_grid(H, W)
+    mx, my = xs + flow[..., 0], ys + flow[..., 1]
+    return mx, my, (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+
+
 def guided_flow(dis, a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray:
     """Flow ``(H, W, 2)`` from ``a`` to ``b`` around the prediction ``init (H, W, 2)``.
 
@@ -79,10 +88,7 @@ def match_exposure(a: np.ndarray, b: np.ndarray, init: np.ndarray) -> np.ndarray
     synthetic room, whose exposure is constant (4.6 % at most); KITTI's pairs: 3.8 % median,
     18 % at the 90th percentile.
     """
-    H, W = a.shape
-    xs, ys = pixel_grid(H, W)
-    mx, my = xs + init[..., 0], ys + init[..., 1]
-    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+    mx, my, inside = flow_ends(init)
     if inside.sum() < 16:
         return b
     warped = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -104,12 +110,9 @@ def explained_share(a: np.ndarray, b: np.ndarray, flow: np.ndarray, texture: np.
     total = float(texture.sum())
     if total < 1e-6:
         return 1.0
-    H, W = a.shape
-    xs, ys = pixel_grid(H, W)
-    mx, my = xs + flow[..., 0], ys + flow[..., 1]
+    mx, my, inside = flow_ends(flow)
     warped = cv2.remap(match_exposure(a, b, flow), mx, my, cv2.INTER_LINEAR,
                        borderMode=cv2.BORDER_REPLICATE)
-    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
     ok = inside & (cv2.absdiff(warped, a) < tol)
     return float(texture[ok].sum()) / total
 
@@ -140,9 +143,7 @@ def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarr
     ``bwd`` is the flow ``b -> a``; both ``(H, W, 2)`` in the pixels of ``a`` (at ``opt.scale``
     of the working size; ``fb_sigma`` is in working pixels).  Pixels that leave the image get 0.
     """
-    H, W = a.shape
-    xs, ys = pixel_grid(H, W)
-    mx, my = xs + fwd[..., 0], ys + fwd[..., 1]
+    mx, my, inside = flow_ends(fwd)
     loop = fwd + cv2.remap(bwd, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     warped = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     photo = cv2.absdiff(warped, a).astype(np.float32)  # grey levels
@@ -150,7 +151,6 @@ def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarr
     arg = (loop[..., 0] ** 2 + loop[..., 1] ** 2) * np.float32(1 / (opt.fb_sigma * opt.scale) ** 2)
     arg += photo * photo * np.float32(1 / (255 * opt.photo_sigma) ** 2)
     conf = np.exp(-arg) * texture
-    inside = (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
     # confidences under 1e-4 carry nothing; cutting them keeps denormal floats (100x slower
     # arithmetic on x86) out of the BA
     return np.where(inside & (conf > 1e-4), conf, np.float32(0))
