@@ -105,9 +105,11 @@ def test_normals_face_the_camera_and_skip_depth_edges():
     assert int((inner != one).sum()) <= 3 and not (~inner & one).any()
 
 
-def test_chunked_system_is_the_whole(monkeypatch):
-    """The BA linearises the term in chunks of edges (memory of a global BA): one edge a chunk
-    gives the system of all at once, to rounding."""
+@pytest.mark.parametrize("nk", [0, 1])
+def test_chunked_system_is_the_whole(nk, monkeypatch):
+    """The BA linearises the term in chunks of edges (memory of a global BA) and adds each into
+    the system in place: one edge a chunk gives the system of all at once, to rounding, focal
+    border included."""
     from lgu_recon.ops import ba
 
     poses, sens, _ = two_views()
@@ -115,10 +117,20 @@ def test_chunked_system_is_the_whole(monkeypatch):
     ii, jj = torch.tensor([0, 1, 0, 1]), torch.tensor([1, 0, 1, 0])
     opts = BAOptions(depth_weight=3.0)
     surf = point_to_plane.surfaces(sens, INTR, SensorOptions(), torch.tensor([0, 1]))
-    whole = ba._depth_system(poses, surf, INTR, ii, jj, 1, 1, opts)
+
+    def system():
+        S = torch.zeros(6 + nk, 6 + nk, dtype=torch.float64)
+        v = torch.zeros(6 + nk, dtype=torch.float64)
+        ba._add_depth_system(S, v, poses, surf, INTR, ii, jj, 1, 1, opts, nk)
+        return S, v
+
+    whole = system()
     monkeypatch.setattr(ba, "_DEPTH_CHUNK_PAIRS", 1)
-    chunked = ba._depth_system(poses, surf, INTR, ii, jj, 1, 1, opts)
-    assert torch.count_nonzero(whole[0]) > 0
+    chunked = system()
+    assert torch.count_nonzero(whole[0][:6, :6]) > 0
+    if nk:
+        assert torch.count_nonzero(whole[0][6:, :6]) > 0 and float(whole[0][6, 6]) > 0
+        torch.testing.assert_close(whole[0][6:, :6], whole[0][:6, 6:].T, rtol=0, atol=0)
     for a, b in zip(whole, chunked):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=0)
 

@@ -459,7 +459,7 @@ struct Assembly {
   double sensor_weight, huber;
   const int64_t* kx;
   double *H, *g;  // (E, 36), (E, 6)
-  T *E, *Q, *bz;  // (E, 6, hw), (K, hw), (K, hw); null without depth
+  T *Q, *bz;      // (K, hw), (K, hw); null without depth
   double* facc;   // (E, FocalSums<NK>::kSize) each edge's focal sums (NK > 0)
   T* Ef;          // (K, NK, hw) the depth frames' J_f^T W J_z (NK > 0)
 };
@@ -467,15 +467,17 @@ struct Assembly {
 // One depth frame k with m edges (edge numbers `edges`): linearise its edges block by block,
 // sum their depth pieces into C = sum Cz + eta + 1e-7 (+ the sensor prior) and bz, and, when
 // `gram`, the frame's Gram matrix G (6m + NK rows, 6m + NK + 1 columns, see frame_gram) from
-// its rows while they are in cache.  Writes the edges' Hjj, gj and E rows and the frame's C^-1
-// and bz; with NK free log-focals also the edges' focal sums and the frame's Ef rows.
+// its rows while they are in cache.  Writes the edges' Hjj, gj, the frame's C^-1 and bz and,
+// with depth, its E rows into Ek (m, 6, hw) (the frame's own: the rows of all edges at once
+// would be 28.8 KB an edge at 40x30, 96 MB for a global BA's 3330 edges); with NK free
+// log-focals also the edges' focal sums and the frame's Ef rows.
 template <typename T, int NK>
 void frame_assemble(const Assembly<T>& c, int64_t k, const int64_t* edges, int64_t m, bool gram,
-                    std::vector<double>& G) {
+                    std::vector<double>& G, T* Ek) {
   constexpr int FS = FocalSums<NK>::kSize;
   const int64_t hw = c.hw, f = c.kx[k], R = 6 * m;
   const T* d = c.disps + f * hw;
-  const bool depth = c.E != nullptr;
+  const bool depth = c.Q != nullptr;
   T* Efk = NK > 0 ? c.Ef + k * NK * hw : nullptr;  // NK > 0 needs depth
   std::vector<double> acc(27 * m, 0.0), facc(FS * m, 0.0);
   std::vector<T> Gl(12 * m);
@@ -515,7 +517,7 @@ void frame_assemble(const Assembly<T>& c, int64_t k, const int64_t* edges, int64
       }
       edge_block<T, true, NK>(Gl.data() + 12 * q, K[q], rx, ry, d + p0, tu, tv, wu, wv, n,
                               c.huber, acc.data() + 27 * q,
-                              depth ? c.E + e * 6 * hw + p0 : nullptr, hw, Cz, bz,
+                              depth ? Ek + q * 6 * hw + p0 : nullptr, hw, Cz, bz,
                               facc.data() + FS * q, NK > 0 ? Efk + p0 : nullptr);
     }
     if (!depth) continue;
@@ -542,7 +544,7 @@ void frame_assemble(const Assembly<T>& c, int64_t k, const int64_t* edges, int64
   const int64_t Rg = R + NK, ld = Rg + 1;
   std::vector<const T*> rows(ld);
   for (int64_t q = 0; q < m; ++q)
-    for (int a = 0; a < 6; ++a) rows[6 * q + a] = c.E + (edges[q] * 6 + a) * hw;
+    for (int a = 0; a < 6; ++a) rows[6 * q + a] = Ek + (q * 6 + a) * hw;
   for (int r = 0; r < NK; ++r) rows[R + r] = Efk + r * hw;
   rows[Rg] = c.bz + k * hw;
   G.assign(Rg * ld, 0.0);
@@ -664,12 +666,12 @@ void add_frame_focal(const System& s, const double* G, int64_t ld, const int64_t
   }
 }
 
-// dz of one depth frame: Qk (bzk - sum_e y_e^T E_e - df^T Efk), y (m x 6) the edges' pose
-// steps, df (nk,) the focal step and Efk (nk, hw) the frame's focal rows
+// dz of one depth frame: Qk (bzk - sum_e y_e^T E_e - df^T Efk), Ek (m, 6, hw) its edges' E rows,
+// y (m x 6) their pose steps, df (nk,) the focal step and Efk (nk, hw) the frame's focal rows
 template <typename T>
-void frame_backsub(const T* Eij, const T* Qk, const T* bzk, const int64_t* edges,
-                   const double* y, int64_t m, int64_t hw, const T* Efk, const double* df,
-                   int64_t nk, std::vector<T>& acc, T* out) {
+void frame_backsub(const T* Ek, const T* Qk, const T* bzk, const double* y, int64_t m,
+                   int64_t hw, const T* Efk, const double* df, int64_t nk, std::vector<T>& acc,
+                   T* out) {
   acc.assign(hw, T(0));
   T* ap = acc.data();
   for (int64_t f = 0; f < nk; ++f) {
@@ -681,7 +683,7 @@ void frame_backsub(const T* Eij, const T* Qk, const T* bzk, const int64_t* edges
   for (int64_t q = 0; q < m; ++q) {
     for (int a = 0; a < 6; ++a) {
       const T ya = T(y[6 * q + a]);
-      const T* row = Eij + (edges[q] * 6 + a) * hw;
+      const T* row = Ek + (q * 6 + a) * hw;
 #pragma omp simd
       for (int64_t p = 0; p < hw; ++p) ap[p] += ya * row[p];
     }
@@ -692,6 +694,37 @@ void frame_backsub(const T* Eij, const T* Qk, const T* bzk, const int64_t* edges
 
 }  // namespace
 
+// The checks of ba_assemble's linearisation inputs (see there), shared with ba_backsub, which
+// linearises again.  Returns K.
+static int64_t check_assembly(const at::Tensor& G, const at::Tensor& Ad, const at::Tensor& disps,
+                       const at::Tensor& intr, const at::Tensor& targets,
+                       const at::Tensor& weights, const at::Tensor& kidx, const at::Tensor& kx,
+                       const at::Tensor& eta, const at::Tensor& pi, const at::Tensor& pj,
+                       const at::Tensor& pk, int64_t F) {
+  for (const auto* t : {&G, &Ad, &disps, &intr, &targets, &weights, &eta}) check_cpu(*t, "inputs");
+  TORCH_CHECK(disps.dim() == 3, "disps must be (P, h, w)");
+  const int64_t E = G.size(0), P = disps.size(0), hw = disps.size(1) * disps.size(2);
+  const int64_t K = kx.numel();
+  TORCH_CHECK(G.dim() == 2 && G.size(1) == 12, "G must be (E, 12)");
+  TORCH_CHECK(Ad.scalar_type() == at::kDouble && Ad.numel() == 36 * E,
+              "Ad must be (E, 6, 6) float64");
+  TORCH_CHECK(intr.dim() == 2 && intr.size(1) == 4 && (intr.size(0) == 1 || intr.size(0) == E),
+              "intrinsics must be (1 or E, 4)");
+  TORCH_CHECK(targets.numel() == E * hw * 2 && weights.numel() == E * hw * 2,
+              "targets and weights must be (E, h, w, 2)");
+  TORCH_CHECK(eta.sizes() == disps.sizes(), "eta must be (P, h, w)");
+  for (const auto* t : {&G, &intr, &targets, &weights, &eta}) check_float(*t, disps, "inputs");
+  check_index(kidx, E, "kidx");
+  check_index(kx, K, "kx");
+  check_index(pi, E, "pi");
+  check_index(pj, E, "pj");
+  check_index(pk, K, "pk");
+  TORCH_CHECK(F >= 0, "F must be >= 0");
+  const int64_t* kxp = kx.data_ptr<int64_t>();
+  for (int64_t k = 0; k < K; ++k) TORCH_CHECK(kxp[k] >= 0 && kxp[k] < P, "kx out of range");
+  return K;
+}
+
 // One Gauss-Newton system of dense BA with the depths eliminated, twin of ops.ba._linearize
 // followed by the system of ops.ba._schur_step (in one pass over each depth frame's pixels):
 //   S = H - E C^-1 E^T (6F, 6F) and rhs = v - E C^-1 bz (6F,), both float64.
@@ -700,10 +733,9 @@ void frame_backsub(const T* Eij, const T* Qk, const T* bzk, const int64_t* edges
 // of each edge kidx (E,) and the frame number of each depth frame kx (K,), eta (P, h, w),
 // sens (P, h, w) or empty (no sensor prior), huber < 0 for off, the window indices of the poses
 // (F for a fixed one): pi, pj (E,) of each edge's source and target, pk (K,) of each depth frame.
-// Eij_out: the Eij an earlier call returned, overwritten (or anything else: a new one).
 // nk: 0, 1 or 2 free log-focals (as ba_linearize; they need depth and shared intrinsics),
 // which border the system: S (6F + nk, 6F + nk), rhs (6F + nk,), the focal rows last.
-// Returns S, rhs and, when depth, what ba_backsub needs: Eij (E, 6, hw), C^-1 and bz (K, hw);
+// Returns S, rhs and, when depth, what ba_backsub needs besides the inputs: C^-1 and bz (K, hw);
 // with nk also the depth frames' Ef (K, nk, hw) and stats (2,) float64: r^T W r and the number
 // of weights > 0 over all edges.  Without depth (motion only) S = H and rhs = v.  Frames run in
 // parallel, largest first.
@@ -714,37 +746,20 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                                     const at::Tensor& eta, const at::Tensor& sens,
                                     double sensor_weight, double huber, const at::Tensor& pi,
                                     const at::Tensor& pj, const at::Tensor& pk, int64_t F,
-                                    bool depth, const at::Tensor& Eij_out, int64_t nk) {
-  for (const auto* t : {&G, &Ad, &disps, &intr, &targets, &weights, &eta}) check_cpu(*t, "inputs");
-  TORCH_CHECK(disps.dim() == 3, "disps must be (P, h, w)");
-  const int64_t E = G.size(0), P = disps.size(0), w = disps.size(2);
-  const int64_t hw = disps.size(1) * w, K = kx.numel();
-  TORCH_CHECK(G.dim() == 2 && G.size(1) == 12, "G must be (E, 12)");
-  TORCH_CHECK(Ad.scalar_type() == at::kDouble && Ad.numel() == 36 * E,
-              "Ad must be (E, 6, 6) float64");
-  TORCH_CHECK(intr.dim() == 2 && intr.size(1) == 4 && (intr.size(0) == 1 || intr.size(0) == E),
-              "intrinsics must be (1 or E, 4)");
-  TORCH_CHECK(targets.numel() == E * hw * 2 && weights.numel() == E * hw * 2,
-              "targets and weights must be (E, h, w, 2)");
-  TORCH_CHECK(eta.sizes() == disps.sizes(), "eta must be (P, h, w)");
+                                    bool depth, int64_t nk) {
+  const int64_t K = check_assembly(G, Ad, disps, intr, targets, weights, kidx, kx, eta, pi, pj,
+                                   pk, F);
+  const int64_t E = G.size(0), w = disps.size(2), hw = disps.size(1) * w;
   const bool has_sens = sens.numel() > 0;
   if (has_sens) {
     check_cpu(sens, "sens");
     TORCH_CHECK(sens.sizes() == disps.sizes(), "sens must be (P, h, w)");
     check_float(sens, disps, "sens");
   }
-  for (const auto* t : {&G, &intr, &targets, &weights, &eta}) check_float(*t, disps, "inputs");
-  check_index(kidx, E, "kidx");
-  check_index(kx, K, "kx");
-  check_index(pi, E, "pi");
-  check_index(pj, E, "pj");
-  check_index(pk, K, "pk");
-  TORCH_CHECK(F >= 0, "F must be >= 0");
   TORCH_CHECK(nk >= 0 && nk <= 2, "nk must be 0, 1 or 2");
   TORCH_CHECK(nk == 0 || (depth && intr.size(0) == 1),
               "free focals need the depths and one (1, 4) intrinsics shared by all edges");
   const int64_t* kxp = kx.data_ptr<int64_t>();
-  for (int64_t k = 0; k < K; ++k) TORCH_CHECK(kxp[k] >= 0 && kxp[k] < P, "kx out of range");
 
   auto f64 = Ad.options();
   const int64_t n = 6 * F + nk;
@@ -754,11 +769,6 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
   auto H = at::empty({E, 36}, f64);
   auto gj = at::empty({E, 6}, f64);
   auto opt = disps.options();
-  const bool reuse = depth && Eij_out.defined() && Eij_out.numel() == E * 6 * hw &&
-                     Eij_out.scalar_type() == disps.scalar_type() && Eij_out.is_contiguous() &&
-                     Eij_out.device().is_cpu();
-  at::Tensor Eij = reuse ? Eij_out.view({E, 6, hw})
-                         : depth ? at::empty({E, 6, hw}, opt) : at::empty({0}, opt);
   at::Tensor Q = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
   at::Tensor bz = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
   at::Tensor Ef = at::empty({K, nk, hw}, opt);
@@ -792,24 +802,24 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                         targets.data_ptr<T>(), weights.data_ptr<T>(), eta.data_ptr<T>(),
                         has_sens ? sens.data_ptr<T>() : nullptr, kstride, hw, w, sensor_weight,
                         huber, kxp, H.data_ptr<double>(), gj.data_ptr<double>(),
-                        depth ? Eij.data_ptr<T>() : nullptr, depth ? Q.data_ptr<T>() : nullptr,
-                        depth ? bz.data_ptr<T>() : nullptr, facc.data(),
-                        nk ? Ef.data_ptr<T>() : nullptr};
+                        depth ? Q.data_ptr<T>() : nullptr, depth ? bz.data_ptr<T>() : nullptr,
+                        facc.data(), nk ? Ef.data_ptr<T>() : nullptr};
     // nk picks the instantiation, outside the loops over pixels
     auto assemble = nk == 0 ? frame_assemble<T, 0> : nk == 1 ? frame_assemble<T, 1>
                                                              : frame_assemble<T, 2>;
     std::atomic<int64_t> next{0};
     at::parallel_for(0, at::get_num_threads(), 1, [&](int64_t, int64_t) {
+      std::vector<T> Ek;  // the frame's E rows, this thread's
       for (int64_t i = next++; i < K; i = next++) {
-        const int64_t k = work[i];
-        assemble(c, k, order.data() + start[k], start[k + 1] - start[k], gram_needed[k],
-                 gram[k]);
+        const int64_t k = work[i], m = start[k + 1] - start[k];
+        if (depth) Ek.resize(m * 6 * hw);
+        assemble(c, k, order.data() + start[k], m, gram_needed[k], gram[k], Ek.data());
       }
     });
   });
   auto result = [&]() -> std::vector<at::Tensor> {
-    if (nk == 0) return {S, rhs, Eij, Q, bz};
-    return {S, rhs, Eij, Q, bz, Ef, stats};
+    if (nk == 0) return {S, rhs, Q, bz};
+    return {S, rhs, Q, bz, Ef, stats};
   };
   if (n == 0) return result();
   const System sys{S.data_ptr<double>(), rhs.data_ptr<double>(), F, n};
@@ -829,46 +839,45 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
 }
 
 // Depth back-substitution of ops.ba._schur_step: dz = C^-1 (bz - sum_e E_e^T (dx_j - A_e dx_k)
-// - Ef_k^T df) per depth frame -> (K, hw) in the dtype of Eij.  dx (F, 6) float64 (fixed poses:
-// a zero step); Q, bz (K, hw) and, with free focals, Ef (K, nk, hw) from ba_assemble, and their
-// step df (nk,) float64 (both empty without); other inputs as there.
-at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tensor& Eij,
-                      const at::Tensor& Q, const at::Tensor& bz, const at::Tensor& kidx,
-                      const at::Tensor& pi, const at::Tensor& pj, const at::Tensor& pk,
-                      int64_t F, const at::Tensor& Ef, const at::Tensor& df) {
-  for (const auto* t : {&dx, &Ad, &Eij, &Q, &bz}) check_cpu(*t, "inputs");
-  const int64_t E = Ad.size(0);
-  TORCH_CHECK(Ad.scalar_type() == at::kDouble && Ad.numel() == 36 * E,
-              "Ad must be (E, 6, 6) float64");
-  TORCH_CHECK(F >= 0, "F must be >= 0");
+// - Ef_k^T df) per depth frame -> (K, hw) in the dtype of disps.  The linearisation inputs G ..
+// pk, F as ba_assemble took them (the same linearisation point: its E rows are computed again,
+// frame by frame, rather than kept for all edges); dx (F, 6) float64 (fixed poses: a zero
+// step); Q, bz (K, hw) and, with free focals, Ef (K, nk, hw) from ba_assemble, and their step
+// df (nk,) float64 (both empty without).
+at::Tensor ba_backsub(const at::Tensor& G, const at::Tensor& Ad, const at::Tensor& disps,
+                      const at::Tensor& intr, const at::Tensor& targets,
+                      const at::Tensor& weights, const at::Tensor& kidx, const at::Tensor& kx,
+                      const at::Tensor& eta, double huber, const at::Tensor& pi,
+                      const at::Tensor& pj, const at::Tensor& pk, int64_t F,
+                      const at::Tensor& dx, const at::Tensor& Q, const at::Tensor& bz,
+                      const at::Tensor& Ef, const at::Tensor& df) {
+  const int64_t K = check_assembly(G, Ad, disps, intr, targets, weights, kidx, kx, eta, pi, pj,
+                                   pk, F);
+  const int64_t E = G.size(0), w = disps.size(2), hw = disps.size(1) * w;
+  for (const auto* t : {&dx, &Q, &bz}) check_cpu(*t, "inputs");
   TORCH_CHECK(dx.scalar_type() == at::kDouble && dx.numel() == 6 * F, "dx must be (F, 6) float64");
-  TORCH_CHECK(Q.dim() == 2 && bz.sizes() == Q.sizes(), "Q and bz must be (K, hw)");
-  for (const auto* t : {&Q, &bz}) check_float(*t, Eij, "Q and bz");
-  TORCH_CHECK(Eij.numel() == E * 6 * Q.size(1) && E > 0, "Eij must be (E, 6, hw)");
-  check_index(kidx, E, "kidx");
-  check_index(pi, E, "pi");
-  check_index(pj, E, "pj");
-  check_index(pk, Q.size(0), "pk");
-  const struct { int64_t E, K, hw; } r{E, Q.size(0), Q.size(1)};
+  TORCH_CHECK(Q.dim() == 2 && Q.size(0) == K && Q.size(1) == hw && bz.sizes() == Q.sizes(),
+              "Q and bz must be (K, hw)");
+  for (const auto* t : {&Q, &bz}) check_float(*t, disps, "Q and bz");
+  TORCH_CHECK(E > 0, "no edges");
   const int64_t nk = df.numel();
   if (nk) {
     check_cpu(Ef, "Ef");
     check_cpu(df, "df");
     TORCH_CHECK(df.scalar_type() == at::kDouble && nk <= 2, "df must be (nk,) float64, nk <= 2");
-    TORCH_CHECK(Ef.numel() == r.K * nk * r.hw && Ef.is_contiguous(), "Ef must be (K, nk, hw)");
-    check_float(Ef, Eij, "Ef");
+    TORCH_CHECK(Ef.numel() == K * nk * hw && Ef.is_contiguous(), "Ef must be (K, nk, hw)");
+    check_float(Ef, disps, "Ef");
   }
-  auto dz = at::empty({r.K, r.hw}, Eij.options());
+  auto dz = at::empty({K, hw}, disps.options());
   std::vector<int64_t> start, order;
-  frame_edges(kidx.data_ptr<int64_t>(), r.E, r.K, start, order);
+  frame_edges(kidx.data_ptr<int64_t>(), E, K, start, order);
   const double* xp = dx.data_ptr<double>();
   const double* Ap = Ad.data_ptr<double>();
   const int64_t* pip = pi.data_ptr<int64_t>();
   const int64_t* pjp = pj.data_ptr<int64_t>();
-  const int64_t hw = r.hw;
   // the pose step of every edge, y_e = dx_j - A_e dx_i (zero steps for fixed poses), by frame
-  std::vector<double> y(6 * r.E, 0.0);
-  for (int64_t q = 0; q < r.E; ++q) {
+  std::vector<double> y(6 * E, 0.0);
+  for (int64_t q = 0; q < E; ++q) {
     const int64_t e = order[q];
     double* ye = y.data() + 6 * q;
     if (pjp[e] < F)
@@ -882,14 +891,26 @@ at::Tensor ba_backsub(const at::Tensor& dx, const at::Tensor& Ad, const at::Tens
       }
     }
   }
-  AT_DISPATCH_FLOATING_TYPES(Eij.scalar_type(), "ba_backsub", [&] {
+  // what the linearisation writes besides the E rows, discarded (each frame its own rows)
+  std::vector<double> Hs(36 * E), gs(6 * E);
+  AT_DISPATCH_FLOATING_TYPES(disps.scalar_type(), "ba_backsub", [&] {
     using T = scalar_t;
-    at::parallel_for(0, r.K, 1, [&](int64_t k0, int64_t k1) {
-      std::vector<T> acc;
+    const int64_t kstride = intr.size(0) == 1 ? 0 : 4;
+    std::vector<T> rays, Qs(K * hw), bs(K * hw);
+    if (kstride == 0) rays = pixel_rays<T>(lgu::load_intr(intr.data_ptr<T>()), hw, w);
+    const Assembly<T> c{G.data_ptr<T>(), intr.data_ptr<T>(), rays.data(), disps.data_ptr<T>(),
+                        targets.data_ptr<T>(), weights.data_ptr<T>(), eta.data_ptr<T>(),
+                        nullptr, kstride, hw, w, 0.0, huber, kx.data_ptr<int64_t>(), Hs.data(),
+                        gs.data(), Qs.data(), bs.data(), nullptr, nullptr};
+    at::parallel_for(0, K, 1, [&](int64_t k0, int64_t k1) {
+      std::vector<T> acc, Ek;
+      std::vector<double> unused;
       for (int64_t k = k0; k < k1; ++k) {
-        frame_backsub<T>(Eij.data_ptr<T>(), Q.data_ptr<T>() + k * hw, bz.data_ptr<T>() + k * hw,
-                         order.data() + start[k], y.data() + 6 * start[k],
-                         start[k + 1] - start[k], hw,
+        const int64_t m = start[k + 1] - start[k];
+        Ek.resize(m * 6 * hw);
+        frame_assemble<T, 0>(c, k, order.data() + start[k], m, false, unused, Ek.data());
+        frame_backsub<T>(Ek.data(), Q.data_ptr<T>() + k * hw, bz.data_ptr<T>() + k * hw,
+                         y.data() + 6 * start[k], m, hw,
                          nk ? Ef.data_ptr<T>() + k * nk * hw : nullptr,
                          nk ? df.data_ptr<double>() : nullptr, nk, acc,
                          dz.data_ptr<T>() + k * hw);

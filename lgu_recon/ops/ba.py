@@ -30,13 +30,15 @@ metres, not pixels).
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
 (``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
 are linearised, their depth blocks summed and the frame's Gram matrix formed in one pass, with
-the edges left in their order.
+the edges left in their order; the back-substitution linearises each frame again rather than
+keep every edge's ``E`` rows (a global BA's memory).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import torch
@@ -176,14 +178,15 @@ def _iterate(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, t1, op
     for _ in range(options.iters):
         lin = _linearize(poses, disps, intrinsics, targets, weights, graph.ii, graph.jj,
                          options, not options.motion_only, ws, nk)
-        geo = None if surf is None else _depth_system(poses, surf, intrinsics.reshape(4), ii, jj,
-                                                      t0, F, options, nk)
+        geo = None if surf is None else (
+            lambda S, v: _add_depth_system(S, v, poses, surf, intrinsics.reshape(4), ii, jj, t0,
+                                           F, options, nk))
         if options.motion_only:
             if F > 0:
                 H, v = _pose_system(lin, graph)
                 S = _dense(H, F)
                 if geo is not None:
-                    S, v = S + geo[0], v + geo[1]
+                    geo(S, v)
                 dx = _solve(S, v, options.lm, options.ep).view(F, 6)
                 poses[t0:t1] = se3.retr(dx.to(poses.dtype), poses[t0:t1])
             continue
@@ -214,32 +217,33 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
     targets, weights, eta = (t.to(dtype).contiguous() for t in (targets, weights, eta))
     k_in = intrinsics
     intrinsics = intrinsics.reshape(-1, 4).to(dtype).contiguous()
-    Eij, fit, Ef, df = None, None, None, None
+    fit, Ef, df = None, None, None
     for _ in range(options.iters):
-        S, rhs, Ad, Eij, Q, bz, *focal = ba_ext.ba_assemble(
+        S, rhs, Ad, point, Q, bz, *focal = ba_ext.ba_assemble(
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
-            pj, pk, F, options.huber, options.sensor_weight, depth, reuse=Eij, nk=nk)
-        if surf is not None:  # in place, the term's own system freed before the solve
-            for total, part in zip((S, rhs), _depth_system(poses, surf, intrinsics.reshape(4), ii,
-                                                           jj, t0, F, options, nk)):
-                total += part.to(total.dtype)
+            pj, pk, F, options.huber, options.sensor_weight, depth, nk=nk)
+        if surf is not None:  # added in place: no second matrix of the system's size
+            _add_depth_system(S, rhs, poses, surf, intrinsics.reshape(4), ii, jj, t0, F, options,
+                              nk)
         if nk:
             Ef, chi2, nobs = focal
             x, fit = _solve_bordered(S, rhs, float(chi2), float(nobs), options, nk)
             dx, df = x[:6 * F].view(F, 6), x[6 * F:]
-            intrinsics = projective.scale_focal(intrinsics.reshape(4), df)[None]
-            if surf is not None:  # the depth maps are back-projected through the focal
-                surf = _depth_surfaces(disps_sens, intrinsics.reshape(4), ii, jj, options)
         elif F > 0:
             dx = _solve(S, rhs, options.lm, options.ep).view(F, 6)
         else:
             dx = S.new_zeros(0, 6)
         S = rhs = None  # solved: the next assembly must not hold two pose systems
+        if depth:  # at the linearisation point: before the poses, focal and depths move
+            dz = ba_ext.ba_backsub(dx, point, Q, bz, Ef, df).view(-1, h, w)
+            point = None
+            disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
         if F > 0:
             poses[t0:t0 + F] = se3.retr(dx.to(poses.dtype), poses[t0:t0 + F])
-        if depth:
-            dz = ba_ext.ba_backsub(dx, Ad, Eij, Q, bz, kidx, pi, pj, pk, F, Ef, df).view(-1, h, w)
-            disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
+        if nk:
+            intrinsics = projective.scale_focal(intrinsics.reshape(4), df)[None]
+            if surf is not None:  # the depth maps are back-projected through the focal
+                surf = _depth_surfaces(disps_sens, intrinsics.reshape(4), ii, jj, options)
     return poses, disps, (intrinsics.reshape(4).to(k_in.dtype) if nk else k_in), fit
 
 
@@ -497,23 +501,24 @@ def _pose_blocks(Ad: Tensor, Hjj: Tensor, gj: Tensor, h_idx: Tensor, g_idx: Tens
     return H, v[:-1].reshape(-1)
 
 
-def _pose_matrix(Ad: Tensor, Hjj: Tensor, gj: Tensor, pi: Tensor, pj: Tensor,
-                 F: int) -> tuple[Tensor, Tensor]:
-    """The pose system of :func:`_pose_blocks` as the dense ``(6F, 6F)`` matrix and ``(6F,)``
-    directly, for edges with window indices ``pi -> pj`` (``F``: fixed): each edge's blocks are
-    added in place, without :func:`_pose_blocks`' ``F*F`` blocks and their rearranged copy
-    (two more matrices of the system's size: 70 MB each at 500 keyframes)."""
+def _add_pose_matrix(S: Tensor, v: Tensor, Ad: Tensor, Hjj: Tensor, gj: Tensor, pi: Tensor,
+                     pj: Tensor, F: int) -> None:
+    """Add the pose system of :func:`_pose_blocks` into the first ``6F`` rows and columns of the
+    dense ``S (n, n)`` and ``v (n,)`` in place (float64, ``n >= 6F``), for edges with window
+    indices ``pi -> pj`` (``F``: fixed): each edge's blocks are added where they go, without
+    :func:`_pose_blocks`' ``F*F`` blocks, their rearranged copy or a matrix of its own (each one
+    more matrix of the system's size: 88 MB at 555 keyframes)."""
     Hii, Hij, gi = _edge_blocks(Ad, Hjj, gj)
-    S = torch.zeros(F, 6, F, 6, dtype=torch.float64, device=Hjj.device)
+    S4 = S[:6 * F, :6 * F].unflatten(0, (F, 6)).unflatten(2, (F, 6))  # a view: (F, 6, F, 6)
     r = torch.arange(6, device=Hjj.device)
     fi, fj = pi < F, pj < F
     for a, b, blocks, keep in ((pi, pi, Hii, fi), (pi, pj, Hij, fi & fj),
                                (pj, pi, Hij.transpose(1, 2), fi & fj), (pj, pj, Hjj, fj)):
         a, b = a[keep][:, None, None], b[keep][:, None, None]
-        S.index_put_((a, r[:, None], b, r[None, :]), blocks[keep], accumulate=True)
-    v = torch.zeros(F + 1, 6, dtype=torch.float64, device=Hjj.device)
-    v.index_add_(0, torch.cat([pi, pj]), torch.cat([gi, gj]))
-    return S.view(6 * F, 6 * F), v[:-1].reshape(-1)
+        S4.index_put_((a, r[:, None], b, r[None, :]), blocks[keep], accumulate=True)
+    g = torch.zeros(F + 1, 6, dtype=torch.float64, device=Hjj.device)
+    g.index_add_(0, torch.cat([pi, pj]), torch.cat([gi, gj]))
+    v[:6 * F] += g[:-1].reshape(-1)
 
 
 def _depth_surfaces(disps_sens: Tensor | None, intrinsics: Tensor, ii: Tensor, jj: Tensor,
@@ -530,13 +535,14 @@ _DEPTH_CHUNK_PAIRS = 1 << 18
 """Pixel pairs of the point-to-plane term linearised at once (its taps: 96 bytes a pair)."""
 
 
-def _depth_system(poses: Tensor, surf: point_to_plane.Surfaces, intrinsics: Tensor, ii: Tensor,
-                  jj: Tensor, t0: int, F: int, options: BAOptions,
-                  nk: int = 0) -> tuple[Tensor, Tensor]:
-    """The point-to-plane term's pose system ``(6F + nk, 6F + nk)``, ``(6F + nk,)`` (float64)
-    for the edges ``ii -> jj`` with the window ``[t0, t0 + F)`` free and ``nk`` free log-focals
-    bordering it as in :func:`_focal_border`; linearised in chunks of edges with at most
-    :data:`_DEPTH_CHUNK_PAIRS` pixel pairs (a global BA has thousands of edges)."""
+def _add_depth_system(S: Tensor, v: Tensor, poses: Tensor, surf: point_to_plane.Surfaces,
+                      intrinsics: Tensor, ii: Tensor, jj: Tensor, t0: int, F: int,
+                      options: BAOptions, nk: int = 0) -> None:
+    """Add the point-to-plane term's pose system into ``S (6F + nk, 6F + nk)`` and ``v (6F +
+    nk,)`` (float64, in place) for the edges ``ii -> jj`` with the window ``[t0, t0 + F)`` free
+    and ``nk`` free log-focals bordering it as in :func:`_focal_border`; linearised in chunks of
+    edges with at most :data:`_DEPTH_CHUNK_PAIRS` pixel pairs (a global BA has thousands of
+    edges)."""
     step = max(1, _DEPTH_CHUNK_PAIRS // surf.sample.shape[2])
     parts = [point_to_plane_ext.linearize(poses, surf, intrinsics, ii[s:s + step], jj[s:s + step],
                                           options.depth_weight * WEIGHT_SCALE, options.depth_gate,
@@ -544,25 +550,41 @@ def _depth_system(poses: Tensor, surf: point_to_plane.Surfaces, intrinsics: Tens
              for s in range(0, len(ii), step)]
     Ad = torch.cat([p.Ad for p in parts])
     pi, pj = _free_index(ii - t0, F), _free_index(jj - t0, F)
-    S, v = _pose_matrix(Ad, torch.cat([p.Hjj for p in parts]), torch.cat([p.gj for p in parts]),
-                        pi, pj, F)
-    if not nk:
-        return S, v
-    return _bordered(S, v, torch.cat([p.Hjf for p in parts]), Ad, pi, pj,
-                     torch.cat([p.Hff for p in parts]).sum(0), torch.cat([p.gf for p in parts]).sum(0))
+    _add_pose_matrix(S, v, Ad, torch.cat([p.Hjj for p in parts]), torch.cat([p.gj for p in parts]),
+                     pi, pj, F)
+    if nk:
+        _add_border(S, v, torch.cat([p.Hjf for p in parts]), Ad, pi, pj,
+                    torch.cat([p.Hff for p in parts]).sum(0), torch.cat([p.gf for p in parts]).sum(0))
+
+
+def _border(Bj: Tensor, A: Tensor, pi: Tensor, pj: Tensor, F: int) -> Tensor:
+    """The focal-pose rows ``(6F, n)`` of ``n`` focals: the blocks ``Bj (E, 6, n)`` of each
+    edge's pose ``pj`` and ``-A^T Bj`` of its pose ``pi`` (window indices, ``F``: fixed)."""
+    Spf = torch.zeros(F + 1, 6, Bj.shape[2], dtype=torch.float64, device=Bj.device)
+    Spf.index_add_(0, torch.cat([pj, pi]), torch.cat([Bj, -(A.transpose(1, 2) @ Bj)]))
+    return Spf[:-1].reshape(6 * F, Bj.shape[2])
 
 
 def _bordered(S: Tensor, rhs: Tensor, Bj: Tensor, A: Tensor, pi: Tensor, pj: Tensor, Sff: Tensor,
               rf: Tensor) -> tuple[Tensor, Tensor]:
     """The pose system ``S (6F, 6F)``, ``rhs (6F,)`` bordered by ``n`` focals: ``(6F + n,
-    6F + n)``, ``(6F + n,)`` with the focal-pose blocks ``Bj (E, 6, n)`` of each edge's pose
-    ``pj`` and ``-A^T Bj`` of its pose ``pi`` (window indices, ``F``: fixed), the focal block
+    6F + n)``, ``(6F + n,)`` with the focal-pose rows of :func:`_border`, the focal block
     ``Sff (n, n)`` and gradient ``rf (n,)``."""
-    F, n = S.shape[0] // 6, Bj.shape[2]
-    Spf = torch.zeros(F + 1, 6, n, dtype=torch.float64, device=S.device)
-    Spf.index_add_(0, torch.cat([pj, pi]), torch.cat([Bj, -(A.transpose(1, 2) @ Bj)]))
-    Spf = Spf[:-1].reshape(6 * F, n)
+    Spf = _border(Bj, A, pi, pj, S.shape[0] // 6)
     return torch.cat([torch.cat([S, Spf], 1), torch.cat([Spf.T, Sff], 1)]), torch.cat([rhs, rf])
+
+
+def _add_border(S: Tensor, rhs: Tensor, Bj: Tensor, A: Tensor, pi: Tensor, pj: Tensor,
+                Sff: Tensor, rf: Tensor) -> None:
+    """Add the border of :func:`_bordered` into the already bordered ``S (6F + n, 6F + n)`` and
+    ``rhs (6F + n,)`` in place."""
+    n = Bj.shape[2]
+    F = (S.shape[0] - n) // 6
+    Spf = _border(Bj, A, pi, pj, F)
+    S[:6 * F, 6 * F:] += Spf
+    S[6 * F:, :6 * F] += Spf.T
+    S[6 * F:, 6 * F:] += Sff
+    rhs[6 * F:] += rf
 
 
 def _dense(blocks: Tensor, F: int) -> Tensor:
@@ -571,12 +593,12 @@ def _dense(blocks: Tensor, F: int) -> Tensor:
 
 
 def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens, options,
-                geo: tuple[Tensor, Tensor] | None = None
+                geo: Callable[[Tensor, Tensor], None] | None = None
                 ) -> tuple[Tensor | None, Tensor, Tensor | None, FocalFit | None]:
     """One Schur-complement step; returns ``(dx (F, 6) or None, dz (K, h, w), df (n,) or None,
-    fit or None)``, the last two with ``n`` free log-focals (``lin.Hff`` set).  ``geo``: a
-    term without depths, ``(6F + n, 6F + n)``, ``(6F + n,)``, added to the reduced system (the
-    point-to-plane one, :func:`_depth_system`).
+    fit or None)``, the last two with ``n`` free log-focals (``lin.Hff`` set).  ``geo(S, rhs)``
+    adds a term without depths to the reduced system ``(6F + n, 6F + n)``, ``(6F + n,)`` in
+    place (the point-to-plane one, :func:`_add_depth_system`).
 
     The pose-depth coupling of edge ``e = (k -> j)`` is ``E_e = J_j^T W J_z`` for pose ``j``
     and ``-A_e^T E_e`` for pose ``k`` (``A_e = Ad(G_kj)``).  For each depth frame ``k`` the
@@ -651,7 +673,7 @@ def _schur_step(lin: _Linearization, graph: _Graph, disps, eta, disps_sens, opti
     if nk:
         S, rhs = _focal_border(lin, graph, S, rhs, Eij, EfK, QEf, Qb)
     if geo is not None:  # bordered too where the focal is free
-        S, rhs = S + geo[0], rhs + geo[1]
+        geo(S, rhs)
     if nk:
         x, fit = _solve_bordered(S, rhs, float(lin.chi2.sum()), float(lin.nobs.sum()), options,
                                  nk)

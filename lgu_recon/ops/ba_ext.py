@@ -5,6 +5,8 @@ where :func:`lgu_recon.ops.build.use` said yes; they raise
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 
 from ..geometry import se3
@@ -48,16 +50,26 @@ def ba_linearize(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tens
     return (*pieces, Hjf, Hff, gf, Ef if depth else None, chi2, nobs)
 
 
+@dataclass(frozen=True)
+class LinearizationPoint:
+    """What :func:`ba_assemble` linearised at, in the extension's layouts (``G .. F`` of its C++
+    twin): :func:`ba_backsub` computes each depth frame's ``E`` rows again from it rather than
+    keeping them for all edges (28.8 KB an edge at 40x30: 96 MB for a global BA's 3330)."""
+
+    args: tuple
+
+
 def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
                 weights: Tensor, eta: Tensor, disps_sens: Tensor | None, ii: Tensor, jj: Tensor,
                 kidx: Tensor, kx: Tensor, pi: Tensor, pj: Tensor, pk: Tensor, F: int,
-                huber: float | None, sensor_weight: float, depth: bool,
-                reuse: Tensor | None = None, nk: int = 0):
+                huber: float | None, sensor_weight: float, depth: bool, nk: int = 0):
     """One Gauss-Newton system of ``ops.ba.dense_ba`` with the depths eliminated:
-    ``(S (6F, 6F), rhs (6F,), Ad (E, 6, 6), Eij (E, 6, hw), Q (K, hw), bz (K, hw))``, float64
+    ``(S (6F, 6F), rhs (6F,), Ad (E, 6, 6), point, Q (K, hw), bz (K, hw))``, float64
     for the first three, where ``S = H - E C^-1 E^T``, ``rhs = v - E C^-1 bz``,
-    ``Q = C^-1`` (damping and sensor prior included); without ``depth`` (motion only) just
-    ``H`` and ``v`` (the last three None).
+    ``Q = C^-1`` (damping and sensor prior included) and ``point`` the
+    :class:`LinearizationPoint` for :func:`ba_backsub` (it holds ``disps``: change them only
+    after the back-substitution); without ``depth`` (motion only) just ``H`` and ``v`` (the
+    last three None).
 
     With ``nk`` (1 or 2, CPU only) free log-focals (``ops.ba.calibrating_ba``'s system): ``S``
     and ``rhs`` bordered by them (``6F + nk``, the focal rows last, the depths eliminated from
@@ -68,9 +80,7 @@ def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tenso
     Inputs as ``dense_ba`` takes them (``targets``/``weights (E, h, w, 2)``, ``eta`` and
     ``disps_sens (P, h, w)``), plus the depth frame of each edge ``kidx (E,)``, the frame of each
     depth frame ``kx (K,)`` and the window indices of the poses (``F`` where fixed) ``pi, pj
-    (E,)``, ``pk (K,)``.  ``reuse``: the ``Eij`` of an earlier call, overwritten instead of a new
-    buffer (fresh large buffers page-fault).  Call only where :func:`use` said yes for
-    ``("ba_schur", disps)``.
+    (E,)``, ``pk (K,)``.  Call only where :func:`use` said yes for ``("ba_schur", disps)``.
     """
     mod = module_for(disps, poses, targets, weights)
     if mod is None or not hasattr(mod, "ba_assemble"):
@@ -82,36 +92,36 @@ def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tenso
     Ad = se3.adjoint(Gij.double()).contiguous()
     long = dict(device=disps.device, dtype=torch.long)
     sens = disps.new_empty(0) if disps_sens is None else disps_sens.to(dtype).contiguous()
-    S, rhs, Eij, Q, bz, *focal = mod.ba_assemble(
+    point = LinearizationPoint((
         G, Ad, disps.contiguous(), intrinsics.reshape(-1, 4).to(dtype).contiguous(),
         targets.to(dtype).contiguous(), weights.to(dtype).contiguous(),
         kidx.to(**long).contiguous(), kx.to(**long).contiguous(),
-        eta.to(dtype).expand_as(disps).contiguous(), sens, float(sensor_weight),
-        -1.0 if huber is None else float(huber), pi.to(**long).contiguous(),
-        pj.to(**long).contiguous(), pk.to(**long).contiguous(), int(F), bool(depth),
-        disps.new_empty(0) if reuse is None else reuse, int(nk))
+        eta.to(dtype).expand_as(disps).contiguous(), -1.0 if huber is None else float(huber),
+        pi.to(**long).contiguous(), pj.to(**long).contiguous(), pk.to(**long).contiguous(),
+        int(F)))
+    G, Ad, disps_c, intr, tg, wt, kidx_c, kx_c, eta_c, hub, pi_c, pj_c, pk_c, F = point.args
+    S, rhs, Q, bz, *focal = mod.ba_assemble(G, Ad, disps_c, intr, tg, wt, kidx_c, kx_c, eta_c,
+                                            sens, float(sensor_weight), hub, pi_c, pj_c, pk_c,
+                                            F, bool(depth), int(nk))
     if not depth:
         return S, rhs, Ad, None, None, None
     if nk:
         Ef, stats = focal
-        return S, rhs, Ad, Eij, Q, bz, Ef, stats[0], stats[1]
-    return S, rhs, Ad, Eij, Q, bz
+        return S, rhs, Ad, point, Q, bz, Ef, stats[0], stats[1]
+    return S, rhs, Ad, point, Q, bz
 
 
-def ba_backsub(dx: Tensor, Ad: Tensor, Eij: Tensor, Q: Tensor, bz: Tensor, kidx: Tensor,
-               pi: Tensor, pj: Tensor, pk: Tensor, F: int, Ef: Tensor | None = None,
-               df: Tensor | None = None) -> Tensor:
+def ba_backsub(dx: Tensor, point: LinearizationPoint, Q: Tensor, bz: Tensor,
+               Ef: Tensor | None = None, df: Tensor | None = None) -> Tensor:
     """Depth steps ``(K, hw)``: ``C^-1 (bz - E^T dx - Ef^T df)`` for the pose step
     ``dx (F, 6)`` (float64; fixed poses step 0) and, with free focals, their step ``df (nk,)``
-    and couplings ``Ef``; other arguments as :func:`ba_assemble` takes and returns them."""
+    and couplings ``Ef``; ``point``, ``Q``, ``bz`` and ``Ef`` as :func:`ba_assemble` returned
+    them."""
+    Ad = point.args[1]
     mod = module_for(Ad)
     if mod is None or not hasattr(mod, "ba_backsub"):
         raise ExtensionUnavailable("ba_schur: no extension for these tensors")
-    long = dict(device=Ad.device, dtype=torch.long)
-    return mod.ba_backsub(dx.double().contiguous(), Ad.contiguous(), Eij.contiguous(),
-                          Q.contiguous(), bz.contiguous(), kidx.to(**long).contiguous(),
-                          pi.to(**long).contiguous(), pj.to(**long).contiguous(),
-                          pk.to(**long).contiguous(), int(F),
+    return mod.ba_backsub(*point.args, dx.double().contiguous(), Q.contiguous(), bz.contiguous(),
                           Q.new_empty(0) if Ef is None else Ef.contiguous(),
                           dx.new_empty(0, dtype=torch.float64) if df is None
                           else df.double().contiguous())

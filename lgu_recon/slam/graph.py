@@ -233,7 +233,9 @@ class FactorGraph:
             return
         buf = self.buffer
         # the reprojection lives only through the match (E x h x w x 2 floats: a global BA's
-        # thousands of edges hold it through the BA otherwise)
+        # thousands of edges hold it through the BA otherwise), and the last update's targets
+        # and weights go before it makes the new ones (two more such tensors)
+        self.target = self.weight = None
         corr = self.matcher.match(buf, self.ii, self.jj, buf.reproject(self.ii, self.jj).coords)
         self.target, self.weight = corr.targets, corr.weights
         if buf.valid is not None:
