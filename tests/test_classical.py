@@ -9,7 +9,7 @@ import torch
 
 from lgu_recon import synthetic
 from lgu_recon.config.options import REMEASURE_AUTO, SCALE_AUTO_MIN_PX, ClassicalOptions
-from lgu_recon.matchers.classical import ClassicalMatcher
+from lgu_recon.matchers.classical import ClassicalMatcher, texture_of
 from lgu_recon.slam.buffer import KeyframeBuffer
 from lgu_recon.slam.motion_filter import MotionFilter
 
@@ -132,7 +132,7 @@ def slowing():
     other = synthetic.render(synthetic.make_scene(3), synthetic.camera_path(1, "walk", 3)[0], K, SIZE, 2)[0]
     matcher = ClassicalMatcher(ClassicalOptions(remeasure=1.0, scale=1.0))
     feats = {k: _features(matcher, f[0]) for k, f in frames.items()}
-    texture = feats[55]["texture"].numpy()
+    texture = texture_of(feats[55])
     truth = {}
     for k in range(56, 72):
         flow, valid = synthetic.ground_truth_flow(frames[55][1], frames[k][1], c2w[55], c2w[k], K)

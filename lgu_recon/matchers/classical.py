@@ -136,6 +136,12 @@ def texture_confidence(gray: np.ndarray, sigma: float) -> np.ndarray:
     return 1.0 - np.exp(-((mag / sigma) ** 2))
 
 
+def texture_of(features: dict[str, Tensor]) -> np.ndarray:
+    """The ``(H, W)`` float32 texture confidence of a frame's :meth:`ClassicalMatcher.features`
+    (kept in float16)."""
+    return features["texture"].numpy().astype(np.float32)
+
+
 def flow_confidence(fwd: np.ndarray, bwd: np.ndarray, a: np.ndarray, b: np.ndarray,
                     texture: np.ndarray, opt: ClassicalOptions) -> np.ndarray:
     """Confidence ``(H, W)`` float32 of the flow ``fwd`` from ``a`` to ``b``.
@@ -223,7 +229,10 @@ class ClassicalMatcher(Matcher):
             gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
         # gradients per pixel grow as the pixels shrink
         tex = texture_confidence(gray, self.options.texture_sigma / self.options.scale)
-        return {"gray": torch.from_numpy(gray), "texture": torch.from_numpy(tex)}
+        # half precision: a confidence needs no more than float16's 3 digits, and a keyframe's
+        # features are most of what the SLAM holds per keyframe (at 320x240: 77 KB of grey and
+        # 154 KB of texture, not 307 KB; 555 keyframes at the end of the room's 4000-frame walk)
+        return {"gray": torch.from_numpy(gray), "texture": torch.from_numpy(tex.astype(np.float16))}
 
     def motion(self, ref: dict[str, Tensor], new: dict[str, Tensor],
                state: np.ndarray | None = None) -> tuple[float, np.ndarray]:
@@ -249,8 +258,8 @@ class ClassicalMatcher(Matcher):
 
         a, b = small(ref["gray"].numpy()), small(new["gray"].numpy())
         flow = _flow(self._dis, a, b) if state is None else guided_flow(self._dis, a, b, state)
-        w = small(ref["texture"].numpy())
-        if self._lost_track(a, b, flow, w, new["texture"].numpy()):
+        w = small(texture_of(ref))
+        if self._lost_track(a, b, flow, w, texture_of(new)):
             return math.inf, flow
         mag = np.linalg.norm(flow, axis=-1)
         return float((mag * w).sum() / max(w.sum(), 1e-6)) * shrink / self.stride, flow
@@ -286,12 +295,12 @@ class ClassicalMatcher(Matcher):
                               lambda: guided_flow(self._dis_back, b, a, init_ba))
 
         def pooled(f, r, x, y, tex):
-            conf = flow_confidence(f, r, x, y, tex.numpy(), self.options)
+            conf = flow_confidence(f, r, x, y, tex, self.options)
             target, weight = pool_to_grid(f, conf, self.stride)
             return torch.from_numpy(target), torch.from_numpy(weight)
 
-        return self._both(lambda: pooled(fwd, bwd, a, b, fa["texture"]),
-                          lambda: pooled(bwd, fwd, b, a, fb["texture"]))
+        return self._both(lambda: pooled(fwd, bwd, a, b, texture_of(fa)),
+                          lambda: pooled(bwd, fwd, b, a, texture_of(fb)))
 
     def _stale(self, key: tuple[int, int], coords: Tensor) -> bool:
         entry = self._cache.get(key)
