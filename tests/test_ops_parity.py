@@ -613,13 +613,17 @@ def test_calibrating_ba_with_compiled_linearization(ext, dtype, free, huber, mon
     assert_calibrated_like(out, ref, pb, dtype)
 
 
+@pytest.mark.parametrize("keep_rows", [True, False])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("case", ["window", "all_free", "fixed_tail", "sensor", "motion_only",
                                   "huber_edge_intrinsics", "negative_weights"])
-def test_ba_schur(ext, dtype, case, monkeypatch):
+def test_ba_schur(ext, dtype, case, keep_rows, monkeypatch):
     """The compiled pose system with the depths eliminated and the back-substitution: the matrix
     and right-hand side handed to the pose solve, and the step, against the torch reference
-    (which reorders the edges by depth frame; the compiled one keeps them in place)."""
+    (which reorders the edges by depth frame; the compiled one keeps them in place), with the
+    edges' E rows kept for the back-substitution or linearised again there."""
+    if not keep_rows:
+        monkeypatch.setattr(ba, "KEEP_ROWS_MB", 0)
     P, h, w = 8, 12, 20
     poses, disps, intr, ii, jj, targets, weights, g = ba_scene(P, seed=9, near=3, shuffle=True)
     noisy = se3.retr(0.01 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
@@ -662,14 +666,17 @@ def test_ba_schur(ext, dtype, case, monkeypatch):
     assert (p != pb["poses"]).any() and (case == "motion_only") == bool((d == pb["disps"]).all())
 
 
+@pytest.mark.parametrize("keep_rows", [True, False])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("free, case", [("focal", "window"), ("fxfy", "window"),
                                         ("focal", "all_free"), ("fxfy", "fixed_tail"),
                                         ("focal", "sensor_huber"), ("fxfy", "poses_fixed")])
-def test_ba_schur_focal(ext, dtype, free, case, monkeypatch):
+def test_ba_schur_focal(ext, dtype, free, case, keep_rows, monkeypatch):
     """``calibrating_ba`` on the compiled system bordered by the free log-focals: the bordered
     matrix and right-hand side handed to the solve, and the poses, depths, intrinsics and focal
-    deviation after two steps, against the torch reference's."""
+    deviation after two steps, against the torch reference's (E rows kept or linearised again)."""
+    if not keep_rows:
+        monkeypatch.setattr(ba, "KEEP_ROWS_MB", 0)
     P, h, w = 8, 12, 20
     poses, disps, intr, ii, jj, targets, weights, g = ba_scene(P, seed=12, near=3, shuffle=True)
     noisy = se3.retr(0.01 * torch.randn(P, 6, generator=g, dtype=torch.float64), poses)
@@ -712,6 +719,21 @@ def test_ba_schur_depth_only(ext, dtype):
         p, d = ba.dense_ba(**pb)
     assert torch.equal(p, pb["poses"]) and torch.equal(p_ref, pb["poses"])
     assert rel_err(d, d_ref) < TOL[dtype] and not torch.equal(d, pb["disps"])
+
+
+def test_ba_schur_rows_kept_or_linearised_again_agree(ext, monkeypatch):
+    """The back-substitution from the kept E rows and from each frame linearised again does the
+    same arithmetic: the same poses and depths after two steps, to float64 rounding."""
+    poses, disps, intr, ii, jj, targets, weights, g = ba_scene(8, seed=9, near=3, shuffle=True)
+    pb = dict(poses=se3.retr(0.01 * torch.randn(8, 6, generator=g, dtype=torch.float64), poses),
+              disps=disps * 1.05, intrinsics=intr, targets=targets, weights=weights, eta=1e-3,
+              ii=ii, jj=jj, t0=1, t1=8, options=ba.BAOptions(iters=2, huber=1.0))
+    with poisoned():
+        kept = ba.dense_ba(**pb)
+        monkeypatch.setattr(ba, "KEEP_ROWS_MB", 0)
+        again = ba.dense_ba(**pb)
+    for a, b in zip(kept, again):
+        assert rel_err(a, b) < 1e-12 and not torch.equal(a, pb["poses"] if a.dim() == 2 else pb["disps"])
 
 
 # -- the point-to-plane term ------------------------------------------------------------------

@@ -735,8 +735,11 @@ static int64_t check_assembly(const at::Tensor& G, const at::Tensor& Ad, const a
 // (F for a fixed one): pi, pj (E,) of each edge's source and target, pk (K,) of each depth frame.
 // nk: 0, 1 or 2 free log-focals (as ba_linearize; they need depth and shared intrinsics),
 // which border the system: S (6F + nk, 6F + nk), rhs (6F + nk,), the focal rows last.
-// Returns S, rhs and, when depth, what ba_backsub needs besides the inputs: C^-1 and bz (K, hw);
-// with nk also the depth frames' Ef (K, nk, hw) and stats (2,) float64: r^T W r and the number
+// keep_rows: keep every edge's E rows for ba_backsub, in the frames' order (rows_out: those of
+// an earlier call, overwritten, or anything else: a new buffer); without, ba_backsub linearises
+// each frame again.
+// Returns S, rhs and, when depth, what ba_backsub needs besides the inputs: C^-1 and bz (K, hw)
+// and the kept rows (E, 6, hw) (empty where not kept); with nk also the depth frames' Ef (K, nk, hw) and stats (2,) float64: r^T W r and the number
 // of weights > 0 over all edges.  Without depth (motion only) S = H and rhs = v.  Frames run in
 // parallel, largest first.
 std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
@@ -746,7 +749,8 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                                     const at::Tensor& eta, const at::Tensor& sens,
                                     double sensor_weight, double huber, const at::Tensor& pi,
                                     const at::Tensor& pj, const at::Tensor& pk, int64_t F,
-                                    bool depth, int64_t nk) {
+                                    bool depth, int64_t nk, bool keep_rows,
+                                    const at::Tensor& rows_out) {
   const int64_t K = check_assembly(G, Ad, disps, intr, targets, weights, kidx, kx, eta, pi, pj,
                                    pk, F);
   const int64_t E = G.size(0), w = disps.size(2), hw = disps.size(1) * w;
@@ -772,6 +776,11 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
   at::Tensor Q = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
   at::Tensor bz = depth ? at::empty({K, hw}, opt) : at::empty({0}, opt);
   at::Tensor Ef = at::empty({K, nk, hw}, opt);
+  const bool keep = depth && keep_rows;
+  const bool reuse = keep && rows_out.defined() && rows_out.numel() == E * 6 * hw &&
+                     rows_out.scalar_type() == disps.scalar_type() && rows_out.is_contiguous() &&
+                     rows_out.device().is_cpu();
+  at::Tensor rows = reuse ? rows_out : keep ? at::empty({E, 6, hw}, opt) : at::empty({0}, opt);
   static constexpr int64_t kFocalSize[3] = {FocalSums<0>::kSize, FocalSums<1>::kSize,
                                             FocalSums<2>::kSize};
   std::vector<double> facc(E * kFocalSize[nk]);
@@ -809,17 +818,23 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                                                              : frame_assemble<T, 2>;
     std::atomic<int64_t> next{0};
     at::parallel_for(0, at::get_num_threads(), 1, [&](int64_t, int64_t) {
-      std::vector<T> Ek;  // the frame's E rows, this thread's
+      std::vector<T> own;  // the frame's E rows where they are not kept, this thread's
       for (int64_t i = next++; i < K; i = next++) {
         const int64_t k = work[i], m = start[k + 1] - start[k];
-        if (depth) Ek.resize(m * 6 * hw);
-        assemble(c, k, order.data() + start[k], m, gram_needed[k], gram[k], Ek.data());
+        T* Ek = nullptr;
+        if (keep) {
+          Ek = rows.data_ptr<T>() + start[k] * 6 * hw;
+        } else if (depth) {
+          own.resize(m * 6 * hw);
+          Ek = own.data();
+        }
+        assemble(c, k, order.data() + start[k], m, gram_needed[k], gram[k], Ek);
       }
     });
   });
   auto result = [&]() -> std::vector<at::Tensor> {
-    if (nk == 0) return {S, rhs, Q, bz};
-    return {S, rhs, Q, bz, Ef, stats};
+    if (nk == 0) return {S, rhs, Q, bz, rows};
+    return {S, rhs, Q, bz, rows, Ef, stats};
   };
   if (n == 0) return result();
   const System sys{S.data_ptr<double>(), rhs.data_ptr<double>(), F, n};
@@ -840,9 +855,9 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
 
 // Depth back-substitution of ops.ba._schur_step: dz = C^-1 (bz - sum_e E_e^T (dx_j - A_e dx_k)
 // - Ef_k^T df) per depth frame -> (K, hw) in the dtype of disps.  The linearisation inputs G ..
-// pk, F as ba_assemble took them (the same linearisation point: its E rows are computed again,
-// frame by frame, rather than kept for all edges); dx (F, 6) float64 (fixed poses: a zero
-// step); Q, bz (K, hw) and, with free focals, Ef (K, nk, hw) from ba_assemble, and their step
+// pk, F as ba_assemble took them (the same linearisation point); dx (F, 6) float64 (fixed poses:
+// a zero step); Q, bz (K, hw), the kept rows (E, 6, hw) (empty: each frame's E rows are computed
+// again from the inputs) and, with free focals, Ef (K, nk, hw) from ba_assemble, and their step
 // df (nk,) float64 (both empty without).
 at::Tensor ba_backsub(const at::Tensor& G, const at::Tensor& Ad, const at::Tensor& disps,
                       const at::Tensor& intr, const at::Tensor& targets,
@@ -850,7 +865,7 @@ at::Tensor ba_backsub(const at::Tensor& G, const at::Tensor& Ad, const at::Tenso
                       const at::Tensor& eta, double huber, const at::Tensor& pi,
                       const at::Tensor& pj, const at::Tensor& pk, int64_t F,
                       const at::Tensor& dx, const at::Tensor& Q, const at::Tensor& bz,
-                      const at::Tensor& Ef, const at::Tensor& df) {
+                      const at::Tensor& rows, const at::Tensor& Ef, const at::Tensor& df) {
   const int64_t K = check_assembly(G, Ad, disps, intr, targets, weights, kidx, kx, eta, pi, pj,
                                    pk, F);
   const int64_t E = G.size(0), w = disps.size(2), hw = disps.size(1) * w;
@@ -860,6 +875,12 @@ at::Tensor ba_backsub(const at::Tensor& G, const at::Tensor& Ad, const at::Tenso
               "Q and bz must be (K, hw)");
   for (const auto* t : {&Q, &bz}) check_float(*t, disps, "Q and bz");
   TORCH_CHECK(E > 0, "no edges");
+  const bool kept = rows.numel() > 0;
+  if (kept) {
+    check_cpu(rows, "rows");
+    check_float(rows, disps, "rows");
+    TORCH_CHECK(rows.numel() == E * 6 * hw && rows.is_contiguous(), "rows must be (E, 6, hw)");
+  }
   const int64_t nk = df.numel();
   if (nk) {
     check_cpu(Ef, "Ef");
@@ -892,11 +913,11 @@ at::Tensor ba_backsub(const at::Tensor& G, const at::Tensor& Ad, const at::Tenso
     }
   }
   // what the linearisation writes besides the E rows, discarded (each frame its own rows)
-  std::vector<double> Hs(36 * E), gs(6 * E);
+  std::vector<double> Hs(kept ? 0 : 36 * E), gs(kept ? 0 : 6 * E);
   AT_DISPATCH_FLOATING_TYPES(disps.scalar_type(), "ba_backsub", [&] {
     using T = scalar_t;
     const int64_t kstride = intr.size(0) == 1 ? 0 : 4;
-    std::vector<T> rays, Qs(K * hw), bs(K * hw);
+    std::vector<T> rays, Qs(kept ? 0 : K * hw), bs(kept ? 0 : K * hw);
     if (kstride == 0) rays = pixel_rays<T>(lgu::load_intr(intr.data_ptr<T>()), hw, w);
     const Assembly<T> c{G.data_ptr<T>(), intr.data_ptr<T>(), rays.data(), disps.data_ptr<T>(),
                         targets.data_ptr<T>(), weights.data_ptr<T>(), eta.data_ptr<T>(),
@@ -907,9 +928,13 @@ at::Tensor ba_backsub(const at::Tensor& G, const at::Tensor& Ad, const at::Tenso
       std::vector<double> unused;
       for (int64_t k = k0; k < k1; ++k) {
         const int64_t m = start[k + 1] - start[k];
-        Ek.resize(m * 6 * hw);
-        frame_assemble<T, 0>(c, k, order.data() + start[k], m, false, unused, Ek.data());
-        frame_backsub<T>(Ek.data(), Q.data_ptr<T>() + k * hw, bz.data_ptr<T>() + k * hw,
+        const T* rk = kept ? rows.data_ptr<T>() + start[k] * 6 * hw : nullptr;
+        if (!kept) {
+          Ek.resize(m * 6 * hw);
+          frame_assemble<T, 0>(c, k, order.data() + start[k], m, false, unused, Ek.data());
+          rk = Ek.data();
+        }
+        frame_backsub<T>(rk, Q.data_ptr<T>() + k * hw, bz.data_ptr<T>() + k * hw,
                          y.data() + 6 * start[k], m, hw,
                          nk ? Ef.data_ptr<T>() + k * nk * hw : nullptr,
                          nk ? df.data_ptr<double>() : nullptr, nk, acc,

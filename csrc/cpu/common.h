@@ -62,14 +62,15 @@ std::vector<at::Tensor> ba_assemble(const at::Tensor& G, const at::Tensor& Ad,
                                     const at::Tensor& eta, const at::Tensor& sens,
                                     double sensor_weight, double huber, const at::Tensor& pi,
                                     const at::Tensor& pj, const at::Tensor& pk, int64_t F,
-                                    bool depth, int64_t nk);
+                                    bool depth, int64_t nk, bool keep_rows,
+                                    const at::Tensor& rows_out);
 at::Tensor ba_backsub(const at::Tensor& G, const at::Tensor& Ad, const at::Tensor& disps,
                       const at::Tensor& intr, const at::Tensor& targets,
                       const at::Tensor& weights, const at::Tensor& kidx, const at::Tensor& kx,
                       const at::Tensor& eta, double huber, const at::Tensor& pi,
                       const at::Tensor& pj, const at::Tensor& pk, int64_t F,
                       const at::Tensor& dx, const at::Tensor& Q, const at::Tensor& bz,
-                      const at::Tensor& Ef, const at::Tensor& df);
+                      const at::Tensor& rows, const at::Tensor& Ef, const at::Tensor& df);
 
 // point_to_plane.cpp
 std::vector<at::Tensor> p2p_linearize(const at::Tensor& G, const at::Tensor& sample,

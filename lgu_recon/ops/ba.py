@@ -30,8 +30,9 @@ metres, not pixels).
 Where the C++ ops are built, :func:`dense_ba` runs their twin of one step instead
 (``ba_ext.ba_assemble``, then the same solve, then ``ba_ext.ba_backsub``): each depth frame's edges
 are linearised, their depth blocks summed and the frame's Gram matrix formed in one pass, with
-the edges left in their order; the back-substitution linearises each frame again rather than
-keep every edge's ``E`` rows (a global BA's memory).
+the edges left in their order; the back-substitution reads the edges' ``E`` rows kept from the
+assembly or, above :data:`KEEP_ROWS_MB` of them (a global BA's memory), linearises each frame
+again.
 """
 
 from __future__ import annotations
@@ -55,6 +56,13 @@ WEIGHT_SCALE = 1e-3
 """DROID scales the confidences by 1e-3 before the BA, which sets the balance with ``eta``."""
 
 DISP_MIN = 1e-3
+
+KEEP_ROWS_MB = 64
+"""The compiled BA keeps every edge's ``E`` rows (``E x 6 x h x w`` floats) from the assembly
+for the back-substitution up to this size, and linearises each depth frame again there beyond
+it: a local BA's rows are a few MB (100 edges at 40x30: 2.9 MB) and linearising twice cost
+KITTI 07's tracking about a fifth of its time (24.0 s against 17.4 s before, while the sparse
+stage, untouched, took 15 % longer); the room's 4000-frame global BA would keep 96 MB (3330 edges)."""
 
 MARGINAL_DAMPING = 1e-9
 """Relative damping of the system whose inverse gives the focal's marginal deviation."""
@@ -217,11 +225,13 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
     targets, weights, eta = (t.to(dtype).contiguous() for t in (targets, weights, eta))
     k_in = intrinsics
     intrinsics = intrinsics.reshape(-1, 4).to(dtype).contiguous()
-    fit, Ef, df = None, None, None
+    keep = len(ii) * 6 * h * w * disps.element_size() <= KEEP_ROWS_MB * 2**20
+    fit, Ef, df, last = None, None, None, None
     for _ in range(options.iters):
         S, rhs, Ad, point, Q, bz, *focal = ba_ext.ba_assemble(
             poses, disps, intrinsics, targets, weights, eta, disps_sens, ii, jj, kidx, kx, pi,
-            pj, pk, F, options.huber, options.sensor_weight, depth, nk=nk)
+            pj, pk, F, options.huber, options.sensor_weight, depth, nk=nk, keep_rows=keep,
+            reuse=last)
         if surf is not None:  # added in place: no second matrix of the system's size
             _add_depth_system(S, rhs, poses, surf, intrinsics.reshape(4), ii, jj, t0, F, options,
                               nk)
@@ -236,7 +246,7 @@ def _compiled_ba(poses, disps, intrinsics, targets, weights, eta, ii, jj, t0, F,
         S = rhs = None  # solved: the next assembly must not hold two pose systems
         if depth:  # at the linearisation point: before the poses, focal and depths move
             dz = ba_ext.ba_backsub(dx, point, Q, bz, Ef, df).view(-1, h, w)
-            point = None
+            last = point if keep else None  # its rows, overwritten by the next assembly
             disps[kx] = (disps[kx] + dz).nan_to_num(nan=1.0).clamp(min=DISP_MIN)
         if F > 0:
             poses[t0:t0 + F] = se3.retr(dx.to(poses.dtype), poses[t0:t0 + F])

@@ -53,16 +53,18 @@ def ba_linearize(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tens
 @dataclass(frozen=True)
 class LinearizationPoint:
     """What :func:`ba_assemble` linearised at, in the extension's layouts (``G .. F`` of its C++
-    twin): :func:`ba_backsub` computes each depth frame's ``E`` rows again from it rather than
-    keeping them for all edges (28.8 KB an edge at 40x30: 96 MB for a global BA's 3330)."""
+    twin), and every edge's ``E`` rows ``(E, 6, hw)`` where it kept them (empty where not: then
+    :func:`ba_backsub` computes each depth frame's rows again from ``args``)."""
 
     args: tuple
+    rows: Tensor
 
 
 def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor,
                 weights: Tensor, eta: Tensor, disps_sens: Tensor | None, ii: Tensor, jj: Tensor,
                 kidx: Tensor, kx: Tensor, pi: Tensor, pj: Tensor, pk: Tensor, F: int,
-                huber: float | None, sensor_weight: float, depth: bool, nk: int = 0):
+                huber: float | None, sensor_weight: float, depth: bool, nk: int = 0,
+                keep_rows: bool = True, reuse: LinearizationPoint | None = None):
     """One Gauss-Newton system of ``ops.ba.dense_ba`` with the depths eliminated:
     ``(S (6F, 6F), rhs (6F,), Ad (E, 6, 6), point, Q (K, hw), bz (K, hw))``, float64
     for the first three, where ``S = H - E C^-1 E^T``, ``rhs = v - E C^-1 bz``,
@@ -80,7 +82,10 @@ def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tenso
     Inputs as ``dense_ba`` takes them (``targets``/``weights (E, h, w, 2)``, ``eta`` and
     ``disps_sens (P, h, w)``), plus the depth frame of each edge ``kidx (E,)``, the frame of each
     depth frame ``kx (K,)`` and the window indices of the poses (``F`` where fixed) ``pi, pj
-    (E,)``, ``pk (K,)``.  Call only where :func:`use` said yes for ``("ba_schur", disps)``.
+    (E,)``, ``pk (K,)``.  ``keep_rows``: keep every edge's ``E`` rows for :func:`ba_backsub`
+    (28.8 KB an edge at 40x30); without, it linearises each depth frame again.  ``reuse``: the
+    point of an earlier call, whose rows are overwritten instead of a new buffer (fresh large
+    buffers page-fault).  Call only where :func:`use` said yes for ``("ba_schur", disps)``.
     """
     mod = module_for(disps, poses, targets, weights)
     if mod is None or not hasattr(mod, "ba_assemble"):
@@ -92,17 +97,19 @@ def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tenso
     Ad = se3.adjoint(Gij.double()).contiguous()
     long = dict(device=disps.device, dtype=torch.long)
     sens = disps.new_empty(0) if disps_sens is None else disps_sens.to(dtype).contiguous()
-    point = LinearizationPoint((
+    args = (
         G, Ad, disps.contiguous(), intrinsics.reshape(-1, 4).to(dtype).contiguous(),
         targets.to(dtype).contiguous(), weights.to(dtype).contiguous(),
         kidx.to(**long).contiguous(), kx.to(**long).contiguous(),
         eta.to(dtype).expand_as(disps).contiguous(), -1.0 if huber is None else float(huber),
         pi.to(**long).contiguous(), pj.to(**long).contiguous(), pk.to(**long).contiguous(),
-        int(F)))
-    G, Ad, disps_c, intr, tg, wt, kidx_c, kx_c, eta_c, hub, pi_c, pj_c, pk_c, F = point.args
-    S, rhs, Q, bz, *focal = mod.ba_assemble(G, Ad, disps_c, intr, tg, wt, kidx_c, kx_c, eta_c,
-                                            sens, float(sensor_weight), hub, pi_c, pj_c, pk_c,
-                                            F, bool(depth), int(nk))
+        int(F))
+    G, Ad, disps_c, intr, tg, wt, kidx_c, kx_c, eta_c, hub, pi_c, pj_c, pk_c, F = args
+    S, rhs, Q, bz, rows, *focal = mod.ba_assemble(
+        G, Ad, disps_c, intr, tg, wt, kidx_c, kx_c, eta_c, sens, float(sensor_weight), hub, pi_c,
+        pj_c, pk_c, F, bool(depth), int(nk), bool(keep_rows),
+        disps.new_empty(0) if reuse is None else reuse.rows)
+    point = LinearizationPoint(args, rows)
     if not depth:
         return S, rhs, Ad, None, None, None
     if nk:
@@ -122,6 +129,6 @@ def ba_backsub(dx: Tensor, point: LinearizationPoint, Q: Tensor, bz: Tensor,
     if mod is None or not hasattr(mod, "ba_backsub"):
         raise ExtensionUnavailable("ba_schur: no extension for these tensors")
     return mod.ba_backsub(*point.args, dx.double().contiguous(), Q.contiguous(), bz.contiguous(),
-                          Q.new_empty(0) if Ef is None else Ef.contiguous(),
+                          point.rows, Q.new_empty(0) if Ef is None else Ef.contiguous(),
                           dx.new_empty(0, dtype=torch.float64) if df is None
                           else df.double().contiguous())
