@@ -696,11 +696,12 @@ void frame_backsub(const T* Ek, const T* Qk, const T* bzk, const double* y, int6
 
 // The checks of ba_assemble's linearisation inputs (see there), shared with ba_backsub, which
 // linearises again.  Returns K.
-static int64_t check_assembly(const at::Tensor& G, const at::Tensor& Ad, const at::Tensor& disps,
-                       const at::Tensor& intr, const at::Tensor& targets,
-                       const at::Tensor& weights, const at::Tensor& kidx, const at::Tensor& kx,
-                       const at::Tensor& eta, const at::Tensor& pi, const at::Tensor& pj,
-                       const at::Tensor& pk, int64_t F) {
+static int64_t check_assembly(const at::Tensor& G, const at::Tensor& Ad,
+                              const at::Tensor& disps, const at::Tensor& intr,
+                              const at::Tensor& targets, const at::Tensor& weights,
+                              const at::Tensor& kidx, const at::Tensor& kx, const at::Tensor& eta,
+                              const at::Tensor& pi, const at::Tensor& pj, const at::Tensor& pk,
+                              int64_t F) {
   for (const auto* t : {&G, &Ad, &disps, &intr, &targets, &weights, &eta}) check_cpu(*t, "inputs");
   TORCH_CHECK(disps.dim() == 3, "disps must be (P, h, w)");
   const int64_t E = G.size(0), P = disps.size(0), hw = disps.size(1) * disps.size(2);

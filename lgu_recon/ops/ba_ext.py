@@ -104,10 +104,9 @@ def ba_assemble(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tenso
         eta.to(dtype).expand_as(disps).contiguous(), -1.0 if huber is None else float(huber),
         pi.to(**long).contiguous(), pj.to(**long).contiguous(), pk.to(**long).contiguous(),
         int(F))
-    G, Ad, disps_c, intr, tg, wt, kidx_c, kx_c, eta_c, hub, pi_c, pj_c, pk_c, F = args
+    # the C++ signature takes the sensor prior between eta and huber
     S, rhs, Q, bz, rows, *focal = mod.ba_assemble(
-        G, Ad, disps_c, intr, tg, wt, kidx_c, kx_c, eta_c, sens, float(sensor_weight), hub, pi_c,
-        pj_c, pk_c, F, bool(depth), int(nk), bool(keep_rows),
+        *args[:9], sens, float(sensor_weight), *args[9:], bool(depth), int(nk), bool(keep_rows),
         disps.new_empty(0) if reuse is None else reuse.rows)
     point = LinearizationPoint(args, rows)
     if not depth:
