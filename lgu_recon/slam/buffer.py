@@ -10,12 +10,15 @@ the trajectory filler).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
 from ..geometry import projective, se3
 from ..geometry.grid import Grid
 from ..ops import projective_ext
+from .features import FeatureStore
 
 Tensor = torch.Tensor
 
@@ -35,7 +38,7 @@ class KeyframeBuffer:
 
     def __init__(self, capacity: int, image_size: tuple[int, int], intrinsics: Tensor, grid: Grid, *,
                  device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
-                 valid: np.ndarray | None = None):
+                 valid: np.ndarray | None = None, features: FeatureStore | None = None):
         self.capacity = capacity
         self.image_size = tuple(image_size)
         self.grid = grid
@@ -50,7 +53,8 @@ class KeyframeBuffer:
         self.poses = se3.identity((capacity,), **kw)
         self.disps = torch.ones(capacity, h, w, **kw)
         self.disps_sens = torch.zeros(capacity, h, w, **kw)
-        self.features: list[dict[str, Tensor]] = []
+        # by frame id (slots shift when a keyframe goes); most of them on disk (see FeatureStore)
+        self.features = FeatureStore() if features is None else features
         # (h, w) bool: grid pixels clear of undistortion's black border (``valid``, working
         # resolution), the only ones whose correspondences count; None: all
         self.valid = None if valid is None else grid.cells_inside(torch.from_numpy(valid), grid.stride).to(device)
@@ -66,7 +70,7 @@ class KeyframeBuffer:
         self.poses[k] = se3.identity((), dtype=self.dtype, device=self.device)
         self.disps[k] = 1.0
         self.disps_sens[k] = 0.0 if disp_sens is None else disp_sens
-        self.features.append(features)
+        self.features.put(frame_id, features)
         self.n += 1
         return k
 
@@ -90,20 +94,26 @@ class KeyframeBuffer:
         return self.grid.working_intrinsics(self.intrinsics.double()).cpu().numpy()
 
     def features_of(self, k: int) -> dict[str, Tensor]:
-        return self.features[k]
+        return self.features.get(int(self.frame_ids[k]))
+
+    def refeature(self, make: Callable[[int], dict[str, Tensor]]) -> None:
+        """Replace every slot's features by ``make(frame_id)`` (the filler measures at its own
+        resolution), each made when first asked for."""
+        self.features = FeatureStore(self.features.resident, make=make)
 
     def remove(self, k: int) -> None:
         """Delete slot ``k``, shifting slots ``k+1 .. n-1`` down by one."""
         n = self.n
+        self.features.drop(int(self.frame_ids[k]))
         for name in SLOT_TENSORS:
             t = getattr(self, name)
             t[k:n - 1] = t[k + 1:n].clone()
-        del self.features[k]
         self.n -= 1
 
     def truncate(self, n: int) -> None:
         """Drop slots ``n .. self.n - 1`` (temporary frames of the trajectory filler)."""
-        del self.features[n:]
+        for f in self.frame_ids[n:self.n].tolist():
+            self.features.drop(f)
         self.n = n
 
     def snapshot(self) -> tuple[Tensor, Tensor]:
@@ -114,8 +124,21 @@ class KeyframeBuffer:
         poses, disps = state
         self.poses[:len(poses)], self.disps[:len(disps)] = poses, disps
 
-    def reproject(self, ii: Tensor, jj: Tensor) -> projective.Reprojection:
-        return projective.projective_transform(self.poses, self.disps, self.intrinsics, ii, jj)
+    def reproject(self, ii: Tensor, jj: Tensor, chunk: int = 256) -> projective.Reprojection:
+        """Where the pixels of slots ``ii`` land in slots ``jj`` (no Jacobians), ``chunk`` edges
+        at a time: the transform's temporaries are a dozen ``(E, h, w)`` planes, 190 MB for a
+        global BA's 3330 edges at 40x30."""
+        E = len(ii)
+        if E <= chunk:
+            return projective.projective_transform(self.poses, self.disps, self.intrinsics, ii, jj)
+        h, w = self.grid_size
+        coords = self.disps.new_empty(E, h, w, 2)
+        valid = self.disps.new_empty(E, h, w)
+        for s in range(0, E, chunk):
+            part = projective.projective_transform(self.poses, self.disps, self.intrinsics,
+                                                   ii[s:s + chunk], jj[s:s + chunk])
+            coords[s:s + chunk], valid[s:s + chunk] = part.coords, part.valid
+        return projective.Reprojection(coords, valid)
 
     def distance(self, ii: Tensor, jj: Tensor, beta: float, bidirectional: bool = True,
                  chunk: int = 256) -> Tensor:

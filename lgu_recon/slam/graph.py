@@ -192,14 +192,17 @@ class FactorGraph:
         d = self.buffer.distance(ii, jj, beta).cpu()
         d[(ii - rad < jj).cpu()] = float("inf")
         d[d > max_flow] = float("inf")
-        index = {(i, j): k for k, (i, j) in enumerate(zip(ii.tolist(), jj.tolist()))}
+        width = n - t1
+
+        def index(i: int, j: int) -> int | None:  # of pair (i, j) in ii, jj
+            return (i - t0) * width + (j - t1) if t0 <= i < n and t1 <= j < n else None
 
         def suppress(i: int, j: int) -> None:
             r = max(min(abs(i - j) - 2, nms), 0)
             for di in range(-r, r + 1):
                 for dj in range(-r, r + 1):
                     if abs(di) + abs(dj) <= r:
-                        k = index.get((i + di, j + dj))
+                        k = index(i + di, j + dj)
                         if k is not None:
                             d[k] = float("inf")
 
@@ -209,7 +212,7 @@ class FactorGraph:
         for i in range(t0, n):
             for j in range(max(i - rad - 1, 0), i):
                 edges += [(i, j), (j, i)]
-                k = index.get((i, j))
+                k = index(i, j)
                 if k is not None:
                     d[k] = float("inf")
         order = torch.argsort(d).tolist()

@@ -17,6 +17,7 @@ from ..geometry.grid import Grid
 from ..matchers.base import Matcher
 from .backend import global_ba
 from .buffer import KeyframeBuffer
+from .features import RESIDENT, FeatureStore
 from .calibration import FocalCalibrator, FocalEstimate, estimates_focal
 from .filler import fill_trajectory
 from .frontend import Frontend
@@ -187,7 +188,8 @@ class Slam:
         metric = bool(seq.has_depth)
         dtype = torch.float32
         buffer = KeyframeBuffer(INITIAL_SLOTS, seq.size, torch.as_tensor(seq.intrinsics),
-                                self.matcher.grid, device=self.device, dtype=dtype, valid=seq.valid)
+                                self.matcher.grid, device=self.device, dtype=dtype, valid=seq.valid,
+                                features=FeatureStore(max(RESIDENT, 2 * tr.frontend_window)))
         graph = FactorGraph(buffer, self.matcher, max_factors=tr.max_factors, ba=self.ba)
         calibrator = (FocalCalibrator(self.cfg.calibration, buffer, photos=kind == "photos")
                       if estimates_focal(self.cfg.calibration, seq.calibration.nominal) else None)
@@ -220,7 +222,7 @@ class Slam:
             # photos keep the tracking matcher: their flow spans wide baselines
             fill = self.matcher.for_filling(self.cfg.filler.flow_scale) if kind == "video" else self.matcher
             if fill is not self.matcher:  # the keyframes' features as the filler measures them
-                buffer.features = [fill.features(image(f)) for f in buffer.frame_ids[:buffer.n].tolist()]
+                buffer.refeature(lambda f: fill.features(image(f)))
             w2c, filled = fill_trajectory(
                 buffer, fill, [(k, float(seq.timestamps[k])) for k in range(start, end)],
                 lambda k: (image(k), sensor_disparity(seq[k].depth, buffer.grid, self.device, dtype)),
