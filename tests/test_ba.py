@@ -5,7 +5,7 @@ import torch
 
 from lgu_recon.geometry import projective, se3
 from lgu_recon.config.options import BAOptions
-from lgu_recon.ops.ba import calibrating_ba, dense_ba
+from lgu_recon.ops.ba import _damped_cholesky, _solve, calibrating_ba, dense_ba
 
 H, W = 12, 16
 INTR = torch.tensor([14.0, 14.0, 7.5, 5.5], dtype=torch.float64)
@@ -300,3 +300,20 @@ def test_focal_deviation_flags_pure_translation():
         stds[rotation] = float(fit.log_std[0])
     assert stds[0.0] > 0.17  # measured 0.253
     assert stds[0.02] < 0.025  # measured 0.0165
+
+
+def test_the_pose_system_is_factored_in_its_own_memory_and_solved_exactly():
+    g = torch.Generator().manual_seed(3)
+    A = torch.randn(60, 20, dtype=torch.float64, generator=g)
+    S = A @ A.T + torch.eye(60, dtype=torch.float64)
+    rhs = torch.randn(60, dtype=torch.float64, generator=g)
+    damped = S + torch.diag(1e-3 + 1e-2 * torch.diagonal(S))
+    expected = torch.linalg.solve(damped, rhs)
+    work = S.clone()
+    U = _damped_cholesky(work, 1e-2, 1e-3)
+    assert U.data_ptr() == work.data_ptr()  # no second matrix of the system's size
+    assert torch.allclose(U.mT @ U, damped, atol=1e-10)
+    x = _solve(S.clone(), rhs, 1e-2, 1e-3)
+    assert float((x - expected).abs().max()) < 1e-10
+    # not positive definite: the step is zero, not NaN
+    assert float(_solve(-S, rhs, 0.0, 0.0).abs().max()) == 0.0

@@ -73,33 +73,45 @@ def _solve(S: Tensor, rhs: Tensor, lm: float, ep: float) -> Tensor:
 
     ``S`` may be overwritten (callers pass a temporary).
     """
-    L = _damped_cholesky(S, lm, ep)
-    if L is None:
+    U = _damped_cholesky(S, lm, ep)
+    if U is None:
         return torch.zeros_like(rhs)
-    x = torch.cholesky_solve(rhs.double()[:, None], L)[:, 0]
+    x = _cholesky_solve(U, rhs.double()[:, None])[:, 0]
     return torch.where(torch.isfinite(x), x, torch.zeros_like(x)).to(rhs.dtype)
 
 
 def _damped_cholesky(S: Tensor, lm: float, ep: float) -> Tensor | None:
-    """Cholesky factor of ``S`` with ``ep + lm * diag`` added to its diagonal (float64, ``S``
-    may be overwritten); None, with a log line, where it is not positive definite."""
+    """Upper Cholesky factor ``U`` (``U^T U``) of the symmetric ``S`` with ``ep + lm * diag``
+    added to its diagonal (float64, in ``S``'s memory where that is float64 and contiguous);
+    None, with a log line, where it is not positive definite.
+
+    Factored in place as the column-major view ``S^T`` (the same matrix): LAPACK works on
+    column-major matrices, and torch copies a row-major one first (one more matrix of the
+    system's size, 84 MB at the 555 keyframes of the room's 4000-frame walk)."""
     S = S.double().contiguous()
     diag = torch.diagonal(S)
     diag.add_(ep + lm * diag)
-    # factored in place: torch's own copy would be one more matrix of the system's size (70 MB
-    # at 500 keyframes)
+    St = S.mT
     info = torch.empty((), dtype=torch.int32, device=S.device)
-    L, info = torch.linalg.cholesky_ex(S, out=(S, info))
-    if int(info) != 0 or not _all_finite(L):
+    U, info = torch.linalg.cholesky_ex(St, upper=True, out=(St, info))
+    if int(info) != 0 or not _all_finite(U):
         LOG.info("BA: the damped pose system of %d unknowns is not positive definite (Cholesky "
                  "failed); the step is skipped", len(S), extra={"event": "ba_solve_failed"})
         return None
-    return L
+    return U
 
 
-def _all_finite(x: Tensor) -> bool:
-    """Whether every element is finite (``x * 0`` is exactly 0 for finite ``x`` only)."""
-    return float(torch.mul(x, 0).sum()) == 0.0
+def _cholesky_solve(U: Tensor, B: Tensor) -> Tensor:
+    """``X (n, k)`` of ``U^T U X = B`` by two triangular solves, which take the column-major
+    factor of :func:`_damped_cholesky` as it is (``torch.cholesky_solve`` copies it)."""
+    Y = torch.linalg.solve_triangular(U.mT, B, upper=False)
+    return torch.linalg.solve_triangular(U, Y, upper=True)
+
+
+def _all_finite(x: Tensor, rows: int = 256) -> bool:
+    """Whether every element of ``x (n, m)`` is finite, ``rows`` rows at a time: no temporary
+    of its size."""
+    return all(bool(torch.isfinite(x[r:r + rows]).all()) for r in range(0, len(x), rows))
 
 
 def dense_ba(poses: Tensor, disps: Tensor, intrinsics: Tensor, targets: Tensor, weights: Tensor,
@@ -731,10 +743,10 @@ def _solve_bordered(S: Tensor, rhs: Tensor, chi2: float, nobs: float, options,
     motion does not observe (pure translation), whose deviation then comes out large."""
     sigma2 = chi2 / max(nobs - len(rhs), 1.0)
     x = _solve(S.clone(), rhs, options.lm, options.ep)
-    L = _damped_cholesky(S, 0.0, MARGINAL_DAMPING * float(torch.diagonal(S).mean()))
-    if L is None:
+    U = _damped_cholesky(S, 0.0, MARGINAL_DAMPING * float(torch.diagonal(S).mean()))
+    if U is None:
         return x, FocalFit(torch.full((n,), float("inf"), dtype=torch.float64, device=S.device))
     unit = torch.zeros(len(rhs), n, dtype=torch.float64, device=S.device)
     unit[-n:] = torch.eye(n, dtype=torch.float64, device=S.device)
-    var = torch.diagonal(torch.cholesky_solve(unit, L)[-n:]).clamp(min=0)
+    var = torch.diagonal(_cholesky_solve(U, unit)[-n:]).clamp(min=0)
     return x, FocalFit((sigma2 * var).sqrt())
