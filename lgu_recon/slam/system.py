@@ -217,6 +217,9 @@ class Slam:
                 buffer.normalize()
             if calibrator is not None and fit is not None:
                 calibrator.log_std = float(fit.log_std.max())
+            # no pair of keyframes is measured again (the filler measures frames against them):
+            # their measurements would stay through the filling (24 KB a global-BA edge)
+            self.matcher.forget_pairs(buffer, buffer.n, -1)
 
         with meter.stage("filling", frames=end - start - buffer.n):
             # photos keep the tracking matcher: their flow spans wide baselines
