@@ -133,3 +133,33 @@ def test_the_matcher_forgets_the_pairs_behind_the_frontend_but_the_global_bas_ne
     monkeypatch.setattr(type(forgetting), "forget_pairs", lambda *a: None)
     Slam(cfg, make_matcher(cfg, "video", size=seq.size)).run(seq)
     assert len(held) <= 0.7 * len(seen["pairs"]), (len(held), len(seen["pairs"]))  # measured 32 of 56
+
+
+def test_proximity_edges_take_every_pair_under_the_threshold_that_no_chosen_pair_suppresses():
+    """DROID's greedy search: in ascending induced flow, every pair under the threshold is taken
+    unless a pair taken before it suppresses it, so that a walk that comes back gets an edge at
+    each revisit, not only at the first one."""
+    n, rad, nms = 16, 1, 1
+    buf = KeyframeBuffer(n, (H, W), torch.tensor([80.0, 80.0, 47.5, 31.5]), BLOCKS)
+    for k in range(n):  # out along x and back the same way: frame k sees frame n - 1 - k again
+        slot = buf.append(k, float(k), {})
+        x = 0.05 * min(k, n - 1 - k)
+        buf.poses[slot] = se3.exp(torch.tensor([-x, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    buf.disps[:n] = 0.5
+    graph = FactorGraph(buf, matcher=None)
+    graph.add_proximity_factors(0, 0, rad=rad, nms=nms, beta=0.7, thresh=50.0, max_flow=100.0,
+                                remove=False)
+    edges = set(zip(graph.ii.tolist(), graph.jj.tolist()))
+    chosen = [(i, j) for i, j in edges if j < i - rad - 1]
+    # measured 49; 7 when the search stopped at the first suppressed pair
+    assert len(chosen) >= 33, len(chosen)
+
+    def suppressed(i, j):
+        return any(abs(i - a) + abs(j - b) <= max(min(abs(a - b) - 2, nms), 0) for a, b in chosen)
+
+    ii, jj = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
+    ii, jj = ii.reshape(-1), jj.reshape(-1)
+    d = buf.distance(ii, jj, 0.7)
+    left_out = [(i, j) for i, j, dk in zip(ii.tolist(), jj.tolist(), d.tolist())
+                if j < i - rad - 1 and dk <= 50.0 and (i, j) not in edges and not suppressed(i, j)]
+    assert left_out == []

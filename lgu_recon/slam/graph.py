@@ -217,7 +217,9 @@ class FactorGraph:
                     d[k] = float("inf")
         order = torch.argsort(d).tolist()
         for k in order:
-            if d[k] > thresh or (self.max_factors > 0 and len(edges) > self.max_factors):
+            if d[k] > thresh:  # suppressed by a pair chosen before it, or too far
+                continue
+            if self.max_factors > 0 and len(edges) > self.max_factors:
                 break
             i, j = ii[k].item(), jj[k].item()
             edges += [(i, j), (j, i)]
