@@ -277,6 +277,12 @@ def build_sparse(result, seq, frames: np.ndarray, names: list[str], options: Spa
         refine_focal: the adjustment refines the focal too (:func:`refine`), and ``lens``'s
             radial distortion.
     """
+    import pycolmap
+
+    # COLMAP's process-wide generator (some of its estimators draw from it, not from the seed
+    # their options carry): set here, a model does not depend on what the process ran before it
+    # (earlier sequences of a batch, earlier tests); 0 gives what a fresh process gives
+    pycolmap.set_random_seed(options.seed)
     view = export_view(seq, options.export_size)
     poses = np.asarray(result.poses_c2w, np.float64)[frames]
     reference = colmap.nearest_keyframe(len(seq), np.asarray(result.keyframes))[frames]
